@@ -312,12 +312,16 @@ def make_dmc_env(
 ) -> gym.Env:
     """Create a DMC pixel environment (see :class:`DMCPixelEnv` for the arguments).
 
+    The env comes from ``gymnasium.make`` (order enforcing and passive checker wrappers); the
+    :class:`DMCPixelEnv` and its ``pixel_spec`` are at ``env.unwrapped``.
     ``make_dmc_env("cartpole", "swingup")`` gives 9x84x84 uint8 observations, action repeat 8, episodes of
     125 agent steps (1000 environment steps) that end with ``truncated=True``.
     """
-    return DMCPixelEnv(
-        domain,
-        task,
+    _validate(domain, task, image_size, frame_stack, action_repeat, render_profile)
+    register_envs()
+    # Through gymnasium.make so the env has a spec (its kwargs record every observation setting).
+    return gym.make(
+        env_id(domain, task),
         seed=seed,
         image_size=image_size,
         frame_stack=frame_stack,
