@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import click
 
 from sb3_vpcpm.version import __version__
@@ -67,6 +69,120 @@ def demo(task: str, steps: int, image_size: int, render_profile: str, out: str |
         click.echo(f"wrote {out}")
     env.close()
 
+
+def _split_encoder(spec: str) -> str | None:
+    return None if spec.lower() in ("none", "scratch", "") else spec
+
+
+@main.command("train")
+@click.option("--task", required=True, help="DOMAIN-TASK, e.g. cartpole-swingup.")
+@click.option("--algo", type=click.Choice(["rad", "drq"]), default="rad", show_default=True)
+@click.option("--encoder", default="none", show_default=True,
+              help="Encoder artifact folder, hub:ORG/NAME[@REV], or none (random init).")
+@click.option("--mode", type=click.Choice(["frozen", "finetune"]), default="frozen", show_default=True)
+@click.option("--env-steps", type=click.IntRange(min=1), default=100_000, show_default=True,
+              help="Environment steps, action repeat counted.")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--out", type=click.Path(file_okay=False), required=True, help="Run folder.")
+@click.option("--resume", is_flag=True, help="Continue the run in --out from its checkpoint.")
+@click.option("--overwrite", is_flag=True, help="Replace the run in --out.")
+@click.option("--eval-freq", type=click.IntRange(min=1), default=10_000, show_default=True,
+              help="Environment steps between evaluations.")
+@click.option("--eval-episodes", type=click.IntRange(min=1), default=10, show_default=True)
+@click.option("--checkpoint-every", type=click.IntRange(min=1), default=50_000, show_default=True,
+              help="Environment steps between checkpoints.")
+@click.option("--render-profile", type=click.Choice(["paper", "fast"]), default=None,
+              help="Default: the encoder's, else paper.")
+@click.option("--batch-size", type=click.IntRange(min=1), default=None, help="Default 512 (paper).")
+@click.option("--buffer-size", type=click.IntRange(min=1), default=None, help="Default 100000 (paper).")
+@click.option("--learning-starts", type=click.IntRange(min=0), default=None, help="Default 1000 (paper).")
+@click.option("--hidden", type=click.IntRange(min=1), default=None, help="Actor/critic width (default 1024).")
+@click.option("--no-cache", is_flag=True, help="Frozen mode: run the encoder in every update (no feature cache).")
+@click.option("--device", default="auto", show_default=True)
+@click.option("--label", default=None, help="Configuration label used by reports.")
+@click.option("--debug", is_flag=True, help="Raise on NaN/inf in observations, rewards and actions.")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+def train(task, algo, encoder, mode, env_steps, seed, out, resume, overwrite, eval_freq, eval_episodes,
+          checkpoint_every, render_profile, batch_size, buffer_size, learning_starts, hidden, no_cache, device,
+          label, debug, quiet) -> None:
+    """Train a RAD/DrQ agent on a DMC task with the paper's settings, frozen or fine-tuned encoder."""
+    from sb3_vpcpm.envs import parse_task
+    from sb3_vpcpm.training import train_agent
+
+    try:
+        parse_task(task)
+    except ValueError as exc:
+        raise click.BadParameter(str(exc), param_hint="--task") from exc
+    overrides = {k: v for k, v in dict(batch_size=batch_size, buffer_size=buffer_size,
+                                       learning_starts=learning_starts).items() if v is not None}
+    policy_overrides = {"net_arch": [hidden, hidden]} if hidden else None
+    try:
+        train_agent(task, algo, _split_encoder(encoder), mode, env_steps, seed, out, resume=resume,
+                    overwrite=overwrite, eval_freq=eval_freq, eval_episodes=eval_episodes,
+                    checkpoint_every=checkpoint_every, render_profile=render_profile, device=device,
+                    cache_features=not no_cache, debug=debug, progress_bar=not quiet, label=label,
+                    algo_overrides=overrides, policy_overrides=policy_overrides)
+    except (FileExistsError, FileNotFoundError, ValueError) as exc:
+        raise click.ClickException(str(exc)) from exc
+    click.echo((Path(out) / "results.md").read_text() if (Path(out) / "results.md").exists() else f"done: {out}")
+
+
+@main.command("evaluate")
+@click.argument("run", type=click.Path(exists=True))
+@click.option("--episodes", type=click.IntRange(min=1), default=10, show_default=True)
+@click.option("--seed", type=int, default=12345, show_default=True)
+@click.option("--video", type=click.Path(dir_okay=False), default=None, help="Write the first episode (.mp4/.gif).")
+@click.option("--device", default="auto", show_default=True)
+def evaluate(run, episodes, seed, video, device) -> None:
+    """Evaluate a trained agent (a run folder or its model.zip) with deterministic actions."""
+    import numpy as np
+
+    from sb3_vpcpm.training import evaluate_run
+
+    try:
+        returns = evaluate_run(run, episodes=episodes, seed=seed, video=video, device=device)
+    except (FileNotFoundError, ImportError, ValueError) as exc:
+        raise click.ClickException(str(exc)) from exc
+    click.echo(f"{episodes} episodes: {np.mean(returns):.1f} ± {np.std(returns):.1f} "
+               f"(returns {[round(r, 1) for r in returns]})")
+    if video:
+        click.echo(f"wrote {video}")
+
+
+@main.command("report")
+@click.argument("runs", nargs=-1, required=True, type=click.Path(exists=True))
+@click.option("--out", type=click.Path(file_okay=False), required=True, help="Folder for results.md and curves.png.")
+@click.option("--at", "at_steps", multiple=True, type=click.IntRange(min=0),
+              help="Environment steps of the table rows (repeatable); default: the last evaluation.")
+def report(runs, out, at_steps) -> None:
+    """Aggregate runs (seeds of configurations) into the paper's table and learning curves."""
+    from sb3_vpcpm.report import build_report
+
+    try:
+        md, png = build_report(list(runs), out, at_steps=sorted(at_steps) or None)
+    except FileNotFoundError as exc:
+        raise click.ClickException(str(exc)) from exc
+    click.echo(md.read_text())
+    click.echo(f"wrote {md} and {png}")
+
+
+def _register_stage_commands() -> None:
+    from sb3_vpcpm.hub import download_command, push_command
+    from sb3_vpcpm.pretraining.collect import collect_command
+    from sb3_vpcpm.pretraining.trainer import pretrain_command
+
+    main.add_command(collect_command, "collect")
+    main.add_command(pretrain_command, "pretrain")
+    main.add_command(push_command, "push")
+    main.add_command(download_command, "download")
+    try:
+        from sb3_vpcpm.pretraining.probe import probe_command
+    except ImportError:
+        return
+    main.add_command(probe_command, "probe")
+
+
+_register_stage_commands()
 
 if __name__ == "__main__":
     main()

@@ -1,0 +1,262 @@
+"""RAD and DrQ on Stable-Baselines3: SAC from pixels with data augmentation and a shared conv encoder.
+
+:class:`PixelSAC` subclasses SB3's ``SAC`` and overrides ``train`` only, to do what SAC-from-pixels
+needs and stock SAC does not:
+
+- the encoder is shared by actor and critic and trained by the critic loss only
+  (:class:`~sb3_vpcpm.policies.RADSACPolicy`); each sampled observation goes through the conv encoder
+  once for the critic (with gradient), and the actor reuses those features detached;
+- the actor and temperature are updated every ``actor_update_interval`` gradient steps, the target
+  critic every ``target_update_interval`` (Q heads with ``tau``, encoder with the policy's
+  ``encoder_tau``);
+- DrQ's averaging: the target is averaged over ``n_target_augmentations`` (K) augmented next
+  observations and the Q loss over ``n_q_augmentations`` (M) augmented observations;
+- the temperature has its own learning rate (``ent_coef_lr``, 1e-4 in the paper) and Adam betas;
+- the conv encoder runs in channels_last memory layout, under bf16 autocast on CPUs with native bf16
+  (``encoder_precision="auto"``); the MLP heads and every loss stay in fp32;
+- a frozen encoder with ``cache_features=True`` on the replay buffer skips the conv net in updates.
+
+:class:`RAD` and :class:`DrQ` set the paper's defaults (METHOD.md, Table 1).
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import numpy as np
+import torch as th
+import torch.nn.functional as F
+from stable_baselines3 import SAC
+from stable_baselines3.common.preprocessing import preprocess_obs
+from stable_baselines3.common.type_aliases import GymEnv, Schedule
+
+from sb3_vpcpm.augmentations import random_crop, random_shift
+from sb3_vpcpm.buffers import PixelReplayBuffer
+from sb3_vpcpm.policies import RADSACPolicy
+from sb3_vpcpm.precision import autocast_context, resolve_precision
+
+
+class PixelSAC(SAC):
+    """SAC from pixels with RAD/DrQ-style updates (see the module docstring).
+
+    Arguments are SAC's (same names and meaning), plus:
+
+    :param actor_update_interval: gradient steps between actor (and temperature) updates
+    :param n_target_augmentations: K, augmented next observations the target is averaged over
+    :param n_q_augmentations: M, augmented observations the Q loss is averaged over
+    :param augmentation: ``"crop"`` (RAD), ``"shift"`` (DrQ) or None; passed to the replay buffer for one view,
+        extra views (K or M > 1) are drawn here from the raw samples
+    :param crop_size: output size of ``"crop"`` (84 in the paper, from 100x100 renders)
+    :param pad: padding of ``"shift"`` (4 in the paper)
+    :param ent_coef_lr: learning rate of the temperature (None: ``learning_rate``)
+    :param ent_coef_betas: Adam betas of the temperature optimizer
+    :param encoder_precision: ``"auto"`` (bf16 autocast for the encoder on CUDA or bf16-capable CPUs),
+        ``"bf16"`` or ``"fp32"``
+    """
+
+    policy_aliases: ClassVar[dict[str, type]] = {"RADSACPolicy": RADSACPolicy, "CnnPolicy": RADSACPolicy}
+    policy: RADSACPolicy
+
+    def __init__(
+        self,
+        policy: str | type[RADSACPolicy],
+        env: GymEnv | str,
+        learning_rate: float | Schedule = 1e-3,
+        buffer_size: int = 100_000,
+        learning_starts: int = 1000,
+        batch_size: int = 512,
+        tau: float = 0.01,
+        gamma: float = 0.99,
+        train_freq: int | tuple[int, str] = 1,
+        gradient_steps: int = 1,
+        replay_buffer_class: type[PixelReplayBuffer] | None = None,
+        replay_buffer_kwargs: dict[str, Any] | None = None,
+        ent_coef: str | float = "auto_0.1",
+        target_update_interval: int = 2,
+        target_entropy: str | float = "auto",
+        actor_update_interval: int = 2,
+        n_target_augmentations: int = 1,
+        n_q_augmentations: int = 1,
+        augmentation: str | None = "crop",
+        crop_size: int = 84,
+        pad: int = 4,
+        ent_coef_lr: float | None = 1e-4,
+        ent_coef_betas: tuple[float, float] = (0.5, 0.999),
+        encoder_precision: str = "auto",
+        **kwargs: Any,
+    ) -> None:
+        if kwargs.get("use_sde"):
+            raise ValueError(f"{type(self).__name__} does not support use_sde; drop it.")
+        if actor_update_interval < 1 or n_target_augmentations < 1 or n_q_augmentations < 1:
+            raise ValueError("actor_update_interval, n_target_augmentations and n_q_augmentations must be >= 1")
+        if augmentation not in ("crop", "shift", None):
+            raise ValueError(f"augmentation must be 'crop', 'shift' or None, got {augmentation!r}")
+        self.actor_update_interval = actor_update_interval
+        self.n_target_augmentations = n_target_augmentations
+        self.n_q_augmentations = n_q_augmentations
+        self.augmentation = augmentation
+        self.crop_size = crop_size
+        self.pad = pad
+        self.ent_coef_lr = ent_coef_lr
+        self.ent_coef_betas = tuple(ent_coef_betas)
+        self.encoder_precision = encoder_precision
+        buffer_kwargs = dict(replay_buffer_kwargs or {})
+        if replay_buffer_class is None or issubclass(replay_buffer_class, PixelReplayBuffer):
+            buffer_kwargs.setdefault("augmentation", augmentation)
+            if augmentation == "crop":
+                buffer_kwargs.setdefault("image_size", crop_size)
+            if augmentation == "shift":
+                buffer_kwargs.setdefault("pad", pad)
+        super().__init__(
+            policy,
+            env,
+            learning_rate=learning_rate,
+            buffer_size=buffer_size,
+            learning_starts=learning_starts,
+            batch_size=batch_size,
+            tau=tau,
+            gamma=gamma,
+            train_freq=train_freq,
+            gradient_steps=gradient_steps,
+            replay_buffer_class=replay_buffer_class or PixelReplayBuffer,
+            replay_buffer_kwargs=buffer_kwargs,
+            ent_coef=ent_coef,
+            target_update_interval=target_update_interval,
+            target_entropy=target_entropy,
+            **kwargs,
+        )
+
+    def _setup_model(self) -> None:
+        super()._setup_model()
+        if not isinstance(self.policy, RADSACPolicy):
+            raise TypeError(
+                f"{type(self).__name__} needs a RADSACPolicy (one encoder shared by actor and critic), got "
+                f"{type(self.policy).__name__}; pass policy='RADSACPolicy'."
+            )
+        if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
+            lr = self.ent_coef_lr if self.ent_coef_lr is not None else self.lr_schedule(1)
+            self.ent_coef_optimizer = th.optim.Adam([self.log_ent_coef], lr=lr, betas=self.ent_coef_betas)
+        self._bf16 = resolve_precision(self.encoder_precision, self.device) == "bf16"
+        self._channels_last = self.device.type == "cpu" or self._bf16
+        if self._channels_last:
+            self.policy.critic.features_extractor.to(memory_format=th.channels_last)
+            self.policy.critic_target.features_extractor.to(memory_format=th.channels_last)
+
+    # ------------------------------------------------------------------ encoder passes
+    def _encode(self, extractor: th.nn.Module, observations: th.Tensor) -> th.Tensor:
+        """Features of uint8 observations: one /255, channels_last, bf16 autocast; fp32 output."""
+        obs = preprocess_obs(observations, self.observation_space, normalize_images=self.policy.normalize_images)
+        if self._channels_last:
+            obs = obs.contiguous(memory_format=th.channels_last)
+        with autocast_context(self.device, self._bf16):
+            features = extractor(obs)
+        return features.float()
+
+    def _augment(self, observations: th.Tensor, view: int) -> th.Tensor:
+        """View ``view`` of a sampled batch: view 0 is what the buffer returned, later ones are new draws."""
+        if view == 0 or self.augmentation is None:
+            return observations
+        raw = observations
+        if self.augmentation == "crop":
+            raise ValueError("Several 'crop' views need the raw renders: use augmentation='shift' for K/M > 1.")
+        return random_shift(raw, self.pad)
+
+    def _q_values(self, critic: th.nn.Module, features: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        q_input = th.cat([features, actions], dim=1)
+        return th.cat([q_net(q_input) for q_net in critic.q_networks], dim=1)
+
+    # ------------------------------------------------------------------ the update
+    def train(self, gradient_steps: int, batch_size: int = 64) -> None:
+        self.policy.set_training_mode(True)
+        self._update_learning_rate([self.actor.optimizer, self.critic.optimizer])
+        metrics: dict[str, list[float]] = {k: [] for k in ("critic_loss", "actor_loss", "ent_coef", "ent_coef_loss")}
+        for _ in range(gradient_steps):
+            self._train_step(self.replay_buffer.sample(batch_size, env=self._vec_normalize_env), metrics)
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        for key, values in metrics.items():
+            if values:
+                self.logger.record(f"train/{key}", float(np.mean(values)))
+
+    def _train_step(self, data: Any, metrics: dict[str, list[float]]) -> None:
+        self._n_updates += 1
+        cached = getattr(data, "features", None) is not None
+        ent_coef = th.exp(self.log_ent_coef.detach()) if self.log_ent_coef is not None else self.ent_coef_tensor
+        discounts = data.discounts if data.discounts is not None else self.gamma
+
+        with th.no_grad():
+            targets = []
+            for k in range(self.n_target_augmentations):
+                if cached:
+                    online_next = target_next = data.next_features[k % data.next_features.shape[0]]
+                else:
+                    next_obs = self._augment(data.next_observations, k)
+                    online_next = self._encode(self.critic.features_extractor, next_obs)
+                    target_next = self._encode(self.critic_target.features_extractor, next_obs)
+                next_actions, next_log_prob = self.actor.action_log_prob_from_features(online_next)
+                next_q = self._q_values(self.critic_target, target_next, next_actions).min(dim=1, keepdim=True)[0]
+                next_q = next_q - ent_coef * next_log_prob.reshape(-1, 1)
+                targets.append(data.rewards + (1 - data.dones) * discounts * next_q)
+            target_q = th.stack(targets).mean(dim=0)
+
+        critic_loss = th.zeros((), device=self.device)
+        first_features = None
+        for m in range(self.n_q_augmentations):
+            if cached:
+                features = data.features[m % data.features.shape[0]]
+            else:
+                features = self._encode(self.critic.features_extractor, self._augment(data.observations, m))
+            if first_features is None:
+                first_features = features
+            current_q = self._q_values(self.critic, features, data.actions)
+            critic_loss = critic_loss + 0.5 * sum(
+                F.mse_loss(current_q[:, i : i + 1], target_q) for i in range(current_q.shape[1])
+            )
+        critic_loss = critic_loss / self.n_q_augmentations
+        self.critic.optimizer.zero_grad()
+        critic_loss.backward()
+        self.critic.optimizer.step()
+        metrics["critic_loss"].append(critic_loss.item())
+
+        if self._n_updates % self.actor_update_interval == 0:
+            # The critic's features of this batch, detached: the actor never trains the encoder.
+            features = first_features.detach()
+            actions_pi, log_prob = self.actor.action_log_prob_from_features(features)
+            log_prob = log_prob.reshape(-1, 1)
+            min_q = self._q_values(self.critic, features, actions_pi).min(dim=1, keepdim=True)[0]
+            actor_loss = (ent_coef * log_prob - min_q).mean()
+            self.actor.optimizer.zero_grad()
+            actor_loss.backward()
+            self.actor.optimizer.step()
+            metrics["actor_loss"].append(actor_loss.item())
+            if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
+                ent_coef_loss = -(self.log_ent_coef * (log_prob + self.target_entropy).detach()).mean()
+                self.ent_coef_optimizer.zero_grad()
+                ent_coef_loss.backward()
+                self.ent_coef_optimizer.step()
+                metrics["ent_coef_loss"].append(ent_coef_loss.item())
+        metrics["ent_coef"].append(float(ent_coef))
+
+        if self._n_updates % self.target_update_interval == 0:
+            self.policy.soft_update_targets(self.tau)
+
+    def _excluded_save_params(self) -> list[str]:
+        return super()._excluded_save_params()
+
+
+class RAD(PixelSAC):
+    """RAD (Laskin et al. 2020): SAC + random crop (100 -> 84), K = M = 1. Defaults: METHOD.md Table 1."""
+
+    def __init__(self, policy: str | type[RADSACPolicy], env: GymEnv | str, **kwargs: Any) -> None:
+        kwargs.setdefault("augmentation", "crop")
+        super().__init__(policy, env, **kwargs)
+
+
+class DrQ(PixelSAC):
+    """DrQ (Kostrikov et al. 2020): SAC + random shift (pad 4), target over K = 2 and Q loss over M = 2
+    augmentations. Defaults: METHOD.md Table 1."""
+
+    def __init__(self, policy: str | type[RADSACPolicy], env: GymEnv | str, **kwargs: Any) -> None:
+        kwargs.setdefault("augmentation", "shift")
+        kwargs.setdefault("n_target_augmentations", 2)
+        kwargs.setdefault("n_q_augmentations", 2)
+        super().__init__(policy, env, **kwargs)

@@ -1,0 +1,394 @@
+"""Encoder artifacts: the seam between pretraining and RL.
+
+An artifact is a folder a person can read::
+
+    models/cartpole-swingup/
+        encoder.safetensors   # PixelEncoder state_dict (safetensors metadata {"format": "sb3_vpcpm.encoder"})
+        config.json           # architecture, image size, pixel spec of the data, objective, dataset, ...
+        README.md             # optional model card
+
+No pickle anywhere: weights are read with ``safetensors.torch.load`` only, and every file is verified
+(format keys, sha256, tensor names, shapes and dtypes) before an encoder is returned.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib
+import importlib.util
+import json
+import os
+import shutil
+import tempfile
+import uuid
+import warnings
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import torch as th
+from gymnasium import spaces
+from safetensors.torch import load as load_safetensors
+from safetensors.torch import save as save_safetensors
+
+from sb3_vpcpm.torch_layers import PixelEncoder
+from sb3_vpcpm.version import __version__
+
+WEIGHTS_NAME = "encoder.safetensors"
+CONFIG_NAME = "config.json"
+MODEL_CARD_NAME = "README.md"
+ARTIFACT_FORMAT = "sb3_vpcpm-encoder"
+#: Value of ``"format"`` in the safetensors metadata of ``encoder.safetensors``.
+WEIGHTS_FORMAT = "sb3_vpcpm.encoder"
+FORMAT_VERSION = 1
+HUB_PREFIX = "hub:"
+_DTYPES = {"float32": th.float32, "float16": th.float16}
+
+
+def resolve_encoder_path(spec: str | os.PathLike[str]) -> Path:
+    """Turn an encoder spec into the local folder of the artifact.
+
+    Every path given as ``encoder=`` goes through here. ``"hub:ORG/NAME@REV"`` specs are resolved by
+    :mod:`sb3_vpcpm.hub` (``sb3_vpcpm.hub.resolve(spec)``) when that module is part of the package.
+
+    :param spec: artifact folder (or its ``encoder.safetensors`` / ``config.json``), or a ``hub:`` spec
+    :return: absolute path of the artifact folder
+    """
+    text = os.fspath(spec)
+    if text.startswith(HUB_PREFIX):
+        if importlib.util.find_spec("sb3_vpcpm.hub") is None:
+            raise ValueError(
+                f"Cannot resolve {text!r}: 'hub:' specs are resolved by the sb3_vpcpm.hub module, which this "
+                "version of sb3_vpcpm does not include. Download the artifact folder and pass its local path."
+            )
+        return Path(importlib.import_module("sb3_vpcpm.hub").resolve(text))
+    path = Path(text).expanduser()
+    if path.is_file() and path.name in (WEIGHTS_NAME, CONFIG_NAME):
+        path = path.parent
+    if not path.exists():
+        raise FileNotFoundError(
+            f"No encoder artifact at {path}: expected a folder holding {WEIGHTS_NAME} and {CONFIG_NAME} "
+            "(written by `sb3-vpcpm pretrain` or sb3_vpcpm.artifacts.save_encoder)."
+        )
+    if not path.is_dir():
+        raise ValueError(
+            f"{path} is a file; pass the artifact folder that holds {WEIGHTS_NAME} and {CONFIG_NAME}."
+        )
+    return path.resolve()
+
+
+def _fsync_write(path: Path, data: bytes) -> None:
+    with open(path, "wb") as file:
+        file.write(data)
+        file.flush()
+        os.fsync(file.fileno())
+
+
+def _fsync_dir(path: Path) -> None:
+    # Directory fsync makes the renames durable; not every platform allows opening a directory.
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _check_overwritable(path: Path, overwrite: bool) -> None:
+    if not path.exists():
+        return
+    if not overwrite:
+        raise FileExistsError(
+            f"{path} already exists; pass overwrite=True to replace it or choose another path."
+        )
+    if path.is_file() or (any(path.iterdir()) and not (path / CONFIG_NAME).exists()):
+        # Replacing means deleting the old folder: never do that to something that is not an artifact.
+        raise FileExistsError(
+            f"{path} exists and is not an encoder artifact; choose another path or remove it."
+        )
+
+
+def _artifact_config(
+    encoder: PixelEncoder, config: Mapping[str, Any] | None, weights: bytes, dtype: th.dtype
+) -> dict[str, Any]:
+    merged = dict(config or {})
+    channels = encoder.observation_shape[0]
+    frame_stack = merged.get("frame_stack", channels // 3 if channels % 3 == 0 else None)
+    if frame_stack is not None and 3 * int(frame_stack) != channels:
+        raise ValueError(
+            f"config frame_stack={frame_stack} does not match the encoder's {channels} input channels "
+            "(3 per RGB frame); fix the config."
+        )
+    if merged.get("image_size", encoder.image_size) != encoder.image_size:
+        raise ValueError(
+            f"config image_size={merged['image_size']} differs from the encoder's input size "
+            f"{encoder.image_size}; image_size is what the encoder sees (the crop size), not the render size."
+        )
+    merged.update(
+        format=ARTIFACT_FORMAT,
+        format_version=FORMAT_VERSION,
+        architecture=encoder.architecture(),
+        image_size=encoder.image_size,
+        frame_stack=frame_stack,
+        package_version=__version__,
+        weights_sha256=hashlib.sha256(weights).hexdigest(),
+        weights_dtype=str(dtype).removeprefix("torch."),
+    )
+    return merged
+
+
+def save_encoder(
+    encoder: PixelEncoder,
+    path: str | os.PathLike[str],
+    config: Mapping[str, Any] | None = None,
+    *,
+    model_card: str | None = None,
+    dtype: th.dtype = th.float32,
+    overwrite: bool = True,
+) -> Path:
+    """Write an encoder artifact folder atomically.
+
+    The folder is built in a temporary sibling, fsynced, then swapped in (old folder renamed aside, new
+    one renamed in, old one removed): a crash never leaves a half-written artifact in place of a good one.
+
+    :param encoder: the encoder to save
+    :param path: destination folder
+    :param config: caller-known ``config.json`` keys (``pixel_spec``, ``objective``, ``dataset``,
+        ``iterations``, ``device``, ``precision``, ...); the keys save_encoder knows (architecture,
+        image_size, frame_stack, package_version, weights_sha256, weights_dtype, format, format_version)
+        are filled in
+    :param model_card: text of an optional ``README.md``
+    :param dtype: ``th.float32`` or ``th.float16`` (halves the size; loading casts back to float32)
+    :param overwrite: replace an existing artifact at ``path``; if False it raises ``FileExistsError``
+    :return: the artifact folder
+    """
+    if dtype not in _DTYPES.values():
+        raise ValueError(f"dtype must be th.float32 or th.float16, got {dtype}")
+    path = Path(path).expanduser().absolute()
+    _check_overwritable(path, overwrite)
+    tensors = {
+        name: tensor.detach().to("cpu", dtype).contiguous() for name, tensor in encoder.state_dict().items()
+    }
+    weights = save_safetensors(tensors, metadata={"format": WEIGHTS_FORMAT})
+    full_config = _artifact_config(encoder, config, weights, dtype)
+    try:
+        config_text = json.dumps(full_config, indent=2, sort_keys=True, allow_nan=False) + "\n"
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"The artifact config must be JSON-serialisable without NaN/inf: {exc}") from exc
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
+    try:
+        _fsync_write(staging / WEIGHTS_NAME, weights)
+        _fsync_write(staging / CONFIG_NAME, config_text.encode())
+        if model_card is not None:
+            _fsync_write(staging / MODEL_CARD_NAME, model_card.encode())
+        _fsync_dir(staging)
+        _swap_in(staging, path)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    _fsync_dir(path.parent)
+    return path
+
+
+def _swap_in(staging: Path, path: Path) -> None:
+    if not path.exists():
+        os.rename(staging, path)
+        return
+    aside = path.with_name(f".{path.name}.old-{uuid.uuid4().hex[:8]}")
+    os.rename(path, aside)
+    try:
+        os.rename(staging, path)
+    except BaseException:
+        os.rename(aside, path)
+        raise
+    shutil.rmtree(aside, ignore_errors=True)
+
+
+def read_encoder_config(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """Read and validate the ``config.json`` of an artifact, without touching the weights.
+
+    :param path: artifact folder or spec (see :func:`resolve_encoder_path`)
+    :return: the config dict
+    """
+    config_path = resolve_encoder_path(path) / CONFIG_NAME
+    if not config_path.is_file():
+        raise FileNotFoundError(f"{config_path} is missing: the folder is not an encoder artifact.")
+    try:
+        config = json.loads(config_path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{config_path} is not valid JSON ({exc}); re-create the artifact.") from exc
+    validate_encoder_config(config, source=str(config_path))
+    return config
+
+
+def validate_encoder_config(config: Any, source: str = "encoder config") -> None:
+    """Check the format keys and the architecture of an artifact config (raises ``ValueError``)."""
+    if not isinstance(config, dict) or config.get("format") != ARTIFACT_FORMAT:
+        found = config.get("format") if isinstance(config, dict) else type(config).__name__
+        raise ValueError(
+            f"{source} is not an sb3_vpcpm encoder config (format={found!r}, expected {ARTIFACT_FORMAT!r})."
+        )
+    version = config.get("format_version")
+    if not isinstance(version, int) or version < 1:
+        raise ValueError(f"{source} has an invalid format_version {version!r}.")
+    if version > FORMAT_VERSION:
+        raise ValueError(
+            f"{source} has format_version {version}, newer than this sb3_vpcpm "
+            f"({__version__}) reads ({FORMAT_VERSION}); upgrade sb3_vpcpm."
+        )
+    missing = [
+        key for key in ("architecture", "image_size", "weights_sha256", "weights_dtype") if key not in config
+    ]
+    if missing:
+        raise ValueError(f"{source} lacks the keys {missing}; re-create the artifact with save_encoder.")
+    architecture = config["architecture"]
+    shape = architecture.get("observation_shape") if isinstance(architecture, dict) else None
+    if not isinstance(shape, list) or len(shape) != 3:
+        raise ValueError(f"{source}: architecture.observation_shape must be [C, H, W], got {shape!r}.")
+    if shape[1] != config["image_size"]:
+        raise ValueError(
+            f"{source}: image_size {config['image_size']} does not match "
+            f"architecture.observation_shape {shape}."
+        )
+    if config["weights_dtype"] not in _DTYPES:
+        raise ValueError(
+            f"{source}: weights_dtype must be one of {sorted(_DTYPES)}, got {config['weights_dtype']!r}."
+        )
+
+
+def _parse_weights(weights_path: Path, data: bytes) -> dict[str, th.Tensor]:
+    try:
+        tensors = load_safetensors(data)
+        header_size = int.from_bytes(data[:8], "little")
+        metadata = json.loads(data[8 : 8 + header_size]).get("__metadata__") or {}
+    except Exception as exc:  # safetensors raises its own error types, and may panic on random bytes
+        hint = ""
+        if data[:4] == b"PK\x03\x04" or data[:1] == b"\x80":
+            hint = " It looks like a pickle / torch.save file, which sb3_vpcpm never loads."
+        raise ValueError(
+            f"{weights_path} is not a valid safetensors file ({type(exc).__name__}: {exc}).{hint} "
+            "Re-create the artifact with save_encoder or re-download it."
+        ) from None
+    if metadata.get("format") != WEIGHTS_FORMAT:
+        raise ValueError(
+            f"{weights_path} has safetensors metadata {metadata}, expected "
+            f"{{'format': {WEIGHTS_FORMAT!r}}}: it was not written by sb3_vpcpm.save_encoder."
+        )
+    return tensors
+
+
+def _state_dict_problems(
+    tensors: Mapping[str, th.Tensor], expected: Mapping[str, th.Tensor], dtype: th.dtype
+) -> list[str]:
+    problems = [f"missing key {key!r}" for key in expected if key not in tensors]
+    problems += [f"unexpected key {key!r}" for key in tensors if key not in expected]
+    for key in expected.keys() & tensors.keys():
+        if tuple(tensors[key].shape) != tuple(expected[key].shape):
+            problems.append(
+                f"{key!r} has shape {tuple(tensors[key].shape)}, expected {tuple(expected[key].shape)}"
+            )
+        if tensors[key].dtype != dtype:
+            problems.append(f"{key!r} has dtype {tensors[key].dtype}, expected {dtype}")
+    return sorted(problems)
+
+
+def load_encoder(path: str | os.PathLike[str]) -> tuple[PixelEncoder, dict[str, Any]]:
+    """Load and verify an encoder artifact.
+
+    Checks, in order: ``config.json`` format keys; a valid safetensors header written by save_encoder;
+    tensor names, shapes and dtypes against the architecture; the sha256 recorded in the config. The
+    weights go into a fresh :class:`PixelEncoder` with ``strict=True``: either the whole encoder loads or
+    an error is raised.
+
+    :param path: artifact folder or spec (see :func:`resolve_encoder_path`)
+    :return: the encoder (float32, CPU) and the config dict
+    """
+    folder = resolve_encoder_path(path)
+    config = read_encoder_config(folder)
+    weights_path = folder / WEIGHTS_NAME
+    if not weights_path.is_file():
+        raise FileNotFoundError(f"{weights_path} is missing; re-create or re-download the artifact.")
+    data = weights_path.read_bytes()
+    tensors = _parse_weights(weights_path, data)
+
+    encoder = PixelEncoder(**config["architecture"])
+    problems = _state_dict_problems(tensors, encoder.state_dict(), _DTYPES[config["weights_dtype"]])
+    if problems:
+        raise ValueError(
+            f"{weights_path} does not match the architecture in {CONFIG_NAME}: " + "; ".join(problems)
+        )
+    digest = hashlib.sha256(data).hexdigest()
+    if digest != config["weights_sha256"]:
+        raise ValueError(
+            f"{weights_path} has sha256 {digest} but {CONFIG_NAME} records {config['weights_sha256']}: "
+            "the file is corrupted or was replaced. Re-download or re-create the artifact."
+        )
+    encoder.load_state_dict({key: tensor.float() for key, tensor in tensors.items()}, strict=True)
+    return encoder, config
+
+
+def _spec_dict(pixel_spec: Any) -> dict[str, Any]:
+    if pixel_spec is None:
+        return {}
+    if hasattr(pixel_spec, "to_dict"):
+        return pixel_spec.to_dict()
+    return dict(pixel_spec)
+
+
+def check_encoder_compatibility(
+    config: Mapping[str, Any], observation_space: spaces.Space, pixel_spec: Any = None
+) -> list[str]:
+    """Check that an encoder can take an env's observations, before any forward pass.
+
+    Channels differing, or observations smaller than the encoder's image size, raise ``ValueError``
+    naming both shapes (larger observations are center-cropped). With the env's ``pixel_spec``
+    (``env.unwrapped.pixel_spec`` or its dict), a different render profile, camera, frame stack or
+    render size than the pretraining data, or another domain (transfer), gives a ``UserWarning``.
+
+    :param config: the artifact config (``load_encoder``/``read_encoder_config``)
+    :param observation_space: the env's observation space, ``(C, H, W)``
+    :param pixel_spec: the env's :class:`~sb3_vpcpm.envs.PixelSpec` or its dict, optional
+    :return: the warning messages issued
+    """
+    encoder_shape = tuple(config["architecture"]["observation_shape"])
+    obs_shape = tuple(observation_space.shape or ())
+    if not isinstance(observation_space, spaces.Box) or len(obs_shape) != 3:
+        raise ValueError(
+            f"The encoder takes (C, H, W) image observations {encoder_shape}, but the observation "
+            f"space is {observation_space}; use a pixel env such as sb3_vpcpm.make_dmc_env."
+        )
+    if obs_shape[0] != encoder_shape[0]:
+        raise ValueError(
+            f"The encoder expects {encoder_shape[0]} channels (shape {encoder_shape}) but the env gives "
+            f"observations of shape {obs_shape}: make the env with frame_stack={encoder_shape[0] // 3}."
+        )
+    if obs_shape[1] < encoder_shape[1] or obs_shape[2] < encoder_shape[2]:
+        raise ValueError(
+            f"The encoder expects {encoder_shape[1]}x{encoder_shape[2]} images (shape {encoder_shape}) but "
+            f"the env gives smaller observations of shape {obs_shape}: "
+            f"render at image_size >= {encoder_shape[1]}."
+        )
+    env_spec, trained = _spec_dict(pixel_spec), _spec_dict(config.get("pixel_spec"))
+    messages = []
+    if env_spec and trained:
+        source = f"{trained.get('domain')}-{trained.get('task')}"
+        for key in ("render_profile", "camera_id", "frame_stack", "image_size"):
+            if key in env_spec and key in trained and env_spec[key] != trained[key]:
+                messages.append(
+                    f"The encoder was pretrained on {source} data with {key}={trained[key]!r}, "
+                    f"the env has {key}={env_spec[key]!r}; its features may be off-distribution."
+                )
+        if env_spec.get("domain") is not None and env_spec.get("domain") != trained.get("domain"):
+            messages.append(
+                f"Transfer across domains: the encoder was pretrained on {source}, the env is "
+                f"{env_spec.get('domain')}-{env_spec.get('task')}."
+            )
+    for message in messages:
+        warnings.warn(message, UserWarning, stacklevel=2)
+    return messages

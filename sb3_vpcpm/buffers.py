@@ -1,0 +1,373 @@
+"""A replay buffer for stacked pixel observations that stores every rendered frame once.
+
+SB3's :class:`~stable_baselines3.common.buffers.ReplayBuffer` keeps ``obs`` and ``next_obs`` as full
+stacks, so each rendered frame of a 3-frame stack is stored six times (127 KB per 9x84x84 transition).
+:class:`PixelReplayBuffer` keeps one ring of frames per env and rebuilds the stacks when sampling, by index
+arithmetic that never crosses the start of an episode. It then applies RAD's random crop or DrQ's random
+shift on ``self.device``, after the uint8 transfer.
+"""
+
+from __future__ import annotations
+
+import warnings
+from typing import Any
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.buffers import BaseBuffer, ReplayBuffer
+from stable_baselines3.common.preprocessing import is_image_space, is_image_space_channels_first
+from stable_baselines3.common.type_aliases import ReplayBufferSamples
+from stable_baselines3.common.vec_env import VecNormalize
+
+from sb3_vpcpm.augmentations import random_crop, random_shift
+
+try:
+    import psutil
+except ImportError:  # pragma: no cover - SB3 treats psutil as optional too
+    psutil = None
+
+#: Valid values of ``augmentation``: RAD's random crop, DrQ's random shift, or raw frames.
+AUGMENTATIONS = ("crop", "shift", None)
+#: Crop size of RAD (renders 100x100, trains on 84x84 crops).
+DEFAULT_CROP_SIZE = 84
+
+
+def _frame_layout(observation_space: spaces.Space, frame_stack: int | None) -> tuple[int, int]:
+    """Check that observations are channel-first frame stacks; return ``(frame_stack, frame_channels)``."""
+    if not isinstance(observation_space, spaces.Box) or not is_image_space(observation_space):
+        raise ValueError(
+            f"PixelReplayBuffer stores image observations, Box(0, 255, (C, H, W), uint8), got "
+            f"{observation_space}. Use stable_baselines3's ReplayBuffer (the default) for other spaces."
+        )
+    if not is_image_space_channels_first(observation_space):
+        raise ValueError(
+            f"PixelReplayBuffer expects channel-first images (C, H, W), got shape {observation_space.shape}. "
+            "Wrap the env in stable_baselines3.common.vec_env.VecTransposeImage (SB3's algorithms do it "
+            "for you) and pass the transposed observation space."
+        )
+    channels = observation_space.shape[0]
+    if frame_stack is None:
+        if channels % 3 != 0:
+            raise ValueError(
+                f"Cannot infer the number of stacked RGB frames from {channels} channels; pass "
+                "frame_stack=<number of stacked frames> in replay_buffer_kwargs."
+            )
+        frame_stack = channels // 3
+    if not isinstance(frame_stack, (int, np.integer)) or frame_stack < 1 or channels % frame_stack != 0:
+        raise ValueError(
+            f"frame_stack must be a positive integer that divides the {channels} observation channels, "
+            f"got {frame_stack!r}."
+        )
+    return int(frame_stack), channels // int(frame_stack)
+
+
+def _augmentation_settings(augmentation: str | None, image_size: int | None, pad: int,
+                           height: int, width: int) -> tuple[str | None, int, int]:
+    """Validate the augmentation arguments; return ``(augmentation, output image size, pad)``."""
+    if augmentation not in AUGMENTATIONS:
+        raise ValueError(f"Unknown augmentation {augmentation!r}. Valid values: {AUGMENTATIONS}")
+    if augmentation == "crop":
+        size = DEFAULT_CROP_SIZE if image_size is None else image_size
+        if not isinstance(size, (int, np.integer)) or size < 1:
+            raise ValueError(f"image_size must be a positive integer, got {size!r}")
+        if size > height or size > width:
+            raise ValueError(
+                f"Cannot crop {size}x{size} from the rendered {height}x{width} frames: render larger "
+                f"frames (e.g. make_dmc_env(..., image_size=100) for 84x84 crops) or pass a smaller "
+                f"image_size in replay_buffer_kwargs."
+            )
+        return augmentation, int(size), pad
+    if height != width:
+        raise ValueError(f"PixelReplayBuffer with augmentation={augmentation!r} expects square frames, "
+                         f"got {height}x{width}.")
+    if image_size is not None and image_size != height:
+        raise ValueError(
+            f"augmentation={augmentation!r} keeps the rendered size ({height}), got image_size={image_size}. "
+            "Use augmentation='crop' to change the size, or leave image_size out."
+        )
+    if augmentation == "shift" and (not isinstance(pad, (int, np.integer)) or pad < 0):
+        raise ValueError(f"pad must be a non-negative integer (DrQ uses 4), got {pad!r}")
+    return augmentation, height, int(pad)
+
+
+class PixelReplayBuffer(ReplayBuffer):
+    """Replay buffer for frame-stacked image observations that stores each rendered frame once.
+
+    Every env has a ring of ``buffer_size // n_envs`` frames. The first observation of an episode adds
+    its frames (a leading run of repeated frames, like the reset fill of
+    :class:`~sb3_vpcpm.envs.DMCPixelEnv`, is stored once); each transition then adds the newest frame of
+    ``next_obs`` with its action, reward, done and timeout. Stacks are rebuilt at sample time from
+    ``frame_stack + 1`` consecutive frames, clamped at the episode's first stored frame, so they never
+    mix two episodes; transitions whose frames have been overwritten are never sampled.
+
+    ``add`` checks that ``next_obs`` is ``obs`` shifted by one frame and raises otherwise. An ``obs``
+    that does not continue the previous ``next_obs`` of its env (an env reset without ``done``, as
+    ``learn(reset_num_timesteps=True)`` does) starts a new episode.
+
+    SB3's ``pos`` and ``full`` are not used: envs advance at different rates (``writes`` counts the
+    frames written per env), and :meth:`size` counts sampleable transitions over all envs.
+
+    :param buffer_size: Max number of stored frames, over all envs (about one per transition)
+    :param observation_space: Observation space, ``Box(0, 255, (frame_stack * C, H, W), uint8)``
+    :param action_space: Action space
+    :param device: PyTorch device of the sampled tensors (augmentation runs there)
+    :param n_envs: Number of parallel environments
+    :param optimize_memory_usage: Not supported (this buffer is already memory efficient); must be False
+    :param handle_timeout_termination: Treat ``infos[i]["TimeLimit.truncated"]`` as a timeout, so that a
+        truncated transition still bootstraps (``dones * (1 - timeouts)`` in the samples)
+    :param augmentation: ``"crop"`` (RAD's random crop to ``image_size``), ``"shift"`` (DrQ's
+        replicate-pad by ``pad`` and random crop back) or None (raw frames); drawn independently for
+        ``observations`` and ``next_observations``
+    :param image_size: Output size of ``"crop"`` (default 84, at most the rendered size); the other
+        augmentations keep the rendered size
+    :param pad: Padding of ``"shift"`` in pixels
+    :param frame_stack: Number of stacked frames in an observation (default: channels // 3, RGB frames)
+    """
+
+    def __init__(
+        self,
+        buffer_size: int,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        device: th.device | str = "auto",
+        n_envs: int = 1,
+        optimize_memory_usage: bool = False,
+        handle_timeout_termination: bool = True,
+        *,
+        augmentation: str | None = None,
+        image_size: int | None = None,
+        pad: int = 4,
+        frame_stack: int | None = None,
+    ) -> None:
+        if optimize_memory_usage:
+            raise ValueError(
+                "PixelReplayBuffer already stores each frame once and does not support "
+                "optimize_memory_usage=True; leave optimize_memory_usage=False (the default)."
+            )
+        self.frame_stack, frame_channels = _frame_layout(observation_space, frame_stack)
+        # ReplayBuffer.__init__ would allocate the obs and next_obs arrays this class exists to avoid.
+        BaseBuffer.__init__(self, buffer_size, observation_space, action_space, device, n_envs=n_envs)
+        self.buffer_size = max(buffer_size // n_envs, 1)
+        if self.buffer_size < self.frame_stack + 1:
+            raise ValueError(
+                f"buffer_size={buffer_size} leaves {self.buffer_size} frames per env, fewer than the "
+                f"{self.frame_stack + 1} frames of one transition; use buffer_size >= "
+                f"{(self.frame_stack + 1) * n_envs}."
+            )
+        self.optimize_memory_usage = False
+        self.handle_timeout_termination = handle_timeout_termination
+        _, height, width = self.obs_shape
+        self.augmentation, self.image_size, self.pad = _augmentation_settings(
+            augmentation, image_size, pad, height, width
+        )
+        self.frame_shape = (frame_channels, height, width)
+
+        shape = (self.buffer_size, self.n_envs)
+        self.frames = np.zeros((*shape, *self.frame_shape), dtype=np.uint8)
+        self.actions = np.zeros((*shape, self.action_dim), dtype=self._maybe_cast_dtype(action_space.dtype))
+        self.rewards = np.zeros(shape, dtype=np.float32)
+        self.dones = np.zeros(shape, dtype=np.float32)
+        self.timeouts = np.zeros(shape, dtype=np.float32)
+        # Absolute frame index of the first stored frame of each slot's episode (where stacks clamp).
+        self.episode_starts = np.zeros(shape, dtype=np.int64)
+        # False for frames that only start an episode: no transition ends there.
+        self.is_transition = np.zeros(shape, dtype=bool)
+        self.writes = np.zeros(self.n_envs, dtype=np.int64)
+        self._episode_start = np.zeros(self.n_envs, dtype=np.int64)
+        self._needs_start = np.ones(self.n_envs, dtype=bool)
+        self._last_next_obs = np.zeros((self.n_envs, *self.obs_shape), dtype=np.uint8)
+        self._warn_if_too_large()
+
+    # ------------------------------------------------------------------ memory
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by the buffer's arrays."""
+        return sum(value.nbytes for value in vars(self).values() if isinstance(value, np.ndarray))
+
+    @property
+    def sample_shape(self) -> tuple[int, int, int]:
+        """Shape of one sampled observation, after augmentation."""
+        return (self.obs_shape[0], self.image_size, self.image_size)
+
+    def _warn_if_too_large(self) -> None:
+        if psutil is None:
+            return
+        available = psutil.virtual_memory().available
+        if self.nbytes > available:
+            warnings.warn(
+                f"This system does not have apparently enough memory to store the complete replay buffer "
+                f"{self.nbytes / 1e9:.2f}GB > {available / 1e9:.2f}GB; lower buffer_size.",
+                stacklevel=3,
+            )
+
+    # ------------------------------------------------------------------ writing
+    def reset(self) -> None:
+        super().reset()
+        self.writes[:] = 0
+        self._needs_start[:] = True
+        self.is_transition[:] = False
+
+    def add(
+        self,
+        obs: np.ndarray,
+        next_obs: np.ndarray,
+        action: np.ndarray,
+        reward: np.ndarray,
+        done: np.ndarray,
+        infos: list[dict[str, Any]],
+    ) -> None:
+        obs = np.asarray(obs).reshape((self.n_envs, *self.obs_shape))
+        next_obs = np.asarray(next_obs).reshape((self.n_envs, *self.obs_shape))
+        action = np.asarray(action).reshape((self.n_envs, self.action_dim))
+        reward = np.asarray(reward, dtype=np.float32).reshape(self.n_envs)
+        done = np.asarray(done).reshape(self.n_envs).astype(bool)
+        timeout = [self.handle_timeout_termination and bool(info.get("TimeLimit.truncated", False))
+                   for info in infos]
+        channels = self.frame_shape[0]
+        for env_idx in range(self.n_envs):
+            if not np.array_equal(next_obs[env_idx, :-channels], obs[env_idx, channels:]):
+                raise ValueError(
+                    f"next_obs of env {env_idx} is not obs shifted by one frame of {channels} channels: "
+                    f"PixelReplayBuffer needs stacks of {self.frame_stack} frames, newest last. Pass the "
+                    "env's number of stacked frames as frame_stack in replay_buffer_kwargs (frame_stack=1 "
+                    "for unstacked observations); when an episode ends, pass its terminal observation as "
+                    "next_obs (SB3's off-policy algorithms do), not the first observation of the next one."
+                )
+            if self._needs_start[env_idx]:
+                self._start_episode(env_idx, obs[env_idx])
+            slot = self._next_slot(env_idx, is_transition=True)
+            self.frames[slot, env_idx] = next_obs[env_idx, -channels:]
+            self.actions[slot, env_idx] = action[env_idx]
+            self.rewards[slot, env_idx] = reward[env_idx]
+            self.dones[slot, env_idx] = done[env_idx]
+            self.timeouts[slot, env_idx] = timeout[env_idx]
+            self._needs_start[env_idx] = done[env_idx]
+            self._last_next_obs[env_idx] = next_obs[env_idx]
+
+    def _start_episode(self, env_idx: int, obs: np.ndarray) -> None:
+        frames = obs.reshape(self.frame_stack, *self.frame_shape)
+        same_as_first = (frames == frames[0]).reshape(self.frame_stack, -1).all(axis=1)
+        # A leading run of equal frames (a reset fill) is stored once: clamping at the episode start
+        # repeats it when the stack is rebuilt.
+        first = self.frame_stack - 1 if same_as_first.all() else int(np.argmin(same_as_first)) - 1
+        self._episode_start[env_idx] = self.writes[env_idx]
+        for frame in frames[first:]:
+            self.frames[self._next_slot(env_idx, is_transition=False), env_idx] = frame
+
+    def _next_slot(self, env_idx: int, is_transition: bool) -> int:
+        slot = int(self.writes[env_idx] % self.buffer_size)
+        self.episode_starts[slot, env_idx] = self._episode_start[env_idx]
+        self.is_transition[slot, env_idx] = is_transition
+        self.writes[env_idx] += 1
+        return slot
+
+    # ------------------------------------------------------------------ reading
+    def _absolute_index(self, batch_inds: np.ndarray, env_indices: np.ndarray) -> np.ndarray:
+        """Absolute frame index now held by each ``(slot, env)`` (negative where nothing was written)."""
+        last = self.writes[env_indices] - 1
+        return last - (last - batch_inds) % self.buffer_size
+
+    def _is_sampleable(self, batch_inds: np.ndarray, env_indices: np.ndarray) -> np.ndarray:
+        """Whether a complete transition ends at each ``(slot, env)``, all its frames still stored."""
+        writes = self.writes[env_indices]
+        index = self._absolute_index(batch_inds, env_indices)
+        oldest = np.maximum(index - self.frame_stack, self.episode_starts[batch_inds, env_indices])
+        return (batch_inds < writes) & self.is_transition[batch_inds, env_indices] & (
+            oldest >= writes - self.buffer_size
+        )
+
+    def size(self) -> int:
+        """
+        :return: The number of transitions that :meth:`sample` can return, summed over envs
+        """
+        slots, envs = np.divmod(np.arange(self.buffer_size * self.n_envs), self.n_envs)
+        return int(self._is_sampleable(slots, envs).sum())
+
+    def sample(self, batch_size: int, env: VecNormalize | None = None) -> ReplayBufferSamples:
+        """
+        Sample transitions uniformly (with replacement) among the stored ones, over all envs.
+
+        :param batch_size: Number of transitions to sample
+        :param env: associated VecEnv, to normalize the rewards when sampling
+        :return: uint8 observations of shape ``(batch_size, *sample_shape)`` on ``self.device``, augmented
+        """
+        batch_inds, env_indices = self._draw(batch_size)
+        return self._get_samples(batch_inds, env=env, env_indices=env_indices)
+
+    def _draw(self, batch_size: int) -> tuple[np.ndarray, np.ndarray]:
+        # Rejection sampling from all written (slot, env) pairs is uniform over the sampleable ones
+        # and costs O(batch_size), where listing the sampleable ones would cost O(buffer_size).
+        # np.random's global state, like SB3's buffers, so that SAC(seed=...) fixes the draws.
+        high = int(min(self.writes.max(), self.buffer_size))
+        slots, envs = np.empty(0, dtype=np.int64), np.empty(0, dtype=np.int64)
+        rounds = 0
+        while len(slots) < batch_size:
+            rounds += 1
+            if rounds > 16 and len(slots) == 0 and self.size() == 0:
+                raise ValueError("The replay buffer holds no complete transition yet; add() some before "
+                                 "sampling (SAC's learning_starts must be >= 1).")
+            candidates = np.random.randint(0, max(high, 1), size=2 * batch_size)  # noqa: NPY002
+            candidate_envs = np.random.randint(0, self.n_envs, size=2 * batch_size)  # noqa: NPY002
+            keep = self._is_sampleable(candidates, candidate_envs)
+            slots = np.concatenate([slots, candidates[keep]])
+            envs = np.concatenate([envs, candidate_envs[keep]])
+        return slots[:batch_size], envs[:batch_size]
+
+    def _get_samples(  # type: ignore[override]
+        self,
+        batch_inds: np.ndarray,
+        env: VecNormalize | None = None,
+        env_indices: np.ndarray | None = None,
+    ) -> ReplayBufferSamples:
+        """
+        :param batch_inds: ring slots of the transitions (the slot of each ``next_obs`` frame)
+        :param env: associated VecEnv, to normalize the rewards
+        :param env_indices: env of each transition; random when None, like SB3's ``ReplayBuffer``
+        :return: the transitions, with stacks rebuilt and augmented on ``self.device``
+        """
+        batch_inds = np.asarray(batch_inds, dtype=np.int64)
+        if env_indices is None:
+            env_indices = np.random.randint(0, self.n_envs, size=len(batch_inds))  # noqa: NPY002
+        env_indices = np.asarray(env_indices, dtype=np.int64)
+        if not self._is_sampleable(batch_inds, env_indices).all():
+            raise IndexError("Some (slot, env) pairs hold no complete transition; use sample() to draw "
+                             "valid ones.")
+        if env is not None and getattr(env, "norm_obs", False):
+            raise ValueError("PixelReplayBuffer stores raw uint8 frames and cannot normalize observations; "
+                             "use VecNormalize(norm_obs=False) with image observations.")
+
+        observations, next_observations = self._stacks(batch_inds, env_indices)
+        dones = self.dones[batch_inds, env_indices] * (1 - self.timeouts[batch_inds, env_indices])
+        rewards = self._normalize_reward(self.rewards[batch_inds, env_indices].reshape(-1, 1), env)
+        return ReplayBufferSamples(
+            observations=self._augment(observations),
+            actions=self.to_torch(self.actions[batch_inds, env_indices]),
+            next_observations=self._augment(next_observations),
+            dones=self.to_torch(dones.reshape(-1, 1)),
+            rewards=self.to_torch(rewards),
+        )
+
+    def _stacks(self, batch_inds: np.ndarray, env_indices: np.ndarray) -> tuple[th.Tensor, th.Tensor]:
+        """Rebuild the uint8 ``obs`` and ``next_obs`` stacks of each transition on ``self.device``."""
+        newest = self._absolute_index(batch_inds, env_indices)
+        offsets = np.arange(-self.frame_stack, 1)
+        starts = self.episode_starts[batch_inds, env_indices]
+        slots = np.maximum(newest[:, None] + offsets, starts[:, None]) % self.buffer_size
+        envs = env_indices[:, None]
+        shape = (len(batch_inds), *self.obs_shape)
+        if self.device.type == "cpu":
+            # Two numpy gathers give contiguous stacks; a strided torch copy of the shared window is slower.
+            return (th.from_numpy(self.frames[slots[:, :-1], envs].reshape(shape)),
+                    th.from_numpy(self.frames[slots[:, 1:], envs].reshape(shape)))
+        # On an accelerator, transfer the frame_stack + 1 frames once and split them there.
+        window = th.from_numpy(self.frames[slots, envs]).to(self.device)
+        return window[:, :-1].reshape(shape), window[:, 1:].reshape(shape)
+
+    def _augment(self, images: th.Tensor) -> th.Tensor:
+        if self.augmentation == "crop":
+            return random_crop(images, self.image_size)
+        if self.augmentation == "shift":
+            return random_shift(images, self.pad)
+        # On an accelerator obs and next_obs are overlapping views of one window: give each its own memory.
+        return images.contiguous()

@@ -1,0 +1,158 @@
+"""The paper's evaluation protocol as an SB3 callback.
+
+Every ``eval_freq`` **environment** steps (action repeat counted, all training envs together), run
+``n_eval_episodes`` deterministic episodes on a separate env and append a row to a CSV file:
+``env_steps, agent_steps, mean, std, return_0, ..., return_{n-1}``.
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.vec_env import VecEnv
+
+EVAL_FIELDS = ("env_steps", "agent_steps", "mean", "std")
+
+
+def action_repeat_of(env: Any) -> int:
+    """Action repeat of a DMC pixel env or VecEnv (1 for envs without a ``pixel_spec``)."""
+    if isinstance(env, VecEnv):
+        try:
+            spec = env.get_attr("pixel_spec", indices=[0])[0]
+        except AttributeError:
+            return 1
+    else:
+        spec = getattr(getattr(env, "unwrapped", env), "pixel_spec", None)
+    return 1 if spec is None else int(spec.action_repeat)
+
+
+def read_eval_csv(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
+    """Rows of an evaluation CSV as dicts (``returns`` holds the per-episode returns)."""
+    rows = []
+    with open(path, newline="") as handle:
+        for row in csv.DictReader(handle):
+            returns = [float(v) for k, v in row.items() if k.startswith("return_") and v not in ("", None)]
+            rows.append({
+                "env_steps": int(row["env_steps"]),
+                "agent_steps": int(row["agent_steps"]),
+                "mean": float(row["mean"]),
+                "std": float(row["std"]),
+                "returns": returns,
+            })
+    return rows
+
+
+class PaperEvalCallback(BaseCallback):
+    """Evaluate every ``eval_freq`` environment steps and write the results to ``log_path`` (CSV).
+
+    Environment steps are ``model.num_timesteps * action_repeat`` (``num_timesteps`` already counts every
+    training env). An evaluation happens when that count reaches a multiple of ``eval_freq``, and once at
+    the start (``env_steps = 0``) when ``eval_at_start``. The eval env must be separate from the training
+    env; with RAD's 100x100 renders the agent's extractor center-crops, as when acting.
+
+    On resume, rows at or beyond the model's current step are dropped first, so a resumed run never has
+    duplicated or stale rows.
+
+    :param eval_env: evaluation env (gymnasium env or VecEnv)
+    :param log_path: CSV file to append rows to
+    :param eval_freq: environment steps between evaluations (10k in the paper)
+    :param n_eval_episodes: episodes per evaluation (10 in the paper)
+    :param action_repeat: action repeat of the training env; None reads it from the training env
+    :param deterministic: act with the mean action
+    :param eval_at_start: also evaluate before training (step 0)
+    :param verbose: 1 prints each evaluation
+    """
+
+    def __init__(
+        self,
+        eval_env: Any,
+        log_path: str | os.PathLike[str],
+        eval_freq: int = 10_000,
+        n_eval_episodes: int = 10,
+        action_repeat: int | None = None,
+        deterministic: bool = True,
+        eval_at_start: bool = True,
+        verbose: int = 0,
+    ) -> None:
+        super().__init__(verbose)
+        if eval_freq < 1 or n_eval_episodes < 1:
+            raise ValueError(f"eval_freq and n_eval_episodes must be >= 1, got {eval_freq}, {n_eval_episodes}")
+        self.eval_env = eval_env
+        self.log_path = Path(log_path)
+        self.eval_freq = eval_freq
+        self.n_eval_episodes = n_eval_episodes
+        self.action_repeat = action_repeat
+        self.deterministic = deterministic
+        self.eval_at_start = eval_at_start
+        self.last_mean: float | None = None
+        self._next_eval = 0
+
+    def env_steps(self) -> int:
+        return int(self.num_timesteps) * int(self.action_repeat or 1)
+
+    def _init_callback(self) -> None:
+        if self.action_repeat is None:
+            self.action_repeat = action_repeat_of(self.training_env)
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        done = self._truncate_rows(self.env_steps())
+        # next multiple of eval_freq not evaluated yet
+        self._next_eval = (self.env_steps() // self.eval_freq + 1) * self.eval_freq
+        if self.eval_at_start and self.env_steps() == 0 and 0 not in done:
+            self._evaluate()
+        elif self.env_steps() % self.eval_freq == 0 and self.env_steps() > 0 and self.env_steps() not in done:
+            self._evaluate()
+
+    def _truncate_rows(self, env_steps: int) -> set[int]:
+        """Keep the rows up to ``env_steps`` (inclusive); return the steps that stay."""
+        if not self.log_path.exists():
+            return set()
+        with open(self.log_path, newline="") as handle:
+            rows = list(csv.reader(handle))
+        if not rows:
+            return set()
+        header, body = rows[0], [r for r in rows[1:] if r and int(r[0]) <= env_steps]
+        tmp = self.log_path.with_suffix(".csv.tmp")
+        with open(tmp, "w", newline="") as handle:
+            csv.writer(handle).writerows([header, *body])
+        os.replace(tmp, self.log_path)
+        return {int(r[0]) for r in body}
+
+    def _on_step(self) -> bool:
+        if self.env_steps() >= self._next_eval:
+            self._evaluate()
+            self._next_eval = (self.env_steps() // self.eval_freq + 1) * self.eval_freq
+        return True
+
+    def _evaluate(self) -> None:
+        returns, _ = evaluate_policy(
+            self.model,
+            self.eval_env,
+            n_eval_episodes=self.n_eval_episodes,
+            deterministic=self.deterministic,
+            return_episode_rewards=True,
+            warn=False,
+        )
+        returns = np.asarray(returns, dtype=np.float64)
+        self.last_mean = float(returns.mean())
+        row = [self.env_steps(), int(self.num_timesteps), self.last_mean, float(returns.std())]
+        row += [float(r) for r in returns]
+        new_file = not self.log_path.exists() or self.log_path.stat().st_size == 0
+        with open(self.log_path, "a", newline="") as handle:
+            writer = csv.writer(handle)
+            if new_file:
+                writer.writerow([*EVAL_FIELDS, *(f"return_{i}" for i in range(self.n_eval_episodes))])
+            writer.writerow(row)
+            handle.flush()
+            os.fsync(handle.fileno())
+        if self.logger is not None:
+            self.logger.record("eval/mean_return", self.last_mean)
+            self.logger.record("eval/std_return", float(returns.std()))
+            self.logger.record("eval/env_steps", self.env_steps())
+        if self.verbose:
+            print(f"eval @ {self.env_steps()} env steps: {self.last_mean:.1f} ± {returns.std():.1f}")

@@ -1,0 +1,47 @@
+"""Numerical precision of conv encoder passes: bf16 autocast where the hardware runs it natively.
+
+Shared by pretraining and RL (neither owns it). On CPUs with AVX512-BF16 or AMX, bf16 autocast with
+channels_last is 2-3x faster than fp32 for the encoder (``benchmarks/bench_encoder.py``); elsewhere bf16
+is emulated and slower, so ``"auto"`` picks fp32 there.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+
+import torch as th
+
+PRECISIONS = ("auto", "fp32", "bf16")
+
+
+@functools.cache
+def cpu_has_native_bf16() -> bool:
+    """Whether this CPU executes bf16 matmuls/convolutions natively (AVX512-BF16 or AMX)."""
+    try:
+        with open("/proc/cpuinfo") as handle:
+            flags = handle.read()
+    except OSError:
+        return False
+    return any(flag in flags for flag in ("avx512_bf16", "amx_bf16"))
+
+
+def resolve_precision(precision: str, device: th.device | str) -> str:
+    """``"fp32"`` or ``"bf16"`` for ``precision`` in ``("auto", "fp32", "bf16")`` on ``device``."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    if precision != "auto":
+        return precision
+    device = th.device(device)
+    if device.type == "cuda":
+        return "bf16" if th.cuda.is_bf16_supported() else "fp32"
+    if device.type == "cpu":
+        return "bf16" if cpu_has_native_bf16() else "fp32"
+    return "fp32"
+
+
+def autocast_context(device: th.device | str, bf16: bool) -> contextlib.AbstractContextManager:
+    """``th.autocast`` to bf16 on ``device`` when ``bf16``, else a no-op context."""
+    if not bf16:
+        return contextlib.nullcontext()
+    return th.autocast(device_type=th.device(device).type, dtype=th.bfloat16)

@@ -1,0 +1,800 @@
+"""The pretraining loop shared by every objective, and the ``sb3-vpcpm pretrain`` command.
+
+One iteration (Algorithm 1 of the paper): sample ``batch_size`` transitions, crop ``s_t`` and ``s_t+1``
+independently (random ``image_size`` windows of the stored frames, 100 -> 84 by default), then step each
+of the objective's optimizers on its loss in turn (VPCPM: the forward step, then the inverse step), then
+update the EMA target encoders.
+
+Sampling, gathering and cropping run in a background thread (numpy releases the GIL), so the model
+rarely waits for data; the fraction of wall time it does wait is logged as ``time/data_wait_fraction``.
+The batch of iteration ``k`` depends on ``(seed, k)`` only, which is what makes resuming exact.
+
+Outputs under ``log_dir``: ``metrics.csv``, TensorBoard scalars in ``tensorboard/``, and a checkpoint
+(``checkpoint.json`` + ``checkpoint-<iteration>.safetensors``, no pickle) every ``checkpoint_every``
+iterations and at the end.
+"""
+
+from __future__ import annotations
+
+import copy
+import csv
+import hashlib
+import io
+import json
+import math
+import os
+import platform
+import queue
+import shutil
+import threading
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import click
+import numpy as np
+import torch as th
+from safetensors.torch import load as load_safetensors
+from safetensors.torch import save as save_safetensors
+from tqdm.auto import tqdm
+
+from sb3_vpcpm.precision import autocast_context, resolve_precision
+from sb3_vpcpm.pretraining.dataset import (
+    DatasetError,
+    TransitionDataset,
+    atomic_write_bytes,
+    load_dataset,
+    load_datasets,
+)
+from sb3_vpcpm.pretraining.objectives import OBJECTIVES, Objective, get_objective_class
+from sb3_vpcpm.torch_layers import PixelEncoder
+from sb3_vpcpm.version import __version__
+
+CHECKPOINT_NAME = "checkpoint.json"
+CHECKPOINT_FORMAT = "sb3_vpcpm-pretrain-checkpoint"
+CHECKPOINT_VERSION = 1
+METRICS_NAME = "metrics.csv"
+TENSORBOARD_DIR = "tensorboard"
+#: Settings that must agree between a checkpoint and the trainer resuming it.
+_RESUME_KEYS = ("objective", "hyperparameters", "datasets", "batch_size", "lr", "image_size", "architecture",
+                "seed", "precision", "channels_last")
+
+
+class NonFiniteLossError(FloatingPointError):
+    """A loss became NaN or infinite; the message names the iteration, the loss and the last checkpoint."""
+
+
+DataSource = str | os.PathLike | TransitionDataset
+
+
+class VPCPMPretrainer:
+    """Pretrain a :class:`~sb3_vpcpm.torch_layers.PixelEncoder` on reward-free transitions.
+
+    :param data: a dataset folder or :class:`~sb3_vpcpm.pretraining.dataset.TransitionDataset`, or a list of
+        them (``classification`` only: one class per dataset)
+    :param objective: name of the objective (see :data:`sb3_vpcpm.pretraining.objectives.OBJECTIVES`)
+    :param iterations: total iterations; the number of transitions in the data when None (the paper's recipe)
+    :param batch_size: transitions per iteration (512 in the paper)
+    :param lr: learning rate of every optimizer; the paper's by domain when None (1e-4 walker, 2e-4 cheetah,
+        1e-3 otherwise; 3e-4 for classification)
+    :param image_size: crop size, what the encoder sees (84: random crops of the 100x100 stored frames)
+    :param features_dim: encoder output size (50)
+    :param n_filters: conv filters (32)
+    :param n_layers: conv layers (4)
+    :param device: ``"auto"`` (CUDA when available), ``"cpu"``, ``"cuda"``, ...
+    :param precision: ``"auto"`` (bf16 autocast on CUDA with bf16 and on CPUs with native bf16, fp32
+        otherwise), ``"fp32"`` or ``"bf16"``; losses are always computed in fp32
+    :param channels_last: NHWC memory format for convolutions (faster with oneDNN and cuDNN); True when None
+    :param seed: seed of the initialisation and of the data stream
+    :param log_dir: folder for metrics, TensorBoard scalars and checkpoints; nothing is written when None
+    :param checkpoint_every: iterations between checkpoints (0: only at the end)
+    :param log_interval: iterations averaged into one logged row
+    :param objective_kwargs: keyword arguments of the objective (e.g. ``{"target": "online_detached"}``)
+    :param prefetch: batches prepared ahead by the background thread (0: prepare in the loop)
+    :param progress: show a tqdm progress bar
+    :param verify: check the sha256 of every episode file when loading datasets from folders
+    """
+
+    def __init__(
+        self,
+        data: DataSource | Sequence[DataSource],
+        objective: str = "vpcpm",
+        *,
+        iterations: int | None = None,
+        batch_size: int = 512,
+        lr: float | None = None,
+        image_size: int = 84,
+        features_dim: int = 50,
+        n_filters: int = 32,
+        n_layers: int = 4,
+        device: str | th.device = "auto",
+        precision: str = "auto",
+        channels_last: bool | None = None,
+        seed: int = 0,
+        log_dir: str | os.PathLike | None = None,
+        checkpoint_every: int = 1000,
+        log_interval: int = 10,
+        objective_kwargs: dict[str, Any] | None = None,
+        prefetch: int = 2,
+        progress: bool = True,
+        verify: bool = True,
+    ) -> None:
+        objective_class = get_objective_class(objective)
+        self.datasets = _load_data(data, verify=verify)
+        if len(self.datasets) > 1 and objective_class.name != "classification":
+            raise ValueError(f"{len(self.datasets)} datasets were given, but only the classification objective "
+                             f"trains on several; pass one dataset for {objective!r}.")
+        for value, name in ((batch_size, "batch_size"), (image_size, "image_size"), (log_interval, "log_interval")):
+            if int(value) < 1:
+                raise ValueError(f"{name} must be >= 1, got {value}")
+        if batch_size < len(self.datasets):
+            raise ValueError(f"batch_size={batch_size} is smaller than the number of datasets "
+                             f"({len(self.datasets)}): every class needs samples in each batch.")
+        if checkpoint_every < 0 or prefetch < 0:
+            raise ValueError("checkpoint_every and prefetch must be >= 0")
+        for ds in self.datasets:
+            if ds.image_size < image_size:
+                raise ValueError(
+                    f"The frames of {ds.path or ds} are {ds.image_size}x{ds.image_size}, smaller than the crop "
+                    f"image_size={image_size}. Collect with --image-size {image_size + 16} (the paper renders "
+                    f"100 for 84 crops) or lower image_size to at most {ds.image_size}.")
+
+        self.objective_name = objective_class.name
+        self.batch_size = int(batch_size)
+        self.image_size = int(image_size)
+        self.seed = int(seed)
+        self.iterations = int(iterations) if iterations is not None else sum(ds.num_transitions for ds in self.datasets)
+        if self.iterations < 1:
+            raise ValueError(f"iterations must be >= 1, got {self.iterations}")
+        self.lr = float(lr) if lr is not None else objective_class.default_lr(self.domain)
+        self.device = _resolve_device(device)
+        self.precision = resolve_precision(precision, self.device)
+        self.channels_last = True if channels_last is None else bool(channels_last)
+        self.log_dir = Path(log_dir) if log_dir is not None else None
+        self.checkpoint_every = int(checkpoint_every)
+        self.log_interval = int(log_interval)
+        self.prefetch = int(prefetch)
+        self.progress = progress
+        if self.device.type == "cuda":
+            # Fixed shapes every iteration: let cuDNN pick its fastest kernels once.
+            th.backends.cudnn.benchmark = True
+
+        th.manual_seed(self.seed)
+        frame_stack = self.datasets[0].frame_stack
+        encoder = PixelEncoder((3 * frame_stack, self.image_size, self.image_size), features_dim=features_dim,
+                               n_filters=n_filters, n_layers=n_layers)
+        self.objective: Objective = objective_class(
+            encoder, self.datasets[0].action_dim, n_classes=len(self.datasets), **(objective_kwargs or {}))
+        memory_format = th.channels_last if self.channels_last else th.preserve_format
+        self.objective.to(self.device, memory_format=memory_format)
+        groups = self.objective.param_groups(self.lr)
+        self.optimizers = {step: _adam(groups[step], self.lr, self.device) for step in self.objective.steps}
+        # The encoder's input dtype: under bf16 autocast the first conv would cast [0, 1] floats to bf16 on
+        # every call; converting once on the host (same rounding) saves those passes over the batch.
+        self._input_dtype = th.bfloat16 if self.precision == "bf16" else th.float32
+        self.iteration = 0
+        self.stats = {"wall_time_s": 0.0, "data_wait_s": 0.0, "timed_iterations": 0}
+        #: Metrics of the last logged row.
+        self.last_metrics: dict[str, float] = {}
+
+    # ------------------------------------------------------------------------------------------ properties
+    @property
+    def encoder(self) -> PixelEncoder:
+        """The online encoder (what :meth:`save` writes)."""
+        return self.objective.encoder
+
+    @property
+    def domain(self) -> str | None:
+        return self.datasets[0].pixel_spec.get("domain")
+
+    @property
+    def data_wait_fraction(self) -> float:
+        """Fraction of the training loop's wall time spent waiting for a batch."""
+        return self.stats["data_wait_s"] / self.stats["wall_time_s"] if self.stats["wall_time_s"] else 0.0
+
+    def run_config(self) -> dict[str, Any]:
+        """The settings of this run (recorded in checkpoints and in the artifact)."""
+        return {
+            "objective": self.objective_name,
+            "hyperparameters": self.objective.hyperparameters(),
+            "datasets": [_dataset_record(ds) for ds in self.datasets],
+            "batch_size": self.batch_size,
+            "lr": self.lr,
+            "image_size": self.image_size,
+            "architecture": self.encoder.architecture(),
+            "seed": self.seed,
+            "precision": self.precision,
+            "channels_last": self.channels_last,
+            "optimizers": {step: {"name": "Adam", "param_groups": [
+                {k: v for k, v in group.items() if k != "params"} for group in opt.param_groups]}
+                for step, opt in self.optimizers.items()},
+            "steps": list(self.objective.steps),
+            "augmentation": {"name": "random_crop", "size": self.image_size,
+                             "views": {name: vars(view) for name, view in self.objective.views.items()}},
+        }
+
+    # ------------------------------------------------------------------------------------------ training
+    def train(self) -> PixelEncoder:
+        """Train from the current iteration up to ``iterations`` and return the online encoder."""
+        if self.iteration == 0 and self.log_dir is not None and (self.log_dir / CHECKPOINT_NAME).exists():
+            raise FileExistsError(
+                f"{self.log_dir} already holds a checkpoint of another run; call resume() (--resume) to "
+                "continue it, choose another log_dir, or clear it with reset_log_dir() (--overwrite).")
+        if self.iteration >= self.iterations:
+            return self.encoder
+        logger = _MetricsLogger(self.log_dir, start=self.iteration) if self.log_dir is not None else None
+        prefetcher = _Prefetcher(self._prepare_batch, self.iteration, self.iterations, self.prefetch)
+        bar = tqdm(total=self.iterations, initial=self.iteration, disable=not self.progress,
+                   desc=f"pretrain {self.objective_name}", unit="it", dynamic_ncols=True)
+        window = _Window()
+        try:
+            while self.iteration < self.iterations:
+                start = time.perf_counter()
+                batch, waited = prefetcher.get()
+                metrics = self.train_step(batch)
+                self.iteration += 1
+                elapsed = time.perf_counter() - start
+                self.stats["wall_time_s"] += elapsed
+                self.stats["data_wait_s"] += waited
+                self.stats["timed_iterations"] += 1
+                window.add(metrics, elapsed, waited)
+                bar.update(1)
+                if self.iteration % self.log_interval == 0 or self.iteration == self.iterations:
+                    self.last_metrics = window.flush(self._learning_rates())
+                    if logger is not None:
+                        logger.write(self.iteration, self.last_metrics)
+                    bar.set_postfix(_postfix(self.last_metrics), refresh=False)
+                if self.log_dir is not None and (
+                    (self.checkpoint_every and self.iteration % self.checkpoint_every == 0)
+                    or self.iteration == self.iterations
+                ):
+                    self.save_checkpoint()
+        finally:
+            prefetcher.close()
+            bar.close()
+            if logger is not None:
+                logger.close()
+        return self.encoder
+
+    def train_step(self, batch: dict[str, th.Tensor]) -> dict[str, float]:
+        """One iteration on a prepared host batch: every optimizer step in order, then the EMA updates."""
+        tensors = self._to_device(batch)
+        metrics: dict[str, th.Tensor] = {}
+        for step in self.objective.steps:
+            metrics.update(self.optimizer_step(step, tensors))
+        self.update_targets()
+        return {key: float(value) for key, value in metrics.items()}
+
+    def optimizer_step(self, step: str, tensors: dict[str, th.Tensor]) -> dict[str, th.Tensor]:
+        """Minimise ``step``'s loss with ``step``'s optimizer (only its parameters move)."""
+        self.objective.zero_grad(set_to_none=True)
+        with autocast_context(self.device, self.precision == "bf16"):
+            loss, metrics = self.objective.losses(step, tensors)
+        value = loss.detach().item()
+        if not math.isfinite(value):
+            raise NonFiniteLossError(self._non_finite_message(step, value))
+        loss.backward()
+        self.optimizers[step].step()
+        return metrics
+
+    @th.no_grad()
+    def update_targets(self) -> None:
+        """``target <- (1 - tau) * target + tau * online`` for each EMA pair of the objective."""
+        for online, target, tau in self.objective.ema_pairs():
+            target_params = list(target.parameters())
+            th._foreach_lerp_(target_params, list(online.parameters()), tau)
+            for target_buffer, buffer in zip(target.buffers(), online.buffers()):
+                target_buffer.copy_(buffer)
+
+    def _non_finite_message(self, step: str, value: float) -> str:
+        where = f"iteration {self.iteration + 1} of {self.iterations}"
+        checkpoint = self.log_dir / CHECKPOINT_NAME if self.log_dir is not None else None
+        if checkpoint is not None and checkpoint.exists():
+            saved = json.loads(checkpoint.read_text())["iteration"]
+            kept = (f"The last good checkpoint ({checkpoint}, iteration {saved}) is untouched: resume from it "
+                    "with a lower --lr or --precision fp32.")
+        else:
+            kept = "No checkpoint had been written yet; restart with a lower --lr or --precision fp32."
+        return f"The {step} loss of {self.objective_name} is {value} at {where}. {kept}"
+
+    def _learning_rates(self) -> dict[str, float]:
+        return {f"lr/{step}": opt.param_groups[0]["lr"] for step, opt in self.optimizers.items()}
+
+    # ------------------------------------------------------------------------------------------ data
+    def batch_rng(self, iteration: int) -> np.random.Generator:
+        """The generator of iteration ``iteration``'s batch: child ``iteration`` of the seed's SeedSequence."""
+        return np.random.default_rng(np.random.SeedSequence(self.seed, spawn_key=(iteration,)))
+
+    def _prepare_batch(self, iteration: int) -> dict[str, th.Tensor]:
+        """Sample, gather and crop one batch on the host (runs in the prefetch thread)."""
+        rng = self.batch_rng(iteration)
+        n = len(self.datasets)
+        shares = [self.batch_size // n + (i < self.batch_size % n) for i in range(n)]
+        parts: dict[str, list[np.ndarray]] = {"obs": [], "next_obs": [], "actions": [], "labels": []}
+        for label, (ds, share) in enumerate(zip(self.datasets, shares)):
+            if self.objective.needs_transitions:
+                obs, actions, next_obs = ds.sample(share, rng)
+                parts["next_obs"].append(next_obs)
+                parts["actions"].append(actions)
+            else:  # single-frame objectives see every stored frame, the last of each episode included
+                obs, _ = ds.observations(rng.integers(0, ds.num_frames, size=share))
+            parts["obs"].append(obs)
+            parts["labels"].append(np.full(share, label, dtype=np.int64))
+        sources = {key: np.concatenate(value) for key, value in parts.items() if value}
+        on_host = self.device.type == "cpu"
+        batch = {}
+        for name, view in self.objective.views.items():
+            crop = _crop(sources[view.source], self.image_size, view.crop, rng, nhwc=on_host and self.channels_last)
+            batch[name] = self._scale(crop) if on_host else th.from_numpy(crop)
+        for key in ("actions", "labels"):
+            if key in sources:
+                batch[key] = th.from_numpy(sources[key])
+        if self.device.type == "cuda":
+            batch = {key: value.pin_memory() for key, value in batch.items()}
+        return batch
+
+    def _scale(self, crops: np.ndarray) -> th.Tensor:
+        """uint8 crops (NCHW, or NHWC for channels_last) to ``(B, C, H, W)`` pixels in [0, 1] of the input
+        dtype, rounded as ``(x.float() / 255).to(dtype)`` (bf16 division computes in float32 and rounds once)."""
+        pixels = th.from_numpy(crops).to(self._input_dtype).div_(255)
+        return pixels.permute(0, 3, 1, 2) if self.channels_last else pixels
+
+    def _to_device(self, batch: dict[str, th.Tensor]) -> dict[str, th.Tensor]:
+        if self.device.type == "cpu":
+            return batch
+        out = {}
+        for key, value in batch.items():
+            value = value.to(self.device, non_blocking=True)
+            if key in self.objective.views:
+                value = value.float().div_(255).to(self._input_dtype)
+                if self.channels_last:
+                    value = value.contiguous(memory_format=th.channels_last)
+            out[key] = value
+        return out
+
+    # ------------------------------------------------------------------------------------------ checkpoints
+    def save_checkpoint(self) -> Path:
+        """Write a checkpoint of the current iteration under ``log_dir`` (tensors first, then the JSON that
+        points at them: a crash at any moment leaves the previous checkpoint usable)."""
+        if self.log_dir is None:
+            raise ValueError("This trainer has no log_dir to write checkpoints to; pass log_dir=...")
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        tensors: dict[str, th.Tensor] = {f"model/{k}": v for k, v in self.objective.state_dict().items()}
+        optimizers = {}
+        for step, opt in self.optimizers.items():
+            state = opt.state_dict()
+            scalars: dict[str, dict[str, Any]] = {}
+            for index, param_state in state["state"].items():
+                for key, value in param_state.items():
+                    if isinstance(value, th.Tensor):
+                        tensors[f"optim/{step}/{index}/{key}"] = value
+                    else:
+                        scalars.setdefault(str(index), {})[key] = value
+            optimizers[step] = {"param_groups": state["param_groups"], "scalars": scalars,
+                                "indices": sorted(state["state"])}
+        tensors["rng/torch_cpu"] = th.get_rng_state()
+        if self.device.type == "cuda":
+            tensors["rng/torch_cuda"] = th.cuda.get_rng_state(self.device)
+        tensors = {k: v.detach().to("cpu").contiguous() for k, v in tensors.items()}
+        data = save_safetensors(tensors, metadata={"format": CHECKPOINT_FORMAT, "iteration": str(self.iteration)})
+        tensors_name = f"checkpoint-{self.iteration:09d}.safetensors"
+        atomic_write_bytes(self.log_dir / tensors_name, data)
+        record = {
+            "format": CHECKPOINT_FORMAT,
+            "format_version": CHECKPOINT_VERSION,
+            "package_version": __version__,
+            "iteration": self.iteration,
+            "iterations": self.iterations,
+            "tensors": tensors_name,
+            "tensors_sha256": hashlib.sha256(data).hexdigest(),
+            "config": self.run_config(),
+            "optimizers": optimizers,
+            "sampler": {"seed": self.seed, "scheme": "numpy SeedSequence(seed, spawn_key=(iteration,))"},
+            "stats": self.stats,
+        }
+        path = self.log_dir / CHECKPOINT_NAME
+        atomic_write_bytes(path, (json.dumps(record, indent=2) + "\n").encode())
+        for old in self.log_dir.glob("checkpoint-*.safetensors"):
+            if old.name != tensors_name:
+                old.unlink(missing_ok=True)
+        return path
+
+    def resume(self, checkpoint: str | os.PathLike | None = None) -> int:
+        """Restore model, optimizers, EMA targets, RNG state and iteration from a checkpoint.
+
+        :param checkpoint: a ``checkpoint.json`` or the folder holding it; ``log_dir`` when None
+        :return: the iteration training continues from
+        """
+        path = Path(checkpoint) if checkpoint is not None else self.log_dir
+        if path is None:
+            raise ValueError("Nothing to resume from: pass checkpoint=... or construct the trainer with log_dir.")
+        if path.is_dir() or path.name != CHECKPOINT_NAME:
+            path = path / CHECKPOINT_NAME
+        if not path.is_file():
+            raise FileNotFoundError(f"No checkpoint at {path}; start without resume (drop --resume).")
+        record = json.loads(path.read_text())
+        if record.get("format") != CHECKPOINT_FORMAT or record.get("format_version") != CHECKPOINT_VERSION:
+            raise ValueError(f"{path} is not a {CHECKPOINT_FORMAT} v{CHECKPOINT_VERSION} checkpoint.")
+        self._check_resumable(record["config"], path)
+        data = (path.parent / record["tensors"]).read_bytes()
+        if hashlib.sha256(data).hexdigest() != record["tensors_sha256"]:
+            raise ValueError(f"{path.parent / record['tensors']} does not match the sha256 in {path}: the "
+                             "checkpoint is damaged; restart the run without --resume.")
+        tensors = load_safetensors(data)
+        model = {k.removeprefix("model/"): v for k, v in tensors.items() if k.startswith("model/")}
+        self.objective.load_state_dict(model, strict=True)
+        for step, opt in self.optimizers.items():
+            saved = record["optimizers"][step]
+            state: dict[int, dict[str, Any]] = {}
+            for index in saved["indices"]:
+                entry = dict(saved["scalars"].get(str(index), {}))
+                prefix = f"optim/{step}/{index}/"
+                entry.update({k.removeprefix(prefix): v for k, v in tensors.items() if k.startswith(prefix)})
+                state[int(index)] = entry
+            groups = [{**g, "betas": tuple(g["betas"])} if "betas" in g else g for g in saved["param_groups"]]
+            opt.load_state_dict({"state": state, "param_groups": groups})
+            _match_param_layout(opt)
+        th.set_rng_state(tensors["rng/torch_cpu"])
+        if self.device.type == "cuda" and "rng/torch_cuda" in tensors:
+            th.cuda.set_rng_state(tensors["rng/torch_cuda"], self.device)
+        self.iteration = int(record["iteration"])
+        self.stats = dict(record["stats"])
+        return self.iteration
+
+    def _check_resumable(self, saved: dict[str, Any], path: Path) -> None:
+        current = json.loads(json.dumps(self.run_config()))  # same JSON types as the saved one
+        for config in (saved, current):  # a dataset is its manifest, wherever it lives now
+            config["datasets"] = [{k: v for k, v in d.items() if k != "path"} for d in config.get("datasets", [])]
+        differ = [key for key in _RESUME_KEYS if saved.get(key) != current.get(key)]
+        if differ:
+            details = "; ".join(f"{k}: checkpoint {saved.get(k)!r}, now {current.get(k)!r}" for k in differ)
+            raise ValueError(f"{path} was written by a run with other settings ({details}). Resume with the "
+                             "same options, or start a new run in another log_dir.")
+
+    def reset_log_dir(self) -> None:
+        """Delete the checkpoint, metrics and TensorBoard files this trainer writes in ``log_dir``."""
+        if self.log_dir is None or not self.log_dir.exists():
+            return
+        for name in (CHECKPOINT_NAME, METRICS_NAME):
+            (self.log_dir / name).unlink(missing_ok=True)
+        for old in self.log_dir.glob("checkpoint-*.safetensors"):
+            old.unlink()
+        shutil.rmtree(self.log_dir / TENSORBOARD_DIR, ignore_errors=True)
+
+    # ------------------------------------------------------------------------------------------ artifact
+    def artifact_config(self) -> dict[str, Any]:
+        """The ``config.json`` keys this run contributes to the encoder artifact."""
+        records = [_dataset_record(ds) for ds in self.datasets]
+        spec = self.datasets[0].pixel_spec
+        if len(records) == 1:
+            dataset = records[0]
+        else:
+            joined = "".join(r["fingerprint"] or "" for r in records).encode()
+            dataset = {"fingerprint": hashlib.sha256(joined).hexdigest(), "path": [r["path"] for r in records],
+                       "transitions": sum(r["transitions"] for r in records), "task": [r["task"] for r in records],
+                       "datasets": records}
+        run = self.run_config()
+        return {
+            "pixel_spec": spec,
+            "objective": {"name": self.objective_name, "hyperparameters": run["hyperparameters"]},
+            "dataset": dataset,
+            "iterations": self.iteration,
+            "device": str(self.device),
+            "precision": self.precision,
+            "source": {"domain": spec.get("domain"), "task": spec.get("task")},
+            "training": {
+                "batch_size": self.batch_size, "lr": self.lr, "seed": self.seed,
+                "channels_last": self.channels_last, "optimizers": run["optimizers"], "steps": run["steps"],
+                "augmentation": run["augmentation"], "wall_time_s": round(self.stats["wall_time_s"], 3),
+                "data_wait_fraction": round(self.data_wait_fraction, 4), "device_name": _device_name(self.device),
+                "final_metrics": {k: v for k, v in self.last_metrics.items() if math.isfinite(v)},
+            },
+        }
+
+    def save(self, out: str | os.PathLike, overwrite: bool = False) -> Path:
+        """Write the online encoder as an artifact (``encoder.safetensors`` + ``config.json`` + model card).
+
+        :param out: artifact folder
+        :param overwrite: replace an existing artifact at ``out``
+        :return: the artifact folder
+        """
+        from sb3_vpcpm.artifacts import save_encoder
+
+        encoder = copy.deepcopy(self.encoder).to("cpu", memory_format=th.contiguous_format)
+        config = self.artifact_config()
+        return save_encoder(encoder, out, config, model_card=_model_card(config), overwrite=overwrite)
+
+
+# ---------------------------------------------------------------------------------------------- helpers
+def _load_data(data: DataSource | Sequence[DataSource], verify: bool) -> list[TransitionDataset]:
+    items = list(data) if isinstance(data, (list, tuple)) else [data]
+    if not items:
+        raise DatasetError("No dataset given; pass a dataset folder (`sb3-vpcpm collect` writes one).")
+    if all(isinstance(item, (str, os.PathLike)) for item in items):
+        return load_datasets(items, verify=verify) if len(items) > 1 else [load_dataset(items[0], verify=verify)]
+    datasets = [item if isinstance(item, TransitionDataset) else load_dataset(item, verify=verify) for item in items]
+    keys = ("image_size", "frame_stack", "render_profile")
+    reference = {k: datasets[0].pixel_spec.get(k) for k in keys}
+    for ds in datasets[1:]:
+        got = {k: ds.pixel_spec.get(k) for k in keys}
+        if got != reference:
+            raise DatasetError(f"{ds.path or ds} has {got} but {datasets[0].path or datasets[0]} has {reference}; "
+                               "collect all datasets with the same --image-size and --render-profile.")
+    for ds in datasets:
+        if ds.num_transitions == 0:
+            raise DatasetError(f"{ds.path or ds} is empty; collect transitions into it with `sb3-vpcpm collect`.")
+    return datasets
+
+
+def _dataset_record(ds: TransitionDataset) -> dict[str, Any]:
+    return {"fingerprint": ds.fingerprint, "path": str(ds.path) if ds.path is not None else None,
+            "transitions": ds.num_transitions, "task": ds.manifest.get("task")}
+
+
+def _resolve_device(device: str | th.device) -> th.device:
+    if str(device) == "auto":
+        return th.device("cuda" if th.cuda.is_available() else "cpu")
+    device = th.device(device)
+    if device.type == "cuda" and not th.cuda.is_available():
+        raise ValueError(f"device={device} was asked for but CUDA is not available; use --device cpu or auto.")
+    return device
+
+
+def _device_name(device: th.device) -> str:
+    if device.type == "cuda":
+        return th.cuda.get_device_name(device)
+    return platform.processor() or platform.machine()
+
+
+def _crop(images: np.ndarray, size: int, mode: str, rng: np.random.Generator, nhwc: bool) -> np.ndarray:
+    """``size x size`` windows of ``(B, C, H, W)`` uint8 images: random offsets per sample (drawn from
+    ``rng``, top then left) or the centre. Returns NCHW, or NHWC when ``nhwc`` (channels_last memory)."""
+    batch, _, height, width = images.shape
+    if mode == "center":
+        top, left = (height - size) // 2, (width - size) // 2
+        crops = images[:, :, top:top + size, left:left + size]
+    else:
+        top = rng.integers(0, height - size + 1, size=batch)
+        left = rng.integers(0, width - size + 1, size=batch)
+        windows = np.lib.stride_tricks.sliding_window_view(images, (size, size), axis=(2, 3))
+        crops = windows[np.arange(batch), :, top, left]  # (B, C, size, size): copies the windows only
+    return np.ascontiguousarray(crops.transpose(0, 2, 3, 1) if nhwc else crops)
+
+
+def _adam(groups: list[dict[str, Any]], lr: float, device: th.device) -> th.optim.Adam:
+    # The fused kernel is one pass per tensor (50x faster than the per-tensor loop on CPU).
+    try:
+        return th.optim.Adam(groups, lr=lr, fused=device.type in ("cpu", "cuda"))
+    except (RuntimeError, TypeError, ValueError):
+        return th.optim.Adam(groups, lr=lr)
+
+
+def _match_param_layout(opt: th.optim.Optimizer) -> None:
+    # Loaded moments are contiguous; give them their parameter's memory format, as Adam made them.
+    for group in opt.param_groups:
+        for param in group["params"]:
+            state = opt.state.get(param, {})
+            for key, value in state.items():
+                if isinstance(value, th.Tensor) and value.shape == param.shape:
+                    state[key] = th.empty_like(param).copy_(value)
+
+
+class _Prefetcher:
+    """Runs ``produce(iteration)`` for ``start <= iteration < stop`` in a daemon thread, ``depth`` ahead."""
+
+    def __init__(self, produce: Callable[[int], Any], start: int, stop: int, depth: int) -> None:
+        self._produce, self._next, self._stop_at = produce, start, stop
+        self._threaded = depth > 0
+        if self._threaded:
+            self._queue: queue.Queue = queue.Queue(maxsize=depth)
+            self._closed = threading.Event()
+            self._thread = threading.Thread(target=self._run, name="vpcpm-prefetch", daemon=True)
+            self._thread.start()
+
+    def _run(self) -> None:
+        try:
+            for iteration in range(self._next, self._stop_at):
+                if not self._put((iteration, self._produce(iteration))):
+                    return
+        except BaseException as exc:  # re-raised in the training thread
+            self._put((None, exc))
+
+    def _put(self, item: Any) -> bool:
+        while not self._closed.is_set():
+            try:
+                self._queue.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def get(self) -> tuple[Any, float]:
+        """The next batch and the seconds spent waiting for it."""
+        start = time.perf_counter()
+        if not self._threaded:
+            batch = self._produce(self._next)
+            self._next += 1
+            return batch, time.perf_counter() - start
+        iteration, item = self._queue.get()
+        waited = time.perf_counter() - start
+        if iteration is None:
+            raise item
+        return item, waited
+
+    def close(self) -> None:
+        if not self._threaded:
+            return
+        self._closed.set()
+        while True:
+            try:
+                self._queue.get_nowait()
+            except queue.Empty:
+                break
+        self._thread.join(timeout=10)
+
+
+class _Window:
+    """Averages metrics over the iterations between two logged rows."""
+
+    def __init__(self) -> None:
+        self._reset()
+
+    def _reset(self) -> None:
+        self.sums: dict[str, float] = {}
+        self.count, self.elapsed, self.waited = 0, 0.0, 0.0
+
+    def add(self, metrics: dict[str, float], elapsed: float, waited: float) -> None:
+        for key, value in metrics.items():
+            self.sums[key] = self.sums.get(key, 0.0) + value
+        self.count += 1
+        self.elapsed += elapsed
+        self.waited += waited
+
+    def flush(self, extra: dict[str, float]) -> dict[str, float]:
+        row = {key: value / self.count for key, value in self.sums.items()}
+        row.update(extra)
+        row["time/data_wait_fraction"] = self.waited / self.elapsed if self.elapsed else 0.0
+        row["time/it_per_s"] = self.count / self.elapsed if self.elapsed else 0.0
+        row["time/ms_per_iteration"] = 1000 * self.elapsed / self.count if self.count else 0.0
+        self._reset()
+        return row
+
+
+def _postfix(metrics: dict[str, float]) -> dict[str, str]:
+    shown = {k.split("/", 1)[1]: f"{v:.4g}" for k, v in metrics.items() if k.startswith("loss/")}
+    for key in ("infonce/top1", "classification/accuracy"):
+        if key in metrics:
+            shown[key.split("/")[1]] = f"{metrics[key]:.2f}"
+    shown["wait"] = f"{100 * metrics.get('time/data_wait_fraction', 0.0):.0f}%"
+    return shown
+
+
+class _MetricsLogger:
+    """``metrics.csv`` plus TensorBoard scalars; on resume, rows after the checkpoint are dropped."""
+
+    def __init__(self, log_dir: Path, start: int) -> None:
+        from torch.utils.tensorboard import SummaryWriter
+
+        log_dir.mkdir(parents=True, exist_ok=True)
+        self.path = log_dir / METRICS_NAME
+        self.fields: list[str] | None = None
+        rows: list[dict[str, str]] = []
+        if start > 0 and self.path.exists():
+            with open(self.path, newline="") as handle:
+                reader = csv.DictReader(handle)
+                self.fields = list(reader.fieldnames or []) or None
+                rows = [row for row in reader if int(row["iteration"]) <= start]
+        text = io.StringIO()
+        if self.fields:
+            writer = csv.DictWriter(text, self.fields)
+            writer.writeheader()
+            writer.writerows(rows)
+        atomic_write_bytes(self.path, text.getvalue().encode())
+        self._file = open(self.path, "a", newline="")
+        self._csv = csv.DictWriter(self._file, self.fields, extrasaction="ignore") if self.fields else None
+        self.tensorboard = SummaryWriter(str(log_dir / TENSORBOARD_DIR), purge_step=start if start > 0 else None)
+
+    def write(self, iteration: int, metrics: dict[str, float]) -> None:
+        if self._csv is None:
+            self.fields = ["iteration", *sorted(metrics)]
+            self._csv = csv.DictWriter(self._file, self.fields, extrasaction="ignore")
+            self._csv.writeheader()
+        self._csv.writerow({"iteration": iteration, **metrics})
+        self._file.flush()
+        for key, value in metrics.items():
+            self.tensorboard.add_scalar(key, value, iteration)
+
+    def close(self) -> None:
+        self._file.close()
+        self.tensorboard.close()
+
+
+def _model_card(config: dict[str, Any]) -> str:
+    dataset = config["dataset"]
+    tasks = dataset["task"] if isinstance(dataset["task"], str) else ", ".join(dataset["task"])
+    training = config["training"]
+    metrics = "\n".join(f"| {k} | {v:.4g} |" for k, v in sorted(training["final_metrics"].items()))
+    return (
+        f"# {config['objective']['name']} encoder pretrained on {tasks}\n\n"
+        "A VPCPM-style pixel encoder (4 conv layers, Linear, LayerNorm, tanh) pretrained offline with "
+        f"sb3_vpcpm {__version__}, objective `{config['objective']['name']}`.\n\n"
+        f"- data: {dataset['transitions']} transitions ({tasks}), fingerprint `{str(dataset['fingerprint'])[:16]}`\n"
+        f"- iterations: {config['iterations']}, batch {training['batch_size']}, lr {training['lr']}, "
+        f"seed {training['seed']}\n"
+        f"- device: {config['device']} ({training['device_name']}), precision {config['precision']}, "
+        f"wall time {training['wall_time_s']:.0f} s\n\n"
+        "Load it with `sb3_vpcpm.artifacts.load_encoder(path)`.\n\n"
+        + (f"## Final training metrics\n\n| metric | value |\n|---|---|\n{metrics}\n" if metrics else "")
+    )
+
+
+# ---------------------------------------------------------------------------------------------- CLI
+def _parse_options(options: Sequence[str]) -> dict[str, Any]:
+    parsed = {}
+    for option in options:
+        key, sep, value = option.partition("=")
+        if not sep or not key:
+            raise click.BadParameter(f"{option!r} is not KEY=VALUE", param_hint="--objective-option")
+        try:
+            parsed[key] = json.loads(value)
+        except ValueError:
+            parsed[key] = value
+    return parsed
+
+
+@click.command("pretrain")
+@click.option("--data", "data", multiple=True, required=True, type=click.Path(file_okay=False),
+              help="Dataset folder (`sb3-vpcpm collect`); repeat it for --objective classification.")
+@click.option("--objective", type=click.Choice(sorted(OBJECTIVES)), default="vpcpm", show_default=True)
+@click.option("--out", required=True, type=click.Path(file_okay=False), help="Encoder artifact folder to write.")
+@click.option("--iterations", type=click.IntRange(min=1), default=None,
+              help="Iterations  [default: the number of transitions, as in the paper]")
+@click.option("--batch-size", type=click.IntRange(min=1), default=512, show_default=True)
+@click.option("--lr", type=float, default=None,
+              help="Learning rate  [default: 1e-4 walker, 2e-4 cheetah, 1e-3 otherwise; 3e-4 classification]")
+@click.option("--image-size", type=click.IntRange(min=8), default=84, show_default=True,
+              help="Crop size the encoder sees (crops of the stored frames).")
+@click.option("--device", default="auto", show_default=True, help="auto, cpu, cuda, cuda:1, ...")
+@click.option("--precision", type=click.Choice(["auto", "fp32", "bf16"]), default="auto", show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--checkpoint-every", type=click.IntRange(min=0), default=1000, show_default=True)
+@click.option("--log-dir", type=click.Path(file_okay=False), default=None,
+              help="Metrics, TensorBoard and checkpoints  [default: OUT.train next to OUT]")
+@click.option("--log-interval", type=click.IntRange(min=1), default=10, show_default=True)
+@click.option("--objective-option", "-O", "objective_options", multiple=True, metavar="KEY=VALUE",
+              help="Objective keyword (JSON value), e.g. -O target=online_detached -O inverse_loss=mse.")
+@click.option("--resume", is_flag=True, help="Continue from the checkpoint in --log-dir.")
+@click.option("--overwrite", is_flag=True, help="Replace an existing artifact at --out (and a stale log dir).")
+@click.option("--no-progress", is_flag=True, help="No progress bar.")
+def pretrain_command(data: tuple[str, ...], objective: str, out: str, iterations: int | None, batch_size: int,
+                     lr: float | None, image_size: int, device: str, precision: str, seed: int,
+                     checkpoint_every: int, log_dir: str | None, log_interval: int,
+                     objective_options: tuple[str, ...], resume: bool, overwrite: bool, no_progress: bool) -> None:
+    """Pretrain a pixel encoder on reward-free transitions and write it as an artifact."""
+    out_path = Path(out)
+    if out_path.exists() and not overwrite:
+        raise click.UsageError(f"{out_path} already exists; pass --overwrite to replace it or choose another --out.")
+    log_path = Path(log_dir) if log_dir else out_path.with_name(out_path.name + ".train")
+    try:
+        trainer = VPCPMPretrainer(
+            list(data), objective, iterations=iterations, batch_size=batch_size, lr=lr, image_size=image_size,
+            device=device, precision=precision, seed=seed, log_dir=log_path, checkpoint_every=checkpoint_every,
+            log_interval=log_interval, objective_kwargs=_parse_options(objective_options),
+            progress=not no_progress)
+        if resume:
+            trainer.resume()
+        elif overwrite:
+            trainer.reset_log_dir()
+    except (DatasetError, ValueError, FileNotFoundError, TypeError) as exc:
+        raise click.ClickException(str(exc)) from exc
+    click.echo(f"{objective} on {', '.join(data)}: {trainer.iterations} iterations from {trainer.iteration}, "
+               f"batch {batch_size}, lr {trainer.lr:g}, {trainer.device} {trainer.precision}"
+               f"{' channels_last' if trainer.channels_last else ''}; logs in {log_path}")
+    try:
+        trainer.train()
+    except (NonFiniteLossError, FileExistsError) as exc:
+        raise click.ClickException(str(exc)) from exc
+    path = trainer.save(out_path, overwrite=overwrite)
+    click.echo(f"wrote {path} ({trainer.iteration} iterations, {trainer.stats['wall_time_s']:.0f} s, "
+               f"data wait {100 * trainer.data_wait_fraction:.1f}%)")

@@ -1,0 +1,162 @@
+"""Aggregate evaluation CSVs of several runs into the paper's table and learning curves.
+
+A run is a folder holding ``eval.csv`` (written by :class:`~sb3_vpcpm.callbacks.PaperEvalCallback`) and
+``run.json`` (task, algo, mode, encoder label, seed; written by ``sb3-vpcpm train``). Runs with the same
+task and label are seeds of one configuration: at each environment step, the score of a seed is its
+mean evaluation return and the table reports mean ± std over seeds (the paper's Table 2 format).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sb3_vpcpm.callbacks import read_eval_csv
+
+
+@dataclass
+class RunResult:
+    path: Path
+    task: str
+    label: str
+    seed: int
+    env_steps: np.ndarray
+    means: np.ndarray
+    meta: dict[str, Any] = field(default_factory=dict)
+
+
+def run_label(meta: dict[str, Any]) -> str:
+    """``"RAD frozen vpcpm"``-style label of a run from its ``run.json``."""
+    if "label" in meta:
+        return str(meta["label"])
+    parts = [str(meta.get("algo", "?")).upper(), str(meta.get("mode", "")), str(meta.get("encoder_label", ""))]
+    return " ".join(p for p in parts if p)
+
+
+def find_runs(paths: list[str | os.PathLike[str]]) -> list[RunResult]:
+    """Every run under ``paths`` (a run folder itself, or folders containing runs, searched recursively)."""
+    results = []
+    for root in paths:
+        root = Path(root)
+        if not root.exists():
+            raise FileNotFoundError(f"No run folder at {root}")
+        candidates = [root] if (root / "eval.csv").exists() else sorted(p.parent for p in root.rglob("eval.csv"))
+        for run_dir in candidates:
+            meta_path = run_dir / "run.json"
+            meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
+            rows = read_eval_csv(run_dir / "eval.csv")
+            if not rows:
+                continue
+            results.append(RunResult(
+                path=run_dir,
+                task=str(meta.get("task", "unknown")),
+                label=run_label(meta) or run_dir.name,
+                seed=int(meta.get("seed", 0)),
+                env_steps=np.array([r["env_steps"] for r in rows]),
+                means=np.array([r["mean"] for r in rows]),
+                meta=meta,
+            ))
+    if not results:
+        raise FileNotFoundError(f"No eval.csv found under {', '.join(map(str, paths))}")
+    return results
+
+
+def _group(results: list[RunResult]) -> dict[tuple[str, str], list[RunResult]]:
+    groups: dict[tuple[str, str], list[RunResult]] = defaultdict(list)
+    for result in results:
+        groups[(result.task, result.label)].append(result)
+    return dict(groups)
+
+
+def score_at(result: RunResult, env_steps: int) -> float:
+    """The run's mean return at the last evaluation at or before ``env_steps`` (NaN if none)."""
+    mask = result.env_steps <= env_steps
+    return float(result.means[mask][-1]) if mask.any() else float("nan")
+
+
+def summary_table(results: list[RunResult], at_steps: list[int]) -> str:
+    """Markdown table: one row per task and step, one column per configuration, ``mean ± std (n seeds)``."""
+    groups = _group(results)
+    labels = sorted({label for _, label in groups})
+    tasks = sorted({task for task, _ in groups})
+    header = "| task | env steps | " + " | ".join(labels) + " |"
+    lines = [header, "|" + "---|" * (2 + len(labels))]
+    for task in tasks:
+        for step in at_steps:
+            cells = []
+            for label in labels:
+                runs = groups.get((task, label), [])
+                scores = np.array([score_at(r, step) for r in runs])
+                scores = scores[~np.isnan(scores)]
+                cells.append(f"{scores.mean():.0f} ± {scores.std():.0f} ({len(scores)})" if len(scores) else "–")
+            lines.append(f"| {task} | {step:,} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def curves(results: list[RunResult]) -> dict[tuple[str, str], tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Per (task, label): env steps shared by all its seeds, mean and std over seeds."""
+    out = {}
+    for key, runs in _group(results).items():
+        steps = sorted(set.intersection(*(set(r.env_steps.tolist()) for r in runs)))
+        scores = np.array([[r.means[list(r.env_steps).index(s)] for s in steps] for r in runs])
+        out[key] = (np.array(steps), scores.mean(axis=0), scores.std(axis=0))
+    return out
+
+
+def plot_curves(results: list[RunResult], out: str | os.PathLike[str], title: str | None = None) -> Path:
+    """Learning curves (mean ± 1 std over seeds), one panel per task, one line per configuration."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    data = curves(results)
+    tasks = sorted({task for task, _ in data})
+    fig, axes = plt.subplots(1, len(tasks), figsize=(5 * len(tasks), 3.8), squeeze=False)
+    for ax, task in zip(axes[0], tasks):
+        for (t, label), (steps, mean, std) in sorted(data.items()):
+            if t != task:
+                continue
+            n = len(_group(results)[(t, label)])
+            ax.plot(steps, mean, label=f"{label} ({n} seeds)")
+            ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
+        ax.set_title(task)
+        ax.set_xlabel("environment steps")
+        ax.set_ylabel("episode return")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.stem + ".tmp" + out.suffix)
+    fig.savefig(tmp, dpi=120)
+    plt.close(fig)
+    os.replace(tmp, out)
+    return out
+
+
+def build_report(run_paths: list[str | os.PathLike[str]], out_dir: str | os.PathLike[str],
+                 at_steps: list[int] | None = None) -> tuple[Path, Path]:
+    """Write ``results.md`` (table) and ``curves.png`` into ``out_dir``; return both paths."""
+    results = find_runs(run_paths)
+    if at_steps is None:
+        at_steps = sorted({int(max(r.env_steps.max() for r in results))})
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    table = summary_table(results, at_steps)
+    runs_list = "\n".join(f"- `{r.path}`: {r.task}, {r.label}, seed {r.seed}" for r in results)
+    md = out_dir / "results.md"
+    tmp = md.with_suffix(".md.tmp")
+    tmp.write_text(f"# Results\n\nEpisode return, mean ± std over seeds (number of seeds).\n\n{table}\n\n"
+                   f"![learning curves](curves.png)\n\n## Runs\n\n{runs_list}\n")
+    os.replace(tmp, md)
+    png = plot_curves(results, out_dir / "curves.png")
+    return md, png

@@ -1,0 +1,329 @@
+"""The pretraining loop and its objectives, on tiny real dm_control datasets (48 px frames, 40 px crops)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+
+import numpy as np
+import pytest
+import torch as th
+from click.testing import CliRunner
+
+from sb3_vpcpm.artifacts import load_encoder
+from sb3_vpcpm.augmentations import crop_at
+from sb3_vpcpm.pretraining.collect import collect_dataset
+from sb3_vpcpm.pretraining.dataset import DatasetError, load_dataset, write_dataset
+from sb3_vpcpm.pretraining.objectives import OBJECTIVES
+from sb3_vpcpm.pretraining.trainer import (
+    CHECKPOINT_NAME,
+    METRICS_NAME,
+    NonFiniteLossError,
+    VPCPMPretrainer,
+    _crop,
+    pretrain_command,
+)
+
+TINY = dict(batch_size=8, image_size=40, n_filters=8, progress=False, log_interval=1)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    # Tiny batches gain nothing from a second OpenMP thread, and on a shared 2-core machine its spin-waits
+    # make each op wait for a free core (10x slower under load).
+    threads = th.get_num_threads()
+    th.set_num_threads(1)
+    yield
+    th.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def cartpole(tmp_path_factory):
+    path = tmp_path_factory.mktemp("data") / "cartpole"
+    return collect_dataset("cartpole", "swingup", path, transitions=60, image_size=48, render_profile="fast",
+                           seed=0, progress=False)
+
+
+@pytest.fixture(scope="module")
+def reacher(tmp_path_factory):
+    path = tmp_path_factory.mktemp("data") / "reacher"
+    return collect_dataset("reacher", "easy", path, transitions=40, image_size=48, render_profile="fast",
+                           seed=0, progress=False)
+
+
+def synthetic(path, *, image_size=48, render_profile="fast", episodes=((5, 1),)):
+    spec = dict(domain="cartpole", task="swingup", image_size=image_size, frame_stack=3, action_repeat=8,
+                camera_id=0, render_profile=render_profile)
+    rng = np.random.default_rng(0)
+    eps = [{"frames": rng.integers(0, 256, (n + 1, 3, image_size, image_size), dtype=np.uint8),
+            "actions": rng.uniform(-1, 1, (n, a)).astype(np.float32)} for n, a in episodes]
+    return write_dataset(path, eps, spec)
+
+
+def state(trainer):
+    return {k: v.detach().clone() for k, v in trainer.objective.state_dict().items()}
+
+
+def metrics_rows(log_dir):
+    with open(log_dir / METRICS_NAME, newline="") as handle:
+        return list(csv.DictReader(handle))
+
+
+# ---------------------------------------------------------------------------------------------- objectives
+@pytest.mark.parametrize("name", sorted(OBJECTIVES))
+def test_every_objective_trains_and_saves_a_loadable_artifact(name, cartpole, reacher, tmp_path):
+    data = [cartpole, reacher] if name == "classification" else cartpole
+    trainer = VPCPMPretrainer(data, name, iterations=3, log_dir=tmp_path / "log", **TINY)
+    before = state(trainer)
+    trainer.train()
+    assert trainer.iteration == 3
+    assert trainer.last_metrics and all(math.isfinite(v) for v in trainer.last_metrics.values())
+    assert any(k.startswith("loss/") for k in trainer.last_metrics)
+    assert "features/std_min" in trainer.last_metrics and "time/data_wait_fraction" in trainer.last_metrics
+    assert not th.equal(before["encoder.head.0.weight"], trainer.encoder.head[0].weight.detach())
+
+    out = trainer.save(tmp_path / "artifact")
+    encoder, config = load_encoder(out)
+    assert config["objective"]["name"] == name
+    assert config["iterations"] == 3 and config["precision"] == trainer.precision
+    assert config["dataset"]["fingerprint"] and config["image_size"] == 40
+    assert config["pixel_spec"]["image_size"] == 48 and config["source"]["domain"] == "cartpole"
+    for key, value in encoder.state_dict().items():
+        assert th.equal(value, trainer.encoder.state_dict()[key].cpu())
+    rows = metrics_rows(tmp_path / "log")
+    assert [int(r["iteration"]) for r in rows] == [1, 2, 3]
+
+
+def test_vpcpm_logits_are_batch_by_batch_and_row_shifted(cartpole):
+    trainer = VPCPMPretrainer(cartpole, "vpcpm", iterations=1, precision="fp32", **TINY)
+    batch = trainer._to_device(trainer._prepare_batch(0))
+    objective = trainer.objective
+    z_hat = objective.predict_next(objective.encoder(batch["obs"]), batch["actions"])
+    logits = objective.compute_logits(z_hat, objective.encode_target(batch["next_obs"]))
+    assert logits.shape == (8, 8) and logits.dtype == th.float32
+    assert th.allclose(logits.max(dim=1).values, th.zeros(8))
+    # Diagonal = f(z_hat_i, z_bar_i) with f(a, b) = a^T W b.
+    z_bar = objective.encode_target(batch["next_obs"])
+    raw = z_hat @ objective.similarity.W @ z_bar.T
+    assert th.allclose(logits, raw - raw.max(dim=1, keepdim=True).values, atol=1e-5)
+
+
+@pytest.mark.parametrize("target", ["ema", "online_detached"])
+def test_vpcpm_target_gets_no_gradient(cartpole, target):
+    trainer = VPCPMPretrainer(cartpole, "vpcpm", iterations=1, objective_kwargs={"target": target},
+                              precision="fp32", **TINY)
+    objective = trainer.objective
+    batch = trainer._to_device(trainer._prepare_batch(0))
+    assert not objective.encode_target(batch["next_obs"]).requires_grad
+    loss, _ = objective.losses("forward", batch)
+    loss.backward()
+    if target == "ema":
+        assert all(not p.requires_grad and p.grad is None for p in objective.target_encoder.parameters())
+    else:
+        assert not hasattr(objective, "target_encoder")
+    # Only z_t carries gradient into the encoder: the same loss with z_bar from the encoder's output,
+    # detached by hand, gives the same encoder gradient.
+    grad = objective.encoder.head[0].weight.grad.clone()
+    objective.zero_grad()
+    z_t = objective.encoder(batch["obs"])
+    z_bar = objective.encode_target(batch["next_obs"]).detach()
+    logits = objective.compute_logits(objective.predict_next(z_t, batch["actions"]), z_bar)
+    th.nn.functional.cross_entropy(logits, th.arange(8)).backward()
+    assert th.allclose(grad, objective.encoder.head[0].weight.grad)
+
+
+def test_ema_update_math(cartpole):
+    trainer = VPCPMPretrainer(cartpole, "vpcpm", iterations=1, **TINY)
+    objective = trainer.objective
+    with th.no_grad():
+        for p in objective.encoder.parameters():
+            p.add_(th.randn_like(p))
+    old = [p.detach().clone() for p in objective.target_encoder.parameters()]
+    online = [p.detach().clone() for p in objective.encoder.parameters()]
+    trainer.update_targets()
+    for new, o, t in zip(objective.target_encoder.parameters(), online, old):
+        assert th.allclose(new, 0.05 * o + 0.95 * t, atol=1e-6)
+    assert objective.ema_pairs()[0][2] == 0.05
+
+
+def test_each_optimizer_steps_only_its_parameters(cartpole):
+    trainer = VPCPMPretrainer(cartpole, "vpcpm", iterations=1, **TINY)
+    batch = trainer._to_device(trainer._prepare_batch(0))
+    groups = {"forward": ("encoder.", "action_encoder.", "forward_model.", "similarity."),
+              "inverse": ("encoder.", "inverse_model.")}
+    assert set(trainer.optimizers) == set(groups) and trainer.objective.steps == ("forward", "inverse")
+    for step in ("forward", "inverse"):
+        before = dict(trainer.objective.named_parameters())
+        before = {k: v.detach().clone() for k, v in before.items()}
+        trainer.optimizer_step(step, batch)
+        changed = {k for k, v in trainer.objective.named_parameters() if not th.equal(v, before[k])}
+        owned = {k for k in before if k.startswith(groups[step])}
+        assert changed <= owned, (step, changed - owned)
+        # Every owned tensor with a non-zero gradient moved (an L1 gradient can cancel exactly in a tiny batch).
+        moved = {k for k, p in trainer.objective.named_parameters() if p.grad is not None and p.grad.any()}
+        assert moved & owned <= changed and {k for k in owned if k.startswith("encoder.")} <= changed
+        assert {k.split(".")[0] for k in changed} == {prefix.rstrip(".") for prefix in groups[step]}
+
+
+# ---------------------------------------------------------------------------------------------- data
+def test_crops_match_crop_at_and_are_independent_per_view(cartpole):
+    images = np.random.default_rng(1).integers(0, 256, (6, 9, 48, 48), dtype=np.uint8)
+    crops = _crop(images, 40, "random", np.random.default_rng(5), nhwc=False)
+    rng = np.random.default_rng(5)
+    top, left = rng.integers(0, 9, size=6), rng.integers(0, 9, size=6)
+    expected = crop_at(th.from_numpy(images), th.from_numpy(top), th.from_numpy(left), 40)
+    assert th.equal(th.from_numpy(crops), expected)
+    nhwc = _crop(images, 40, "random", np.random.default_rng(5), nhwc=True)
+    assert np.array_equal(nhwc.transpose(0, 3, 1, 2), crops)
+    assert np.array_equal(_crop(images, 40, "center", None, nhwc=False), images[:, :, 4:44, 4:44])
+
+    for precision in ("fp32", "bf16"):
+        scaled = VPCPMPretrainer(cartpole, "curl", iterations=1, precision=precision, **TINY)._scale(nhwc)
+        reference = (th.from_numpy(crops).float() / 255).to(scaled.dtype)
+        assert scaled.dtype == (th.bfloat16 if precision == "bf16" else th.float32)
+        assert th.equal(scaled, reference) and scaled.is_contiguous(memory_format=th.channels_last)
+
+    trainer = VPCPMPretrainer(cartpole, "curl", iterations=1, **TINY)
+    batch = trainer._prepare_batch(0)
+    assert batch["query"].is_contiguous(memory_format=th.channels_last)
+    assert batch["query"].shape == (8, 9, 40, 40) and float(batch["query"].max()) <= 1.0
+    assert not th.equal(batch["query"], batch["key"])  # two independent crops of the same frames
+    again = trainer._prepare_batch(0)
+    assert all(th.equal(batch[k], again[k]) for k in batch)
+    assert not th.equal(batch["query"], trainer._prepare_batch(1)["query"])
+
+
+# ---------------------------------------------------------------------------------------------- resume
+@pytest.mark.parametrize("name", ["vpcpm", "vae"])
+def test_resume_gives_identical_weights(name, cartpole, tmp_path):
+    kwargs = dict(TINY, precision="fp32", seed=3)
+    whole = VPCPMPretrainer(cartpole, name, iterations=6, **kwargs)
+    whole.train()
+
+    first = VPCPMPretrainer(cartpole, name, iterations=3, log_dir=tmp_path, checkpoint_every=3, **kwargs)
+    first.train()
+    second = VPCPMPretrainer(cartpole, name, iterations=6, log_dir=tmp_path, checkpoint_every=3, **kwargs)
+    assert second.resume() == 3
+    second.train()
+
+    expected, got = state(whole), state(second)
+    assert expected.keys() == got.keys()
+    assert all(th.equal(expected[k], got[k]) for k in expected)
+    for step, opt in whole.optimizers.items():
+        for a, b in zip(opt.state.values(), second.optimizers[step].state.values()):
+            assert all(th.equal(a[k], b[k]) for k in a)
+    assert [int(r["iteration"]) for r in metrics_rows(tmp_path)] == [1, 2, 3, 4, 5, 6]
+    assert json.loads((tmp_path / CHECKPOINT_NAME).read_text())["iteration"] == 6
+
+
+def test_resume_refuses_other_settings_and_fresh_runs_refuse_to_clobber(cartpole, tmp_path):
+    VPCPMPretrainer(cartpole, "vpcpm", iterations=2, log_dir=tmp_path, **TINY).train()
+    saved = (tmp_path / CHECKPOINT_NAME).read_bytes()
+    with pytest.raises(ValueError, match="lr"):
+        VPCPMPretrainer(cartpole, "vpcpm", iterations=4, log_dir=tmp_path, lr=5e-4, **TINY).resume()
+    with pytest.raises(FileExistsError, match="resume"):
+        VPCPMPretrainer(cartpole, "vpcpm", iterations=4, log_dir=tmp_path, **TINY).train()
+    assert (tmp_path / CHECKPOINT_NAME).read_bytes() == saved
+    with pytest.raises(FileNotFoundError, match="resume"):
+        VPCPMPretrainer(cartpole, "vpcpm", iterations=4, log_dir=tmp_path / "new", **TINY).resume()
+
+
+# ---------------------------------------------------------------------------------------------- precision
+def test_bf16_losses_track_fp32(cartpole, tmp_path):
+    losses = {}
+    for precision in ("fp32", "bf16"):
+        trainer = VPCPMPretrainer(cartpole, "vpcpm", iterations=4, precision=precision, seed=1,
+                                  log_dir=tmp_path / precision, **TINY)
+        assert trainer.precision == precision
+        trainer.train()
+        rows = metrics_rows(tmp_path / precision)
+        losses[precision] = np.array([[float(r["loss/forward"]), float(r["loss/inverse"])] for r in rows])
+    assert losses["fp32"].shape == (4, 2)
+    relative = np.abs(losses["bf16"] - losses["fp32"]) / np.abs(losses["fp32"])
+    assert relative.max() < 0.05, relative
+
+
+def test_auto_precision_is_recorded(cartpole):
+    trainer = VPCPMPretrainer(cartpole, "idm", iterations=1, **TINY)
+    assert trainer.precision in ("fp32", "bf16") and trainer.device.type in ("cpu", "cuda")
+    assert trainer.artifact_config()["precision"] == trainer.precision
+
+
+# ---------------------------------------------------------------------------------------------- failures
+def test_non_finite_loss_names_the_iteration_and_keeps_the_checkpoint(cartpole, tmp_path):
+    trainer = VPCPMPretrainer(cartpole, "vpcpm", iterations=3, log_dir=tmp_path, checkpoint_every=2, **TINY)
+    trainer.train()
+    checkpoint = (tmp_path / CHECKPOINT_NAME).read_bytes()
+    with th.no_grad():
+        trainer.objective.forward_model[0].weight.fill_(float("nan"))
+    trainer.iterations = 5
+    with pytest.raises(NonFiniteLossError, match=r"forward loss .* nan at iteration 4 of 5.*iteration 3"):
+        trainer.train()
+    assert (tmp_path / CHECKPOINT_NAME).read_bytes() == checkpoint
+    resumed = VPCPMPretrainer(cartpole, "vpcpm", iterations=5, log_dir=tmp_path, **TINY)
+    assert resumed.resume() == 3
+    assert all(th.isfinite(p).all() for p in resumed.objective.parameters())
+
+
+def test_empty_dataset(tmp_path):
+    folder = synthetic(tmp_path / "empty", episodes=())
+    with pytest.raises(DatasetError, match="empty"):
+        VPCPMPretrainer(folder, "vpcpm", **TINY)
+
+
+def test_frames_smaller_than_the_crop(cartpole):
+    with pytest.raises(ValueError, match=r"48x48, smaller than the crop image_size=64"):
+        VPCPMPretrainer(cartpole, "vpcpm", **dict(TINY, image_size=64))
+
+
+@pytest.mark.parametrize("other", [dict(render_profile="paper"), dict(image_size=56)])
+def test_datasets_that_disagree(cartpole, tmp_path, other):
+    folder = synthetic(tmp_path / "other", **other)
+    with pytest.raises(DatasetError, match="same --image-size and --render-profile"):
+        VPCPMPretrainer([cartpole, folder], "classification", **TINY)
+    with pytest.raises(DatasetError, match="same --image-size and --render-profile"):
+        VPCPMPretrainer([load_dataset(cartpole), load_dataset(folder)], "classification", **TINY)
+
+
+def test_wrong_number_of_datasets_and_unknown_objective(cartpole, reacher):
+    with pytest.raises(ValueError, match="only the classification objective"):
+        VPCPMPretrainer([cartpole, reacher], "vpcpm", **TINY)
+    with pytest.raises(ValueError, match="at least 2 datasets"):
+        VPCPMPretrainer(cartpole, "classification", **TINY)
+    with pytest.raises(ValueError, match="choose one of"):
+        VPCPMPretrainer(cartpole, "pc3", **TINY)
+
+
+def test_existing_artifact_is_not_overwritten(cartpole, tmp_path):
+    trainer = VPCPMPretrainer(cartpole, "idm", iterations=1, **TINY)
+    out = trainer.save(tmp_path / "artifact")
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    trainer.train()
+    with pytest.raises(FileExistsError, match="overwrite"):
+        trainer.save(out)
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    trainer.save(out, overwrite=True)
+    assert load_encoder(out)[1]["iterations"] == 1
+
+
+# ---------------------------------------------------------------------------------------------- CLI
+def test_pretrain_command(cartpole, tmp_path):
+    out = tmp_path / "models" / "cartpole"
+    args = ["--data", str(cartpole), "--objective", "cfdm", "--out", str(out), "--iterations", "2",
+            "--batch-size", "8", "--image-size", "40", "--precision", "fp32", "--no-progress",
+            "-O", "target=online_detached", "-O", "encoder_tau=0.1"]
+    result = CliRunner().invoke(pretrain_command, args)
+    assert result.exit_code == 0, result.output
+    _, config = load_encoder(out)
+    assert config["objective"]["hyperparameters"]["target"] == "online_detached"
+    assert config["iterations"] == 2 and config["precision"] == "fp32"
+    assert (tmp_path / "models" / "cartpole.train" / CHECKPOINT_NAME).exists()
+
+    again = CliRunner().invoke(pretrain_command, args)
+    assert again.exit_code != 0 and "--overwrite" in again.output
+    resumed = CliRunner().invoke(pretrain_command, [*args[:7], "3", *args[8:], "--resume", "--overwrite"])
+    assert resumed.exit_code == 0, resumed.output
+    assert load_encoder(out)[1]["iterations"] == 3
+    bad = CliRunner().invoke(pretrain_command, [*args[:3], "vpcpm", *args[4:], "--overwrite", "--resume"])
+    assert bad.exit_code != 0 and "other settings" in bad.output

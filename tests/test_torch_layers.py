@@ -1,0 +1,310 @@
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch as th
+from gymnasium import spaces
+from stable_baselines3 import SAC
+
+from sb3_vpcpm import artifacts
+from sb3_vpcpm.artifacts import save_encoder
+from sb3_vpcpm.augmentations import center_crop
+from sb3_vpcpm.envs import make_dmc_env
+from sb3_vpcpm.torch_layers import PixelEncoder, VPCPMExtractor, vpcpm_policy_kwargs
+
+# The RL tests below need the replay buffer of the same issue.
+buffers = pytest.importorskip("sb3_vpcpm.buffers")
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _one_torch_thread():
+    # Tiny convs gain nothing from 2 threads; on a busy 2-core machine OpenMP spin-waits make them ~8x slower.
+    threads = th.get_num_threads()
+    th.set_num_threads(1)
+    yield
+    th.set_num_threads(threads)
+
+
+def _box(channels=9, size=48):
+    return spaces.Box(0, 255, (channels, size, size), np.uint8)
+
+
+def _make_artifact(folder, size=40, seed=0, **arch):
+    th.manual_seed(seed)
+    encoder = PixelEncoder((9, size, size), **arch)
+    spec = {
+        "domain": "cartpole",
+        "task": "swingup",
+        "image_size": 48,
+        "frame_stack": 3,
+        "action_repeat": 8,
+        "camera_id": 0,
+        "render_profile": "fast",
+    }
+    return encoder, save_encoder(encoder, folder, {"pixel_spec": spec})
+
+
+@pytest.fixture
+def artifact(tmp_path):
+    return _make_artifact(tmp_path / "enc")
+
+
+def _encoder_tensors(module):
+    return {k: v.clone() for k, v in module.state_dict().items() if k != "weights_loaded"}
+
+
+def _assert_same(a, b):
+    assert a.keys() == b.keys()
+    for key in a:
+        assert th.equal(a[key], b[key]), key
+
+
+# --------------------------------------------------------------------------- PixelEncoder
+@pytest.mark.parametrize(
+    ("shape", "n_layers", "conv_shape"),
+    [((9, 84, 84), 4, (32, 35, 35)), ((9, 40, 40), 4, (32, 13, 13)), ((3, 64, 64), 2, (32, 29, 29))],
+)
+def test_encoder_shapes_and_range(shape, n_layers, conv_shape):
+    encoder = PixelEncoder(shape, features_dim=20, n_layers=n_layers)
+    assert encoder.conv_output_shape == conv_shape  # (32, 35, 35) at 84x84 is the paper's figure
+    assert encoder.n_flatten == int(np.prod(conv_shape))
+    assert (
+        encoder.observation_shape == shape and encoder.image_size == shape[1] and encoder.features_dim == 20
+    )
+    x = th.rand(5, *shape)
+    out = encoder(x)
+    assert out.shape == (5, 20)
+    assert out.abs().max() <= 1.0
+    conv = encoder.forward_conv(x)
+    assert conv.shape == (5, encoder.n_flatten)
+    assert th.equal(encoder.forward_head(conv), out)
+
+
+def test_encoder_architecture_rebuilds_it():
+    encoder = PixelEncoder(_box(6, 44), features_dim=12, n_filters=8, n_layers=3)
+    architecture = json.loads(json.dumps(encoder.architecture()))
+    assert architecture == {
+        "observation_shape": [6, 44, 44],
+        "features_dim": 12,
+        "n_filters": 8,
+        "n_layers": 3,
+    }
+    rebuilt = PixelEncoder(**architecture)
+    assert rebuilt.conv_output_shape == encoder.conv_output_shape
+    assert rebuilt.state_dict().keys() == encoder.state_dict().keys()
+
+
+def test_encoder_init_is_delta_orthogonal():
+    encoder = PixelEncoder((9, 40, 40))
+    conv = encoder.convs[2].weight
+    assert th.count_nonzero(conv[:, :, 0, :]) == 0 and th.count_nonzero(conv[:, :, 1, 1]) > 0
+    centre = encoder.convs[2].weight[:, :, 1, 1]
+    gram = centre @ centre.T
+    assert th.allclose(gram, gram[0, 0] * th.eye(32), atol=1e-4)
+
+
+@pytest.mark.parametrize(
+    ("shape", "match"), [((9, 40, 48), "square"), ((40, 40), r"\(C, H, W\)"), ((3, 8, 8), "too small")]
+)
+def test_encoder_bad_shapes(shape, match):
+    with pytest.raises(ValueError, match=match):
+        PixelEncoder(shape)
+
+
+# --------------------------------------------------------------------------- VPCPMExtractor
+def test_extractor_output_and_center_crop():
+    extractor = VPCPMExtractor(_box(9, 48), features_dim=24, image_size=40)
+    assert extractor.features_dim == 24 and extractor.image_size == 40
+    x = th.rand(4, 9, 48, 48)
+    out = extractor(x)
+    assert out.shape == (4, 24) and out.abs().max() <= 1.0
+    assert th.equal(out, extractor.encoder(center_crop(x, 40)))
+    cropped = x[..., 1:41, 3:43]  # training batches arrive already cropped: used as they are
+    assert th.equal(extractor(cropped), extractor.encoder(cropped))
+
+
+def test_extractor_rejects_incompatible_shapes(artifact):
+    _, path = artifact
+    with pytest.raises(ValueError, match=r"\(9, 40, 40\).*\(9, 32, 32\)"):
+        VPCPMExtractor(_box(9, 32), encoder=path)
+    with pytest.raises(ValueError, match=r"\(9, 40, 40\).*\(6, 48, 48\)"):
+        VPCPMExtractor(_box(6, 48), encoder=path)
+    with pytest.raises(ValueError, match=r"\(9, 64, 64\).*\(9, 48, 48\)"):
+        VPCPMExtractor(_box(9, 48), image_size=64)
+    with pytest.raises(ValueError, match="features_dim=50"):
+        VPCPMExtractor(_box(9, 48), encoder=path, features_dim=32)
+    with pytest.raises(ValueError, match="image_size=44"):
+        VPCPMExtractor(_box(9, 48), encoder=path, image_size=44)
+
+
+def test_extractor_loads_artifact_lazily(artifact, monkeypatch):
+    encoder, path = artifact
+    expected = _encoder_tensors(encoder)
+
+    def forbidden(*args, **kwargs):
+        raise AssertionError("weights read at construction")
+
+    monkeypatch.setattr(artifacts, "load_encoder", forbidden)
+    extractor = VPCPMExtractor(_box(), encoder=path)  # reads config.json only
+    monkeypatch.undo()
+    assert not extractor.weights_loaded
+    assert not th.equal(extractor.encoder.head[0].weight, encoder.head[0].weight)
+    x = th.rand(2, 9, 48, 48)
+    out = extractor(x)
+    assert extractor.weights_loaded and extractor.state_dict()["weights_loaded"]
+    _assert_same(_encoder_tensors(extractor.encoder), expected)
+    assert th.equal(out, encoder(center_crop(x, 40)))
+
+    # A copy made with load_state_dict from a loaded one never reads the artifact again ...
+    restored = VPCPMExtractor(_box(), encoder=path)
+    restored.load_state_dict(extractor.state_dict())
+    shutil.rmtree(path)
+    assert th.equal(restored(x), out)
+    # ... while one that never loaded needs it, and says so.
+    orphan = VPCPMExtractor(_box(), encoder=path, encoder_config=extractor.encoder_config)
+    with pytest.raises(FileNotFoundError, match="Restore the artifact"):
+        orphan(x)
+
+
+def test_extractor_copies_an_unloaded_flag(artifact):
+    """SACPolicy copies critic -> critic_target before any forward: the target must load the artifact too."""
+    encoder, path = artifact
+    critic = VPCPMExtractor(_box(), encoder=path)
+    target = VPCPMExtractor(_box(), encoder=path)
+    target.load_state_dict(critic.state_dict())
+    target(th.rand(1, 9, 48, 48))
+    _assert_same(_encoder_tensors(target.encoder), _encoder_tensors(encoder))
+
+
+def test_extractor_refuses_a_changed_artifact(tmp_path):
+    _, path = _make_artifact(tmp_path / "enc")
+    extractor = VPCPMExtractor(_box(), encoder=path)
+    _make_artifact(tmp_path / "enc", seed=1)
+    with pytest.raises(ValueError, match="changed since this policy was built"):
+        extractor(th.rand(1, 9, 48, 48))
+
+
+def test_frozen_extractor():
+    extractor = VPCPMExtractor(_box(), image_size=40, freeze=True)
+    trainable = VPCPMExtractor(_box(), image_size=40)
+    assert list(extractor.parameters()) == []
+    assert all(not t.requires_grad for t in extractor.state_dict().values())
+    assert extractor.state_dict().keys() == trainable.state_dict().keys()
+    extractor.train()
+    assert extractor.training and not extractor.encoder.training
+    assert not extractor(th.rand(2, 9, 48, 48)).requires_grad
+    extractor.load_state_dict(trainable.state_dict())
+    _assert_same(_encoder_tensors(extractor), _encoder_tensors(trainable))
+
+
+# --------------------------------------------------------------------------- vpcpm_policy_kwargs
+def test_policy_kwargs(tmp_path, monkeypatch):
+    _, path = _make_artifact(tmp_path / "enc", features_dim=16)
+    monkeypatch.setattr(
+        artifacts, "load_encoder", lambda *a: pytest.fail("weights read by vpcpm_policy_kwargs")
+    )
+    kwargs = vpcpm_policy_kwargs(path, freeze=True, n_critics=3, features_extractor_kwargs={"n_layers": 4})
+    assert kwargs["net_arch"] == [1024, 1024] and kwargs["n_critics"] == 3
+    assert kwargs["features_extractor_class"] is VPCPMExtractor
+    extractor_kwargs = kwargs["features_extractor_kwargs"]
+    assert extractor_kwargs["encoder"] == str(path.resolve()) and extractor_kwargs["freeze"] is True
+    assert extractor_kwargs["features_dim"] == 16 and extractor_kwargs["n_layers"] == 4
+    assert extractor_kwargs["encoder_config"] == json.loads((path / "config.json").read_text())
+    assert vpcpm_policy_kwargs(path, features_dim=16, net_arch=[8])["net_arch"] == [8]
+    with pytest.raises(ValueError, match="features_dim=50 but the encoder"):
+        vpcpm_policy_kwargs(path, features_dim=50)
+    scratch = vpcpm_policy_kwargs()["features_extractor_kwargs"]
+    assert scratch == {"encoder": None, "freeze": False, "features_dim": 50}
+    with pytest.raises(FileNotFoundError, match="No encoder artifact"):
+        vpcpm_policy_kwargs(tmp_path / "missing")
+
+
+# --------------------------------------------------------------------------- with SB3's SAC
+def _sac(env, policy_kwargs, crop=None, **kwargs):
+    buffer_kwargs = {"augmentation": "crop", "image_size": crop} if crop else {}
+    settings = dict(buffer_size=250, batch_size=16, learning_starts=40, seed=0, device="cpu")
+    return SAC(
+        "CnnPolicy",
+        env,
+        policy_kwargs=policy_kwargs,
+        replay_buffer_class=buffers.PixelReplayBuffer,
+        replay_buffer_kwargs=buffer_kwargs,
+        **{**settings, **kwargs},
+    )
+
+
+def _extractors(model):
+    return {
+        "actor": model.actor.features_extractor,
+        "critic": model.critic.features_extractor,
+        "critic_target": model.critic_target.features_extractor,
+    }
+
+
+@pytest.fixture(scope="module")
+def finetuned(tmp_path_factory):
+    """A CnnPolicy fine-tuned on 40x40 random crops of a 48x48 env, from an artifact."""
+    folder = tmp_path_factory.mktemp("finetune")
+    encoder, path = _make_artifact(folder / "enc")
+    env = make_dmc_env("cartpole", "swingup", image_size=48, render_profile="fast", seed=0)
+    model = _sac(env, vpcpm_policy_kwargs(path, net_arch=[16]), crop=40)
+    model.learn(70)
+    return model, encoder, path, folder
+
+
+def test_finetune_changes_every_encoder(finetuned):
+    model, encoder, _, _ = finetuned
+    for name, extractor in _extractors(model).items():
+        assert extractor.weights_loaded, name
+        changed = _encoder_tensors(extractor.encoder)
+        assert all(not th.equal(changed[k], v) for k, v in _encoder_tensors(encoder).items()), name
+
+
+def test_acting_center_crops_48_to_40(finetuned):
+    model, _, _, _ = finetuned
+    obs = np.random.default_rng(0).integers(0, 256, (3, 9, 48, 48), dtype=np.uint8)
+    actions, _ = model.predict(obs, deterministic=True)
+    assert actions.shape == (3, 1)
+    cropped = th.as_tensor(obs[..., 4:44, 4:44]).float() / 255
+    with th.no_grad():
+        features = model.actor.features_extractor.encoder(cropped)
+        expected = th.tanh(model.actor.mu(model.actor.latent_pi(features))).numpy()
+    np.testing.assert_allclose(actions, expected, atol=1e-6)
+
+
+def test_saved_agent_loads_without_the_artifact(finetuned, monkeypatch):
+    model, _, path, folder = finetuned
+    obs = np.random.default_rng(1).integers(0, 256, (4, 9, 48, 48), dtype=np.uint8)
+    expected, _ = model.predict(obs, deterministic=True)
+    model.save(folder / "agent.zip")
+    shutil.rmtree(path)
+    monkeypatch.setattr(artifacts, "load_encoder", lambda *a: pytest.fail("SAC.load re-read the artifact"))
+    loaded = SAC.load(folder / "agent.zip", device="cpu")
+    actions, _ = loaded.predict(obs, deterministic=True)
+    np.testing.assert_array_equal(actions, expected)
+    for name, extractor in _extractors(loaded).items():
+        _assert_same(_encoder_tensors(extractor), _encoder_tensors(_extractors(model)[name]))
+
+
+def test_freeze_keeps_every_encoder_bit_identical(tmp_path):
+    encoder, path = _make_artifact(tmp_path / "enc")
+    env = make_dmc_env("cartpole", "swingup", image_size=48, render_profile="fast", seed=1)
+    model = _sac(env, vpcpm_policy_kwargs(path, freeze=True, net_arch=[16]), crop=40)
+    heads_before = {k: v.clone() for k, v in model.critic.state_dict().items() if k.startswith("qf")}
+    model.learn(70)
+    expected = _encoder_tensors(encoder)
+    for name, extractor in _extractors(model).items():
+        assert not extractor.encoder.training, name
+        _assert_same(_encoder_tensors(extractor.encoder), expected)
+    heads_after = model.critic.state_dict()
+    assert any(not th.equal(v, heads_after[k]) for k, v in heads_before.items())  # the critic did learn
+
+
+def test_cnn_policy_on_64px_cartpole(tmp_path):
+    _, path = _make_artifact(tmp_path / "enc", size=64, features_dim=32)
+    env = make_dmc_env("cartpole", "swingup", image_size=64, render_profile="fast", seed=2)
+    model = _sac(env, vpcpm_policy_kwargs(path, net_arch=[16]), train_freq=4, learning_starts=100)
+    model.learn(200)
+    assert model.num_timesteps == 200 and model.replay_buffer.size() > 0
+    assert model.critic.features_extractor.weights_loaded
