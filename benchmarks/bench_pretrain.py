@@ -10,9 +10,10 @@ same batch size on ``--image-size`` crops of ``--render-size`` frames, in the sa
 - **plain**: the textbook loop: sample, crop with :func:`sb3_vpcpm.augmentations.random_crop`, convert,
   then fp32 NCHW forward/backward and the same two Adam steps, all in the training thread.
 
-Without ``--data`` a synthetic dataset of random frames is written to a temporary folder (the cost of an
-iteration does not depend on what the pixels show). The load average is printed before and after,
-since other processes on a small machine change the numbers. Prints a Markdown table.
+Both rows share the process, hence its allocator settings (huge pages, see below). Without ``--data``
+a synthetic dataset of random frames is written to a temporary folder (the cost of an iteration does
+not depend on what the pixels show). The load average is printed before and after, since other
+processes on a small machine change the numbers. Prints a Markdown table.
 """
 
 from __future__ import annotations
@@ -25,6 +26,10 @@ import platform
 import tempfile
 import time
 from pathlib import Path
+
+# Transparent huge pages for tensors >= 2 MB (read by torch once, at its first allocation): the
+# activations here are 50-100 MB each, and 4 KB page faults on every fresh one cost ~20% of an iteration.
+os.environ.setdefault("THP_MEM_ALLOC_ENABLE", "1")
 
 import numpy as np
 import torch as th

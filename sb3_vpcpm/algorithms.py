@@ -31,7 +31,7 @@ from stable_baselines3.common.preprocessing import preprocess_obs
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
 
 from sb3_vpcpm.augmentations import random_crop, random_shift
-from sb3_vpcpm.buffers import PixelReplayBuffer
+from sb3_vpcpm.buffers import FeatureCacheReplayBuffer, PixelReplayBuffer
 from sb3_vpcpm.policies import RADSACPolicy
 from sb3_vpcpm.precision import autocast_context, resolve_precision
 
@@ -44,14 +44,17 @@ class PixelSAC(SAC):
     :param actor_update_interval: gradient steps between actor (and temperature) updates
     :param n_target_augmentations: K, augmented next observations the target is averaged over
     :param n_q_augmentations: M, augmented observations the Q loss is averaged over
-    :param augmentation: ``"crop"`` (RAD), ``"shift"`` (DrQ) or None; passed to the replay buffer for one view,
-        extra views (K or M > 1) are drawn here from the raw samples
+    :param augmentation: ``"crop"`` (RAD), ``"shift"`` (DrQ) or None; every view is drawn here, on the
+        device, from the raw frames the replay buffer returns (the buffer itself is set to ``augmentation=None``)
     :param crop_size: output size of ``"crop"`` (84 in the paper, from 100x100 renders)
     :param pad: padding of ``"shift"`` (4 in the paper)
     :param ent_coef_lr: learning rate of the temperature (None: ``learning_rate``)
     :param ent_coef_betas: Adam betas of the temperature optimizer
     :param encoder_precision: ``"auto"`` (bf16 autocast for the encoder on CUDA or bf16-capable CPUs),
         ``"bf16"`` or ``"fp32"``
+    :param cache_features: frozen encoders only: cache features of ``n_cached_views`` augmentations of every
+        stored stack in a :class:`~sb3_vpcpm.buffers.FeatureCacheReplayBuffer`, so updates skip the conv net
+    :param n_cached_views: augmentations cached per stack
     """
 
     policy_aliases: ClassVar[dict[str, type]] = {"RADSACPolicy": RADSACPolicy, "CnnPolicy": RADSACPolicy}
@@ -83,6 +86,8 @@ class PixelSAC(SAC):
         ent_coef_lr: float | None = 1e-4,
         ent_coef_betas: tuple[float, float] = (0.5, 0.999),
         encoder_precision: str = "auto",
+        cache_features: bool = False,
+        n_cached_views: int = 4,
         **kwargs: Any,
     ) -> None:
         if kwargs.get("use_sde"):
@@ -100,13 +105,16 @@ class PixelSAC(SAC):
         self.ent_coef_lr = ent_coef_lr
         self.ent_coef_betas = tuple(ent_coef_betas)
         self.encoder_precision = encoder_precision
+        self.cache_features = cache_features
         buffer_kwargs = dict(replay_buffer_kwargs or {})
-        if replay_buffer_class is None or issubclass(replay_buffer_class, PixelReplayBuffer):
-            buffer_kwargs.setdefault("augmentation", augmentation)
-            if augmentation == "crop":
-                buffer_kwargs.setdefault("image_size", crop_size)
-            if augmentation == "shift":
-                buffer_kwargs.setdefault("pad", pad)
+        if replay_buffer_class is None:
+            replay_buffer_class = FeatureCacheReplayBuffer if cache_features else PixelReplayBuffer
+        if cache_features:
+            if not issubclass(replay_buffer_class, FeatureCacheReplayBuffer):
+                raise ValueError("cache_features=True needs replay_buffer_class=FeatureCacheReplayBuffer "
+                                 f"(or None), got {replay_buffer_class.__name__}.")
+            buffer_kwargs.setdefault("n_views", n_cached_views)
+        buffer_kwargs.setdefault("augmentation", None)
         super().__init__(
             policy,
             env,
@@ -118,7 +126,7 @@ class PixelSAC(SAC):
             gamma=gamma,
             train_freq=train_freq,
             gradient_steps=gradient_steps,
-            replay_buffer_class=replay_buffer_class or PixelReplayBuffer,
+            replay_buffer_class=replay_buffer_class,
             replay_buffer_kwargs=buffer_kwargs,
             ent_coef=ent_coef,
             target_update_interval=target_update_interval,
@@ -141,6 +149,26 @@ class PixelSAC(SAC):
         if self._channels_last:
             self.policy.critic.features_extractor.to(memory_format=th.channels_last)
             self.policy.critic_target.features_extractor.to(memory_format=th.channels_last)
+        if self.cache_features:
+            if not getattr(self.critic.features_extractor, "freeze", False):
+                raise ValueError("cache_features=True needs a frozen encoder: pass "
+                                 "policy_kwargs=vpcpm_policy_kwargs(..., freeze=True), or cache_features=False.")
+            self._attach_cache()
+
+    def _attach_cache(self) -> None:
+        assert isinstance(self.replay_buffer, FeatureCacheReplayBuffer)
+        self.replay_buffer.attach_encoder(self._cached_views, self.critic.features_extractor.features_dim)
+
+    def _cached_views(self, stacks: th.Tensor) -> th.Tensor:
+        """Features of ``n_views`` augmentations of stored stacks (for the frozen-encoder cache)."""
+        n_views = self.replay_buffer.n_views  # type: ignore[union-attr]
+        views = [self._encode(self.critic.features_extractor, self._augment(stacks)) for _ in range(n_views)]
+        return th.stack(views, dim=1)
+
+    def load_replay_buffer(self, path: Any, truncate_last_traj: bool = True) -> None:
+        super().load_replay_buffer(path, truncate_last_traj=truncate_last_traj)
+        if self.cache_features:
+            self._attach_cache()
 
     # ------------------------------------------------------------------ encoder passes
     def _encode(self, extractor: th.nn.Module, observations: th.Tensor) -> th.Tensor:
@@ -152,14 +180,13 @@ class PixelSAC(SAC):
             features = extractor(obs)
         return features.float()
 
-    def _augment(self, observations: th.Tensor, view: int) -> th.Tensor:
-        """View ``view`` of a sampled batch: view 0 is what the buffer returned, later ones are new draws."""
-        if view == 0 or self.augmentation is None:
-            return observations
-        raw = observations
+    def _augment(self, observations: th.Tensor) -> th.Tensor:
+        """A fresh augmentation of raw uint8 frames, one random offset per sample."""
         if self.augmentation == "crop":
-            raise ValueError("Several 'crop' views need the raw renders: use augmentation='shift' for K/M > 1.")
-        return random_shift(raw, self.pad)
+            return random_crop(observations, self.crop_size)
+        if self.augmentation == "shift":
+            return random_shift(observations, self.pad)
+        return observations
 
     def _q_values(self, critic: th.nn.Module, features: th.Tensor, actions: th.Tensor) -> th.Tensor:
         q_input = th.cat([features, actions], dim=1)
@@ -171,47 +198,62 @@ class PixelSAC(SAC):
         self._update_learning_rate([self.actor.optimizer, self.critic.optimizer])
         metrics: dict[str, list[float]] = {k: [] for k in ("critic_loss", "actor_loss", "ent_coef", "ent_coef_loss")}
         for _ in range(gradient_steps):
-            self._train_step(self.replay_buffer.sample(batch_size, env=self._vec_normalize_env), metrics)
+            if self.cache_features:
+                data = self.replay_buffer.sample_features(  # type: ignore[union-attr]
+                    batch_size, self.n_q_augmentations, self.n_target_augmentations, env=self._vec_normalize_env
+                )
+            else:
+                data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
+            self._train_step(data, metrics)
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         for key, values in metrics.items():
             if values:
                 self.logger.record(f"train/{key}", float(np.mean(values)))
 
-    def _train_step(self, data: Any, metrics: dict[str, list[float]]) -> None:
-        self._n_updates += 1
-        cached = getattr(data, "features", None) is not None
-        ent_coef = th.exp(self.log_ent_coef.detach()) if self.log_ent_coef is not None else self.ent_coef_tensor
-        discounts = data.discounts if data.discounts is not None else self.gamma
+    def _next_features(self, data: Any, view: int) -> tuple[th.Tensor, th.Tensor]:
+        """Online and target features of one augmented view of the next observations."""
+        if self.cache_features:  # frozen: online and target encoders are the same weights
+            return data.next_features[view], data.next_features[view]
+        next_obs = self._augment(data.next_observations)
+        return (self._encode(self.critic.features_extractor, next_obs),
+                self._encode(self.critic_target.features_extractor, next_obs))
 
+    def _features(self, data: Any, view: int) -> th.Tensor:
+        """Critic features (with gradient unless frozen) of one augmented view of the observations."""
+        if self.cache_features:
+            return data.features[view]
+        return self._encode(self.critic.features_extractor, self._augment(data.observations))
+
+    def target_q_values(self, data: Any, ent_coef: th.Tensor) -> th.Tensor:
+        """Soft TD target, averaged over ``n_target_augmentations`` views of the next observations (DrQ's K)."""
+        discounts = data.discounts if data.discounts is not None else self.gamma
+        targets = []
         with th.no_grad():
-            targets = []
-            for k in range(self.n_target_augmentations):
-                if cached:
-                    online_next = target_next = data.next_features[k % data.next_features.shape[0]]
-                else:
-                    next_obs = self._augment(data.next_observations, k)
-                    online_next = self._encode(self.critic.features_extractor, next_obs)
-                    target_next = self._encode(self.critic_target.features_extractor, next_obs)
+            for view in range(self.n_target_augmentations):
+                online_next, target_next = self._next_features(data, view)
                 next_actions, next_log_prob = self.actor.action_log_prob_from_features(online_next)
                 next_q = self._q_values(self.critic_target, target_next, next_actions).min(dim=1, keepdim=True)[0]
                 next_q = next_q - ent_coef * next_log_prob.reshape(-1, 1)
                 targets.append(data.rewards + (1 - data.dones) * discounts * next_q)
-            target_q = th.stack(targets).mean(dim=0)
+        return th.stack(targets).mean(dim=0)
 
-        critic_loss = th.zeros((), device=self.device)
-        first_features = None
-        for m in range(self.n_q_augmentations):
-            if cached:
-                features = data.features[m % data.features.shape[0]]
-            else:
-                features = self._encode(self.critic.features_extractor, self._augment(data.observations, m))
-            if first_features is None:
-                first_features = features
+    def critic_loss(self, data: Any, target_q: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """Q loss averaged over ``n_q_augmentations`` views of the observations (DrQ's M).
+
+        :return: the loss and the features of the first view (the actor reuses them, detached)
+        """
+        loss, first_features = th.zeros((), device=self.device), None
+        for view in range(self.n_q_augmentations):
+            features = self._features(data, view)
+            first_features = features if first_features is None else first_features
             current_q = self._q_values(self.critic, features, data.actions)
-            critic_loss = critic_loss + 0.5 * sum(
-                F.mse_loss(current_q[:, i : i + 1], target_q) for i in range(current_q.shape[1])
-            )
-        critic_loss = critic_loss / self.n_q_augmentations
+            loss = loss + 0.5 * sum(F.mse_loss(current_q[:, i : i + 1], target_q) for i in range(current_q.shape[1]))
+        return loss / self.n_q_augmentations, first_features
+
+    def _train_step(self, data: Any, metrics: dict[str, list[float]]) -> None:
+        self._n_updates += 1
+        ent_coef = th.exp(self.log_ent_coef.detach()) if self.log_ent_coef is not None else self.ent_coef_tensor
+        critic_loss, features = self.critic_loss(data, self.target_q_values(data, ent_coef))
         self.critic.optimizer.zero_grad()
         critic_loss.backward()
         self.critic.optimizer.step()
@@ -219,7 +261,7 @@ class PixelSAC(SAC):
 
         if self._n_updates % self.actor_update_interval == 0:
             # The critic's features of this batch, detached: the actor never trains the encoder.
-            features = first_features.detach()
+            features = features.detach()
             actions_pi, log_prob = self.actor.action_log_prob_from_features(features)
             log_prob = log_prob.reshape(-1, 1)
             min_q = self._q_values(self.critic, features, actions_pi).min(dim=1, keepdim=True)[0]
@@ -238,9 +280,6 @@ class PixelSAC(SAC):
 
         if self._n_updates % self.target_update_interval == 0:
             self.policy.soft_update_targets(self.tau)
-
-    def _excluded_save_params(self) -> list[str]:
-        return super()._excluded_save_params()
 
 
 class RAD(PixelSAC):

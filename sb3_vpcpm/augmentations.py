@@ -8,7 +8,6 @@ device), else from torch's global RNG.
 from __future__ import annotations
 
 import torch as th
-import torch.nn.functional as F
 
 
 def _check_batch(images: th.Tensor, name: str) -> None:
@@ -16,16 +15,20 @@ def _check_batch(images: th.Tensor, name: str) -> None:
         raise ValueError(f"{name} expects a (B, C, H, W) batch, got shape {tuple(images.shape)}")
 
 
+def _gather_windows(images: th.Tensor, rows: th.Tensor, cols: th.Tensor) -> th.Tensor:
+    """``out[b, :, i, j] = images[b, :, rows[b, i], cols[b, j]]``: one batched gather, no Python loop."""
+    batch = images.shape[0]
+    index = th.arange(batch, device=images.device).view(batch, 1, 1)
+    # Advanced indices around a slice put the batch and window dims first: (B, S, S, C).
+    out = images[index, :, rows.to(images.device)[:, :, None], cols.to(images.device)[:, None, :]]
+    return out.permute(0, 3, 1, 2).contiguous()
+
+
 def crop_at(images: th.Tensor, top: th.Tensor, left: th.Tensor, size: int) -> th.Tensor:
-    """Crop ``size x size`` windows at per-sample offsets ``top[i], left[i]`` (a batched gather)."""
-    batch, channels, height, width = images.shape
+    """Crop ``size x size`` windows at per-sample offsets ``top[i], left[i]``."""
     arange = th.arange(size, device=images.device)
-    rows = (top.to(images.device).view(batch, 1) + arange).view(batch, 1, size, 1)
-    cols = (left.to(images.device).view(batch, 1) + arange).view(batch, 1, 1, size)
-    flat = rows * width + cols  # (B, 1, size, size) indices into each H*W plane
-    flat = flat.expand(batch, channels, size, size).reshape(batch, channels, size * size)
-    out = images.reshape(batch, channels, height * width).gather(2, flat)
-    return out.view(batch, channels, size, size)
+    return _gather_windows(images, top.to(images.device).view(-1, 1) + arange,
+                           left.to(images.device).view(-1, 1) + arange)
 
 
 def random_crop(images: th.Tensor, size: int, generator: th.Generator | None = None) -> th.Tensor:
@@ -53,12 +56,19 @@ def center_crop(images: th.Tensor, size: int) -> th.Tensor:
 
 
 def random_shift(images: th.Tensor, pad: int = 4, generator: th.Generator | None = None) -> th.Tensor:
-    """DrQ's random shift: replicate-pad by ``pad`` pixels, then crop back to the input size."""
+    """DrQ's random shift: replicate-pad by ``pad`` pixels, then crop back to the input size.
+
+    Computed without materialising the padded images: a window of the replicate-padded image is a window
+    of the original with its indices clamped to the border, which also keeps uint8 inputs uint8.
+    """
     _check_batch(images, "random_shift")
-    height, width = images.shape[-2:]
+    batch, _, height, width = images.shape
     if height != width:
         raise ValueError(f"random_shift expects square images, got {height}x{width}")
-    dtype = images.dtype
-    # replicate padding is not implemented for integer tensors
-    padded = F.pad(images.float() if not dtype.is_floating_point else images, (pad,) * 4, mode="replicate")
-    return random_crop(padded, height, generator=generator).to(dtype)
+    device = generator.device if generator is not None else images.device
+    top = th.randint(0, 2 * pad + 1, (batch,), device=device, generator=generator).to(images.device)
+    left = th.randint(0, 2 * pad + 1, (batch,), device=device, generator=generator).to(images.device)
+    arange = th.arange(height, device=images.device)
+    rows = (top.view(-1, 1) - pad + arange).clamp_(0, height - 1)
+    cols = (left.view(-1, 1) - pad + arange).clamp_(0, width - 1)
+    return _gather_windows(images, rows, cols)

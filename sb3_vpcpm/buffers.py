@@ -10,7 +10,8 @@ shift on ``self.device``, after the uint8 transfer.
 from __future__ import annotations
 
 import warnings
-from typing import Any
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch as th
@@ -234,7 +235,7 @@ class PixelReplayBuffer(ReplayBuffer):
                     "for unstacked observations); when an episode ends, pass its terminal observation as "
                     "next_obs (SB3's off-policy algorithms do), not the first observation of the next one."
                 )
-            if self._needs_start[env_idx]:
+            if self._needs_start[env_idx] or not np.array_equal(obs[env_idx], self._last_next_obs[env_idx]):
                 self._start_episode(env_idx, obs[env_idx])
             slot = self._next_slot(env_idx, is_transition=True)
             self.frames[slot, env_idx] = next_obs[env_idx, -channels:]
@@ -371,3 +372,98 @@ class PixelReplayBuffer(ReplayBuffer):
             return random_shift(images, self.pad)
         # On an accelerator obs and next_obs are overlapping views of one window: give each its own memory.
         return images.contiguous()
+
+
+class CachedFeatureSamples(NamedTuple):
+    """Samples of :class:`FeatureCacheReplayBuffer`: encoder features instead of pixels.
+
+    ``features`` is ``(n_views, batch, features_dim)`` for the observations and ``next_features`` the same for
+    the next observations; each view picks one of the cached augmentations independently per sample.
+    """
+
+    features: th.Tensor
+    actions: th.Tensor
+    next_features: th.Tensor
+    dones: th.Tensor
+    rewards: th.Tensor
+    discounts: th.Tensor | None = None
+
+
+class FeatureCacheReplayBuffer(PixelReplayBuffer):
+    """A :class:`PixelReplayBuffer` that also caches a frozen encoder's features of every stored stack.
+
+    With a frozen encoder, features depend only on the stack and its augmentation, so they are computed
+    once, when a frame is stored, for ``n_views`` augmentations of the stack ending at that frame
+    (:meth:`attach_encoder` gives the function that augments and encodes). Updates then sample features
+    (:meth:`sample_features`) and never run the conv net: the cost of an update no longer depends on the
+    image size. The obs of a transition is the stack ending at the frame before its ``next_obs`` frame,
+    which is always stored in the same episode, so both sides come from the cache.
+
+    The frames are kept (pixel sampling still works, e.g. for an uncached comparison); the cache adds
+    ``n_views * features_dim * 4`` bytes per frame (800 B for 4 views of 50 features, against 21 KB of
+    frame at 84x84).
+
+    :param n_views: augmentations cached per stack
+    :param kwargs: the arguments of :class:`PixelReplayBuffer`
+    """
+
+    def __init__(self, *args: Any, n_views: int = 4, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        if n_views < 1:
+            raise ValueError(f"n_views must be >= 1, got {n_views}")
+        self.n_views = n_views
+        self.features: np.ndarray | None = None  # allocated by attach_encoder, once features_dim is known
+        self._encode_fn: Callable[[th.Tensor], th.Tensor] | None = None
+
+    def attach_encoder(self, encode_fn: Callable[[th.Tensor], th.Tensor], features_dim: int) -> None:
+        """Set the function mapping uint8 stacks ``(N, C, H, W)`` to features ``(N, n_views, features_dim)``.
+
+        Cached features of a loaded buffer are kept when ``features_dim`` matches.
+        """
+        shape = (self.buffer_size, self.n_envs, self.n_views, features_dim)
+        if self.features is None or self.features.shape != shape:
+            if self.features is not None and self.writes.any():
+                raise ValueError(f"This buffer caches {self.features.shape[-1]} features per view, the encoder "
+                                 f"gives {features_dim}: it was filled by another encoder.")
+            self.features = np.zeros(shape, dtype=np.float32)
+        self._encode_fn = encode_fn
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_encode_fn"] = None  # a closure over the model: re-attached after loading
+        return state
+
+    def add(self, obs, next_obs, action, reward, done, infos) -> None:  # type: ignore[override]
+        if self._encode_fn is None:
+            raise RuntimeError("FeatureCacheReplayBuffer.add() before attach_encoder(): the algorithm attaches "
+                               "its frozen encoder in _setup_model and after load_replay_buffer.")
+        before = self.writes.copy()
+        super().add(obs, next_obs, action, reward, done, infos)
+        envs = np.concatenate([np.full(int(n), e) for e, n in enumerate(self.writes - before)])
+        absolute = np.concatenate([np.arange(b, a) for b, a in zip(before, self.writes)])
+        slots = absolute % self.buffer_size
+        # The stack ending at each new frame is the "next_obs" side of _stacks (clamped at episode starts).
+        stacks = self._stacks(slots, envs)[1].to(self.device)
+        with th.no_grad():
+            features = self._encode_fn(stacks)
+        self.features[slots, envs] = features.float().cpu().numpy()
+
+    def sample_features(self, batch_size: int, n_obs_views: int = 1, n_next_views: int = 1,
+                        env: VecNormalize | None = None) -> CachedFeatureSamples:
+        """Sample transitions as cached features, ``n_*_views`` augmentation draws for each side."""
+        slots, envs = self._draw(batch_size)
+        obs_slots = (slots - 1) % self.buffer_size
+
+        def pick(slot_index: np.ndarray, n: int) -> th.Tensor:
+            views = np.random.randint(0, self.n_views, size=(n, batch_size))  # noqa: NPY002
+            return self.to_torch(self.features[slot_index[None, :], envs[None, :], views])
+
+        dones = self.dones[slots, envs] * (1 - self.timeouts[slots, envs])
+        rewards = self._normalize_reward(self.rewards[slots, envs].reshape(-1, 1), env)
+        return CachedFeatureSamples(
+            features=pick(obs_slots, n_obs_views),
+            actions=self.to_torch(self.actions[slots, envs]),
+            next_features=pick(slots, n_next_views),
+            dones=self.to_torch(dones.reshape(-1, 1)),
+            rewards=self.to_torch(rewards),
+        )

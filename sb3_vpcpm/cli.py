@@ -169,16 +169,13 @@ def report(runs, out, at_steps) -> None:
 def _register_stage_commands() -> None:
     from sb3_vpcpm.hub import download_command, push_command
     from sb3_vpcpm.pretraining.collect import collect_command
+    from sb3_vpcpm.pretraining.probe import probe_command
     from sb3_vpcpm.pretraining.trainer import pretrain_command
 
     main.add_command(collect_command, "collect")
     main.add_command(pretrain_command, "pretrain")
     main.add_command(push_command, "push")
     main.add_command(download_command, "download")
-    try:
-        from sb3_vpcpm.pretraining.probe import probe_command
-    except ImportError:
-        return
     main.add_command(probe_command, "probe")
 
 

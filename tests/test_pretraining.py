@@ -15,7 +15,7 @@ from sb3_vpcpm.artifacts import load_encoder
 from sb3_vpcpm.augmentations import crop_at
 from sb3_vpcpm.pretraining.collect import collect_dataset
 from sb3_vpcpm.pretraining.dataset import DatasetError, load_dataset, write_dataset
-from sb3_vpcpm.pretraining.objectives import OBJECTIVES
+from sb3_vpcpm.pretraining.objectives import OBJECTIVES, default_pretraining_lr
 from sb3_vpcpm.pretraining.trainer import (
     CHECKPOINT_NAME,
     METRICS_NAME,
@@ -26,16 +26,6 @@ from sb3_vpcpm.pretraining.trainer import (
 )
 
 TINY = dict(batch_size=8, image_size=40, n_filters=8, progress=False, log_interval=1)
-
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    # Tiny batches gain nothing from a second OpenMP thread, and on a shared 2-core machine its spin-waits
-    # make each op wait for a free core (10x slower under load).
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
 
 
 @pytest.fixture(scope="module")
@@ -241,7 +231,8 @@ def test_bf16_losses_track_fp32(cartpole, tmp_path):
         losses[precision] = np.array([[float(r["loss/forward"]), float(r["loss/inverse"])] for r in rows])
     assert losses["fp32"].shape == (4, 2)
     relative = np.abs(losses["bf16"] - losses["fp32"]) / np.abs(losses["fp32"])
-    assert relative.max() < 0.05, relative
+    # Measured here: forward within 0.6%, inverse (an L1 over 8 samples, more sensitive) within 4%.
+    assert relative[:, 0].max() < 0.02 and relative[:, 1].max() < 0.1, relative
 
 
 def test_auto_precision_is_recorded(cartpole):
@@ -284,6 +275,15 @@ def test_datasets_that_disagree(cartpole, tmp_path, other):
         VPCPMPretrainer([cartpole, folder], "classification", **TINY)
     with pytest.raises(DatasetError, match="same --image-size and --render-profile"):
         VPCPMPretrainer([load_dataset(cartpole), load_dataset(folder)], "classification", **TINY)
+
+
+def test_classification_batches_are_balanced_and_labelled_by_dataset(cartpole, reacher):
+    trainer = VPCPMPretrainer([cartpole, reacher], "classification", **dict(TINY, batch_size=9))
+    batch = trainer._prepare_batch(0)
+    assert batch["labels"].tolist() == [0] * 5 + [1] * 4 and "actions" not in batch
+    assert trainer.lr == 3e-4 and trainer.iterations == 100  # defaults: Section 5.6, as many as transitions
+    assert VPCPMPretrainer(cartpole, "vpcpm", **TINY).lr == 1e-3  # the paper's lr outside walker/cheetah
+    assert (default_pretraining_lr("walker"), default_pretraining_lr("cheetah")) == (1e-4, 2e-4)
 
 
 def test_wrong_number_of_datasets_and_unknown_objective(cartpole, reacher):

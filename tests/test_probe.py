@@ -16,9 +16,11 @@ from sb3_vpcpm.augmentations import center_crop
 from sb3_vpcpm.pretraining.collect import collect_dataset
 from sb3_vpcpm.pretraining.dataset import DatasetError, load_dataset, write_dataset
 from sb3_vpcpm.pretraining.probe import (
+    DEFAULT_ALPHA,
     RIDGE_ALPHAS,
     ProbeResult,
     _ridge_predict,
+    _select_alpha,
     encode_frames,
     probe_command,
     probe_encoder,
@@ -67,7 +69,8 @@ def colour_dataset(path, *, n_episodes=8, length=24, seed=0, **spec):
 
 
 def colour_encoder() -> PixelEncoder:
-    """An encoder whose features 0 and 1 are (to ~1e-9) affine in the newest frame's central red and green.
+    """An encoder whose features 0 and 1 are affine in the newest frame's central red and green (up to tanh's
+    curvature, which costs ~2e-5 of R^2).
 
     One conv layer averages each channel of the newest frame; the head averages over positions. LayerNorm
     would rescale the features with their spread, so two constant features of +-1000 dominate its std
@@ -211,6 +214,15 @@ def test_ridge_matches_least_squares_and_r2():
     assert math.isnan(r2_score(np.ones((5, 1)), np.zeros((5, 1)))[0])
 
 
+def test_alpha_cross_validated_over_held_out_episodes():
+    rng = np.random.default_rng(0)
+    x, groups = rng.normal(size=(300, 20)), np.repeat(np.arange(10), 30)
+    # Only out-of-fold errors make noise targets want a strong penalty (in-fold errors want none).
+    assert _select_alpha(x, rng.normal(size=(300, 2)), groups, seed=0) >= 100
+    assert _select_alpha(x, x[:, :2] * 3 + 1, groups, seed=0) == min(RIDGE_ALPHAS)
+    assert _select_alpha(x, x[:, :2], np.zeros(300), seed=0) == DEFAULT_ALPHA  # one episode: no folds
+
+
 def test_max_frames_and_fixed_alpha(colours):
     result = probe_encoder(colour_encoder(), colours, ridge_alpha=1e-3, max_frames=40, random_baseline=False)
     assert result.n_train_frames == 40 and result.n_test_frames == 40
@@ -247,6 +259,8 @@ def test_refuses_small_images_and_other_frame_stack(tmp_path):
     single = colour_dataset(tmp_path / "single", n_episodes=1, length=3)
     with pytest.raises(DatasetError, match="at least 2 episodes"):
         probe_encoder(colour_encoder(), single)
+    with pytest.raises(ValueError, match="ridge_alpha"):
+        probe_encoder(colour_encoder(), single, ridge_alpha=-1.0)
 
 
 def test_warns_for_another_task(tmp_path, colours):
@@ -292,6 +306,14 @@ def test_write_probe_refuses_another_encoder(tmp_path, colours, colour_result):
     assert (other / CONFIG_NAME).read_bytes() == config_before
     write_probe_to_artifact(artifact, result)  # no README yet: one is created
     assert "## Probe" in (artifact / MODEL_CARD_NAME).read_text()
+
+
+def test_hub_specs_are_not_written(tmp_path, colour_result):
+    with pytest.raises(ValueError, match="download"):
+        write_probe_to_artifact("hub:org/encoder@main", colour_result)
+    refused = CliRunner().invoke(probe_command, ["--encoder", "hub:org/encoder", "--data", str(tmp_path),
+                                                 "--write-card"])
+    assert refused.exit_code != 0 and "--write-card needs a local artifact" in refused.output
 
 
 def test_replace_probe_section_appends_once():

@@ -47,7 +47,7 @@ from sb3_vpcpm.torch_layers import PixelEncoder
 from sb3_vpcpm.version import __version__
 
 #: Candidate ridge penalties for the cross-validated choice (on standardised features).
-RIDGE_ALPHAS = tuple(float(a) for a in np.logspace(-3, 4, 8))
+RIDGE_ALPHAS = tuple(float(a) for a in np.logspace(-3, 5, 9))
 #: Penalty used when it is not cross-validated because fewer than two training episodes exist.
 DEFAULT_ALPHA = 1.0
 CV_FOLDS = 5
@@ -125,9 +125,9 @@ class ProbeResult:
         for key in ("r2", "random_r2"):
             if values.get(key) is not None:
                 values[key] = [math.nan if v is None else v for v in values[key]]
-        for key in ("r2_mean", "random_r2_mean"):
-            if key in values and values[key] is None and record.get(key.replace("_mean", "")) is not None:
-                values[key] = math.nan
+        for per_dim, mean in (("r2", "r2_mean"), ("random_r2", "random_r2_mean")):
+            if values.get(per_dim) is not None and values.get(mean) is None:
+                values[mean] = math.nan  # every dimension was constant
         return cls(**values)
 
     def to_markdown(self) -> str:
@@ -190,6 +190,8 @@ def probe_encoder(
     start = time.perf_counter()
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    if ridge_alpha is not None and ridge_alpha < 0:
+        raise ValueError(f"ridge_alpha must be >= 0 (or None to cross-validate it), got {ridge_alpha}")
     if max_frames is not None and max_frames < 2:
         raise ValueError(f"max_frames must be >= 2 (or None for every frame), got {max_frames}")
     encoder, config = _as_encoder(encoder)
@@ -356,8 +358,6 @@ def _fit_and_score(x_train: np.ndarray, y_train: np.ndarray, x_test: np.ndarray,
     """Held-out R^2 per target of a ridge fit on the training split, and the alpha used."""
     if alpha is None:
         alpha = _select_alpha(x_train, y_train, train_groups, seed)
-    if alpha < 0:
-        raise ValueError(f"ridge_alpha must be >= 0, got {alpha}")
     prediction = _ridge_predict(x_train, y_train, x_test, [alpha])[0]
     return r2_score(y_test, prediction), float(alpha)
 
@@ -439,15 +439,13 @@ def write_probe_to_artifact(
     :param data: the probed dataset (folder or loaded); when given, it must be the one ``result`` came from
     :return: the artifact folder
     """
-    from sb3_vpcpm.artifacts import CONFIG_NAME, HUB_PREFIX, MODEL_CARD_NAME, load_encoder
+    from sb3_vpcpm.artifacts import CONFIG_NAME, HUB_PREFIX, MODEL_CARD_NAME, load_encoder, resolve_encoder_path
 
     if os.fspath(path).startswith(HUB_PREFIX):
         raise ValueError(f"Cannot write into {os.fspath(path)!r}: hub downloads live in a shared cache. Download "
                          "the artifact into a folder (`sb3-vpcpm download`) and pass that folder.")
-    _, config = load_encoder(path)  # verifies the weights before anything is written next to them
-    folder = Path(path).expanduser().resolve()
-    if folder.is_file():
-        folder = folder.parent
+    folder = resolve_encoder_path(path)
+    _, config = load_encoder(folder)  # verifies the weights before anything is written next to them
     if result.encoder_sha256 is not None and result.encoder_sha256 != config["weights_sha256"]:
         raise ValueError(f"This probe result was measured for the encoder with weights sha256 "
                          f"{result.encoder_sha256}, but {folder} holds {config['weights_sha256']}; probe "

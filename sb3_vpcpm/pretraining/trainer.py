@@ -149,6 +149,7 @@ class VPCPMPretrainer:
             raise ValueError(f"iterations must be >= 1, got {self.iterations}")
         self.lr = float(lr) if lr is not None else objective_class.default_lr(self.domain)
         self.device = _resolve_device(device)
+        self.precision_requested = precision
         self.precision = resolve_precision(precision, self.device)
         self.channels_last = True if channels_last is None else bool(channels_last)
         self.log_dir = Path(log_dir) if log_dir is not None else None
@@ -321,7 +322,7 @@ class VPCPMPretrainer:
                 obs, _ = ds.observations(rng.integers(0, ds.num_frames, size=share))
             parts["obs"].append(obs)
             parts["labels"].append(np.full(share, label, dtype=np.int64))
-        sources = {key: np.concatenate(value) for key, value in parts.items() if value}
+        sources = {key: value[0] if n == 1 else np.concatenate(value) for key, value in parts.items() if value}
         on_host = self.device.type == "cpu"
         batch = {}
         for name, view in self.objective.views.items():
@@ -485,7 +486,8 @@ class VPCPMPretrainer:
             "source": {"domain": spec.get("domain"), "task": spec.get("task")},
             "training": {
                 "batch_size": self.batch_size, "lr": self.lr, "seed": self.seed,
-                "channels_last": self.channels_last, "optimizers": run["optimizers"], "steps": run["steps"],
+                "precision_requested": self.precision_requested, "channels_last": self.channels_last,
+                "optimizers": run["optimizers"], "steps": run["steps"],
                 "augmentation": run["augmentation"], "wall_time_s": round(self.stats["wall_time_s"], 3),
                 "data_wait_fraction": round(self.data_wait_fraction, 4), "device_name": _device_name(self.device),
                 "final_metrics": {k: v for k, v in self.last_metrics.items() if math.isfinite(v)},
