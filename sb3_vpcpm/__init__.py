@@ -11,7 +11,7 @@ Two sub-systems meet at one seam, the encoder artifact (``save_encoder`` / ``loa
 
 from sb3_vpcpm.algorithms import RAD, DrQ, PixelSAC
 from sb3_vpcpm.artifacts import check_encoder_compatibility, load_encoder, resolve_encoder_path, save_encoder
-from sb3_vpcpm.buffers import PixelReplayBuffer
+from sb3_vpcpm.buffers import FeatureCacheReplayBuffer, PixelReplayBuffer
 from sb3_vpcpm.callbacks import PaperEvalCallback
 from sb3_vpcpm.envs import (
     PAPER_TASKS,
@@ -36,6 +36,7 @@ __all__ = [
     "TRANSFER_TASKS",
     "DMCPixelEnv",
     "DrQ",
+    "FeatureCacheReplayBuffer",
     "PaperEvalCallback",
     "PixelEncoder",
     "PixelReplayBuffer",

@@ -94,7 +94,8 @@ class PaperEvalCallback(BaseCallback):
         self._next_eval = 0
 
     def env_steps(self) -> int:
-        return int(self.num_timesteps) * int(self.action_repeat or 1)
+        """Environment steps so far (the model's count: the callback's own is stale until its first step)."""
+        return int(self.model.num_timesteps) * int(self.action_repeat or 1)
 
     def _init_callback(self) -> None:
         if self.action_repeat is None:
@@ -140,7 +141,7 @@ class PaperEvalCallback(BaseCallback):
         )
         returns = np.asarray(returns, dtype=np.float64)
         self.last_mean = float(returns.mean())
-        row = [self.env_steps(), int(self.num_timesteps), self.last_mean, float(returns.std())]
+        row = [self.env_steps(), int(self.model.num_timesteps), self.last_mean, float(returns.std())]
         row += [float(r) for r in returns]
         new_file = not self.log_path.exists() or self.log_path.stat().st_size == 0
         with open(self.log_path, "a", newline="") as handle:

@@ -60,10 +60,10 @@ class CheckpointEveryCallback(BaseCallback):
         self._next = every
 
     def _init_callback(self) -> None:
-        self._next = (self.num_timesteps * self.action_repeat // self.every + 1) * self.every
+        self._next = (self.model.num_timesteps * self.action_repeat // self.every + 1) * self.every
 
     def _on_step(self) -> bool:
-        if self.num_timesteps * self.action_repeat >= self._next:
+        if self.model.num_timesteps * self.action_repeat >= self._next:
             save_checkpoint(self.model, self.folder)
             self._next += self.every
         return True

@@ -1,0 +1,160 @@
+import numpy as np
+import pytest
+import torch as th
+
+from sb3_vpcpm import RAD, DrQ, FeatureCacheReplayBuffer, PixelReplayBuffer, make_dmc_env, vpcpm_policy_kwargs
+from sb3_vpcpm.augmentations import crop_at
+
+TINY_ENCODER = {"n_filters": 4, "n_layers": 2}
+
+
+def _policy_kwargs(freeze=False, **extractor):
+    return vpcpm_policy_kwargs(None, freeze=freeze, features_dim=8, net_arch=[16], log_std_bounds=(-10, 2),
+                               features_extractor_kwargs={**TINY_ENCODER, **extractor})
+
+
+@pytest.fixture(scope="module")
+def env():
+    env = make_dmc_env("cartpole", "swingup", image_size=24, render_profile="fast", action_repeat=8, seed=0)
+    yield env
+    env.close()
+
+
+def _model(cls, env, freeze=False, extractor=None, **kwargs):
+    kwargs.setdefault("buffer_size", 400)
+    kwargs.setdefault("learning_starts", 20)
+    kwargs.setdefault("batch_size", 8)
+    return cls("RADSACPolicy", env, policy_kwargs=_policy_kwargs(freeze, **(extractor or {})), seed=0, **kwargs)
+
+
+def test_rad_and_drq_defaults_follow_table_1(env):
+    rad = _model(RAD, env, crop_size=16, extractor={"image_size": 16})
+    drq = _model(DrQ, env)
+    assert (rad.augmentation, rad.n_target_augmentations, rad.n_q_augmentations) == ("crop", 1, 1)
+    assert (drq.augmentation, drq.pad, drq.n_target_augmentations, drq.n_q_augmentations) == ("shift", 4, 2, 2)
+    for model in (rad, drq):
+        assert model.tau == 0.01 and model.target_update_interval == 2 and model.actor_update_interval == 2
+        assert model.ent_coef_optimizer.param_groups[0]["lr"] == 1e-4
+        assert float(th.exp(model.log_ent_coef.detach())) == pytest.approx(0.1)
+        assert isinstance(model.replay_buffer, PixelReplayBuffer) and model.replay_buffer.augmentation is None
+
+
+@pytest.mark.parametrize("cls", [RAD, DrQ])
+@pytest.mark.parametrize("freeze", [False, True])
+def test_learns_and_updates_on_schedule(env, cls, freeze):
+    extractor = {"image_size": 16} if cls is RAD else {}
+    kwargs = {"crop_size": 16} if cls is RAD else {}
+    model = _model(cls, env, freeze=freeze, extractor=extractor, cache_features=freeze, **kwargs)
+    encoder = model.policy.encoder.encoder
+    before = {k: v.clone() for k, v in encoder.state_dict().items()}
+    actor_before = [p.clone() for p in model.actor.parameters()]
+    model.learn(60)
+    assert model._n_updates == 60 - 20
+    changed = [not th.equal(before[k], v) for k, v in encoder.state_dict().items()]
+    assert (not any(changed)) if freeze else all(changed)
+    assert any(not th.equal(a, b) for a, b in zip(actor_before, model.actor.parameters()))
+    assert isinstance(model.replay_buffer, FeatureCacheReplayBuffer) == freeze
+
+
+def test_actor_only_every_second_update(env):
+    model = _model(DrQ, env, learning_starts=10, batch_size=4)
+    model.learn(11)  # one update
+    actor = [p.clone() for p in model.actor.parameters()]
+    critic = [p.clone() for p in model.critic.parameters()]
+    model.learn(1, reset_num_timesteps=False)  # update 2: actor steps
+    assert all(not th.equal(a, b) for a, b in zip(critic, model.critic.parameters()) if b.requires_grad)
+    assert any(not th.equal(a, b) for a, b in zip(actor, model.actor.parameters()))
+    actor = [p.clone() for p in model.actor.parameters()]
+    model.learn(1, reset_num_timesteps=False)  # update 3: critic only
+    assert all(th.equal(a, b) for a, b in zip(actor, model.actor.parameters()))
+
+
+def test_drq_target_is_the_mean_over_k_augmentations(env, monkeypatch):
+    model = _model(DrQ, env)
+    model.learn(30)
+    data = model.replay_buffer.sample(8)
+    views = [th.roll(data.next_observations, shifts=k + 1, dims=-1) for k in range(2)]
+    calls = iter(views)
+    monkeypatch.setattr(model, "_augment", lambda obs: next(calls))
+    ent_coef = th.tensor(0.1)
+    th.manual_seed(1)
+    target = model.target_q_values(data, ent_coef)
+
+    th.manual_seed(1)
+    expected = []
+    with th.no_grad():
+        for view in views:
+            online = model._encode(model.critic.features_extractor, view)
+            target_features = model._encode(model.critic_target.features_extractor, view)
+            actions, log_prob = model.actor.action_log_prob_from_features(online)
+            q = model._q_values(model.critic_target, target_features, actions).min(dim=1, keepdim=True)[0]
+            q = q - ent_coef * log_prob.reshape(-1, 1)
+            expected.append(data.rewards + (1 - data.dones) * model.gamma * q)
+    th.testing.assert_close(target, (expected[0] + expected[1]) / 2)
+    assert not th.allclose(expected[0], expected[1]), "the two views must differ for the test to mean anything"
+
+
+def test_drq_q_loss_is_the_mean_over_m_augmentations(env, monkeypatch):
+    model = _model(DrQ, env)
+    model.learn(30)
+    data = model.replay_buffer.sample(8)
+    views = [th.roll(data.observations, shifts=k + 1, dims=-2) for k in range(2)]
+    calls = iter(views)
+    monkeypatch.setattr(model, "_augment", lambda obs: next(calls))
+    target = th.randn(8, 1)
+    loss, first = model.critic_loss(data, target)
+    per_view = []
+    for view in views:
+        q = model._q_values(model.critic, model._encode(model.critic.features_extractor, view), data.actions)
+        per_view.append(0.5 * ((q[:, :1] - target) ** 2).mean() + 0.5 * ((q[:, 1:] - target) ** 2).mean())
+    th.testing.assert_close(loss, (per_view[0] + per_view[1]) / 2)
+    th.testing.assert_close(first, model._encode(model.critic.features_extractor, views[0]))
+
+
+def test_cached_features_equal_the_uncached_frozen_features(env):
+    """Each cached view is the frozen encoder applied to one RAD crop of the very stack it stands for."""
+    model = _model(RAD, env, freeze=True, cache_features=True, crop_size=20, extractor={"image_size": 20},
+                   learning_starts=1000)
+    model.learn(150)  # > one episode (125 steps): covers an episode start
+    buffer = model.replay_buffer
+    slots, envs = buffer._draw(16)
+    obs, next_obs = buffer._stacks(slots, envs)
+    samples = buffer.sample_features(16)
+    assert samples.features.shape == (1, 16, 8)
+
+    def all_crops(stacks):  # every 20x20 window of 24x24 stacks: 25 candidates per sample
+        offsets = [(t, left) for t in range(5) for left in range(5)]
+        feats = []
+        for top, left in offsets:
+            crops = crop_at(stacks, th.full((len(stacks),), top), th.full((len(stacks),), left), 20)
+            feats.append(model._encode(model.critic.features_extractor, crops))
+        return th.stack(feats, dim=1)  # (B, 25, D)
+
+    with th.no_grad():
+        candidates_obs, candidates_next = all_crops(obs), all_crops(next_obs)
+    cache = th.from_numpy(buffer.features)
+    for i, (slot, env_idx) in enumerate(zip(slots, envs)):
+        for view in range(buffer.n_views):
+            for stored, candidates in ((cache[(slot - 1) % buffer.buffer_size, env_idx, view], candidates_obs[i]),
+                                       (cache[slot, env_idx, view], candidates_next[i])):
+                distance = (candidates - stored).abs().max(dim=1).values.min()
+                assert distance < 1e-5, "cached feature matches no crop of its stack"
+
+
+def test_cache_needs_a_frozen_encoder(env):
+    with pytest.raises(ValueError, match="frozen"):
+        _model(RAD, env, freeze=False, cache_features=True, crop_size=16, extractor={"image_size": 16})
+
+
+def test_save_load_keeps_the_cache_working(env, tmp_path):
+    model = _model(DrQ, env, freeze=True, cache_features=True)
+    model.learn(40)
+    model.save(tmp_path / "model.zip")
+    model.save_replay_buffer(tmp_path / "buffer.pkl")
+    loaded = DrQ.load(tmp_path / "model.zip", env=env)
+    loaded.load_replay_buffer(tmp_path / "buffer.pkl")
+    np.testing.assert_array_equal(loaded.replay_buffer.features, model.replay_buffer.features)
+    obs, _ = env.reset(seed=3)
+    np.testing.assert_allclose(loaded.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
+    loaded.learn(10, reset_num_timesteps=False)
+    assert loaded._n_updates > model._n_updates

@@ -1,0 +1,109 @@
+import json
+import subprocess
+import sys
+
+import pytest
+from click.testing import CliRunner
+
+from sb3_vpcpm import RAD, make_dmc_env, make_dmc_vec_env, vpcpm_policy_kwargs
+from sb3_vpcpm.callbacks import PaperEvalCallback, action_repeat_of, read_eval_csv
+from sb3_vpcpm.cli import main
+from sb3_vpcpm.training import train_agent
+
+SMALL = dict(batch_size=8, buffer_size=500, learning_starts=20)
+SMALL_POLICY = dict(net_arch=[16], features_extractor_kwargs={"n_filters": 4, "n_layers": 2})
+
+
+def test_eval_callback_counts_environment_steps(tmp_path):
+    # action repeat 8: 10k env steps = 1250 agent steps; use eval_freq=200 env steps = 25 agent steps
+    env = make_dmc_vec_env("cartpole", "swingup", image_size=24, render_profile="fast", action_repeat=8)
+    eval_env = make_dmc_vec_env("cartpole", "swingup", seed=99, image_size=24, render_profile="fast",
+                                action_repeat=100)
+    assert action_repeat_of(env) == 8
+    model = RAD("RADSACPolicy", env, crop_size=16, seed=0, learning_starts=1000,
+                policy_kwargs=vpcpm_policy_kwargs(None, net_arch=[16], features_dim=8,
+                                                  features_extractor_kwargs={"image_size": 16, "n_filters": 4,
+                                                                             "n_layers": 2}))
+    callback = PaperEvalCallback(eval_env, tmp_path / "eval.csv", eval_freq=200, n_eval_episodes=2)
+    model.learn(60, callback=callback)
+    rows = read_eval_csv(tmp_path / "eval.csv")
+    assert [r["env_steps"] for r in rows] == [0, 200, 400]
+    assert [r["agent_steps"] for r in rows] == [0, 25, 50]
+    assert all(len(r["returns"]) == 2 for r in rows)
+    # resuming at 60 agent steps (480 env steps) keeps the rows before it and goes on from there
+    model.learn(40, callback=PaperEvalCallback(eval_env, tmp_path / "eval.csv", eval_freq=200, n_eval_episodes=2),
+                reset_num_timesteps=False)
+    assert [r["env_steps"] for r in read_eval_csv(tmp_path / "eval.csv")] == [0, 200, 400, 600, 800]
+
+
+def test_train_resume_and_report(tmp_path):
+    out = tmp_path / "run"
+    common = dict(task="cartpole-swingup", algo="drq", encoder=None, mode="finetune", seed=0, out=out,
+                  eval_freq=400, eval_episodes=1, checkpoint_every=400, render_profile="fast", progress_bar=False,
+                  algo_overrides=SMALL, policy_overrides=SMALL_POLICY)
+    model = train_agent(env_steps=400, **common)
+    assert model.num_timesteps == 50
+    for name in ("run.json", "eval.csv", "model.zip", "results.md", "curves.png", "checkpoint/model.zip",
+                 "checkpoint/replay_buffer.pkl"):
+        assert (out / name).exists(), name
+    meta = json.loads((out / "run.json").read_text())
+    assert meta["pixel_spec"]["action_repeat"] == 8 and meta["pixel_spec"]["image_size"] == 84
+    with pytest.raises(FileExistsError, match="--resume"):
+        train_agent(env_steps=800, **common)
+    resumed = train_agent(env_steps=800, resume=True, **common)
+    assert resumed.num_timesteps == 100
+    assert resumed.replay_buffer.size() >= 90, "the replay buffer came back with the checkpoint"
+    assert [r["env_steps"] for r in read_eval_csv(out / "eval.csv")] == [0, 400, 800]
+
+
+def test_cli_errors(tmp_path):
+    runner = CliRunner()
+    result = runner.invoke(main, ["train", "--task", "cartpole-fly", "--out", str(tmp_path / "r")])
+    assert result.exit_code != 0 and "Valid tasks" in result.output
+    result = runner.invoke(main, ["train", "--task", "cartpole-swingup", "--algo", "ppo", "--out", str(tmp_path)])
+    assert result.exit_code != 0 and "'rad', 'drq'" in result.output
+    result = runner.invoke(main, ["train", "--task", "cartpole-swingup", "--encoder", str(tmp_path / "missing"),
+                                  "--out", str(tmp_path / "r")])
+    assert result.exit_code != 0 and "missing" in result.output
+    assert not (tmp_path / "r").exists(), "nothing is created for a run that cannot start"
+    (tmp_path / "taken").mkdir()
+    (tmp_path / "taken" / "run.json").write_text("{}")
+    result = runner.invoke(main, ["train", "--task", "cartpole-swingup", "--out", str(tmp_path / "taken")])
+    assert result.exit_code != 0 and "--overwrite" in result.output
+    assert (tmp_path / "taken" / "run.json").read_text() == "{}"
+    result = runner.invoke(main, ["evaluate", str(tmp_path / "taken")])
+    assert result.exit_code != 0 and "model" in result.output
+
+
+def test_nan_check_in_debug_mode(tmp_path):
+    from stable_baselines3.common.vec_env import VecCheckNan
+
+    env = VecCheckNan(make_dmc_vec_env("cartpole", "swingup", image_size=24, render_profile="fast"),
+                      raise_exception=True)
+    env.reset()
+    import numpy as np
+
+    with pytest.raises(ValueError, match="nan"):
+        env.step(np.array([[np.nan]], dtype=np.float32))
+
+
+def test_evaluate_cli_and_video(tmp_path):
+    out = tmp_path / "run"
+    train_agent("cartpole-swingup", "rad", None, "frozen", env_steps=240, out=out, eval_freq=10_000,
+                eval_episodes=1, render_profile="fast", progress_bar=False, algo_overrides=SMALL,
+                policy_overrides=SMALL_POLICY)
+    result = CliRunner().invoke(main, ["evaluate", str(out), "--episodes", "1", "--video", str(tmp_path / "v.gif")])
+    assert result.exit_code == 0, result.output
+    assert "1 episodes" in result.output and (tmp_path / "v.gif").stat().st_size > 0
+
+
+def test_zoo_config_runs(tmp_path):
+    cmd = [sys.executable, "-m", "rl_zoo3.train", "--algo", "sac", "--env", "VPCPM/cartpole-swingup-v0",
+           "--gym-packages", "sb3_vpcpm", "-conf", "zoo_configs/rad_scratch.py", "-n", "40", "--log-folder",
+           str(tmp_path), "--eval-freq", "-1", "--seed", "0",
+           "--env-kwargs", "image_size:100", "render_profile:'fast'",
+           "-params", "learning_starts:20", "batch_size:8", "buffer_size:300",
+           "policy_kwargs:dict(net_arch=[16],features_extractor_kwargs=dict(image_size=84,n_filters=4,n_layers=2))"]
+    result = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-3000:]
+    assert list(tmp_path.rglob("VPCPM-cartpole-swingup-v0.zip")), "the zoo saved the trained agent"
