@@ -5,7 +5,7 @@ import sys
 import pytest
 from click.testing import CliRunner
 
-from sb3_vpcpm import RAD, make_dmc_env, make_dmc_vec_env, vpcpm_policy_kwargs
+from sb3_vpcpm import RAD, make_dmc_vec_env, vpcpm_policy_kwargs
 from sb3_vpcpm.callbacks import PaperEvalCallback, action_repeat_of, read_eval_csv
 from sb3_vpcpm.cli import main
 from sb3_vpcpm.training import train_agent
