@@ -156,6 +156,26 @@ def test_each_optimizer_steps_only_its_parameters(cartpole):
         assert {k.split(".")[0] for k in changed} == {prefix.rstrip(".") for prefix in groups[step]}
 
 
+def test_inverse_model_learns_an_action_it_can_see(tmp_path):
+    # Frame t+1 shows a bar at a column set by a_t: only a correct (s_t, a_t, s_t+1) alignment, crops that
+    # keep the bar and gradients reaching the inverse model bring the L1 error far below E|a| = 0.5.
+    rng = np.random.default_rng(0)
+    episodes = []
+    for _ in range(3):
+        actions = rng.uniform(-1, 1, (40, 1)).astype(np.float32)
+        frames = np.zeros((41, 3, 48, 48), np.uint8)
+        for t, column in enumerate(np.round(16 + 15 * actions[:, 0]).astype(int)):
+            frames[t + 1, :, :, column:column + 4] = 255
+        episodes.append({"frames": frames, "actions": actions})
+    spec = dict(domain="cartpole", task="swingup", image_size=48, frame_stack=3, action_repeat=8, camera_id=0,
+                render_profile="fast")
+    folder = write_dataset(tmp_path / "bars", episodes, spec)
+    trainer = VPCPMPretrainer(folder, "idm", iterations=60, objective_kwargs={"inverse_hidden_dims": [64]},
+                              **dict(TINY, batch_size=16, log_interval=10))
+    trainer.train()
+    assert trainer.last_metrics["inverse/mae"] < 0.3  # measured 0.13-0.16 over 4 seeds
+
+
 # ---------------------------------------------------------------------------------------------- data
 def test_crops_match_crop_at_and_are_independent_per_view(cartpole):
     images = np.random.default_rng(1).integers(0, 256, (6, 9, 48, 48), dtype=np.uint8)

@@ -5,8 +5,10 @@ independently (random ``image_size`` windows of the stored frames, 100 -> 84 by 
 of the objective's optimizers on its loss in turn (VPCPM: the forward step, then the inverse step), then
 update the EMA target encoders.
 
-Sampling, gathering and cropping run in a background thread (numpy releases the GIL), so the model
-rarely waits for data; the fraction of wall time it does wait is logged as ``time/data_wait_fraction``.
+Sampling, gathering, cropping and the conversion to the encoder's input dtype (on CPU) run in a background
+thread (numpy and torch release the GIL), so the model rarely waits for data; the fraction of wall time
+it does wait is logged as ``time/data_wait_fraction``. On CUDA the thread ships pinned uint8 crops and the
+GPU converts them.
 The batch of iteration ``k`` depends on ``(seed, k)`` only, which is what makes resuming exact.
 
 Outputs under ``log_dir``: ``metrics.csv``, TensorBoard scalars in ``tensorboard/``, and a checkpoint

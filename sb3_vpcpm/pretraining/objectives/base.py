@@ -55,8 +55,9 @@ class View:
 
 
 Batch = dict[str, th.Tensor]
-"""Per iteration: one float ``(B, C, H, W)`` tensor in [0, 1] per view name, ``"actions"`` ``(B, A)``
-float32 in [-1, 1] and ``"labels"`` ``(B,)`` int64 (index of the dataset each sample comes from)."""
+"""Per iteration: one ``(B, C, H, W)`` tensor in [0, 1] per view name (float32, or bfloat16 under bf16
+autocast; channels_last memory by default), ``"actions"`` ``(B, A)`` float32 in [-1, 1] for transition
+objectives, and ``"labels"`` ``(B,)`` int64 (index of the dataset each sample comes from)."""
 
 
 class Objective(nn.Module):

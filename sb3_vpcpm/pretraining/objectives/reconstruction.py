@@ -66,6 +66,7 @@ def reconstruction_target(images: th.Tensor, bits: int | None) -> th.Tensor:
     if bits is None:
         return images.float() - 0.5
     bins = 2**bits
+    # bf16 inputs can round back to a neighbouring uint8 level; at 5 bits that moves few pixels by one bin.
     levels = th.floor(th.round(images.float() * 255) / 2 ** (8 - bits))
     return (levels + th.rand_like(levels)) / bins - 0.5
 

@@ -1,0 +1,32 @@
+#!/usr/bin/env bash
+# Build the shipped encoder of one task into models/DOMAIN-TASK: collect reward-free data, pretrain VPCPM,
+# probe it against a random encoder and write the result into the model card.
+#
+#   scripts/build_models.sh cartpole-swingup                  # CPU scale (what models/ ships)
+#   SCALE=paper DEVICE=cuda scripts/build_models.sh cheetah-run  # the paper's scale on a GPU
+#
+# CPU scale: 25k transitions (50k cheetah/walker) rendered with the fast profile, 2500 iterations at batch 128.
+# Paper scale: the paper's transitions, iterations = transitions, batch 512, dm_control's default rendering.
+set -euo pipefail
+task=${1:?usage: scripts/build_models.sh DOMAIN-TASK}
+scale=${SCALE:-cpu}
+device=${DEVICE:-auto}
+data=${DATA_DIR:-data}/$task
+out=${MODELS_DIR:-models}/$task
+work=${WORK_DIR:-runs/pretrain}/$task
+case $scale in
+  cpu)   profile=fast;  iters=(--iterations 2500 --batch-size 128) ;;
+  paper) profile=paper; iters=(--batch-size 512) ;;  # iterations default to the number of transitions
+  *) echo "SCALE must be cpu or paper, got $scale" >&2; exit 2 ;;
+esac
+mkdir -p "$(dirname "$work")"
+if [ ! -f "$data/manifest.json" ] || ! grep -q '"status": "complete"' "$data/manifest.json"; then
+  resume=(); [ -d "$data" ] && resume=(--resume)
+  sb3-vpcpm collect --task "$task" --out "$data" --image-size 100 --render-profile "$profile" --seed 0 "${resume[@]}"
+fi
+resume=(); [ -f "$work.train/checkpoint.json" ] && resume=(--resume)
+sb3-vpcpm pretrain --data "$data" --objective vpcpm --out "$work" --device "$device" --log-dir "$work.train" \
+  --checkpoint-every 500 "${iters[@]}" "${resume[@]}" --overwrite
+sb3-vpcpm probe --encoder "$work" --data "$data" --write-card --json "$work.probe.json"
+rm -rf "$out.tmp" && cp -r "$work" "$out.tmp" && rm -rf "$out" && mv "$out.tmp" "$out"
+echo "built $out"
