@@ -16,8 +16,12 @@ $(BIN)/.installed: pyproject.toml
 	$(BIN)/pip install --quiet -e ".[test]"
 	touch $@
 
+# RAD on the shipped cartpole-swingup VPCPM encoder, frozen (features cached), 20k environment steps at a
+# CPU scale (batch 128, hidden 256), evaluated every 5k steps; ends with demo_out/run/results.md + curves.png.
 demo: $(BIN)/.installed
-	$(BIN)/sb3-vpcpm demo --task cartpole-swingup --steps 250 --out demo_out/frames.png
+	$(BIN)/sb3-vpcpm train --task cartpole-swingup --algo rad --encoder models/cartpole-swingup --mode frozen \
+		--env-steps 20000 --eval-freq 5000 --eval-episodes 5 --batch-size 128 --hidden 256 --seed 0 \
+		--out demo_out/run --overwrite
 
 test: $(BIN)/.installed
 	$(BIN)/ruff check sb3_vpcpm tests benchmarks

@@ -162,8 +162,9 @@ class PixelSAC(SAC):
     def _cached_views(self, stacks: th.Tensor) -> th.Tensor:
         """Features of ``n_views`` augmentations of stored stacks (for the frozen-encoder cache)."""
         n_views = self.replay_buffer.n_views  # type: ignore[union-attr]
-        views = [self._encode(self.critic.features_extractor, self._augment(stacks)) for _ in range(n_views)]
-        return th.stack(views, dim=1)
+        # One encoder call for all views: each repeated stack gets its own random augmentation.
+        views = self._augment(stacks.repeat_interleave(n_views, dim=0))
+        return self._encode(self.critic.features_extractor, views).view(len(stacks), n_views, -1)
 
     def load_replay_buffer(self, path: Any, truncate_last_traj: bool = True) -> None:
         super().load_replay_buffer(path, truncate_last_traj=truncate_last_traj)

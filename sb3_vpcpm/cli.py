@@ -99,12 +99,14 @@ def _split_encoder(spec: str) -> str | None:
 @click.option("--hidden", type=click.IntRange(min=1), default=None, help="Actor/critic width (default 1024).")
 @click.option("--no-cache", is_flag=True, help="Frozen mode: run the encoder in every update (no feature cache).")
 @click.option("--device", default="auto", show_default=True)
+@click.option("--torch-threads", type=click.IntRange(min=1), default=None,
+              help="Torch CPU threads (use 1 per run when several runs share a CPU).")
 @click.option("--label", default=None, help="Configuration label used by reports.")
 @click.option("--debug", is_flag=True, help="Raise on NaN/inf in observations, rewards and actions.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def train(task, algo, encoder, mode, env_steps, seed, out, resume, overwrite, eval_freq, eval_episodes,
           checkpoint_every, render_profile, batch_size, buffer_size, learning_starts, hidden, no_cache, device,
-          label, debug, quiet) -> None:
+          torch_threads, label, debug, quiet) -> None:
     """Train a RAD/DrQ agent on a DMC task with the paper's settings, frozen or fine-tuned encoder."""
     from sb3_vpcpm.envs import parse_task
     from sb3_vpcpm.training import train_agent
@@ -121,7 +123,7 @@ def train(task, algo, encoder, mode, env_steps, seed, out, resume, overwrite, ev
                     overwrite=overwrite, eval_freq=eval_freq, eval_episodes=eval_episodes,
                     checkpoint_every=checkpoint_every, render_profile=render_profile, device=device,
                     cache_features=not no_cache, debug=debug, progress_bar=not quiet, label=label,
-                    algo_overrides=overrides, policy_overrides=policy_overrides)
+                    algo_overrides=overrides, policy_overrides=policy_overrides, torch_threads=torch_threads)
     except (FileExistsError, FileNotFoundError, ValueError) as exc:
         raise click.ClickException(str(exc)) from exc
     click.echo((Path(out) / "results.md").read_text() if (Path(out) / "results.md").exists() else f"done: {out}")

@@ -137,6 +137,7 @@ def train_agent(
     label: str | None = None,
     algo_overrides: dict[str, Any] | None = None,
     policy_overrides: dict[str, Any] | None = None,
+    torch_threads: int | None = None,
     verbose: int = 0,
 ) -> PixelSAC:
     """Train a RAD or DrQ agent with the paper's settings; see the module docstring for the run folder.
@@ -161,6 +162,8 @@ def train_agent(
     :param label: configuration label for reports (default: ``"RAD frozen <encoder>"``)
     :param algo_overrides: algorithm kwargs that replace the paper's (e.g. ``batch_size``)
     :param policy_overrides: policy kwargs that replace the paper's (e.g. ``net_arch``)
+    :param torch_threads: torch CPU threads (one per run when several runs share a machine: small batches
+        scale badly across threads that compete for cores)
     :return: the trained model
     """
     domain, task_name = parse_task(task)
@@ -171,6 +174,10 @@ def train_agent(
     if env_steps < 1 or eval_freq < 1:
         raise ValueError("env_steps and eval_freq must be >= 1")
     out = Path(out)
+    if torch_threads is not None:
+        import torch as th
+
+        th.set_num_threads(torch_threads)
     hp = paper_hyperparameters(domain, algo)
     config = None
     if encoder is not None:

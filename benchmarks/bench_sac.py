@@ -1,0 +1,324 @@
+"""SAC from pixels: update time, training throughput and replay memory, stock SB3 vs RAD/DrQ; Markdown tables.
+
+    python benchmarks/bench_sac.py            # everything (about 10 minutes on a 2-core CPU)
+    python benchmarks/bench_sac.py --quick    # fewer repetitions and shorter training runs
+    python benchmarks/bench_sac.py --sections updates memory --device cuda
+    python benchmarks/bench_sac.py --threads 1    # on a CPU shared with other jobs (see below)
+
+1. ``updates``: milliseconds per gradient step at batch 512 on 9x84x84 (hidden 1024, 50 features, the
+   paper's 32-filter x 4-layer encoder), all in one run, after a warm-up call. Buffers are filled through
+   ``model.learn`` (``learning_starts`` out of reach, so no update happens) on a synthetic env of random
+   uint8 frames with consistent frame stacks; each repetition is then ``model.train(gradient_steps=2,
+   batch_size=512)``, one actor/target cycle of RAD (SB3's SAC updates its actor every step), sampling
+   and augmentation included. Rows: SB3's stock ``SAC("CnnPolicy")`` (NatureCNN, its ReplayBuffer), the
+   same with our encoder (``vpcpm_policy_kwargs``, SB3's train loop: where the speed-up comes from), RAD
+   and DrQ fine-tuned, RAD frozen without and with the feature cache, DrQ frozen cached.
+2. ``run``: environment steps per second (action repeat counted) of short training runs on the real
+   ``cartpole-swingup`` at 100x100, ``render_profile="fast"``, built like ``train_agent`` does (the paper's
+   hyperparameters, batch 512), without evaluation: random steps until ``learning_starts``, then one update
+   per agent step.
+3. ``memory``: bytes of a 100k-transition buffer: PixelReplayBuffer's arrays against SB3 ReplayBuffer's
+   (scaled from a small instance's array shapes, not allocated), and the feature cache on top.
+
+The CPU may be shared: every row records the 1-minute load average while it was measured; compare rows of
+one run only. When other jobs keep the cores busy, pass ``--threads 1``: torch's OpenMP threads spin-wait on
+oversubscribed cores (a 300-transition cached fill took 164 s with 2 threads against 3.4 s with 1, load 6 on
+2 cores).
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import os
+import platform
+import statistics
+import tempfile
+import time
+from collections.abc import Callable
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3 import SAC
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.callbacks import BaseCallback
+
+from sb3_vpcpm.algorithms import RAD, DrQ
+from sb3_vpcpm.buffers import FeatureCacheReplayBuffer, PixelReplayBuffer
+from sb3_vpcpm.hyperparams import paper_hyperparameters
+from sb3_vpcpm.torch_layers import vpcpm_policy_kwargs
+
+SECTIONS = ("updates", "run", "memory")
+CROP = 84
+#: Gradient steps per timed call: one full cycle of RAD's actor and target updates (both every 2 steps).
+STEPS_PER_CALL = 2
+
+
+def load() -> float:
+    return os.getloadavg()[0]
+
+
+class RandomPixelEnv(gym.Env):
+    """Random uint8 frames stacked like :class:`~sb3_vpcpm.envs.DMCPixelEnv` (newest last, reset repeats the
+    first frame), so PixelReplayBuffer's shift check holds; episodes end with ``truncated=True``."""
+
+    metadata: dict[str, Any] = {"render_modes": []}
+
+    def __init__(self, image_size: int = 84, action_dim: int = 6, frame_stack: int = 3,
+                 episode_length: int = 125, seed: int = 0) -> None:
+        self.observation_space = spaces.Box(0, 255, (3 * frame_stack, image_size, image_size), np.uint8)
+        self.action_space = spaces.Box(-1.0, 1.0, (action_dim,), np.float32)
+        self.frame_stack, self.episode_length = frame_stack, episode_length
+        self._rng = np.random.default_rng(seed)
+        # Drawing frames from a pool keeps the env cheap; the buffers never see two equal consecutive stacks.
+        self._pool = self._rng.integers(0, 256, (97, 3, image_size, image_size), dtype=np.uint8)
+        self._frames: list[np.ndarray] = []
+        self._t = 0
+
+    def _frame(self) -> np.ndarray:
+        return self._pool[self._rng.integers(len(self._pool))]
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        self._t = 0
+        self._frames = [self._frame()] * self.frame_stack
+        return np.concatenate(self._frames), {}
+
+    def step(self, action: np.ndarray):
+        self._t += 1
+        self._frames = [*self._frames[1:], self._frame()]
+        return np.concatenate(self._frames), float(self._rng.normal()), False, self._t >= self.episode_length, {}
+
+
+def time_calls(fn: Callable[[], object], repeats: int, device: th.device) -> list[float]:
+    """Wall times (ms) of ``repeats`` calls of ``fn`` after one warm-up call."""
+    def synchronize() -> None:
+        if device.type == "cuda":
+            th.cuda.synchronize(device)
+
+    fn()
+    synchronize()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        synchronize()
+        times.append(1000 * (time.perf_counter() - start))
+    return times
+
+
+# ---------------------------------------------------------------------------------------------- 1. updates
+def update_configs(args: argparse.Namespace) -> list[tuple[str, Callable[[], SAC]]]:
+    """(label, builder) of each configuration, at batch 512, with a buffer of ``args.transitions``."""
+    device, n = args.device, args.transitions
+    never = 10**9  # learn() only collects: updates are timed separately
+    env84 = lambda: RandomPixelEnv(84, args.action_dim)  # noqa: E731
+    env100 = lambda: RandomPixelEnv(100, args.action_dim)  # noqa: E731
+    stock = dict(buffer_size=n, batch_size=args.batch_size, learning_starts=never, device=device, seed=0)
+
+    def ours(algo_cls: type[RAD], algo: str, env: Callable[[], gym.Env], freeze: bool, cache: bool) -> SAC:
+        hp = paper_hyperparameters("cartpole", algo)  # lr 1e-3 for both; the env is synthetic
+        extractor = {"image_size": CROP} if algo == "rad" else {}
+        policy_kwargs = vpcpm_policy_kwargs(None, freeze=freeze, features_extractor_kwargs=extractor, **hp["policy"])
+        algo_kwargs = dict(hp["algo"], buffer_size=n, batch_size=args.batch_size, learning_starts=never)
+        return algo_cls("RADSACPolicy", env(), policy_kwargs=policy_kwargs, device=device, seed=0,
+                        cache_features=cache, **algo_kwargs)
+
+    return [
+        ("SB3 SAC CnnPolicy (NatureCNN, SB3 defaults)", lambda: SAC("CnnPolicy", env84(), **stock)),
+        ("SB3 SAC CnnPolicy + VPCPM encoder, hidden 1024",
+         lambda: SAC("CnnPolicy", env84(), policy_kwargs=vpcpm_policy_kwargs(None, net_arch=[1024, 1024]), **stock)),
+        ("RAD fine-tune (crop 100->84)", lambda: ours(RAD, "rad", env100, freeze=False, cache=False)),
+        ("DrQ fine-tune (shift, K=M=2)", lambda: ours(DrQ, "drq", env84, freeze=False, cache=False)),
+        ("RAD frozen, uncached", lambda: ours(RAD, "rad", env100, freeze=True, cache=False)),
+        ("RAD frozen, feature cache", lambda: ours(RAD, "rad", env100, freeze=True, cache=True)),
+        ("DrQ frozen, feature cache", lambda: ours(DrQ, "drq", env84, freeze=True, cache=True)),
+    ]
+
+
+def measure_updates(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
+    device = th.device(args.device)
+    results: dict[str, dict[str, Any]] = {}
+    for label, build in update_configs(args):
+        start = time.perf_counter()
+        model = build()
+        model.learn(args.transitions)
+        fill_s = time.perf_counter() - start
+        times = time_calls(lambda m=model: m.train(gradient_steps=STEPS_PER_CALL, batch_size=args.batch_size),
+                           args.repeats, device)
+        per_step = [t / STEPS_PER_CALL for t in times]
+        results[label] = dict(
+            median=statistics.median(per_step), min=min(per_step), fill_s=fill_s, load=load(),
+            precision="bf16" if getattr(model, "_bf16", False) else "fp32",
+            channels_last=bool(getattr(model, "_channels_last", False)),
+            buffer=type(model.replay_buffer).__name__,
+        )
+        print(f"  measured {label}: {results[label]['median']:.0f} ms/step (load {results[label]['load']:.2f})",
+              flush=True)
+        del model
+        gc.collect()
+    return results
+
+
+def updates_tables(results: dict[str, dict[str, Any]], args: argparse.Namespace) -> list[str]:
+    rows = ["| configuration | buffer | encoder precision | channels_last | ms / gradient step, median (min) "
+            "| load avg |", "|---|---|---|---|---|---|"]
+    for label, r in results.items():
+        rows.append(f"| {label} | {r['buffer']} | {r['precision']} | {'yes' if r['channels_last'] else 'no'} "
+                    f"| {r['median']:.0f} ({r['min']:.0f}) | {r['load']:.2f} |")
+    labels = list(results)
+    stock, stock_ours, rad, drq, frozen, cached, drq_cached = labels
+
+    def ratio(slow: str, fast: str) -> str:
+        return f"{results[slow]['median'] / results[fast]['median']:.1f}x"
+
+    rows += ["", "| ratio (median ms/step) | value | target |", "|---|---|---|",
+             f"| SB3 CnnPolicy / RAD fine-tune | {ratio(stock, rad)} | > 1 (ours faster) |",
+             f"| SB3 CnnPolicy / DrQ fine-tune | {ratio(stock, drq)} | > 1 (ours faster) |",
+             f"| SB3 CnnPolicy + VPCPM encoder / RAD fine-tune | {ratio(stock_ours, rad)} | same encoder |",
+             f"| SB3 CnnPolicy + VPCPM encoder / DrQ fine-tune | {ratio(stock_ours, drq)} | same encoder |",
+             f"| RAD fine-tune / RAD frozen cached | {ratio(rad, cached)} | >= 20x |",
+             f"| RAD frozen uncached / RAD frozen cached | {ratio(frozen, cached)} | |",
+             f"| DrQ fine-tune / DrQ frozen cached | {ratio(drq, drq_cached)} | >= 20x |"]
+    return rows
+
+
+# ---------------------------------------------------------------------------------------------- 2. run
+class PhaseTimer(BaseCallback):
+    """Records the wall clock when the random-action phase ends (``learning_starts`` agent steps)."""
+
+    def __init__(self, learning_starts: int) -> None:
+        super().__init__()
+        self.learning_starts = learning_starts
+        self.start = self.switch = time.perf_counter()
+
+    def _on_training_start(self) -> None:
+        self.start = self.switch = time.perf_counter()
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps == self.learning_starts:
+            self.switch = time.perf_counter()
+        return True
+
+
+def training_run(label: str, agent_steps: int, learning_starts: int, freeze: bool, args: argparse.Namespace
+                 ) -> dict[str, Any]:
+    from sb3_vpcpm.envs import make_dmc_vec_env
+
+    hp = paper_hyperparameters("cartpole", "rad")
+    env = make_dmc_vec_env("cartpole", "swingup", n_envs=1, seed=0, render_profile="fast", **hp["env"])
+    policy_kwargs = vpcpm_policy_kwargs(None, freeze=freeze, features_extractor_kwargs={"image_size": CROP},
+                                        **hp["policy"])
+    algo_kwargs = dict(hp["algo"], learning_starts=learning_starts)
+    with tempfile.TemporaryDirectory() as tmp:
+        model = RAD("RADSACPolicy", env, policy_kwargs=policy_kwargs, device=args.device, seed=0,
+                    cache_features=freeze, tensorboard_log=tmp, **algo_kwargs)
+        timer = PhaseTimer(learning_starts)
+        model.learn(agent_steps, callback=timer)
+        end = time.perf_counter()
+    env.close()
+    repeat = hp["env"]["action_repeat"]
+    collect_s, train_s = timer.switch - timer.start, end - timer.switch
+    updates = agent_steps - learning_starts
+    result = dict(label=label, agent_steps=agent_steps, learning_starts=learning_starts, repeat=repeat,
+                  wall=end - timer.start, collect=learning_starts * repeat / collect_s,
+                  train=updates * repeat / train_s, overall=agent_steps * repeat / (end - timer.start),
+                  ms_per_update=1000 * train_s / max(updates, 1), load=load())
+    print(f"  ran {label}: {result['overall']:.0f} env steps/s (load {result['load']:.2f})", flush=True)
+    del model
+    gc.collect()
+    return result
+
+
+def run_table(args: argparse.Namespace) -> list[str]:
+    runs = [training_run("RAD frozen, feature cache", args.frozen_steps, args.frozen_learning_starts, True, args),
+            training_run("RAD fine-tune", args.finetune_steps, args.finetune_learning_starts, False, args)]
+    rows = ["| run (cartpole-swingup 100px fast, repeat 8, batch 512) | agent steps (random) | env steps | wall (s) "
+            "| env steps/s: random phase | env steps/s: training phase | ms per agent step while training "
+            "| env steps/s overall | load avg |", "|---|---|---|---|---|---|---|---|---|"]
+    for r in runs:
+        rows.append(f"| {r['label']} | {r['agent_steps']} ({r['learning_starts']}) | {r['agent_steps'] * r['repeat']} "
+                    f"| {r['wall']:.0f} | {r['collect']:.0f} | {r['train']:.0f} | {r['ms_per_update']:.0f} "
+                    f"| {r['overall']:.0f} | {r['load']:.2f} |")
+    return rows
+
+
+# ---------------------------------------------------------------------------------------------- 3. memory
+def sb3_bytes(size: int, capacity: int, action_dim: int, optimize_memory_usage: bool) -> int:
+    """Bytes of SB3's ReplayBuffer of ``capacity`` transitions, from the arrays of a 1000-slot instance."""
+    obs_space, action_space = RandomPixelEnv(size, action_dim).observation_space, spaces.Box(-1, 1, (action_dim,))
+    small = ReplayBuffer(1000, obs_space, action_space, device="cpu", optimize_memory_usage=optimize_memory_usage,
+                         handle_timeout_termination=not optimize_memory_usage)
+    per_slot = sum(a.nbytes for a in vars(small).values() if isinstance(a, np.ndarray) and a.shape[0] == 1000)
+    return per_slot * capacity // 1000
+
+
+def memory_table(args: argparse.Namespace) -> list[str]:
+    capacity, gb = 100_000, 1e9
+    rows = ["| 100k transitions | SB3 ReplayBuffer (GB) | SB3, optimize_memory_usage (GB) | PixelReplayBuffer (GB) "
+            "| feature cache on top (GB) | conv maps instead, fp32 (GB) |", "|---|---|---|---|---|---|"]
+    for size in (100, 84):
+        env = RandomPixelEnv(size, args.action_dim)
+        # np.zeros maps pages lazily: building the 100k buffer costs no physical memory until it is written.
+        pixel = PixelReplayBuffer(capacity, env.observation_space, env.action_space, device="cpu")
+        cached = FeatureCacheReplayBuffer(capacity, env.observation_space, env.action_space, device="cpu",
+                                          n_views=4)
+        cached.attach_encoder(lambda stacks: stacks, features_dim=50)
+        conv = 32 * 35 * 35 * 4 * capacity  # the alternative cache: the frozen encoder's last conv map per frame
+        rows.append(f"| 9x{size}x{size} uint8 | {sb3_bytes(size, capacity, args.action_dim, False) / gb:.2f} "
+                    f"| {sb3_bytes(size, capacity, args.action_dim, True) / gb:.2f} | {pixel.nbytes / gb:.2f} "
+                    f"| {cached.features.nbytes / gb:.3f} (4 views x 50 fp32) | {conv / gb:.1f} |")
+        del pixel, cached
+    return rows
+
+
+# ---------------------------------------------------------------------------------------------- main
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true", help="fewer repetitions, shorter training runs")
+    parser.add_argument("--sections", nargs="+", choices=SECTIONS, default=list(SECTIONS))
+    parser.add_argument("--batch-size", type=int, default=512)
+    parser.add_argument("--transitions", type=int, default=2000, help="random transitions in each update buffer")
+    parser.add_argument("--repeats", type=int, default=None, help="timed calls of train(2) (default 3, quick 2)")
+    parser.add_argument("--action-dim", type=int, default=6, help="action size of the synthetic env (6: cheetah)")
+    parser.add_argument("--frozen-steps", type=int, default=None, help="agent steps, frozen run (default 1500)")
+    parser.add_argument("--frozen-learning-starts", type=int, default=500)
+    parser.add_argument("--finetune-steps", type=int, default=None, help="agent steps, fine-tune run (default 150)")
+    parser.add_argument("--finetune-learning-starts", type=int, default=100)
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
+    args = parser.parse_args()
+    args.repeats = args.repeats or (2 if args.quick else 3)
+    args.frozen_steps = args.frozen_steps or (800 if args.quick else 1500)
+    args.finetune_steps = args.finetune_steps or (120 if args.quick else 150)
+    if args.quick:
+        args.transitions = min(args.transitions, 1000)
+        args.frozen_learning_starts = min(args.frozen_learning_starts, 300)
+    if args.threads is not None:
+        th.set_num_threads(args.threads)
+    device = th.device(args.device)
+
+    print(f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, torch {th.__version__}, "
+          f"{th.get_num_threads()} threads, device {device}"
+          + (f" ({th.cuda.get_device_name(device)})" if device.type == "cuda" else "")
+          + f"; load average at start {load():.2f}" + (" (--quick)" if args.quick else ""), flush=True)
+    start = time.perf_counter()
+    out: list[str] = []
+    if "updates" in args.sections:
+        results = measure_updates(args)
+        out += ["", f"### SAC update, batch {args.batch_size}, 9x84x84, {args.transitions} stored transitions, "
+                    f"{args.repeats} x train(gradient_steps={STEPS_PER_CALL}) after a warm-up", "",
+                *updates_tables(results, args)]
+    if "run" in args.sections:
+        out += ["", "### Training throughput", "", *run_table(args)]
+    if "memory" in args.sections:
+        out += ["", "### Replay buffer memory", "", *memory_table(args)]
+    print("\n".join(out))
+    print(f"\nTotal {time.perf_counter() - start:.0f} s; load average at the end {load():.2f}")
+
+
+if __name__ == "__main__":
+    main()
