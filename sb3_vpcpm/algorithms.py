@@ -216,8 +216,10 @@ class PixelSAC(SAC):
         if self.cache_features:  # frozen: online and target encoders are the same weights
             return data.next_features[view], data.next_features[view]
         next_obs = self._augment(data.next_observations)
-        return (self._encode(self.critic.features_extractor, next_obs),
-                self._encode(self.critic_target.features_extractor, next_obs))
+        online = self._encode(self.critic.features_extractor, next_obs)
+        if getattr(self.critic.features_extractor, "freeze", False):
+            return online, online  # a frozen target encoder holds the same weights: one pass is enough
+        return online, self._encode(self.critic_target.features_extractor, next_obs)
 
     def _features(self, data: Any, view: int) -> th.Tensor:
         """Critic features (with gradient unless frozen) of one augmented view of the observations."""
