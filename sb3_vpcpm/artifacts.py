@@ -20,7 +20,6 @@ import json
 import os
 import shutil
 import tempfile
-import uuid
 import warnings
 from collections.abc import Mapping
 from pathlib import Path
@@ -31,6 +30,9 @@ from gymnasium import spaces
 from safetensors.torch import load as load_safetensors
 from safetensors.torch import save as save_safetensors
 
+from sb3_vpcpm.fileio import fsync_dir as _fsync_dir
+from sb3_vpcpm.fileio import fsync_write as _fsync_write
+from sb3_vpcpm.fileio import swap_in as _swap_in
 from sb3_vpcpm.torch_layers import PixelEncoder
 from sb3_vpcpm.version import __version__
 
@@ -75,27 +77,6 @@ def resolve_encoder_path(spec: str | os.PathLike[str]) -> Path:
             f"{path} is a file; pass the artifact folder that holds {WEIGHTS_NAME} and {CONFIG_NAME}."
         )
     return path.resolve()
-
-
-def _fsync_write(path: Path, data: bytes) -> None:
-    with open(path, "wb") as file:
-        file.write(data)
-        file.flush()
-        os.fsync(file.fileno())
-
-
-def _fsync_dir(path: Path) -> None:
-    # Directory fsync makes the renames durable; not every platform allows opening a directory.
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
 
 
 def _check_overwritable(path: Path, overwrite: bool) -> None:
@@ -194,20 +175,6 @@ def save_encoder(
         raise
     _fsync_dir(path.parent)
     return path
-
-
-def _swap_in(staging: Path, path: Path) -> None:
-    if not path.exists():
-        os.rename(staging, path)
-        return
-    aside = path.with_name(f".{path.name}.old-{uuid.uuid4().hex[:8]}")
-    os.rename(path, aside)
-    try:
-        os.rename(staging, path)
-    except BaseException:
-        os.rename(aside, path)
-        raise
-    shutil.rmtree(aside, ignore_errors=True)
 
 
 def read_encoder_config(path: str | os.PathLike[str]) -> dict[str, Any]:

@@ -22,7 +22,6 @@ import os
 import re
 import shutil
 import tempfile
-import uuid
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -47,6 +46,7 @@ from sb3_vpcpm.artifacts import (
     resolve_encoder_path,
     validate_encoder_config,
 )
+from sb3_vpcpm.fileio import swap_in as _swap_in
 from sb3_vpcpm.version import __version__
 
 logger = logging.getLogger(__name__)
@@ -460,23 +460,6 @@ def _copy_fsync(source: Path, destination: Path) -> None:
         shutil.copyfileobj(src, dst)
         dst.flush()
         os.fsync(dst.fileno())
-
-
-def _swap_in(staging: Path, out: Path) -> None:
-    if not out.exists():
-        os.rename(staging, out)
-        return
-    aside = out.with_name(f".{out.name}.old-{uuid.uuid4().hex[:8]}")
-    os.rename(out, aside)
-    try:
-        os.rename(staging, out)
-    except BaseException:
-        os.rename(aside, out)
-        raise
-    shutil.rmtree(aside, ignore_errors=True)
-
-
-# --- model card ---------------------------------------------------------------------------------------------
 
 
 def _pixel_spec(config: Mapping[str, Any]) -> dict[str, Any]:

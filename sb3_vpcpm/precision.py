@@ -45,3 +45,13 @@ def autocast_context(device: th.device | str, bf16: bool) -> contextlib.Abstract
     if not bf16:
         return contextlib.nullcontext()
     return th.autocast(device_type=th.device(device).type, dtype=th.bfloat16)
+
+
+def resolve_device(device: th.device | str) -> th.device:
+    """``"auto"`` -> CUDA when available, else CPU; a CUDA device asked for without CUDA is refused."""
+    if str(device) == "auto":
+        return th.device("cuda" if th.cuda.is_available() else "cpu")
+    device = th.device(device)
+    if device.type == "cuda" and not th.cuda.is_available():
+        raise ValueError(f"device={device} was asked for but CUDA is not available; use --device cpu or auto.")
+    return device

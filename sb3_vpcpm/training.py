@@ -27,6 +27,7 @@ from sb3_vpcpm.algorithms import RAD, DrQ, PixelSAC
 from sb3_vpcpm.artifacts import check_encoder_compatibility, read_encoder_config, resolve_encoder_path
 from sb3_vpcpm.callbacks import PaperEvalCallback
 from sb3_vpcpm.envs import make_dmc_vec_env, parse_task
+from sb3_vpcpm.fileio import atomic_write_text
 from sb3_vpcpm.hyperparams import ALGOS, paper_hyperparameters
 from sb3_vpcpm.torch_layers import vpcpm_policy_kwargs
 from sb3_vpcpm.version import __version__
@@ -36,15 +37,6 @@ logger = logging.getLogger("sb3_vpcpm")
 ALGO_CLASSES: dict[str, type[PixelSAC]] = {"rad": RAD, "drq": DrQ}
 MODES = ("frozen", "finetune")
 CHECKPOINT_DIR = "checkpoint"
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as handle:
-        handle.write(text)
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(tmp, path)
 
 
 class CheckpointEveryCallback(BaseCallback):
@@ -77,7 +69,7 @@ def save_checkpoint(model: PixelSAC, folder: Path) -> None:
     tmp.mkdir(parents=True)
     model.save(tmp / "model.zip")
     model.save_replay_buffer(tmp / "replay_buffer.pkl")
-    _atomic_write_text(tmp / "state.json", json.dumps({"num_timesteps": int(model.num_timesteps)}))
+    atomic_write_text(tmp / "state.json", json.dumps({"num_timesteps": int(model.num_timesteps)}))
     old = folder.with_name(folder.name + ".old")
     if folder.exists():
         shutil.rmtree(old, ignore_errors=True)
@@ -238,7 +230,7 @@ def train_agent(
             "eval_episodes": eval_episodes,
             "package_version": __version__,
         }
-        _atomic_write_text(out / "run.json", json.dumps(meta, indent=2))
+        atomic_write_text(out / "run.json", json.dumps(meta, indent=2))
 
     action_repeat = pixel_spec.action_repeat
     callbacks = CallbackList([
@@ -258,7 +250,7 @@ def train_agent(
     meta = json.loads((out / "run.json").read_text())
     meta.setdefault("wall_time_s", 0.0)
     meta["wall_time_s"] += wall
-    _atomic_write_text(out / "run.json", json.dumps(meta, indent=2))
+    atomic_write_text(out / "run.json", json.dumps(meta, indent=2))
     if (out / "eval.csv").exists():
         from sb3_vpcpm.report import build_report
 

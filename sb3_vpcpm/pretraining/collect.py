@@ -25,9 +25,9 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from sb3_vpcpm.envs import make_dmc_env, parse_task
+from sb3_vpcpm.fileio import TEMP_SUFFIX
 from sb3_vpcpm.pretraining.dataset import (
     MANIFEST_NAME,
-    TEMP_SUFFIX,
     DatasetError,
     build_manifest,
     episode_filename,

@@ -24,7 +24,6 @@ import hashlib
 import io
 import json
 import os
-import tempfile
 import zipfile
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
@@ -32,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from sb3_vpcpm.fileio import atomic_write_bytes
 from sb3_vpcpm.version import __version__
 
 FORMAT = "sb3_vpcpm-dataset"
@@ -52,10 +52,6 @@ CONTENTS = {
 }
 #: A fixed timestamp makes the zip bytes depend on the arrays only (np.savez stamps the current time).
 _ZIP_DATE_TIME = (1980, 1, 1, 0, 0, 0)
-TEMP_SUFFIX = ".tmp"
-# mkstemp creates files readable by their owner only; datasets should get the usual permissions.
-_UMASK = os.umask(0o022)
-os.umask(_UMASK)
 
 
 class DatasetError(ValueError):
@@ -68,41 +64,6 @@ def episode_filename(index: int) -> str:
 
 
 # ---------------------------------------------------------------------------------------------- writing
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    """Write ``data`` to ``path`` so that a reader sees either the old file or the complete new one.
-
-    The temporary file lives in the same folder (``os.replace`` is only atomic within one file system)
-    and its name starts with a dot and ends with ``.tmp``, so a crash leaves nothing a loader counts.
-    """
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=TEMP_SUFFIX)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            os.fchmod(f.fileno(), 0o666 & ~_UMASK)
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    _fsync_dir(path.parent)
-
-
-def _fsync_dir(folder: Path) -> None:
-    # Makes the rename itself durable; not every platform can open a directory.
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
 def encode_episode(arrays: Mapping[str, np.ndarray]) -> bytes:
     """Serialise arrays as a compressed ``.npz`` whose bytes depend on the arrays only.
 

@@ -35,11 +35,12 @@ import numpy as np
 import torch as th
 
 from sb3_vpcpm.augmentations import center_crop
+from sb3_vpcpm.fileio import atomic_write_bytes
 from sb3_vpcpm.precision import PRECISIONS, autocast_context, resolve_precision
+from sb3_vpcpm.precision import resolve_device as _resolve_device
 from sb3_vpcpm.pretraining.dataset import (
     DatasetError,
     TransitionDataset,
-    atomic_write_bytes,
     load_dataset,
     read_manifest,
 )
@@ -505,15 +506,6 @@ def _as_encoder(encoder: PixelEncoder | str | os.PathLike[str]) -> tuple[PixelEn
     from sb3_vpcpm.artifacts import load_encoder
 
     return load_encoder(encoder)
-
-
-def _resolve_device(device: th.device | str) -> th.device:
-    if str(device) == "auto":
-        return th.device("cuda" if th.cuda.is_available() else "cpu")
-    device = th.device(device)
-    if device.type == "cuda" and not th.cuda.is_available():
-        raise ValueError(f"device={device} was asked for but CUDA is not available; use --device cpu or auto.")
-    return device
 
 
 def _thin(indices: np.ndarray, limit: int | None) -> np.ndarray:

@@ -41,11 +41,12 @@ from safetensors.torch import load as load_safetensors
 from safetensors.torch import save as save_safetensors
 from tqdm.auto import tqdm
 
+from sb3_vpcpm.fileio import atomic_write_bytes
 from sb3_vpcpm.precision import autocast_context, resolve_precision
+from sb3_vpcpm.precision import resolve_device as _resolve_device
 from sb3_vpcpm.pretraining.dataset import (
     DatasetError,
     TransitionDataset,
-    atomic_write_bytes,
     load_dataset,
     load_datasets,
 )
@@ -534,15 +535,6 @@ def _load_data(data: DataSource | Sequence[DataSource], verify: bool) -> list[Tr
 def _dataset_record(ds: TransitionDataset) -> dict[str, Any]:
     return {"fingerprint": ds.fingerprint, "path": str(ds.path) if ds.path is not None else None,
             "transitions": ds.num_transitions, "task": ds.manifest.get("task")}
-
-
-def _resolve_device(device: str | th.device) -> th.device:
-    if str(device) == "auto":
-        return th.device("cuda" if th.cuda.is_available() else "cpu")
-    device = th.device(device)
-    if device.type == "cuda" and not th.cuda.is_available():
-        raise ValueError(f"device={device} was asked for but CUDA is not available; use --device cpu or auto.")
-    return device
 
 
 def _device_name(device: th.device) -> str:

@@ -1,0 +1,83 @@
+"""Durable, atomic file writes shared by every part of the package (datasets, artifacts, runs, hub downloads).
+
+A reader sees either the old file (or folder) or the complete new one, never a half-written one: data goes to
+a temporary name in the same folder (``os.replace`` is atomic only within one file system), is fsynced, then
+renamed into place, and the folder is fsynced so the rename itself survives a crash.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+import uuid
+from pathlib import Path
+
+#: Suffix of temporary files: loaders never count a file that ends with it.
+TEMP_SUFFIX = ".tmp"
+# mkstemp creates files readable by their owner only; written files should get the usual permissions.
+_UMASK = os.umask(0o022)
+os.umask(_UMASK)
+
+
+def fsync_dir(folder: str | os.PathLike[str]) -> None:
+    """Make renames in ``folder`` durable (a no-op where a directory cannot be opened)."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def fsync_write(path: str | os.PathLike[str], data: bytes) -> None:
+    """Write ``data`` to ``path`` and fsync it (for files inside a staging folder that is renamed later)."""
+    with open(path, "wb") as file:
+        file.write(data)
+        file.flush()
+        os.fsync(file.fileno())
+
+
+def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically; the temporary file starts with a dot and ends with ``.tmp``."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=TEMP_SUFFIX)
+    try:
+        with os.fdopen(fd, "wb") as file:
+            os.fchmod(file.fileno(), 0o666 & ~_UMASK)
+            file.write(data)
+            file.flush()
+            os.fsync(file.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    fsync_dir(path.parent)
+
+
+def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:
+    """:func:`atomic_write_bytes` for UTF-8 text."""
+    atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def swap_in(staging: str | os.PathLike[str], path: str | os.PathLike[str]) -> None:
+    """Replace the folder ``path`` by the complete folder ``staging`` (same parent), keeping the old one until
+    the new one is in place."""
+    staging, path = Path(staging), Path(path)
+    if not path.exists():
+        os.rename(staging, path)
+        fsync_dir(path.parent)
+        return
+    aside = path.with_name(f".{path.name}.old-{uuid.uuid4().hex[:8]}")
+    os.rename(path, aside)
+    try:
+        os.rename(staging, path)
+    except BaseException:
+        os.rename(aside, path)
+        raise
+    fsync_dir(path.parent)
+    shutil.rmtree(aside, ignore_errors=True)
