@@ -120,7 +120,7 @@ class PixelSpec:
         return asdict(self)
 
 
-def _select_gl_backend() -> None:
+def select_gl_backend() -> None:
     """Pick an OpenGL backend for MuJoCo when ``MUJOCO_GL`` is unset: EGL, then OSMesa.
 
     dm_control reads ``MUJOCO_GL`` once, when it is first imported, so this runs before that import.
@@ -289,7 +289,7 @@ class DMCPixelEnv(gym.Env):
 
 
 def _make_shimmy_env(domain: str, task: str, seed: int | None):
-    _select_gl_backend()
+    select_gl_backend()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # glfw complains about DISPLAY when imported headless
         from dm_control import suite
@@ -353,7 +353,7 @@ def make_dmc_vec_env(
         raise ValueError(f"n_envs must be >= 1, got {n_envs}")
     _validate(domain, task, env_kwargs.get("image_size", 84), env_kwargs.get("frame_stack", 3),
               env_kwargs.get("action_repeat"), env_kwargs.get("render_profile", "paper"))
-    _select_gl_backend()  # so subprocesses inherit the choice
+    select_gl_backend()  # so subprocesses inherit the choice
     return make_vec_env(
         _EnvFactory(domain, task, env_kwargs),
         n_envs=n_envs,

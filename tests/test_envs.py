@@ -188,9 +188,9 @@ def test_gl_backend_selection(monkeypatch):
     monkeypatch.delenv("MUJOCO_GL", raising=False)
     monkeypatch.setattr(envs.ctypes.util, "find_library", lambda name: None)
     with pytest.raises(RuntimeError, match="libosmesa6"):
-        envs._select_gl_backend()
+        envs.select_gl_backend()
     monkeypatch.setattr(envs.ctypes.util, "find_library", lambda name: "libOSMesa.so" if name == "OSMesa" else None)
-    envs._select_gl_backend()
+    envs.select_gl_backend()
     import os
 
     assert os.environ["MUJOCO_GL"] == "osmesa"

@@ -35,6 +35,7 @@ import numpy as np
 import torch as th
 
 from sb3_vpcpm.augmentations import center_crop
+from sb3_vpcpm.envs import select_gl_backend
 from sb3_vpcpm.fileio import atomic_write_bytes
 from sb3_vpcpm.precision import PRECISIONS, autocast_context, resolve_precision
 from sb3_vpcpm.precision import resolve_device as _resolve_device
@@ -522,7 +523,10 @@ def state_names(dataset: TransitionDataset) -> list[str]:
         return [str(name) for name in recorded]
     spec = dataset.pixel_spec
     try:
-        from dm_control import suite
+        select_gl_backend()  # importing dm_control loads OpenGL: pick a headless backend first
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            from dm_control import suite
 
         observation_spec = suite.load(spec["domain"], spec["task"]).observation_spec()
     except Exception:  # names are cosmetic: synthetic data, unknown tasks or no MuJoCo fall back to indices
