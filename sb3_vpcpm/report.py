@@ -75,7 +75,10 @@ def _group(results: list[RunResult]) -> dict[tuple[str, str], list[RunResult]]:
 
 
 def score_at(result: RunResult, env_steps: int) -> float:
-    """The run's mean return at the last evaluation at or before ``env_steps`` (NaN if none)."""
+    """The run's mean return at the last evaluation at or before ``env_steps``; NaN if the run has no evaluation
+    there or has not reached ``env_steps`` yet (an unfinished run does not count as a score at that step)."""
+    if result.env_steps.max() < env_steps:
+        return float("nan")
     mask = result.env_steps <= env_steps
     return float(result.means[mask][-1]) if mask.any() else float("nan")
 

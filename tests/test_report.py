@@ -48,6 +48,7 @@ def test_score_at_uses_last_evaluation_before_the_step(runs):
     result = next(r for r in find_runs([runs]) if r.path.name == "vpcpm_s1")
     assert score_at(result, 15_000) == 310.0
     assert np.isnan(score_at(result, -1))
+    assert np.isnan(score_at(result, 30_000)), "a run that stopped at 20k has no score at 30k"
 
 
 def test_curves_and_files(runs, tmp_path):
