@@ -19,13 +19,6 @@ OBS_SPACE = spaces.Box(0, 255, (9, 48, 48), np.uint8)
 ACTION_SPACE = spaces.Box(-1, 1, (2,), np.float32)
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_torch_thread():
-    # Tiny convs gain nothing from 2 threads; on a busy 2-core machine OpenMP spin-waits make them ~8x slower.
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
 
 
 def _policy(**kwargs):

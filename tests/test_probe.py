@@ -37,13 +37,6 @@ SPEC = dict(domain="cartpole", task="swingup", image_size=RENDER, frame_stack=ST
             render_profile="fast")
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    # Tiny convolutions gain nothing from a second OpenMP thread on a shared 2-core machine.
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
 
 
 def colour_dataset(path, *, n_episodes=8, length=24, seed=0, **spec):

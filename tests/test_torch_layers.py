@@ -17,13 +17,6 @@ from sb3_vpcpm.torch_layers import PixelEncoder, VPCPMExtractor, vpcpm_policy_kw
 buffers = pytest.importorskip("sb3_vpcpm.buffers")
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_torch_thread():
-    # Tiny convs gain nothing from 2 threads; on a busy 2-core machine OpenMP spin-waits make them ~8x slower.
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
 
 
 def _box(channels=9, size=48):
