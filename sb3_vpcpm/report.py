@@ -118,6 +118,7 @@ def plot_curves(results: list[RunResult], out: str | os.PathLike[str], title: st
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import FuncFormatter
 
     data = curves(results)
     tasks = sorted({task for task, _ in data})
@@ -130,6 +131,7 @@ def plot_curves(results: list[RunResult], out: str | os.PathLike[str], title: st
             ax.plot(steps, mean, label=f"{label} ({n} seeds)")
             ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
         ax.set_title(task)
+        ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: f"{x / 1000:g}k"))
         ax.set_xlabel("environment steps")
         ax.set_ylabel("episode return")
         ax.grid(alpha=0.3)
