@@ -30,8 +30,9 @@ test: $(BIN)/.installed
 lint: $(BIN)/.installed
 	$(BIN)/ruff check sb3_vpcpm tests benchmarks
 
+# Every benchmark; each prints a Markdown table (the README quotes them). Takes tens of minutes on 2 cores.
 bench: $(BIN)/.installed
-	$(BIN)/python benchmarks/bench_envs.py
+	for b in envs buffer encoder collect pretrain sac; do $(BIN)/python benchmarks/bench_$$b.py || exit 1; done
 
 clean:
 	rm -rf $(VENV) demo_out .pytest_cache
