@@ -28,5 +28,9 @@ resume=(); [ -f "$work.train/checkpoint.json" ] && resume=(--resume)
 sb3-vpcpm pretrain --data "$data" --objective vpcpm --out "$work" --device "$device" --log-dir "$work.train" \
   --checkpoint-every 500 "${iters[@]}" "${resume[@]}" --overwrite
 sb3-vpcpm probe --encoder "$work" --data "$data" --write-card --json "$work.probe.json"
-rm -rf "$out.tmp" && cp -r "$work" "$out.tmp" && rm -rf "$out" && mv "$out.tmp" "$out"
+mkdir -p "$(dirname "$out")"
+rm -rf "$out.tmp"
+cp -r "$work" "$out.tmp"
+rm -rf "$out"
+mv "$out.tmp" "$out"
 echo "built $out"
