@@ -10,12 +10,12 @@ from __future__ import annotations
 import argparse
 import platform
 import statistics
-import time
 from collections.abc import Callable
 
 import gymnasium as gym
 import numpy as np
 import torch as th
+from _timing import time_calls  # benchmarks/ is on sys.path when a script runs
 from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
 
@@ -56,18 +56,7 @@ def fill(buffer: ReplayBuffer, transitions: int, episode_length: int, seed: int 
 
 def time_ms(fn: Callable[[], object], repeats: int, device: th.device) -> tuple[float, float]:
     """Median and minimum wall time of ``fn`` in milliseconds, after one warm-up call."""
-    def synchronize() -> None:
-        if device.type == "cuda":
-            th.cuda.synchronize(device)
-
-    fn()
-    synchronize()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        synchronize()
-        times.append(1000 * (time.perf_counter() - start))
+    times = time_calls(fn, repeats, device)
     return statistics.median(times), min(times)
 
 

@@ -41,6 +41,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch as th
+from _timing import time_calls  # benchmarks/ is on sys.path when a script runs
 from gymnasium import spaces
 from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import ReplayBuffer
@@ -91,23 +92,6 @@ class RandomPixelEnv(gym.Env):
         self._t += 1
         self._frames = [*self._frames[1:], self._frame()]
         return np.concatenate(self._frames), float(self._rng.normal()), False, self._t >= self.episode_length, {}
-
-
-def time_calls(fn: Callable[[], object], repeats: int, device: th.device) -> list[float]:
-    """Wall times (ms) of ``repeats`` calls of ``fn`` after one warm-up call."""
-    def synchronize() -> None:
-        if device.type == "cuda":
-            th.cuda.synchronize(device)
-
-    fn()
-    synchronize()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        synchronize()
-        times.append(1000 * (time.perf_counter() - start))
-    return times
 
 
 # ---------------------------------------------------------------------------------------------- 1. updates
