@@ -46,8 +46,9 @@ from gymnasium import spaces
 from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.torch_layers import NatureCNN
 
-from sb3_vpcpm.algorithms import RAD, DrQ
+from sb3_vpcpm.algorithms import RAD, DrQ, PixelSAC
 from sb3_vpcpm.buffers import FeatureCacheReplayBuffer, PixelReplayBuffer
 from sb3_vpcpm.hyperparams import paper_hyperparameters
 from sb3_vpcpm.torch_layers import vpcpm_policy_kwargs
@@ -95,38 +96,54 @@ class RandomPixelEnv(gym.Env):
 
 
 # ---------------------------------------------------------------------------------------------- 1. updates
-def update_configs(args: argparse.Namespace) -> list[tuple[str, Callable[[], SAC]]]:
-    """(label, builder) of each configuration, at batch 512, with a buffer of ``args.transitions``."""
+def update_configs(args: argparse.Namespace) -> list[tuple[str, str, Callable[[], SAC]]]:
+    """(key, label, builder) of each configuration, at batch 512, with a buffer of ``args.transitions``."""
     device, n = args.device, args.transitions
     never = 10**9  # learn() only collects: updates are timed separately
     env84 = lambda: RandomPixelEnv(84, args.action_dim)  # noqa: E731
     env100 = lambda: RandomPixelEnv(100, args.action_dim)  # noqa: E731
     stock = dict(buffer_size=n, batch_size=args.batch_size, learning_starts=never, device=device, seed=0)
 
-    def ours(algo_cls: type[RAD], algo: str, env: Callable[[], gym.Env], freeze: bool, cache: bool) -> SAC:
+    def ours(algo_cls: type[RAD], algo: str, env: Callable[[], gym.Env], freeze: bool, cache: bool,
+             heads: str = "fp32") -> SAC:
         hp = paper_hyperparameters("cartpole", algo)  # lr 1e-3 for both; the env is synthetic
         extractor = {"image_size": CROP} if algo == "rad" else {}
         policy_kwargs = vpcpm_policy_kwargs(None, freeze=freeze, features_extractor_kwargs=extractor, **hp["policy"])
         algo_kwargs = dict(hp["algo"], buffer_size=n, batch_size=args.batch_size, learning_starts=never)
         return algo_cls("RADSACPolicy", env(), policy_kwargs=policy_kwargs, device=device, seed=0,
-                        cache_features=cache, **algo_kwargs)
+                        cache_features=cache, head_precision=heads, **algo_kwargs)
+
+    def ours_nature_cnn() -> SAC:  # stock's network (NatureCNN, 512 features, heads [256, 256]) in our update loop
+        policy_kwargs = dict(features_extractor_class=NatureCNN, net_arch=[256, 256])
+        return PixelSAC("RADSACPolicy", env84(), augmentation="shift", policy_kwargs=policy_kwargs, device=device,
+                        seed=0, buffer_size=n, batch_size=args.batch_size, learning_starts=never)
 
     return [
-        ("SB3 SAC CnnPolicy (NatureCNN, SB3 defaults)", lambda: SAC("CnnPolicy", env84(), **stock)),
-        ("SB3 SAC CnnPolicy + VPCPM encoder, hidden 1024",
+        ("stock", "SB3 SAC CnnPolicy (NatureCNN, SB3 defaults)", lambda: SAC("CnnPolicy", env84(), **stock)),
+        ("stock_ours", "SB3 SAC CnnPolicy + VPCPM encoder, hidden 1024",
          lambda: SAC("CnnPolicy", env84(), policy_kwargs=vpcpm_policy_kwargs(None, net_arch=[1024, 1024]), **stock)),
-        ("RAD fine-tune (crop 100->84)", lambda: ours(RAD, "rad", env100, freeze=False, cache=False)),
-        ("DrQ fine-tune (shift, K=M=2)", lambda: ours(DrQ, "drq", env84, freeze=False, cache=False)),
-        ("RAD frozen, uncached", lambda: ours(RAD, "rad", env100, freeze=True, cache=False)),
-        ("RAD frozen, feature cache", lambda: ours(RAD, "rad", env100, freeze=True, cache=True)),
-        ("DrQ frozen, feature cache", lambda: ours(DrQ, "drq", env84, freeze=True, cache=True)),
+        ("ours_nature", "PixelSAC fine-tune (shift, K=M=1), NatureCNN + heads [256, 256] like stock",
+         ours_nature_cnn),
+        ("rad", "RAD fine-tune (crop 100->84)", lambda: ours(RAD, "rad", env100, freeze=False, cache=False)),
+        ("rad_bf16", "RAD fine-tune, bf16 heads",
+         lambda: ours(RAD, "rad", env100, freeze=False, cache=False, heads="bf16")),
+        ("drq", "DrQ fine-tune (shift, K=M=2)", lambda: ours(DrQ, "drq", env84, freeze=False, cache=False)),
+        ("frozen", "RAD frozen, uncached", lambda: ours(RAD, "rad", env100, freeze=True, cache=False)),
+        ("cached", "RAD frozen, feature cache", lambda: ours(RAD, "rad", env100, freeze=True, cache=True)),
+        ("cached_bf16", "RAD frozen, feature cache, bf16 heads",
+         lambda: ours(RAD, "rad", env100, freeze=True, cache=True, heads="bf16")),
+        ("drq_cached", "DrQ frozen, feature cache", lambda: ours(DrQ, "drq", env84, freeze=True, cache=True)),
+        ("drq_cached_bf16", "DrQ frozen, feature cache, bf16 heads",
+         lambda: ours(DrQ, "drq", env84, freeze=True, cache=True, heads="bf16")),
     ]
 
 
 def measure_updates(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
     device = th.device(args.device)
     results: dict[str, dict[str, Any]] = {}
-    for label, build in update_configs(args):
+    for key, label, build in update_configs(args):
+        if args.only and key not in args.only:
+            continue
         start = time.perf_counter()
         model = build()
         model.learn(args.transitions)
@@ -134,13 +151,14 @@ def measure_updates(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
         times = time_calls(lambda m=model: m.train(gradient_steps=STEPS_PER_CALL, batch_size=args.batch_size),
                            args.repeats, device)
         per_step = [t / STEPS_PER_CALL for t in times]
-        results[label] = dict(
-            median=statistics.median(per_step), min=min(per_step), fill_s=fill_s, load=load(),
+        results[key] = dict(
+            label=label, median=statistics.median(per_step), min=min(per_step), fill_s=fill_s, load=load(),
             precision="bf16" if getattr(model, "_bf16", False) else "fp32",
+            heads="bf16" if getattr(model, "_heads_bf16", False) else "fp32",
             channels_last=bool(getattr(model, "_channels_last", False)),
             buffer=type(model.replay_buffer).__name__,
         )
-        print(f"  measured {label}: {results[label]['median']:.0f} ms/step (load {results[label]['load']:.2f})",
+        print(f"  measured {label}: {results[key]['median']:.0f} ms/step (load {results[key]['load']:.2f})",
               flush=True)
         del model
         gc.collect()
@@ -148,25 +166,24 @@ def measure_updates(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
 
 
 def updates_tables(results: dict[str, dict[str, Any]], args: argparse.Namespace) -> list[str]:
-    rows = ["| configuration | buffer | encoder precision | channels_last | ms / gradient step, median (min) "
-            "| load avg |", "|---|---|---|---|---|---|"]
-    for label, r in results.items():
-        rows.append(f"| {label} | {r['buffer']} | {r['precision']} | {'yes' if r['channels_last'] else 'no'} "
+    rows = ["| configuration | buffer | encoder precision | head precision | channels_last "
+            "| ms / gradient step, median (min) | load avg |", "|---|---|---|---|---|---|---|"]
+    for r in results.values():
+        layout = "yes" if r["channels_last"] else "no"
+        rows.append(f"| {r['label']} | {r['buffer']} | {r['precision']} | {r['heads']} | {layout} "
                     f"| {r['median']:.0f} ({r['min']:.0f}) | {r['load']:.2f} |")
-    labels = list(results)
-    stock, stock_ours, rad, drq, frozen, cached, drq_cached = labels
 
-    def ratio(slow: str, fast: str) -> str:
-        return f"{results[slow]['median'] / results[fast]['median']:.1f}x"
-
-    rows += ["", "| ratio (median ms/step) | value | target |", "|---|---|---|",
-             f"| SB3 CnnPolicy / RAD fine-tune | {ratio(stock, rad)} | > 1 (ours faster) |",
-             f"| SB3 CnnPolicy / DrQ fine-tune | {ratio(stock, drq)} | > 1 (ours faster) |",
-             f"| SB3 CnnPolicy + VPCPM encoder / RAD fine-tune | {ratio(stock_ours, rad)} | same encoder |",
-             f"| SB3 CnnPolicy + VPCPM encoder / DrQ fine-tune | {ratio(stock_ours, drq)} | same encoder |",
-             f"| RAD fine-tune / RAD frozen cached | {ratio(rad, cached)} | >= 20x |",
-             f"| RAD frozen uncached / RAD frozen cached | {ratio(frozen, cached)} | |",
-             f"| DrQ fine-tune / DrQ frozen cached | {ratio(drq, drq_cached)} | >= 20x |"]
+    ratios = [("stock", "ours_nature", "> 1 (ours faster), same network"),
+              ("stock", "rad", "> 1 (ours faster)"), ("stock", "drq", "> 1 (ours faster)"),
+              ("stock_ours", "rad", "same encoder"), ("stock_ours", "drq", "same encoder"),
+              ("rad", "cached", ">= 20x"), ("rad_bf16", "cached_bf16", ">= 20x, both bf16 heads"),
+              ("rad", "cached_bf16", ">= 20x"), ("frozen", "cached", ""),
+              ("drq", "drq_cached", ">= 20x"), ("drq", "drq_cached_bf16", ">= 20x")]
+    rows += ["", "| ratio (median ms/step) | value | target |", "|---|---|---|"]
+    for slow, fast, target in ratios:
+        if slow in results and fast in results:
+            value = results[slow]["median"] / results[fast]["median"]
+            rows.append(f"| {results[slow]['label']} / {results[fast]['label']} | {value:.1f}x | {target} |")
     return rows
 
 
@@ -273,6 +290,10 @@ def main() -> None:
     parser.add_argument("--finetune-steps", type=int, default=None, help="agent steps, fine-tune run (default 150)")
     parser.add_argument("--finetune-learning-starts", type=int, default=100)
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--only", nargs="+", default=None, metavar="KEY",
+                        help="update configurations to measure (default: all): "
+                             + " ".join(key for key, _, _ in update_configs(argparse.Namespace(
+                                 device="cpu", transitions=1, action_dim=1, batch_size=1))))
     parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
     args = parser.parse_args()
     args.repeats = args.repeats or (2 if args.quick else 3)

@@ -13,7 +13,10 @@ needs and stock SAC does not:
   observations and the Q loss over ``n_q_augmentations`` (M) augmented observations;
 - the temperature has its own learning rate (``ent_coef_lr``, 1e-4 in the paper) and Adam betas;
 - the conv encoder runs in channels_last memory layout, under bf16 autocast on CPUs with native bf16
-  (``encoder_precision="auto"``); the MLP heads and every loss stay in fp32;
+  (``encoder_precision="auto"``); the MLP heads stay in fp32 unless ``head_precision="bf16"`` (hidden
+  layers in bf16, output layers, losses and optimizer state in fp32);
+- the actor loss evaluates Q without computing gradients for the critic's weights (SB3 computes them and
+  throws them away);
 - a frozen encoder with ``cache_features=True`` on the replay buffer skips the conv net in updates.
 
 :class:`RAD` and :class:`DrQ` set the paper's defaults (METHOD.md, Table 1).
@@ -52,6 +55,9 @@ class PixelSAC(SAC):
     :param ent_coef_betas: Adam betas of the temperature optimizer
     :param encoder_precision: ``"auto"`` (bf16 autocast for the encoder on CUDA or bf16-capable CPUs),
         ``"bf16"`` or ``"fp32"``
+    :param head_precision: ``"fp32"``, ``"bf16"`` (the hidden layers of the actor and Q heads under bf16
+        autocast; their output layers, the losses and the optimizers stay fp32) or ``"auto"`` (bf16 where the
+        hardware runs it natively). With cached features the heads are nearly all that is left of an update.
     :param cache_features: frozen encoders only: cache features of ``n_cached_views`` augmentations of every
         stored stack in a :class:`~sb3_vpcpm.buffers.FeatureCacheReplayBuffer`, so updates skip the conv net
     :param n_cached_views: augmentations cached per stack
@@ -86,6 +92,7 @@ class PixelSAC(SAC):
         ent_coef_lr: float | None = 1e-4,
         ent_coef_betas: tuple[float, float] = (0.5, 0.999),
         encoder_precision: str = "auto",
+        head_precision: str = "fp32",
         cache_features: bool = False,
         n_cached_views: int = 4,
         **kwargs: Any,
@@ -105,6 +112,7 @@ class PixelSAC(SAC):
         self.ent_coef_lr = ent_coef_lr
         self.ent_coef_betas = tuple(ent_coef_betas)
         self.encoder_precision = encoder_precision
+        self.head_precision = head_precision
         self.cache_features = cache_features
         buffer_kwargs = dict(replay_buffer_kwargs or {})
         if replay_buffer_class is None:
@@ -145,6 +153,7 @@ class PixelSAC(SAC):
             lr = self.ent_coef_lr if self.ent_coef_lr is not None else self.lr_schedule(1)
             self.ent_coef_optimizer = th.optim.Adam([self.log_ent_coef], lr=lr, betas=self.ent_coef_betas)
         self._bf16 = resolve_precision(self.encoder_precision, self.device) == "bf16"
+        self._heads_bf16 = resolve_precision(self.head_precision, self.device) == "bf16"
         self._channels_last = self.device.type == "cpu" or self._bf16
         if self._channels_last:
             self.policy.critic.features_extractor.to(memory_format=th.channels_last)
@@ -189,9 +198,38 @@ class PixelSAC(SAC):
             return random_shift(observations, self.pad)
         return observations
 
+    def _head(self, mlp: th.nn.Sequential, inputs: th.Tensor) -> th.Tensor:
+        """An MLP head: its hidden layers under bf16 autocast with ``head_precision="bf16"``, the output layer
+        in fp32."""
+        if not self._heads_bf16:
+            return mlp(inputs)
+        with autocast_context(self.device, True):
+            hidden = mlp[:-1](inputs)
+        return mlp[-1](hidden.float())
+
     def _q_values(self, critic: th.nn.Module, features: th.Tensor, actions: th.Tensor) -> th.Tensor:
         q_input = th.cat([features, actions], dim=1)
-        return th.cat([q_net(q_input) for q_net in critic.q_networks], dim=1)
+        return th.cat([self._head(q_net, q_input) for q_net in critic.q_networks], dim=1)
+
+    def _action_log_prob(self, features: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """The actor's squashed actions and log probabilities from features (see :meth:`_head`)."""
+        if not self._heads_bf16:
+            return self.actor.action_log_prob_from_features(features)
+        with autocast_context(self.device, True):
+            latent = self.actor.latent_pi(features)
+        return self.actor.action_log_prob_from_latent(latent.float())
+
+    def _actor_q_values(self, features: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        """Q of the actor's actions, differentiable in ``actions`` only: the critic's weights are taken as
+        constants, so backward skips their gradients (the actor loss never updates them)."""
+        params = [param for q_net in self.critic.q_networks for param in q_net.parameters() if param.requires_grad]
+        for param in params:
+            param.requires_grad_(False)
+        try:
+            return self._q_values(self.critic, features, actions)
+        finally:
+            for param in params:
+                param.requires_grad_(True)
 
     # ------------------------------------------------------------------ the update
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
@@ -234,7 +272,7 @@ class PixelSAC(SAC):
         with th.no_grad():
             for view in range(self.n_target_augmentations):
                 online_next, target_next = self._next_features(data, view)
-                next_actions, next_log_prob = self.actor.action_log_prob_from_features(online_next)
+                next_actions, next_log_prob = self._action_log_prob(online_next)
                 next_q = self._q_values(self.critic_target, target_next, next_actions).min(dim=1, keepdim=True)[0]
                 next_q = next_q - ent_coef * next_log_prob.reshape(-1, 1)
                 targets.append(data.rewards + (1 - data.dones) * discounts * next_q)
@@ -265,9 +303,9 @@ class PixelSAC(SAC):
         if self._n_updates % self.actor_update_interval == 0:
             # The critic's features of this batch, detached: the actor never trains the encoder.
             features = features.detach()
-            actions_pi, log_prob = self.actor.action_log_prob_from_features(features)
+            actions_pi, log_prob = self._action_log_prob(features)
             log_prob = log_prob.reshape(-1, 1)
-            min_q = self._q_values(self.critic, features, actions_pi).min(dim=1, keepdim=True)[0]
+            min_q = self._actor_q_values(features, actions_pi).min(dim=1, keepdim=True)[0]
             actor_loss = (ent_coef * log_prob - min_q).mean()
             self.actor.optimizer.zero_grad()
             actor_loss.backward()

@@ -98,6 +98,8 @@ def _split_encoder(spec: str) -> str | None:
 @click.option("--learning-starts", type=click.IntRange(min=0), default=None, help="Default 1000 (paper).")
 @click.option("--hidden", type=click.IntRange(min=1), default=None, help="Actor/critic width (default 1024).")
 @click.option("--no-cache", is_flag=True, help="Frozen mode: run the encoder in every update (no feature cache).")
+@click.option("--head-precision", type=click.Choice(["fp32", "bf16", "auto"]), default="fp32", show_default=True,
+              help="Hidden layers of the actor/Q heads in bf16 (outputs, losses, optimizers stay fp32).")
 @click.option("--device", default="auto", show_default=True)
 @click.option("--torch-threads", type=click.IntRange(min=1), default=None,
               help="Torch CPU threads (use 1 per run when several runs share a CPU).")
@@ -105,8 +107,8 @@ def _split_encoder(spec: str) -> str | None:
 @click.option("--debug", is_flag=True, help="Raise on NaN/inf in observations, rewards and actions.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def train(task, algo, encoder, mode, env_steps, seed, out, resume, overwrite, eval_freq, eval_episodes,
-          checkpoint_every, render_profile, batch_size, buffer_size, learning_starts, hidden, no_cache, device,
-          torch_threads, label, debug, quiet) -> None:
+          checkpoint_every, render_profile, batch_size, buffer_size, learning_starts, hidden, no_cache,
+          head_precision, device, torch_threads, label, debug, quiet) -> None:
     """Train a RAD/DrQ agent on a DMC task with the paper's settings, frozen or fine-tuned encoder."""
     from sb3_vpcpm.envs import parse_task
     from sb3_vpcpm.training import train_agent
@@ -117,6 +119,7 @@ def train(task, algo, encoder, mode, env_steps, seed, out, resume, overwrite, ev
         raise click.BadParameter(str(exc), param_hint="--task") from exc
     overrides = {k: v for k, v in dict(batch_size=batch_size, buffer_size=buffer_size,
                                        learning_starts=learning_starts).items() if v is not None}
+    overrides["head_precision"] = head_precision
     policy_overrides = {"net_arch": [hidden, hidden]} if hidden else None
     try:
         train_agent(task, algo, _split_encoder(encoder), mode, env_steps, seed, out, resume=resume,

@@ -89,7 +89,12 @@ class RADActor(Actor):
         self, features: th.Tensor
     ) -> tuple[th.Tensor, th.Tensor, dict[str, th.Tensor]]:
         """Mean, log std and extra kwargs of the action distribution, from extracted features."""
-        latent_pi = self.latent_pi(features)
+        return self.dist_params_from_latent(self.latent_pi(features))
+
+    def dist_params_from_latent(
+        self, latent_pi: th.Tensor
+    ) -> tuple[th.Tensor, th.Tensor, dict[str, th.Tensor]]:
+        """Mean, log std and extra kwargs of the action distribution, from the output of ``latent_pi``."""
         mean_actions = self.mu(latent_pi)
         if self.use_sde:
             return mean_actions, self.log_std, dict(latent_sde=latent_pi)
@@ -105,6 +110,11 @@ class RADActor(Actor):
     def action_log_prob_from_features(self, features: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """Squashed actions and their log probabilities from features (e.g. the critic's, detached)."""
         mean_actions, log_std, kwargs = self.dist_params_from_features(features)
+        return self.action_dist.log_prob_from_params(mean_actions, log_std, **kwargs)
+
+    def action_log_prob_from_latent(self, latent_pi: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """Squashed actions and their log probabilities from the output of ``latent_pi``."""
+        mean_actions, log_std, kwargs = self.dist_params_from_latent(latent_pi)
         return self.action_dist.log_prob_from_params(mean_actions, log_std, **kwargs)
 
 

@@ -158,3 +158,49 @@ def test_save_load_keeps_the_cache_working(env, tmp_path):
     np.testing.assert_allclose(loaded.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
     loaded.learn(10, reset_num_timesteps=False)
     assert loaded._n_updates > model._n_updates
+
+
+def test_actor_loss_skips_critic_weight_gradients_and_keeps_the_actor_gradient(env):
+    model = _model(RAD, env, freeze=True, cache_features=True, crop_size=16, extractor={"image_size": 16},
+                   learning_starts=1000)
+    model.learn(30)
+    features = model.replay_buffer.sample_features(8).features[0]
+    critic_params = [p for q_net in model.critic.q_networks for p in q_net.parameters()]
+
+    def actor_grads(q_fn):
+        model.actor.optimizer.zero_grad()
+        model.critic.optimizer.zero_grad(set_to_none=True)
+        th.manual_seed(0)
+        actions, log_prob = model._action_log_prob(features)
+        loss = (0.1 * log_prob.reshape(-1, 1) - q_fn(features, actions).min(dim=1, keepdim=True)[0]).mean()
+        loss.backward()
+        return [p.grad.clone() for p in model.actor.parameters()], [p.grad for p in critic_params]
+
+    reference, critic_grads_reference = actor_grads(lambda f, a: model._q_values(model.critic, f, a))
+    ours, critic_grads = actor_grads(model._actor_q_values)
+    assert all(g is not None for g in critic_grads_reference)  # the plain path computes them (SB3 does too)
+    assert all(g is None for g in critic_grads)
+    assert all(p.requires_grad for p in critic_params)  # restored after the evaluation
+    for a, b in zip(reference, ours):
+        th.testing.assert_close(a, b)
+
+
+def test_bf16_heads_are_close_to_fp32_and_keep_fp32_outputs(env):
+    model = _model(RAD, env, freeze=True, cache_features=True, crop_size=16, extractor={"image_size": 16},
+                   learning_starts=20, head_precision="bf16")
+    assert model._heads_bf16
+    model.learn(40)  # trains with bf16 heads
+    samples = model.replay_buffer.sample_features(8)
+    features, actions = samples.features[0], samples.actions
+    bf16 = model._q_values(model.critic, features, actions)
+    model._heads_bf16 = False
+    fp32 = model._q_values(model.critic, features, actions)
+    assert bf16.dtype == fp32.dtype == th.float32
+    th.testing.assert_close(bf16, fp32, atol=0.05, rtol=0.02)
+    assert not th.equal(bf16, fp32)  # the hidden layers did run in bf16
+    assert all(p.dtype == th.float32 for p in model.policy.parameters())
+
+
+def test_head_precision_is_checked(env):
+    with pytest.raises(ValueError, match="precision must be one of"):
+        _model(RAD, env, crop_size=16, extractor={"image_size": 16}, head_precision="fp16")
