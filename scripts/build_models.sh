@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Build the shipped encoder of one task into models/DOMAIN-TASK: collect reward-free data, pretrain VPCPM,
-# probe it against a random encoder and write the result into the model card.
+# probe it against a random encoder, write the result into the model card and list it in models/README.md.
 #
 #   scripts/build_models.sh cartpole-swingup                  # CPU scale (what models/ ships)
 #   SCALE=paper DEVICE=cuda scripts/build_models.sh cheetah-run  # the paper's scale on a GPU
@@ -33,4 +33,6 @@ rm -rf "$out.tmp"
 cp -r "$work" "$out.tmp"
 rm -rf "$out"
 mv "$out.tmp" "$out"
+# The card's "Use it" / "How it was built" sections and the folder's row in models/README.md.
+python "$(dirname "$0")/model_card.py" "$out" --scale "$scale"
 echo "built $out"

@@ -164,6 +164,19 @@ def test_shipped_models_total_size():
     assert total < MAX_MODELS_BYTES, f"{MODELS_DIR} holds {total / 2**20:.1f} MiB; store weights as float16"
 
 
+@pytest.mark.parametrize("folder", model_params(MODELS_DIR, explicit=MODELS_ENV_VAR in os.environ))
+def test_shipped_model_is_listed_in_the_index(folder):
+    """models/README.md has a row for the folder with its probe R^2, as scripts/model_card.py writes it."""
+    config = check_loads(folder)
+    index = folder.parent / "README.md"
+    assert index.is_file(), f"{folder.parent} has no README.md index: run scripts/model_card.py {folder}"
+    rows = [line for line in index.read_text().splitlines() if line.startswith(f"| [`{folder.name}`]")]
+    assert len(rows) == 1, f"{index} does not list {folder.name} once: run scripts/model_card.py {folder}"
+    r2 = _probe_r2_mean(config.get("probe"))
+    if r2 is not None:
+        assert f"**{r2:.3f}**" in rows[0], f"{index}: the row of {folder.name} does not state R^2 {r2:.3f}"
+
+
 # --------------------------------------------------------------------------------------- the checks, tested
 PROBE = {"r2_mean": 0.6131, "random_r2_mean": 0.301, "r2": [0.7, 0.5262]}
 CARD = "# cartpole-swingup encoder\n\n## Probe\n\n| state | encoder R^2 |\n|---|---|\n| **mean** | **0.613** |\n"
@@ -269,3 +282,48 @@ def test_pytest_run_over_a_models_dir_fails_on_the_broken_folder(tmp_path):
         assert outcomes[f"test_shipped_model_{test}[ball_in_cup-catch]"] == "failed", outcomes
     assert outcomes["test_shipped_models_total_size"] == "passed"
     assert "skipped" not in outcomes.values()
+
+
+def _full_config(folder: Path, r2: float) -> None:
+    """The fields a real pretraining run records, which scripts/model_card.py reads."""
+    _edit_config(folder, dataset={"transitions": 25000}, iterations=2500, image_size=40, frame_stack=3,
+                 device="cpu", precision="bf16", training={"batch_size": 128, "wall_time_s": 845.0},
+                 probe={"r2_mean": r2, "random_r2_mean": 0.1})
+
+
+def test_model_card_script_writes_card_sections_and_index_rows(tmp_path):
+    models = tmp_path / "models"
+    card = ("# an encoder\n\n<!-- sb3-vpcpm:probe:start (written by `sb3-vpcpm probe --write-card`) -->\n"
+            + CARD.split("\n", 2)[2] + "<!-- sb3-vpcpm:probe:end -->\n")
+    folders = [write_model(models, name, seed=i, card=card.replace("0.613", f"{r2:.3f}"))
+               for i, (name, r2) in enumerate((("cartpole-swingup", 0.613), ("finger-spin", 0.5)))]
+    for folder, r2 in zip(folders, (0.613, 0.5)):
+        _full_config(folder, r2)
+    index = models / "README.md"
+    index.write_text("| folder | x |\n|---|---|\n| [`cartpole-swingup`](cartpole-swingup/README.md) | STALE-ROW |\n\n"
+                     "Not shipped yet: the other tasks;\n`scripts/build_models.sh TASK` builds each.\n")
+    script = REPO_ROOT / "scripts" / "model_card.py"
+    for _ in range(2):  # a second run changes nothing
+        for folder in folders:
+            subprocess.run([sys.executable, str(script), str(folder)], check=True, capture_output=True)
+        cards = [(folder / MODEL_CARD_NAME).read_text() for folder in folders]
+        text = index.read_text()
+        assert text.count("| [`cartpole-swingup`]") == 1 and text.count("| [`finger-spin`]") == 1
+        assert "STALE-ROW" not in text and "**0.613** / 0.100" in text and "2500 x 128" in text and "14 min" in text
+        assert "Not shipped yet: ball_in_cup-catch, cheetah-run, walker-walk, reacher-easy;" in text
+        for folder, card in zip(folders, cards):
+            assert card.count("## Use it") == 1 and card.count("## How it was built") == 1
+            assert f'vpcpm_policy_kwargs("models/{folder.name}", freeze=True)' in card
+            assert f"scripts/build_models.sh {folder.name}" in card
+            assert card.index("## Use it") < card.index("## Probe")  # before the probe section
+        for folder in folders:
+            check_model_folder(folder)
+    subprocess.run([sys.executable, str(script), str(folders[0])], check=True, capture_output=True)
+    assert [(folder / MODEL_CARD_NAME).read_text() for folder in folders] == cards
+
+
+def test_model_card_script_needs_a_probe(tmp_path):
+    folder = write_model(tmp_path / "models", probe=None)
+    result = subprocess.run([sys.executable, str(REPO_ROOT / "scripts" / "model_card.py"), str(folder)],
+                            capture_output=True, text=True)
+    assert result.returncode == 2 and "sb3-vpcpm probe" in result.stderr
