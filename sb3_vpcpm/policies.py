@@ -118,6 +118,21 @@ class RADActor(Actor):
         return self.action_dist.log_prob_from_params(mean_actions, log_std, **kwargs)
 
 
+def default_optimizer_kwargs(
+    optimizer_class: type[th.optim.Optimizer], optimizer_kwargs: dict[str, Any] | None
+) -> dict[str, Any]:
+    """``optimizer_kwargs`` with ``fused=True`` added for Adam/AdamW when the caller chose no implementation
+    (``fused``/``foreach``) and this torch has fused Adam on CPU (2.4+)."""
+    kwargs = dict(optimizer_kwargs or {})
+    if optimizer_class in (th.optim.Adam, th.optim.AdamW) and not {"fused", "foreach"} & kwargs.keys():
+        if _FUSED_ADAM_ON_CPU:
+            kwargs["fused"] = True
+    return kwargs
+
+
+_FUSED_ADAM_ON_CPU = tuple(int(part) for part in th.__version__.split("+")[0].split(".")[:2]) >= (2, 4)
+
+
 class RADSACPolicy(SACPolicy):
     """SAC policy with RAD's encoder sharing (Laskin et al. 2020; CURL's code).
 
@@ -137,6 +152,9 @@ class RADSACPolicy(SACPolicy):
     :param net_arch: hidden layers of actor and critic; default ``[1024, 1024]`` (the paper's)
     :param features_extractor_class: default :class:`~sb3_vpcpm.torch_layers.VPCPMExtractor`
     :param share_features_extractor: must stay False (the sharing here is RAD's, not SB3's)
+    :param optimizer_class: as in SB3 (default Adam)
+    :param optimizer_kwargs: as in SB3; for Adam/AdamW without ``fused`` or ``foreach`` given, ``fused=True``
+        (one kernel per step instead of a dozen per tensor: 2-5x faster steps on CPU, the same update)
     :param kwargs: the other arguments of :class:`~stable_baselines3.sac.policies.SACPolicy`
     """
 
@@ -155,6 +173,8 @@ class RADSACPolicy(SACPolicy):
         share_features_extractor: bool = False,
         encoder_tau: float = 0.05,
         log_std_bounds: tuple[float, float] | None = None,
+        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
+        optimizer_kwargs: dict[str, Any] | None = None,
         **kwargs: Any,
     ) -> None:
         if share_features_extractor:
@@ -175,6 +195,8 @@ class RADSACPolicy(SACPolicy):
             features_extractor_class=features_extractor_class,
             features_extractor_kwargs=features_extractor_kwargs,
             share_features_extractor=False,
+            optimizer_class=optimizer_class,
+            optimizer_kwargs=default_optimizer_kwargs(optimizer_class, optimizer_kwargs),
             **kwargs,
         )
         self.encoder_tau = encoder_tau

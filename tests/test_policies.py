@@ -202,3 +202,26 @@ def test_frozen_rad_keeps_the_encoder(tmp_path):
     for extractor in (model.policy.encoder, model.policy.critic_target.features_extractor):
         for key, value in encoder.state_dict().items():
             assert th.equal(_encoder_tensors(extractor)[key], value), key
+
+
+def test_adam_is_fused_unless_the_caller_chose():
+    policy = _policy()
+    for optimizer in (policy.actor.optimizer, policy.critic.optimizer):
+        assert isinstance(optimizer, th.optim.Adam) and optimizer.defaults["fused"] is True
+    chosen = _policy(optimizer_kwargs={"foreach": True, "eps": 1e-5})
+    assert not chosen.critic.optimizer.defaults["fused"] and chosen.critic.optimizer.defaults["foreach"]
+    assert chosen.critic.optimizer.defaults["eps"] == 1e-5
+    sgd = _policy(optimizer_class=th.optim.SGD)
+    assert "fused" not in sgd.optimizer_kwargs
+    # The fused step is the same update as the default one.
+    params = [th.nn.Parameter(th.randn(64, 32, generator=th.Generator().manual_seed(i))) for i in range(2)]
+    twins = [th.nn.Parameter(p.detach().clone()) for p in params]
+    fused, plain = th.optim.Adam(params, lr=1e-3, fused=True), th.optim.Adam(twins, lr=1e-3)
+    for step in range(5):
+        for a, b in zip(params, twins):
+            a.grad = th.randn(a.shape, generator=th.Generator().manual_seed(step))
+            b.grad = a.grad.clone()
+        fused.step()
+        plain.step()
+    for a, b in zip(params, twins):
+        th.testing.assert_close(a, b)
