@@ -20,4 +20,9 @@ for arm in cached cached-bf16 uncached; do
     [ -f "$out/model.zip" ] || sb3-vpcpm train "${common[@]}" "${extra[@]}" --seed "$seed" --out "$out"
   done
 done
-sb3-vpcpm report "$runs"/* --out results/feature-cache --at 10000 --at 20000
+# Keep the eval CSVs and run metadata (not the models) in results/, and report from there.
+for run in "$runs"/*/; do
+  keep=results/runs/feature-cache/$(basename "$run")
+  mkdir -p "$keep" && cp "$run/eval.csv" "$run/run.json" "$keep/"
+done
+sb3-vpcpm report results/runs/feature-cache/* --out results/feature-cache --at 5000 --at 10000 --at 15000 --at 20000

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Reproduce the CPU-scale results of the README (results/): one dataset, four objectives, six RL runs.
-# About 3 hours on a 2-core CPU. Every step resumes or skips what exists.
+# About 4 hours on a 2-core CPU. Every step resumes or skips what exists.
 set -euo pipefail
 export MUJOCO_GL=${MUJOCO_GL:-egl}
 data=data/cartpole-swingup
@@ -27,3 +27,5 @@ for seed in 0 1 2; do
   done
 done
 sb3-vpcpm report runs/rad-frozen-* --out results/cartpole-swingup-rad-frozen --at 20000 --at 50000 --at 100000
+# The frozen fast path against the uncached frozen path (20k env steps, 3 seeds per arm).
+scripts/compare_feature_cache.sh
