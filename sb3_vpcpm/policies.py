@@ -124,9 +124,9 @@ def default_optimizer_kwargs(
     """``optimizer_kwargs`` with ``fused=True`` added for Adam/AdamW when the caller chose no implementation
     (``fused``/``foreach``) and this torch has fused Adam on CPU (2.4+)."""
     kwargs = dict(optimizer_kwargs or {})
-    if optimizer_class in (th.optim.Adam, th.optim.AdamW) and not {"fused", "foreach"} & kwargs.keys():
-        if _FUSED_ADAM_ON_CPU:
-            kwargs["fused"] = True
+    chose = {"fused", "foreach"} & kwargs.keys()
+    if optimizer_class in (th.optim.Adam, th.optim.AdamW) and not chose and _FUSED_ADAM_ON_CPU:
+        kwargs["fused"] = True
     return kwargs
 
 
