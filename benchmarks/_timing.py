@@ -8,13 +8,14 @@ from collections.abc import Callable
 import torch as th
 
 
-def time_calls(fn: Callable[[], object], repeats: int, device: th.device) -> list[float]:
-    """Wall times (ms) of ``repeats`` calls of ``fn`` after one warm-up call, synchronising CUDA."""
+def time_calls(fn: Callable[[], object], repeats: int, device: th.device, warmup: int = 1) -> list[float]:
+    """Wall times (ms) of ``repeats`` calls of ``fn`` after ``warmup`` warm-up calls, synchronising CUDA."""
     def synchronize() -> None:
         if device.type == "cuda":
             th.cuda.synchronize(device)
 
-    fn()
+    for _ in range(warmup):
+        fn()
     synchronize()
     times = []
     for _ in range(repeats):

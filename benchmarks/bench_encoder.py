@@ -16,10 +16,10 @@ import contextlib
 import os
 import platform
 import statistics
-import time
 from collections.abc import Callable
 
 import torch as th
+from _timing import time_calls  # benchmarks/ is on sys.path when a script runs
 
 from sb3_vpcpm.torch_layers import PixelEncoder
 
@@ -55,17 +55,9 @@ def make_step(
     return step
 
 
-def timed(step: Callable[[], object], warmup: int, repeats: int, sync: Callable[[], None]) -> list[float]:
-    for _ in range(warmup):
-        step()
-    sync()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        step()
-        sync()
-        times.append(time.perf_counter() - start)
-    return times
+def timed(step: Callable[[], object], warmup: int, repeats: int, device: th.device) -> list[float]:
+    """Wall times in seconds (see :func:`_timing.time_calls`)."""
+    return [ms / 1000 for ms in time_calls(step, repeats, device, warmup=warmup)]
 
 
 def main() -> None:
@@ -84,7 +76,6 @@ def main() -> None:
     if args.threads:
         th.set_num_threads(args.threads)
     device = th.device(args.device)
-    sync = th.cuda.synchronize if device.type == "cuda" else (lambda: None)
 
     th.manual_seed(0)
     shape = (3 * args.frame_stack, args.image_size, args.image_size)
@@ -105,9 +96,9 @@ def main() -> None:
         train_step = make_step(encoder, x, projection, channels_last, bf16, backward=True)
         outputs[name] = train_step()
         results[name] = (
-            timed(train_step, args.warmup, args.repeats, sync),
+            timed(train_step, args.warmup, args.repeats, device),
             timed(
-                make_step(encoder, x, projection, channels_last, bf16, backward=False), 1, args.repeats, sync
+                make_step(encoder, x, projection, channels_last, bf16, backward=False), 1, args.repeats, device
             ),
         )
     if args.compile:
@@ -116,7 +107,7 @@ def main() -> None:
         compiled = th.compile(encoder)
         step = make_step(compiled, x, projection, channels_last, bf16, backward=True)  # type: ignore[arg-type]
         outputs[name] = step()
-        results[name] = (timed(step, args.warmup, args.repeats, sync), [])
+        results[name] = (timed(step, args.warmup, args.repeats, device), [])
     encoder.to(memory_format=th.contiguous_format)
 
     print(
