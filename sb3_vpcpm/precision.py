@@ -47,6 +47,12 @@ def autocast_context(device: th.device | str, bf16: bool) -> contextlib.Abstract
     return th.autocast(device_type=th.device(device).type, dtype=th.bfloat16)
 
 
+def fp32_context(device: th.device | str) -> contextlib.AbstractContextManager:
+    """Autocast switched off on ``device``: what runs inside computes in the dtype of its inputs (cast them to
+    float32), whatever autocast region encloses it. Losses and InfoNCE logits use it."""
+    return th.autocast(device_type=th.device(device).type, enabled=False)
+
+
 def resolve_device(device: th.device | str) -> th.device:
     """``"auto"`` -> CUDA when available, else CPU; a CUDA device asked for without CUDA is refused."""
     if str(device) == "auto":

@@ -1,9 +1,9 @@
 """The pretraining loop shared by every objective, and the ``sb3-vpcpm pretrain`` command.
 
 One iteration (Algorithm 1 of the paper): sample ``batch_size`` transitions, crop ``s_t`` and ``s_t+1``
-independently (random ``image_size`` windows of the stored frames, 100 -> 84 by default), then step each
-of the objective's optimizers on its loss in turn (VPCPM: the forward step, then the inverse step), then
-update the EMA target encoders.
+independently (random ``image_size`` windows of the stored frames, 100 -> 84 by default), update the EMA
+target encoders every ``target_update_interval`` iterations (2, the authors' code), then step each of the
+objective's optimizers on its loss in turn (VPCPM: the forward step, then the inverse step).
 
 Sampling, gathering, cropping and the conversion to the encoder's input dtype (on CPU) run in a background
 thread (numpy and torch release the GIL), so the model rarely waits for data; the fraction of wall time
@@ -262,12 +262,15 @@ class VPCPMPretrainer:
         return self.encoder
 
     def train_step(self, batch: dict[str, th.Tensor]) -> dict[str, float]:
-        """One iteration on a prepared host batch: every optimizer step in order, then the EMA updates."""
+        """One iteration on a prepared host batch: the EMA updates when this iteration is one of every
+        ``objective.target_update_interval`` (the authors' order: before the optimizer steps), then every
+        optimizer step in order."""
         tensors = self._to_device(batch)
+        if self.iteration % self.objective.target_update_interval == 0:
+            self.update_targets()
         metrics: dict[str, th.Tensor] = {}
         for step in self.objective.steps:
             metrics.update(self.optimizer_step(step, tensors))
-        self.update_targets()
         return {key: float(value) for key, value in metrics.items()}
 
     def optimizer_step(self, step: str, tensors: dict[str, th.Tensor]) -> dict[str, th.Tensor]:

@@ -5,11 +5,12 @@ cropping, device placement, autocast, ``backward``, optimizer steps, EMA updates
 checkpoints. One iteration of the trainer is::
 
     batch = crops of the sampled transitions, one per entry of ``objective.views``
+    (every ``objective.target_update_interval`` iterations, before the optimizer steps:)
+    for online, target, tau in objective.ema_pairs():
+        target <- (1 - tau) * target + tau * online
     for step in objective.steps:                # e.g. ("forward", "inverse") for VPCPM
         loss, metrics = objective.losses(step, batch)
         loss.backward(); optimizers[step].step()
-    for online, target, tau in objective.ema_pairs():
-        target <- (1 - tau) * target + tau * online
 
 so adding an objective means writing a subclass, never copying the loop.
 """
@@ -24,6 +25,7 @@ import torch as th
 import torch.nn.functional as F
 from torch import nn
 
+from sb3_vpcpm.precision import fp32_context
 from sb3_vpcpm.torch_layers import PixelEncoder
 
 #: Learning rates of the paper's pretraining stage (Section 5.1), by domain; every other domain uses 1e-3.
@@ -76,6 +78,8 @@ class Objective(nn.Module):
     #: Whether batches are transitions ``(s_t, a_t, s_t+1)`` or single frames (sampled uniformly over every
     #: stored frame, the last of each episode included; the batch then has no ``"actions"``).
     needs_transitions: ClassVar[bool] = True
+    #: Iterations between two EMA updates of :meth:`ema_pairs` (the authors' ``critic_target_update_freq``).
+    target_update_interval: int = 1
 
     def __init__(self, encoder: PixelEncoder, action_dim: int, n_classes: int = 1) -> None:
         super().__init__()
@@ -104,7 +108,9 @@ class Objective(nn.Module):
         raise NotImplementedError
 
     def ema_pairs(self) -> list[tuple[nn.Module, nn.Module, float]]:
-        """``(online, target, tau)`` triples that the trainer updates after every iteration."""
+        """``(online, target, tau)`` triples that the trainer updates every :attr:`target_update_interval`
+        iterations (at iterations ``0, k, 2k, ...``, before that iteration's optimizer steps, as in the authors'
+        code)."""
         return []
 
     @classmethod
@@ -120,6 +126,11 @@ class Objective(nn.Module):
     # Shared helpers
     def _record(self, **hyperparameters: Any) -> None:
         self._hyperparameters.update(hyperparameters)
+
+    def _set_target_update_interval(self, interval: int) -> None:
+        if not isinstance(interval, int) or isinstance(interval, bool) or interval < 1:
+            raise ValueError(f"target_update_interval must be an integer >= 1, got {interval!r}")
+        self.target_update_interval = interval
 
     def _make_target_encoder(self) -> PixelEncoder:
         """A momentum copy of the encoder that receives no gradient (CURL / RAD ``encoder_target``)."""
@@ -151,15 +162,21 @@ class BilinearSimilarity(nn.Module):
 
     def forward(self, anchors: th.Tensor, positives: th.Tensor) -> th.Tensor:
         """``(B, B)`` float32 logits, row ``i`` scoring anchor ``i`` against every positive, minus the row max
-        (a shift that leaves the softmax unchanged but keeps ``exp`` in range; no temperature)."""
-        logits = (anchors @ (self.W @ positives.T)).float()
-        return logits - logits.max(dim=1, keepdim=True).values.detach()
+        (a shift that leaves the softmax unchanged but keeps ``exp`` in range; no temperature).
+
+        Computed in float32 with autocast off, even inside a bf16 region: without a temperature the logits of
+        near-identical early features differ by less than bf16's spacing at their magnitude, so bf16 logits
+        tie and InfoNCE sits at chance for hundreds of iterations longer (METHOD.md, 2026-12-15)."""
+        with fp32_context(anchors.device):
+            logits = anchors.float() @ (self.W.float() @ positives.float().T)
+            return logits - logits.max(dim=1, keepdim=True).values.detach()
 
 
 def info_nce(logits: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
     """InfoNCE over the batch (positives on the diagonal): cross-entropy and top-1 accuracy."""
     labels = th.arange(logits.shape[0], device=logits.device)
-    loss = F.cross_entropy(logits.float(), labels)
+    with fp32_context(logits.device):
+        loss = F.cross_entropy(logits.float(), labels)
     top1 = (logits.detach().argmax(dim=1) == labels).float().mean()
     return loss, top1
 

@@ -29,22 +29,24 @@ class CURL(Objective):
     :param action_dim: unused (CURL ignores actions)
     :param n_classes: unused
     :param encoder_tau: EMA rate of the key encoder
+    :param target_update_interval: iterations between EMA updates of the key encoder (2, as CURL's code)
     """
 
     name = "curl"
     needs_transitions = False
 
     def __init__(self, encoder: PixelEncoder, action_dim: int, n_classes: int = 1, *,
-                 encoder_tau: float = 0.05) -> None:
+                 encoder_tau: float = 0.05, target_update_interval: int = 2) -> None:
         super().__init__(encoder, action_dim, n_classes)
         if not 0.0 < encoder_tau <= 1.0:
             raise ValueError(f"encoder_tau must be in (0, 1], got {encoder_tau}")
         self.encoder_tau = encoder_tau
+        self._set_target_update_interval(target_update_interval)
         self.views = {"query": View("obs"), "key": View("obs")}
         self.steps = ("curl",)
         self.target_encoder = self._make_target_encoder()
         self.similarity = BilinearSimilarity(encoder.features_dim)
-        self._record(encoder_tau=encoder_tau)
+        self._record(encoder_tau=encoder_tau, target_update_interval=target_update_interval)
 
     def param_groups(self, lr: float) -> dict[str, list[dict[str, Any]]]:
         params = list(self.encoder.parameters()) + list(self.similarity.parameters())

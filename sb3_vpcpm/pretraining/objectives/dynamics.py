@@ -27,6 +27,7 @@ import torch as th
 import torch.nn.functional as F
 from torch import nn
 
+from sb3_vpcpm.precision import fp32_context
 from sb3_vpcpm.pretraining.objectives.base import (
     Batch,
     BilinearSimilarity,
@@ -59,6 +60,8 @@ class DynamicsObjective(Objective):
     :param action_conditioned: feed the encoded action to the forward model (``False`` is ATC)
     :param target: ``"ema"`` or ``"online_detached"`` (where ``z_bar_t+1`` comes from)
     :param encoder_tau: EMA rate of the target encoder
+    :param target_update_interval: iterations between EMA updates of the target encoder (2: the authors'
+        ``critic_target_update_freq``)
     :param action_hidden_dim: width of the action encoder (its output size too)
     :param forward_hidden_dims: hidden widths of the forward model
     :param inverse_hidden_dims: hidden widths of the inverse model
@@ -75,6 +78,7 @@ class DynamicsObjective(Objective):
         action_conditioned: bool = True,
         target: str = "ema",
         encoder_tau: float = 0.05,
+        target_update_interval: int = 2,
         action_hidden_dim: int = 50,
         forward_hidden_dims: tuple[int, ...] | list[int] = (50, 50, 50),
         inverse_hidden_dims: tuple[int, ...] | list[int] = (1024, 1024, 1024),
@@ -90,6 +94,7 @@ class DynamicsObjective(Objective):
             raise ValueError(f"target must be one of {TARGETS}, got {target!r}")
         if not 0.0 < encoder_tau <= 1.0:
             raise ValueError(f"encoder_tau must be in (0, 1], got {encoder_tau}")
+        self._set_target_update_interval(target_update_interval)
         z_dim = encoder.features_dim
         self.forward_loss, self.inverse_loss = forward_loss, inverse_loss
         self.action_conditioned, self.target, self.encoder_tau = action_conditioned, target, encoder_tau
@@ -110,6 +115,7 @@ class DynamicsObjective(Objective):
         self._record(
             forward_loss=forward_loss, inverse_loss=inverse_loss, action_conditioned=action_conditioned,
             target=target, encoder_tau=encoder_tau if target == "ema" and forward_loss else None,
+            target_update_interval=target_update_interval if target == "ema" and forward_loss else None,
             action_hidden_dim=action_hidden_dim if forward_loss and action_conditioned else None,
             forward_hidden_dims=list(forward_hidden_dims) if forward_loss else None,
             inverse_hidden_dims=list(inverse_hidden_dims) if inverse_loss else None,
@@ -167,17 +173,18 @@ class DynamicsObjective(Objective):
             loss, top1 = info_nce(self.compute_logits(z_hat, z_bar))
             metrics["infonce/top1"] = top1
         else:
-            loss = F.mse_loss(z_hat.float(), z_bar.float())
+            with fp32_context(z_hat.device):
+                loss = F.mse_loss(z_hat.float(), z_bar.float())
         metrics["loss/forward"] = loss.detach()
         return loss, metrics
 
     def _inverse_losses(self, batch: Batch) -> tuple[th.Tensor, dict[str, th.Tensor]]:
         # Two calls rather than one on their concatenation: no copy of both batches.
         z_t, z_next = self.encoder(batch["obs"]), self.encoder(batch["next_obs"])
-        predicted = self.inverse_model(th.cat([z_t, z_next], dim=1)).float()
-        actions = batch["actions"].float()
-        error = (predicted - actions).abs()
-        loss = error.mean() if self.inverse_loss == "l1" else error.square().mean()
+        predicted = self.inverse_model(th.cat([z_t, z_next], dim=1))
+        with fp32_context(predicted.device):
+            error = (predicted.float() - batch["actions"].float()).abs()
+            loss = error.mean() if self.inverse_loss == "l1" else error.square().mean()
         metrics = {"loss/inverse": loss.detach(), "inverse/mae": error.detach().mean()}
         if self.forward_loss is None:
             metrics.update(feature_stats(z_t))
