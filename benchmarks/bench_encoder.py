@@ -21,7 +21,7 @@ from collections.abc import Callable
 import torch as th
 from _timing import time_calls  # benchmarks/ is on sys.path when a script runs
 
-from sb3_vpcpm.torch_layers import PixelEncoder
+from sb3_vpcpm.encoder import PixelEncoder
 
 
 def cpu_bf16_supported() -> bool:

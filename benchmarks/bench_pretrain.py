@@ -35,10 +35,10 @@ import numpy as np
 import torch as th
 
 from sb3_vpcpm.augmentations import random_crop
+from sb3_vpcpm.encoder import PixelEncoder
 from sb3_vpcpm.pretraining.dataset import load_dataset, write_dataset
 from sb3_vpcpm.pretraining.objectives import get_objective_class
 from sb3_vpcpm.pretraining.trainer import VPCPMPretrainer
-from sb3_vpcpm.torch_layers import PixelEncoder
 
 
 def synthetic_dataset(folder: Path, render_size: int, episodes: int, length: int, action_dim: int) -> Path:

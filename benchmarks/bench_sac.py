@@ -43,6 +43,7 @@ import numpy as np
 import torch as th
 from _timing import time_calls  # benchmarks/ is on sys.path when a script runs
 from gymnasium import spaces
+from sb3_vpcpm.hyperparams import paper_hyperparameters
 from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
@@ -50,7 +51,6 @@ from stable_baselines3.common.torch_layers import NatureCNN
 
 from sb3_vpcpm.algorithms import RAD, DrQ, PixelSAC
 from sb3_vpcpm.buffers import FeatureCacheReplayBuffer, PixelReplayBuffer
-from sb3_vpcpm.hyperparams import paper_hyperparameters
 from sb3_vpcpm.torch_layers import vpcpm_policy_kwargs
 
 SECTIONS = ("updates", "run", "memory")

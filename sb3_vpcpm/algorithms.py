@@ -19,7 +19,8 @@ needs and stock SAC does not:
   throws them away);
 - a frozen encoder with ``cache_features=True`` on the replay buffer skips the conv net in updates.
 
-:class:`RAD` and :class:`DrQ` set the paper's defaults (METHOD.md, Table 1).
+:class:`RAD` and :class:`DrQ` take the paper's settings (Table 1 of the paper, :mod:`sb3_vpcpm.settings`)
+for the env's domain.
 """
 
 from __future__ import annotations
@@ -30,28 +31,37 @@ import numpy as np
 import torch as th
 import torch.nn.functional as F
 from stable_baselines3 import SAC
+from stable_baselines3.common.base_class import maybe_make_env
 from stable_baselines3.common.preprocessing import preprocess_obs
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
 
 from sb3_vpcpm.augmentations import random_crop, random_shift
 from sb3_vpcpm.buffers import FeatureCacheReplayBuffer, PixelReplayBuffer
+from sb3_vpcpm.envs import pixel_spec_of
 from sb3_vpcpm.policies import RADSACPolicy
 from sb3_vpcpm.precision import autocast_context, resolve_precision
+from sb3_vpcpm.settings import AgentSettings, paper_settings
+
+#: Augmentations drawn in the update: RAD's random crop, DrQ's random shift, or none.
+AUGMENTATIONS = ("crop", "shift", "none")
 
 
 class PixelSAC(SAC):
     """SAC from pixels with RAD/DrQ-style updates (see the module docstring).
 
-    Arguments are SAC's (same names and meaning), plus:
+    Arguments are SAC's (same names and meaning), plus the ones below. Every argument that defaults to None
+    takes the paper's value (Table 1, :func:`sb3_vpcpm.settings.paper_settings`) for the env's domain and
+    this class's algorithm (:attr:`paper_algo`); ``model.settings`` holds the effective values. The policy's
+    ``encoder_tau``, ``net_arch`` and ``log_std_bounds`` come from there too unless ``policy_kwargs`` sets them.
 
     :param actor_update_interval: gradient steps between actor (and temperature) updates
     :param n_target_augmentations: K, augmented next observations the target is averaged over
     :param n_q_augmentations: M, augmented observations the Q loss is averaged over
-    :param augmentation: ``"crop"`` (RAD), ``"shift"`` (DrQ) or None; every view is drawn here, on the
+    :param augmentation: ``"crop"`` (RAD), ``"shift"`` (DrQ) or ``"none"``; every view is drawn here, on the
         device, from the raw frames the replay buffer returns (the buffer itself is set to ``augmentation=None``)
     :param crop_size: output size of ``"crop"`` (84 in the paper, from 100x100 renders)
     :param pad: padding of ``"shift"`` (4 in the paper)
-    :param ent_coef_lr: learning rate of the temperature (None: ``learning_rate``)
+    :param ent_coef_lr: learning rate of the temperature
     :param ent_coef_betas: Adam betas of the temperature optimizer
     :param encoder_precision: ``"auto"`` (bf16 autocast for the encoder on CUDA or bf16-capable CPUs),
         ``"bf16"`` or ``"fp32"``
@@ -65,52 +75,73 @@ class PixelSAC(SAC):
 
     policy_aliases: ClassVar[dict[str, type]] = {"RADSACPolicy": RADSACPolicy, "CnnPolicy": RADSACPolicy}
     policy: RADSACPolicy
+    #: Whose paper settings fill the arguments left as None.
+    paper_algo: ClassVar[str] = "rad"
 
     def __init__(
         self,
         policy: str | type[RADSACPolicy],
         env: GymEnv | str,
-        learning_rate: float | Schedule = 1e-3,
-        buffer_size: int = 100_000,
-        learning_starts: int = 1000,
-        batch_size: int = 512,
-        tau: float = 0.01,
-        gamma: float = 0.99,
+        learning_rate: float | Schedule | None = None,
+        buffer_size: int | None = None,
+        learning_starts: int | None = None,
+        batch_size: int | None = None,
+        tau: float | None = None,
+        gamma: float | None = None,
         train_freq: int | tuple[int, str] = 1,
         gradient_steps: int = 1,
         replay_buffer_class: type[PixelReplayBuffer] | None = None,
         replay_buffer_kwargs: dict[str, Any] | None = None,
-        ent_coef: str | float = "auto_0.1",
-        target_update_interval: int = 2,
+        ent_coef: str | float | None = None,
+        target_update_interval: int | None = None,
         target_entropy: str | float = "auto",
-        actor_update_interval: int = 2,
-        n_target_augmentations: int = 1,
-        n_q_augmentations: int = 1,
-        augmentation: str | None = "crop",
-        crop_size: int = 84,
-        pad: int = 4,
-        ent_coef_lr: float | None = 1e-4,
-        ent_coef_betas: tuple[float, float] = (0.5, 0.999),
+        actor_update_interval: int | None = None,
+        n_target_augmentations: int | None = None,
+        n_q_augmentations: int | None = None,
+        augmentation: str | None = None,
+        crop_size: int | None = None,
+        pad: int | None = None,
+        ent_coef_lr: float | None = None,
+        ent_coef_betas: tuple[float, float] | None = None,
         encoder_precision: str = "auto",
         head_precision: str = "fp32",
         cache_features: bool = False,
         n_cached_views: int = 4,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
         **kwargs: Any,
     ) -> None:
         if kwargs.get("use_sde"):
             raise ValueError(f"{type(self).__name__} does not support use_sde; drop it.")
-        if actor_update_interval < 1 or n_target_augmentations < 1 or n_q_augmentations < 1:
+        env = maybe_make_env(env, verbose)
+        spec = pixel_spec_of(env)
+        given = dict(learning_rate=learning_rate, buffer_size=buffer_size, learning_starts=learning_starts,
+                     batch_size=batch_size, tau=tau, gamma=gamma, ent_coef=ent_coef,
+                     target_update_interval=target_update_interval, actor_update_interval=actor_update_interval,
+                     n_target_augmentations=n_target_augmentations, n_q_augmentations=n_q_augmentations,
+                     augmentation=augmentation, crop_size=crop_size, pad=pad, ent_coef_lr=ent_coef_lr,
+                     ent_coef_betas=ent_coef_betas)
+        policy_kwargs = dict(policy_kwargs or {})
+        given.update({key: policy_kwargs[key] for key in AgentSettings.names("policy") if key in policy_kwargs})
+        if spec is not None:
+            given.update(image_size=spec.image_size, frame_stack=spec.frame_stack, action_repeat=spec.action_repeat)
+        settings = paper_settings(None if spec is None else spec.domain, self.paper_algo).replace(
+            **{key: value for key, value in given.items() if value is not None})
+        #: The effective settings: the paper's (Table 1) for the env's domain, with every explicit argument applied.
+        self.settings = settings
+        policy_kwargs = {**settings.policy_kwargs(), **policy_kwargs}
+        if settings.actor_update_interval < 1 or settings.n_target_augmentations < 1 or settings.n_q_augmentations < 1:
             raise ValueError("actor_update_interval, n_target_augmentations and n_q_augmentations must be >= 1")
-        if augmentation not in ("crop", "shift", None):
-            raise ValueError(f"augmentation must be 'crop', 'shift' or None, got {augmentation!r}")
-        self.actor_update_interval = actor_update_interval
-        self.n_target_augmentations = n_target_augmentations
-        self.n_q_augmentations = n_q_augmentations
-        self.augmentation = augmentation
-        self.crop_size = crop_size
-        self.pad = pad
-        self.ent_coef_lr = ent_coef_lr
-        self.ent_coef_betas = tuple(ent_coef_betas)
+        if settings.augmentation not in AUGMENTATIONS:
+            raise ValueError(f"augmentation must be one of {AUGMENTATIONS}, got {settings.augmentation!r}")
+        self.actor_update_interval = settings.actor_update_interval
+        self.n_target_augmentations = settings.n_target_augmentations
+        self.n_q_augmentations = settings.n_q_augmentations
+        self.augmentation = settings.augmentation
+        self.crop_size = settings.crop_size
+        self.pad = settings.pad
+        self.ent_coef_lr = settings.ent_coef_lr
+        self.ent_coef_betas = tuple(settings.ent_coef_betas)
         self.encoder_precision = encoder_precision
         self.head_precision = head_precision
         self.cache_features = cache_features
@@ -126,19 +157,21 @@ class PixelSAC(SAC):
         super().__init__(
             policy,
             env,
-            learning_rate=learning_rate,
-            buffer_size=buffer_size,
-            learning_starts=learning_starts,
-            batch_size=batch_size,
-            tau=tau,
-            gamma=gamma,
+            learning_rate=settings.learning_rate,
+            buffer_size=settings.buffer_size,
+            learning_starts=settings.learning_starts,
+            batch_size=settings.batch_size,
+            tau=settings.tau,
+            gamma=settings.gamma,
             train_freq=train_freq,
             gradient_steps=gradient_steps,
             replay_buffer_class=replay_buffer_class,
             replay_buffer_kwargs=buffer_kwargs,
-            ent_coef=ent_coef,
-            target_update_interval=target_update_interval,
+            ent_coef=settings.ent_coef,
+            target_update_interval=settings.target_update_interval,
             target_entropy=target_entropy,
+            policy_kwargs=policy_kwargs,
+            verbose=verbose,
             **kwargs,
         )
 
@@ -150,8 +183,7 @@ class PixelSAC(SAC):
                 f"{type(self.policy).__name__}; pass policy='RADSACPolicy'."
             )
         if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
-            lr = self.ent_coef_lr if self.ent_coef_lr is not None else self.lr_schedule(1)
-            self.ent_coef_optimizer = th.optim.Adam([self.log_ent_coef], lr=lr, betas=self.ent_coef_betas)
+            self.ent_coef_optimizer = th.optim.Adam([self.log_ent_coef], lr=self.ent_coef_lr, betas=self.ent_coef_betas)
         self._bf16 = resolve_precision(self.encoder_precision, self.device) == "bf16"
         self._heads_bf16 = resolve_precision(self.head_precision, self.device) == "bf16"
         self._channels_last = self.device.type == "cpu" or self._bf16
@@ -196,7 +228,7 @@ class PixelSAC(SAC):
             return random_crop(observations, self.crop_size)
         if self.augmentation == "shift":
             return random_shift(observations, self.pad)
-        return observations
+        return observations  # "none"
 
     def _head(self, mlp: th.nn.Sequential, inputs: th.Tensor) -> th.Tensor:
         """An MLP head: its hidden layers under bf16 autocast with ``head_precision="bf16"``, the output layer
@@ -324,19 +356,14 @@ class PixelSAC(SAC):
 
 
 class RAD(PixelSAC):
-    """RAD (Laskin et al. 2020): SAC + random crop (100 -> 84), K = M = 1. Defaults: METHOD.md Table 1."""
+    """RAD (Laskin et al. 2020): SAC + random crop (100 -> 84), K = M = 1, with the paper's settings (Table 1)
+    for the env's domain."""
 
-    def __init__(self, policy: str | type[RADSACPolicy], env: GymEnv | str, **kwargs: Any) -> None:
-        kwargs.setdefault("augmentation", "crop")
-        super().__init__(policy, env, **kwargs)
+    paper_algo = "rad"
 
 
 class DrQ(PixelSAC):
     """DrQ (Kostrikov et al. 2020): SAC + random shift (pad 4), target over K = 2 and Q loss over M = 2
-    augmentations. Defaults: METHOD.md Table 1."""
+    augmentations, with the paper's settings (Table 1) for the env's domain."""
 
-    def __init__(self, policy: str | type[RADSACPolicy], env: GymEnv | str, **kwargs: Any) -> None:
-        kwargs.setdefault("augmentation", "shift")
-        kwargs.setdefault("n_target_augmentations", 2)
-        kwargs.setdefault("n_q_augmentations", 2)
-        super().__init__(policy, env, **kwargs)
+    paper_algo = "drq"

@@ -9,19 +9,21 @@ An artifact is a folder a person can read::
 
 No pickle anywhere: weights are read with ``safetensors.torch.load`` only, and every file is verified
 (format keys, sha256, tensor names, shapes and dtypes) before an encoder is returned.
+
+This module reads and writes local folders. An *encoder spec* is a folder or ``"hub:ORG/NAME@REV"``:
+:mod:`sb3_vpcpm.hub` resolves hub specs to a folder in the Hugging Face cache, and its
+:func:`~sb3_vpcpm.hub.load_encoder` (``sb3_vpcpm.load_encoder``) takes either.
 """
 
 from __future__ import annotations
 
 import hashlib
-import importlib
-import importlib.util
 import json
 import os
 import shutil
 import tempfile
 import warnings
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -30,10 +32,10 @@ from gymnasium import spaces
 from safetensors.torch import load as load_safetensors
 from safetensors.torch import save as save_safetensors
 
+from sb3_vpcpm.encoder import PixelEncoder
 from sb3_vpcpm.fileio import fsync_dir as _fsync_dir
 from sb3_vpcpm.fileio import fsync_write as _fsync_write
 from sb3_vpcpm.fileio import swap_in as _swap_in
-from sb3_vpcpm.torch_layers import PixelEncoder
 from sb3_vpcpm.version import __version__
 
 WEIGHTS_NAME = "encoder.safetensors"
@@ -47,36 +49,32 @@ HUB_PREFIX = "hub:"
 _DTYPES = {"float32": th.float32, "float16": th.float16}
 
 
-def resolve_encoder_path(spec: str | os.PathLike[str]) -> Path:
-    """Turn an encoder spec into the local folder of the artifact.
+def artifact_folder(path: str | os.PathLike[str]) -> Path:
+    """The absolute path of a local artifact folder.
 
-    Every path given as ``encoder=`` goes through here. ``"hub:ORG/NAME@REV"`` specs are resolved by
-    :mod:`sb3_vpcpm.hub` (``sb3_vpcpm.hub.resolve(spec)``) when that module is part of the package.
-
-    :param spec: artifact folder (or its ``encoder.safetensors`` / ``config.json``), or a ``hub:`` spec
-    :return: absolute path of the artifact folder
+    :param path: artifact folder, or its ``encoder.safetensors`` / ``config.json``
+    :raises ValueError: a hub spec (resolve it with :func:`sb3_vpcpm.hub.resolve_encoder_path`), or a file
+    :raises FileNotFoundError: nothing at ``path``
     """
-    text = os.fspath(spec)
+    text = os.fspath(path)
     if text.startswith(HUB_PREFIX):
-        if importlib.util.find_spec("sb3_vpcpm.hub") is None:
-            raise ValueError(
-                f"Cannot resolve {text!r}: 'hub:' specs are resolved by the sb3_vpcpm.hub module, which this "
-                "version of sb3_vpcpm does not include. Download the artifact folder and pass its local path."
-            )
-        return Path(importlib.import_module("sb3_vpcpm.hub").resolve(text))
-    path = Path(text).expanduser()
-    if path.is_file() and path.name in (WEIGHTS_NAME, CONFIG_NAME):
-        path = path.parent
-    if not path.exists():
+        raise ValueError(
+            f"{text!r} is a hub spec and sb3_vpcpm.artifacts reads local folders: use sb3_vpcpm.load_encoder "
+            "(sb3_vpcpm.hub.load_encoder), which downloads it, or sb3_vpcpm.hub.resolve_encoder_path."
+        )
+    folder = Path(text).expanduser()
+    if folder.is_file() and folder.name in (WEIGHTS_NAME, CONFIG_NAME):
+        folder = folder.parent
+    if not folder.exists():
         raise FileNotFoundError(
-            f"No encoder artifact at {path}: expected a folder holding {WEIGHTS_NAME} and {CONFIG_NAME} "
+            f"No encoder artifact at {folder}: expected a folder holding {WEIGHTS_NAME} and {CONFIG_NAME} "
             "(written by `sb3-vpcpm pretrain` or sb3_vpcpm.artifacts.save_encoder)."
         )
-    if not path.is_dir():
+    if not folder.is_dir():
         raise ValueError(
-            f"{path} is a file; pass the artifact folder that holds {WEIGHTS_NAME} and {CONFIG_NAME}."
+            f"{folder} is a file; pass the artifact folder that holds {WEIGHTS_NAME} and {CONFIG_NAME}."
         )
-    return path.resolve()
+    return folder.resolve()
 
 
 def _check_overwritable(path: Path, overwrite: bool) -> None:
@@ -127,7 +125,7 @@ def save_encoder(
     path: str | os.PathLike[str],
     config: Mapping[str, Any] | None = None,
     *,
-    model_card: str | None = None,
+    model_card: str | Callable[[dict[str, Any]], str] | None = None,
     dtype: th.dtype = th.float32,
     overwrite: bool = True,
 ) -> Path:
@@ -142,7 +140,8 @@ def save_encoder(
         ``iterations``, ``device``, ``precision``, ...); the keys save_encoder knows (architecture,
         image_size, frame_stack, package_version, weights_sha256, weights_dtype, format, format_version)
         are filled in
-    :param model_card: text of an optional ``README.md``
+    :param model_card: text of an optional ``README.md``, or a function of the complete config that returns it
+        (:func:`sb3_vpcpm.cards.card_text` renders one)
     :param dtype: ``th.float32`` or ``th.float16`` (halves the size; loading casts back to float32)
     :param overwrite: replace an existing artifact at ``path``; if False it raises ``FileExistsError``
     :return: the artifact folder
@@ -166,6 +165,8 @@ def save_encoder(
     try:
         _fsync_write(staging / WEIGHTS_NAME, weights)
         _fsync_write(staging / CONFIG_NAME, config_text.encode())
+        if callable(model_card):
+            model_card = model_card(json.loads(config_text))
         if model_card is not None:
             _fsync_write(staging / MODEL_CARD_NAME, model_card.encode())
         _fsync_dir(staging)
@@ -180,10 +181,10 @@ def save_encoder(
 def read_encoder_config(path: str | os.PathLike[str]) -> dict[str, Any]:
     """Read and validate the ``config.json`` of an artifact, without touching the weights.
 
-    :param path: artifact folder or spec (see :func:`resolve_encoder_path`)
+    :param path: artifact folder (see :func:`artifact_folder`)
     :return: the config dict
     """
-    config_path = resolve_encoder_path(path) / CONFIG_NAME
+    config_path = artifact_folder(path) / CONFIG_NAME
     if not config_path.is_file():
         raise FileNotFoundError(f"{config_path} is missing: the folder is not an encoder artifact.")
     try:
@@ -273,10 +274,10 @@ def load_encoder(path: str | os.PathLike[str]) -> tuple[PixelEncoder, dict[str, 
     weights go into a fresh :class:`PixelEncoder` with ``strict=True``: either the whole encoder loads or
     an error is raised.
 
-    :param path: artifact folder or spec (see :func:`resolve_encoder_path`)
+    :param path: artifact folder (see :func:`artifact_folder`; hub specs: :func:`sb3_vpcpm.hub.load_encoder`)
     :return: the encoder (float32, CPU) and the config dict
     """
-    folder = resolve_encoder_path(path)
+    folder = artifact_folder(path)
     config = read_encoder_config(folder)
     weights_path = folder / WEIGHTS_NAME
     if not weights_path.is_file():

@@ -9,26 +9,23 @@ from __future__ import annotations
 
 import csv
 import os
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.evaluation import evaluate_policy
-from stable_baselines3.common.vec_env import VecEnv
+
+from sb3_vpcpm.envs import pixel_spec_of
+from sb3_vpcpm.progress import progress_bar
 
 EVAL_FIELDS = ("env_steps", "agent_steps", "mean", "std")
 
 
 def action_repeat_of(env: Any) -> int:
     """Action repeat of a DMC pixel env or VecEnv (1 for envs without a ``pixel_spec``)."""
-    if isinstance(env, VecEnv):
-        try:
-            spec = env.get_attr("pixel_spec", indices=[0])[0]
-        except AttributeError:
-            return 1
-    else:
-        spec = getattr(getattr(env, "unwrapped", env), "pixel_spec", None)
+    spec = pixel_spec_of(env)
     return 1 if spec is None else int(spec.action_repeat)
 
 
@@ -156,4 +153,64 @@ class PaperEvalCallback(BaseCallback):
             self.logger.record("eval/std_return", float(returns.std()))
             self.logger.record("eval/env_steps", self.env_steps())
         if self.verbose:
-            print(f"eval @ {self.env_steps()} env steps: {self.last_mean:.1f} ± {returns.std():.1f}")
+            print(f"eval at {self.env_steps():,} env steps: {self.last_mean:.1f} ± {returns.std():.1f} "
+                  f"over {len(returns)} episodes", flush=True)
+
+
+class ProgressCallback(BaseCallback):
+    """Training progress in environment steps (see :func:`sb3_vpcpm.progress.progress_bar`): a bar on a
+    terminal, one line every 5% in a log file.
+
+    :param total_env_steps: environment steps at the end of training
+    :param desc: label of the bar
+    :param action_repeat: action repeat of the training env; None reads it from the training env
+    """
+
+    def __init__(self, total_env_steps: int, desc: str = "train", action_repeat: int | None = None) -> None:
+        super().__init__()
+        self.total_env_steps, self.desc, self.action_repeat = total_env_steps, desc, action_repeat
+        self._bar: Any = None
+        self._shown = 0
+
+    def _on_training_start(self) -> None:
+        if self.action_repeat is None:
+            self.action_repeat = action_repeat_of(self.training_env)
+        self._shown = int(self.model.num_timesteps) * self.action_repeat
+        self._bar = progress_bar(self.total_env_steps, self._shown, desc=self.desc, unit="env steps")
+
+    def _on_step(self) -> bool:
+        env_steps = min(int(self.model.num_timesteps) * int(self.action_repeat or 1), self.total_env_steps)
+        self._bar.update(env_steps - self._shown)
+        self._shown = env_steps
+        return True
+
+    def _on_training_end(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+
+
+class CheckpointCallback(BaseCallback):
+    """Every ``every`` environment steps, call ``save(model, folder)`` (e.g. an atomic checkpoint writer).
+
+    :param folder: where the checkpoint goes
+    :param every: environment steps between checkpoints
+    :param action_repeat: action repeat of the training env
+    :param save: ``save(model, folder)``, which must leave the previous checkpoint intact if it fails
+    """
+
+    def __init__(self, folder: str | os.PathLike[str], every: int, action_repeat: int,
+                 save: Callable[[Any, Path], None]) -> None:
+        super().__init__()
+        if every < 1:
+            raise ValueError(f"every must be >= 1 environment step, got {every}")
+        self.folder, self.every, self.action_repeat, self.save = Path(folder), every, action_repeat, save
+        self._next = every
+
+    def _init_callback(self) -> None:
+        self._next = (self.model.num_timesteps * self.action_repeat // self.every + 1) * self.every
+
+    def _on_step(self) -> bool:
+        if self.model.num_timesteps * self.action_repeat >= self._next:
+            self.save(self.model, self.folder)
+            self._next += self.every
+        return True

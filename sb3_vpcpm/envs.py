@@ -19,6 +19,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from sb3_vpcpm.settings import default_action_repeat
+
 #: The six DMC tasks of the paper (PlaNet benchmark), ``(domain, task)``.
 PAPER_TASKS: tuple[tuple[str, str], ...] = (
     ("cartpole", "swingup"),
@@ -55,9 +57,6 @@ SUITE_TASKS: tuple[tuple[str, str], ...] = (
     ("walker", "run"), ("walker", "stand"), ("walker", "walk"),
 )
 
-#: Action repeat of the paper (Table 1); every other domain uses 4.
-_ACTION_REPEAT = {"finger": 2, "walker": 2, "cartpole": 8}
-DEFAULT_ACTION_REPEAT = 4
 #: Camera 0 for the paper's domains; quadruped's useful view is camera 2.
 _CAMERA_ID = {"quadruped": 2}
 RENDER_PROFILES = ("paper", "fast")
@@ -68,11 +67,6 @@ _GL_PACKAGES = (
     "  OSMesa (pure software):                   apt-get install libosmesa6               -> MUJOCO_GL=osmesa\n"
     "On Ubuntu/Debian the Mesa packages are libegl-mesa0 / libosmesa6."
 )
-
-
-def default_action_repeat(domain: str) -> int:
-    """The paper's action repeat for a domain (Table 1): 2 finger and walker, 8 cartpole, 4 otherwise."""
-    return _ACTION_REPEAT.get(domain, DEFAULT_ACTION_REPEAT)
 
 
 def default_camera_id(domain: str) -> int:
@@ -118,6 +112,20 @@ class PixelSpec:
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+
+def pixel_spec_of(env: Any) -> PixelSpec | None:
+    """The :class:`PixelSpec` of a DMC pixel env, a wrapped one or an SB3 ``VecEnv`` of them (None otherwise)."""
+    from stable_baselines3.common.vec_env import VecEnv
+
+    if isinstance(env, VecEnv):
+        try:
+            spec = env.get_attr("pixel_spec", indices=[0])[0]
+        except AttributeError:
+            return None
+    else:
+        spec = getattr(getattr(env, "unwrapped", env), "pixel_spec", None)
+    return spec if isinstance(spec, PixelSpec) else None
 
 
 def select_gl_backend() -> None:
@@ -388,3 +396,36 @@ def register_envs() -> None:
             disable_env_checker=False,
         )
 
+
+def check_env(task: str, steps: int = 200, *, image_size: int = 84, render_profile: str = "fast",
+              seed: int = 0) -> dict[str, Any]:
+    """Smoke-test a DMC pixel env (``sb3-vpcpm check-env``): random actions, speed, episode returns.
+
+    :param task: ``DOMAIN-TASK``
+    :param steps: agent steps with uniform random actions
+    :param image_size: rendered size
+    :param render_profile: ``"paper"`` or ``"fast"``
+    :param seed: seed of the env and of the actions
+    :return: ``{"observation": last observation, "pixel_spec": dict, "steps_per_s": float, "returns": [...]}``
+    """
+    import time
+
+    domain, task_name = parse_task(task)
+    env = make_dmc_env(domain, task_name, seed=seed, image_size=image_size, render_profile=render_profile)
+    try:
+        env.action_space.seed(seed)
+        obs, _ = env.reset(seed=seed)
+        returns, total, start = [], 0.0, time.perf_counter()
+        for _ in range(steps):
+            obs, reward, terminated, truncated, _ = env.step(env.action_space.sample())
+            total += float(reward)
+            if terminated or truncated:
+                returns.append(total)
+                total = 0.0
+                obs, _ = env.reset()
+        elapsed = time.perf_counter() - start
+        return {"observation": obs, "pixel_spec": env.unwrapped.pixel_spec.to_dict(),
+                "action_shape": env.action_space.shape, "steps_per_s": steps / elapsed if elapsed else 0.0,
+                "returns": returns}
+    finally:
+        env.close()

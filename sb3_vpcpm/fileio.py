@@ -42,6 +42,22 @@ def fsync_write(path: str | os.PathLike[str], data: bytes) -> None:
         os.fsync(file.fileno())
 
 
+def fsync_tree(folder: str | os.PathLike[str]) -> None:
+    """fsync every file under ``folder`` and every folder in it (before the folder is renamed into place)."""
+    for root, _, files in os.walk(folder):
+        for name in files:
+            with open(os.path.join(root, name), "rb") as file:
+                os.fsync(file.fileno())
+        fsync_dir(root)
+
+
+def staging_dir(path: str | os.PathLike[str]) -> Path:
+    """A fresh hidden folder next to ``path`` to build its replacement in (then :func:`swap_in`)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
+
+
 def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
     """Write ``data`` to ``path`` atomically; the temporary file starts with a dot and ends with ``.tmp``."""
     path = Path(path)

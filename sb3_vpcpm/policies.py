@@ -17,6 +17,7 @@ from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.sac.policies import LOG_STD_MAX, LOG_STD_MIN, Actor, SACPolicy
 from torch import nn
 
+from sb3_vpcpm.settings import ENCODER_TAU, LOG_STD_BOUNDS, NET_ARCH
 from sb3_vpcpm.torch_layers import VPCPMExtractor
 
 
@@ -147,8 +148,8 @@ class RADSACPolicy(SACPolicy):
     applies ``tau`` to every critic parameter, encoder included; algorithms of this package call
     :meth:`soft_update_targets` instead.
 
-    :param encoder_tau: soft update coefficient of the target encoder
-    :param log_std_bounds: see :class:`RADActor` (None: SB3's clamp)
+    :param encoder_tau: soft update coefficient of the target encoder (default RAD's, 0.05)
+    :param log_std_bounds: see :class:`RADActor`; default the paper's ``(-10, 2)``, None for SB3's clamp
     :param net_arch: hidden layers of actor and critic; default ``[1024, 1024]`` (the paper's)
     :param features_extractor_class: default :class:`~sb3_vpcpm.torch_layers.VPCPMExtractor`
     :param share_features_extractor: must stay False (the sharing here is RAD's, not SB3's)
@@ -171,8 +172,8 @@ class RADSACPolicy(SACPolicy):
         features_extractor_class: type[BaseFeaturesExtractor] = VPCPMExtractor,
         features_extractor_kwargs: dict[str, Any] | None = None,
         share_features_extractor: bool = False,
-        encoder_tau: float = 0.05,
-        log_std_bounds: tuple[float, float] | None = None,
+        encoder_tau: float = ENCODER_TAU["rad"],
+        log_std_bounds: tuple[float, float] | None = LOG_STD_BOUNDS,
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
         **kwargs: Any,
@@ -191,7 +192,7 @@ class RADSACPolicy(SACPolicy):
             observation_space,
             action_space,
             lr_schedule,
-            net_arch=[1024, 1024] if net_arch is None else net_arch,
+            net_arch=list(NET_ARCH) if net_arch is None else net_arch,
             features_extractor_class=features_extractor_class,
             features_extractor_kwargs=features_extractor_kwargs,
             share_features_extractor=False,

@@ -1,59 +1,84 @@
-"""rl-baselines3-zoo hyperparameters for the paper's six tasks (used by the files in ``zoo_configs/``).
+"""rl-baselines3-zoo with the paper's algorithms: RAD and DrQ as zoo algorithms, and their hyperparameters.
 
-rl-zoo3 runs SB3's own algorithms (``--algo sac``), so a zoo run is SAC + :class:`RADSACPolicy` +
-:class:`PixelReplayBuffer` with the paper's Table 1 numbers where SAC has them. What stock SAC cannot do
-(actor updates every 2 steps, a separate encoder tau, DrQ's K/M averaging, the temperature's own learning
-rate) needs ``sb3-vpcpm train``, which uses :class:`~sb3_vpcpm.algorithms.RAD` / ``DrQ``.
+``sb3-vpcpm zoo ARGS`` is ``python -m rl_zoo3.train ARGS`` with ``rad`` and ``drq`` added to the zoo's
+algorithms (:func:`register_zoo_algos`), so that a zoo run is the same update as ``sb3-vpcpm train``::
+
+    sb3-vpcpm zoo --algo rad --env VPCPM/cartpole-swingup-v0 --gym-packages sb3_vpcpm \\
+        -conf zoo_configs/rad_pretrained.py
+
+The configs in ``zoo_configs/`` come from :func:`zoo_hyperparams`, which spells out every setting of
+:func:`sb3_vpcpm.settings.paper_settings` (so the zoo prints them all).
 """
 
 from __future__ import annotations
 
+import sys
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from sb3_vpcpm.buffers import PixelReplayBuffer
+from sb3_vpcpm.algorithms import RAD, DrQ
+from sb3_vpcpm.artifacts import CONFIG_NAME, read_encoder_config
 from sb3_vpcpm.envs import PAPER_TASKS, env_id
-from sb3_vpcpm.hyperparams import paper_hyperparameters
+from sb3_vpcpm.settings import paper_settings
 from sb3_vpcpm.torch_layers import vpcpm_policy_kwargs
 
-#: SAC's arguments among the paper's algorithm settings.
-_SAC_KEYS = ("learning_rate", "buffer_size", "learning_starts", "batch_size", "gamma", "tau",
-             "target_update_interval", "ent_coef")
+ZOO_ALGOS = {"rad": RAD, "drq": DrQ}
 
 
 def zoo_hyperparams(algo: str, models_dir: str | Path | None = None, freeze: bool = True,
                     n_timesteps: int = 100_000) -> dict[str, dict[str, Any]]:
-    """``hyperparams`` of an rl-zoo3 Python config, keyed by ``VPCPM/<domain>-<task>-v0``.
+    """``hyperparams`` of an rl-zoo3 Python config for ``--algo rad|drq``, keyed by ``VPCPM/<domain>-<task>-v0``.
 
     :param algo: ``"rad"`` (crop 100 -> 84) or ``"drq"`` (shift, pad 4)
-    :param models_dir: folder of encoder artifacts named ``<domain>-<task>`` (pretrained), or None (scratch);
-        tasks without an artifact there are left out
-    :param freeze: keep pretrained encoders frozen
+    :param models_dir: folder of encoder artifacts named ``<domain>-<task>`` (pretrained), or None (scratch,
+        encoder fine-tuned); tasks without an artifact there are left out
+    :param freeze: keep pretrained encoders frozen (their features cached in the replay buffer)
     :param n_timesteps: **environment** steps; converted to agent steps with each task's action repeat
     """
     out: dict[str, dict[str, Any]] = {}
     for domain, task in PAPER_TASKS:
-        hp = paper_hyperparameters(domain, algo)
-        encoder = None
+        settings = paper_settings(domain, algo)
+        env_kwargs = settings.env_kwargs()
+        encoder, frozen = None, False
         if models_dir is not None:
             encoder = Path(models_dir) / f"{domain}-{task}"
-            if not (encoder / "config.json").exists():
+            if not (encoder / CONFIG_NAME).exists():
                 continue
-        policy = {k: v for k, v in hp["policy"].items() if k in ("encoder_tau", "net_arch")}
-        extractor = {"image_size": 84} if encoder is None else {}
-        buffer_kwargs: dict[str, Any] = {"augmentation": hp["algo"]["augmentation"]}
-        if hp["algo"]["augmentation"] == "crop":
-            buffer_kwargs["image_size"] = hp["algo"]["crop_size"]
+            frozen = freeze
+            env_kwargs["render_profile"] = read_encoder_config(encoder)["pixel_spec"]["render_profile"]
+        extractor = {"image_size": settings.crop_size} if encoder is None and settings.augmentation == "crop" else {}
         out[env_id(domain, task)] = {
-            "policy": "sb3_vpcpm.policies.RADSACPolicy",
-            "n_timesteps": n_timesteps // hp["env"]["action_repeat"],
-            "env_kwargs": dict(hp["env"]),
-            **{k: hp["algo"][k] for k in _SAC_KEYS},
-            "replay_buffer_class": PixelReplayBuffer,
-            "replay_buffer_kwargs": buffer_kwargs,
+            "policy": "RADSACPolicy",
+            "n_timesteps": n_timesteps // settings.action_repeat,
+            "env_kwargs": env_kwargs,
+            **settings.algo_kwargs(),
+            "cache_features": frozen,
             "policy_kwargs": vpcpm_policy_kwargs(
-                None if encoder is None else str(encoder), freeze=freeze,
-                features_extractor_kwargs=extractor, **policy,
+                None if encoder is None else str(encoder), freeze=frozen,
+                features_extractor_kwargs=extractor, **settings.policy_kwargs(),
             ),
         }
     return out
+
+
+def register_zoo_algos() -> None:
+    """Add ``rad`` and ``drq`` to rl-zoo3's algorithms (``rl_zoo3.ALGOS``); idempotent."""
+    try:
+        from rl_zoo3.utils import ALGOS
+    except ImportError as exc:
+        raise ImportError("sb3-vpcpm zoo needs rl-zoo3: pip install rl_zoo3") from exc
+    ALGOS.update(ZOO_ALGOS)
+
+
+def zoo_train(args: Sequence[str]) -> None:
+    """Run rl-zoo3's training (``python -m rl_zoo3.train``) with ``args``, RAD and DrQ registered."""
+    register_zoo_algos()
+    from rl_zoo3.train import train
+
+    argv = sys.argv
+    sys.argv = ["rl_zoo3.train", *args]
+    try:
+        train()
+    finally:
+        sys.argv = argv

@@ -34,5 +34,5 @@ cp -r "$work" "$out.tmp"
 rm -rf "$out"
 mv "$out.tmp" "$out"
 # The card's "Use it" / "How it was built" sections and the folder's row in models/README.md.
-python "$(dirname "$0")/model_card.py" "$out" --scale "$scale"
+python "$(dirname "$0")/model_card.py" "$out"
 echo "built $out"

@@ -1,8 +1,5 @@
 import hashlib
-import importlib.machinery
 import json
-import sys
-import types
 import warnings
 
 import numpy as np
@@ -11,19 +8,19 @@ import torch as th
 from gymnasium import spaces
 from safetensors.torch import save_file
 
-from sb3_vpcpm import artifacts
+from sb3_vpcpm import artifacts, hub
 from sb3_vpcpm.artifacts import (
     CONFIG_NAME,
     WEIGHTS_FORMAT,
     WEIGHTS_NAME,
+    artifact_folder,
     check_encoder_compatibility,
     load_encoder,
     read_encoder_config,
-    resolve_encoder_path,
     save_encoder,
 )
+from sb3_vpcpm.encoder import PixelEncoder
 from sb3_vpcpm.envs import PixelSpec
-from sb3_vpcpm.torch_layers import PixelEncoder
 from sb3_vpcpm.version import __version__
 
 PIXEL_SPEC = PixelSpec("cartpole", "swingup", 48, 3, 8, 0, "fast")
@@ -294,32 +291,21 @@ def test_missing_files(artifact, tmp_path):
 
 # --------------------------------------------------------------------------- specs
 def test_resolve_local_paths(artifact):
-    assert resolve_encoder_path(str(artifact)) == artifact.resolve()
-    assert resolve_encoder_path(artifact / WEIGHTS_NAME) == artifact.resolve()
+    assert artifact_folder(str(artifact)) == artifact.resolve()
+    assert artifact_folder(artifact / WEIGHTS_NAME) == artifact.resolve()
     assert read_encoder_config(artifact / CONFIG_NAME)["image_size"] == 40
     with pytest.raises(ValueError, match="is a file"):
-        resolve_encoder_path(artifact / "README.md")
+        artifact_folder(artifact / "README.md")
 
 
-def test_hub_spec_without_hub_module(monkeypatch):
-    real = importlib.util.find_spec
-    monkeypatch.setattr(
-        artifacts.importlib.util,
-        "find_spec",
-        lambda name, *a: None if name == "sb3_vpcpm.hub" else real(name, *a),
-    )
-    with pytest.raises(ValueError, match=r"resolved by the sb3_vpcpm\.hub module"):
-        resolve_encoder_path("hub:org/name@main")
-
-
-def test_hub_spec_goes_to_the_hub_module(monkeypatch, artifact):
-    hub = types.ModuleType("sb3_vpcpm.hub")
-    hub.__spec__ = importlib.machinery.ModuleSpec("sb3_vpcpm.hub", None)
+def test_hub_specs_are_for_the_hub_module(artifact, monkeypatch):
+    with pytest.raises(ValueError, match=r"hub spec.*sb3_vpcpm\.load_encoder"):
+        artifacts.load_encoder("hub:org/name@main")
     seen = []
-    hub.resolve = lambda spec: seen.append(spec) or artifact
-    monkeypatch.setitem(sys.modules, "sb3_vpcpm.hub", hub)
-    encoder, _ = load_encoder("hub:org/name@0123")
+    monkeypatch.setattr(hub, "resolve", lambda spec: seen.append(spec) or artifact)
+    encoder, _ = hub.load_encoder("hub:org/name@0123")
     assert seen == ["hub:org/name@0123"] and encoder.image_size == 40
+    assert hub.resolve_encoder_path(artifact) == artifact.resolve()
 
 
 # --------------------------------------------------------------------------- compatibility

@@ -20,9 +20,10 @@ from click.testing import CliRunner
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from sb3_vpcpm.cli.pretraining import collect_command
 from sb3_vpcpm.envs import make_dmc_env
 from sb3_vpcpm.pretraining import DatasetError, collect_dataset, load_dataset, load_datasets, write_dataset
-from sb3_vpcpm.pretraining.collect import collect_command, default_transitions
+from sb3_vpcpm.pretraining.collect import default_transitions
 from sb3_vpcpm.pretraining.dataset import MANIFEST_NAME, encode_episode, episode_filename
 
 # cartpole's action repeat 8 gives 125-step episodes: 300 = 125 + 125 + a cut episode of 50.

@@ -17,19 +17,19 @@ from huggingface_hub import ModelCard, constants
 from huggingface_hub.utils import close_session
 
 from sb3_vpcpm import hub as sb3_hub
-from sb3_vpcpm.artifacts import CONFIG_NAME, MODEL_CARD_NAME, WEIGHTS_NAME, load_encoder, save_encoder
+from sb3_vpcpm.artifacts import CONFIG_NAME, MODEL_CARD_NAME, WEIGHTS_NAME, save_encoder
+from sb3_vpcpm.cards import BASE_TAGS, card_text
+from sb3_vpcpm.cli.hub import download_command, push_command
+from sb3_vpcpm.encoder import PixelEncoder
 from sb3_vpcpm.hub import (
     ARTIFACT_FILES,
-    BASE_TAGS,
-    download_command,
     download_encoder,
-    make_model_card,
+    load_encoder,
     parse_hub_spec,
-    push_command,
     push_encoder,
     resolve,
 )
-from sb3_vpcpm.torch_layers import PixelEncoder, vpcpm_policy_kwargs
+from sb3_vpcpm.torch_layers import vpcpm_policy_kwargs
 
 try:
     from hub_server import FakeHub
@@ -150,7 +150,10 @@ def test_pinned_and_branch_downloads(published, caplog):
     assert same_weights(encoder, expected) and config["weights_sha256"] == _["weights_sha256"]
     assert {r.filename for r in hub.requests if r.filename} <= set(ARTIFACT_FILES)
     kwargs = vpcpm_policy_kwargs(f"hub:{REPO}@{published.c1}")["features_extractor_kwargs"]
-    assert kwargs["encoder"] == f"hub:{REPO}@{published.c1}" and kwargs["encoder_config"]["pixel_spec"] == PIXEL_SPEC
+    assert kwargs["encoder"].source == f"hub:{REPO}@{published.c1}" and kwargs["image_size"] == 40
+    # A branch is pinned to the commit it resolved to, in the reference the policy kwargs carry.
+    reference = vpcpm_policy_kwargs(f"hub:{REPO}@main")["features_extractor_kwargs"]["encoder"]
+    assert reference.source == f"hub:{REPO}@{published.c2}" and reference.sha256 == config["weights_sha256"]
 
     # A pinned commit in the cache needs no network at all.
     before = len(hub.requests)
@@ -313,7 +316,7 @@ def test_download_command_uses_the_environment(published, tmp_path):
     env = {**os.environ, "HF_ENDPOINT": published.hub.url, "HF_HOME": str(tmp_path / "cli-home"),
            "HF_HUB_ETAG_TIMEOUT": "3", "HF_HUB_DOWNLOAD_TIMEOUT": "3", "HF_HUB_DISABLE_PROGRESS_BARS": "1"}
     env.pop("HF_HUB_CACHE", None)
-    command = [sys.executable, "-c", "from sb3_vpcpm.hub import download_command; download_command()"]
+    command = [sys.executable, "-c", "from sb3_vpcpm.cli.hub import download_command; download_command()"]
     online = subprocess.run([*command, f"hub:{REPO}@main", "--out", str(tmp_path / "a")], env=env,
                             capture_output=True, text=True, timeout=120)
     assert online.returncode == 0, online.stderr
@@ -381,10 +384,10 @@ def test_push_hands_exact_files_and_metadata(tmp_path):
     assert card.data.tags == [*BASE_TAGS, "cartpole", "cartpole-swingup"]
     assert card.data.to_dict().get("datasets") is None
     text = card.text
-    usage = (f'make_dmc_env("cartpole", "swingup", image_size=40, render_profile="fast"), '
-             f'policy_kwargs=vpcpm_policy_kwargs("hub:{REPO}@main"))')
+    usage = (f'env = make_dmc_env("cartpole", "swingup", image_size=40, render_profile="fast")\n'
+             f'model = SAC("CnnPolicy", env, policy_kwargs=vpcpm_policy_kwargs("hub:{REPO}@main", freeze=True))')
     for expected in ("| Task | cartpole-swingup |", "| Objective | vpcpm |", "| Iterations | 10 |",
-                     "| Batch size | 512 |", "| Hardware | cuda (NVIDIA H100) |", "| Wall time (s) | 12.5 |",
+                     "| Batch size | 512 |", "| Hardware | cuda (NVIDIA H100) |", "| Wall time | 0 min |",
                      "| Data | transitions 250, task cartpole-swingup, fingerprint abababababababab |",
                      "| Precision | trained in fp32, weights stored as float32 |",
                      "| Probe R^2 | 0.750 vs 0.300 for a random encoder", usage,
@@ -394,23 +397,20 @@ def test_push_hands_exact_files_and_metadata(tmp_path):
     assert "/home/me" not in text
 
 
-def test_push_keeps_an_existing_card_and_creates_the_branch(tmp_path):
+def test_push_renders_the_card_from_the_config_and_creates_the_branch(tmp_path):
     folder = make_artifact(tmp_path / "art")
-    (folder / MODEL_CARD_NAME).write_text("---\ntags:\n- mine\n---\n# My encoder\n\nExact commands: `make it`\n")
+    (folder / MODEL_CARD_NAME).write_text("# a stale card\n")
     api = RecordingHfApi()
     push_encoder(folder, REPO, revision="dev", commit_message="hello", api=api)
     assert api.calls[1] == ("create_branch", REPO, {"branch": "dev", "exist_ok": True})
     files, kwargs = api.calls[2][2], api.calls[2][3]
     assert kwargs == {"commit_message": "hello", "revision": "dev"}
     card = files[MODEL_CARD_NAME].decode()
-    assert card.index("| Task | cartpole-swingup |") < card.index("### My encoder\n\nExact commands: `make it`")
-    assert f'vpcpm_policy_kwargs("hub:{REPO}@dev")' in card
-    assert ModelCard(card).data.tags[0] == "mine" and ModelCard(card).data.library_name == "sb3-vpcpm"
     config = load_encoder(folder)[1]
-    assert make_model_card(config, REPO, "dev", existing=card) == card  # re-pushing a pushed card changes nothing
-    updated = make_model_card({**config, "iterations": 99}, REPO, "dev", existing=card)
-    assert "| Iterations | 99 |" in updated and "| Iterations | 10 |" not in updated
-    assert updated.count("sb3-vpcpm:card:start") == 1 and "Exact commands" in updated
+    assert card == card_text(config, f"hub:{REPO}@dev") and "stale" not in card
+    assert f'vpcpm_policy_kwargs("hub:{REPO}@dev", freeze=True)' in card
+    assert ModelCard(card).data.library_name == "sb3-vpcpm"
+    assert "| Iterations | 99 |" in card_text({**config, "iterations": 99}, f"hub:{REPO}@dev")
 
 
 def test_push_refuses_a_broken_artifact(tmp_path):

@@ -31,8 +31,10 @@ from sb3_vpcpm.artifacts import (
     load_encoder,
     save_encoder,
 )
+from sb3_vpcpm.cards import card_text
+from sb3_vpcpm.encoder import PixelEncoder
 from sb3_vpcpm.envs import make_dmc_env, parse_task
-from sb3_vpcpm.torch_layers import PixelEncoder, VPCPMExtractor
+from sb3_vpcpm.torch_layers import VPCPMExtractor
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 MODELS_ENV_VAR = "SB3_VPCPM_MODELS_DIR"
@@ -288,14 +290,13 @@ def _full_config(folder: Path, r2: float) -> None:
     """The fields a real pretraining run records, which scripts/model_card.py reads."""
     _edit_config(folder, dataset={"transitions": 25000}, iterations=2500, image_size=40, frame_stack=3,
                  device="cpu", precision="bf16", training={"batch_size": 128, "wall_time_s": 845.0},
-                 probe={"r2_mean": r2, "random_r2_mean": 0.1})
+                 probe={"r2_mean": r2, "random_r2_mean": 0.1, "r2": [r2, r2], "random_r2": [0.1, 0.1],
+                        "state_names": ["position[0]", "velocity[0]"], "alpha": 10.0, "alpha_selection": "cv"})
 
 
 def test_model_card_script_writes_card_sections_and_index_rows(tmp_path):
     models = tmp_path / "models"
-    card = ("# an encoder\n\n<!-- sb3-vpcpm:probe:start (written by `sb3-vpcpm probe --write-card`) -->\n"
-            + CARD.split("\n", 2)[2] + "<!-- sb3-vpcpm:probe:end -->\n")
-    folders = [write_model(models, name, seed=i, card=card.replace("0.613", f"{r2:.3f}"))
+    folders = [write_model(models, name, seed=i, card="# a stale hand-made card\n")
                for i, (name, r2) in enumerate((("cartpole-swingup", 0.613), ("finger-spin", 0.5)))]
     for folder, r2 in zip(folders, (0.613, 0.5)):
         _full_config(folder, r2)
@@ -310,9 +311,10 @@ def test_model_card_script_writes_card_sections_and_index_rows(tmp_path):
         text = index.read_text()
         assert text.count("| [`cartpole-swingup`]") == 1 and text.count("| [`finger-spin`]") == 1
         assert "STALE-ROW" not in text and "**0.613** / 0.100" in text and "2500 x 128" in text and "14 min" in text
-        assert "Not shipped yet: ball_in_cup-catch, cheetah-run, walker-walk, reacher-easy;" in text
+        assert "Not shipped yet: reacher-easy, cheetah-run, walker-walk, ball_in_cup-catch;" in text
         for folder, card in zip(folders, cards):
-            assert card.count("## Use it") == 1 and card.count("## How it was built") == 1
+            assert card == card_text(json.loads((folder / CONFIG_NAME).read_text()), f"models/{folder.name}")
+            assert "stale" not in card and card.count("## Use it") == 1 and card.count("## How it was built") == 1
             assert f'vpcpm_policy_kwargs("models/{folder.name}", freeze=True)' in card
             assert f"scripts/build_models.sh {folder.name}" in card
             assert card.index("## Use it") < card.index("## Probe")  # before the probe section

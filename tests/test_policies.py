@@ -9,9 +9,10 @@ from stable_baselines3.sac.policies import CnnPolicy
 
 from sb3_vpcpm import artifacts
 from sb3_vpcpm.artifacts import save_encoder
+from sb3_vpcpm.encoder import PixelEncoder
 from sb3_vpcpm.envs import make_dmc_env
 from sb3_vpcpm.policies import DetachedFeatures, RADSACPolicy
-from sb3_vpcpm.torch_layers import PixelEncoder, VPCPMExtractor, vpcpm_policy_kwargs
+from sb3_vpcpm.torch_layers import VPCPMExtractor, vpcpm_policy_kwargs
 
 buffers = pytest.importorskip("sb3_vpcpm.buffers")
 

@@ -13,6 +13,7 @@ from click.testing import CliRunner
 
 from sb3_vpcpm.artifacts import load_encoder
 from sb3_vpcpm.augmentations import crop_at
+from sb3_vpcpm.cli.pretraining import pretrain_command
 from sb3_vpcpm.pretraining.collect import collect_dataset
 from sb3_vpcpm.pretraining.dataset import DatasetError, load_dataset, write_dataset
 from sb3_vpcpm.pretraining.objectives import OBJECTIVES, default_pretraining_lr
@@ -22,7 +23,6 @@ from sb3_vpcpm.pretraining.trainer import (
     NonFiniteLossError,
     VPCPMPretrainer,
     _crop,
-    pretrain_command,
 )
 
 TINY = dict(batch_size=8, image_size=40, n_filters=8, progress=False, log_interval=1)

@@ -13,6 +13,9 @@ from click.testing import CliRunner
 
 from sb3_vpcpm.artifacts import CONFIG_NAME, MODEL_CARD_NAME, WEIGHTS_NAME, load_encoder, save_encoder
 from sb3_vpcpm.augmentations import center_crop
+from sb3_vpcpm.cards import card_text
+from sb3_vpcpm.cli.pretraining import probe_command
+from sb3_vpcpm.encoder import PixelEncoder
 from sb3_vpcpm.pretraining.collect import collect_dataset
 from sb3_vpcpm.pretraining.dataset import DatasetError, load_dataset, write_dataset
 from sb3_vpcpm.pretraining.probe import (
@@ -22,15 +25,12 @@ from sb3_vpcpm.pretraining.probe import (
     _ridge_predict,
     _select_alpha,
     encode_frames,
-    probe_command,
     probe_encoder,
     r2_score,
     random_encoder_like,
-    replace_probe_section,
     split_episodes,
     write_probe_to_artifact,
 )
-from sb3_vpcpm.torch_layers import PixelEncoder
 
 RENDER, CROP, STACK = 24, 14, 2
 SPEC = dict(domain="cartpole", task="swingup", image_size=RENDER, frame_stack=STACK, action_repeat=8, camera_id=0,
@@ -280,13 +280,11 @@ def test_write_probe_to_artifact(tmp_path, colours, colour_result):
     assert probe["dataset_fingerprint"] == colours.fingerprint and probe["dataset_task"] == "cartpole-swingup"
     assert probe["n_test_frames"] == result.n_test_frames and probe["r2"][3] is None
     text = (artifact / MODEL_CARD_NAME).read_text()
+    # The card is rendered again from config.json, which now holds the probe: one section, the new numbers.
+    assert text == card_text(config, str(artifact))
     assert text.count("## Probe") == 1 and "old numbers" not in text
-    assert text.startswith("# My encoder\n\nNotes.") and "## Usage\n\nload it" in text
     assert f"**{result.r2_mean:.3f}**" in text
-
-    from sb3_vpcpm.hub import make_model_card
-
-    assert f"{result.r2_mean:.3f} vs {result.random_r2_mean:.3f}" in make_model_card(config, "org/encoder")
+    assert f"{result.r2_mean:.3f} vs {result.random_r2_mean:.3f}" in text
 
 
 def test_write_probe_refuses_another_encoder(tmp_path, colours, colour_result):
@@ -307,12 +305,6 @@ def test_hub_specs_are_not_written(tmp_path, colour_result):
     refused = CliRunner().invoke(probe_command, ["--encoder", "hub:org/encoder", "--data", str(tmp_path),
                                                  "--write-card"])
     assert refused.exit_code != 0 and "--write-card needs a local artifact" in refused.output
-
-
-def test_replace_probe_section_appends_once():
-    card = replace_probe_section("# Title\n", "| a |")
-    assert replace_probe_section(card, "| b |") == card.replace("| a |", "| b |")
-    assert card.startswith("# Title\n\n")
 
 
 # ---------------------------------------------------------------------------------------------- CLI, real data

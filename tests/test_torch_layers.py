@@ -1,4 +1,6 @@
+import copy
 import json
+import pickle
 import shutil
 
 import numpy as np
@@ -7,11 +9,12 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3 import SAC
 
-from sb3_vpcpm import artifacts
+from sb3_vpcpm import torch_layers
 from sb3_vpcpm.artifacts import save_encoder
 from sb3_vpcpm.augmentations import center_crop
+from sb3_vpcpm.encoder import PixelEncoder
 from sb3_vpcpm.envs import make_dmc_env
-from sb3_vpcpm.torch_layers import PixelEncoder, VPCPMExtractor, vpcpm_policy_kwargs
+from sb3_vpcpm.torch_layers import VPCPMExtractor, vpcpm_policy_kwargs
 
 # The RL tests below need the replay buffer of the same issue.
 buffers = pytest.importorskip("sb3_vpcpm.buffers")
@@ -44,7 +47,7 @@ def artifact(tmp_path):
 
 
 def _encoder_tensors(module):
-    return {k: v.clone() for k, v in module.state_dict().items() if k != "weights_loaded"}
+    return {k: v.clone() for k, v in module.state_dict().items()}
 
 
 def _assert_same(a, b):
@@ -131,51 +134,41 @@ def test_extractor_rejects_incompatible_shapes(artifact):
         VPCPMExtractor(_box(9, 48), encoder=path, image_size=44)
 
 
-def test_extractor_loads_artifact_lazily(artifact, monkeypatch):
+def test_extractor_holds_the_artifact_weights_from_construction(artifact, monkeypatch):
     encoder, path = artifact
     expected = _encoder_tensors(encoder)
-
-    def forbidden(*args, **kwargs):
-        raise AssertionError("weights read at construction")
-
-    monkeypatch.setattr(artifacts, "load_encoder", forbidden)
-    extractor = VPCPMExtractor(_box(), encoder=path)  # reads config.json only
-    monkeypatch.undo()
-    assert not extractor.weights_loaded
-    assert not th.equal(extractor.encoder.head[0].weight, encoder.head[0].weight)
+    extractor = VPCPMExtractor(_box(), encoder=path)
+    _assert_same(_encoder_tensors(extractor.encoder), expected)  # before any forward pass
     x = th.rand(2, 9, 48, 48)
-    out = extractor(x)
-    assert extractor.weights_loaded and extractor.state_dict()["weights_loaded"]
-    _assert_same(_encoder_tensors(extractor.encoder), expected)
-    assert th.equal(out, encoder(center_crop(x, 40)))
-
-    # A copy made with load_state_dict from a loaded one never reads the artifact again ...
-    restored = VPCPMExtractor(_box(), encoder=path)
-    restored.load_state_dict(extractor.state_dict())
+    assert th.equal(extractor(x), encoder(center_crop(x, 40)))
+    # forward never reads the artifact
+    monkeypatch.setattr(torch_layers, "load_encoder", lambda *a: pytest.fail("forward read the artifact"))
     shutil.rmtree(path)
-    assert th.equal(restored(x), out)
-    # ... while one that never loaded needs it, and says so.
-    orphan = VPCPMExtractor(_box(), encoder=path, encoder_config=extractor.encoder_config)
-    with pytest.raises(FileNotFoundError, match="Restore the artifact"):
-        orphan(x)
+    assert th.equal(extractor(x), encoder(center_crop(x, 40)))
 
 
-def test_extractor_copies_an_unloaded_flag(artifact):
-    """SACPolicy copies critic -> critic_target before any forward: the target must load the artifact too."""
+def test_an_unpickled_reference_builds_without_the_artifact(artifact):
+    """SB3's load unpickles policy_kwargs: the restored reference builds the extractor without reading the
+    artifact (the saved state dict brings the weights), a copy of a fresh one does not."""
     encoder, path = artifact
-    critic = VPCPMExtractor(_box(), encoder=path)
-    target = VPCPMExtractor(_box(), encoder=path)
-    target.load_state_dict(critic.state_dict())
-    target(th.rand(1, 9, 48, 48))
-    _assert_same(_encoder_tensors(target.encoder), _encoder_tensors(encoder))
+    kwargs = vpcpm_policy_kwargs(path)["features_extractor_kwargs"]
+    reference = kwargs["encoder"]
+    assert not reference.from_saved_model and copy.deepcopy(reference) is reference
+    restored = pickle.loads(pickle.dumps(kwargs))
+    assert restored["encoder"].from_saved_model and restored["encoder"] == reference
+    shutil.rmtree(path)
+    built = VPCPMExtractor(_box(), **restored)
+    assert built.encoder.image_size == 40
+    with pytest.raises(FileNotFoundError, match="No encoder artifact"):
+        VPCPMExtractor(_box(), **kwargs)
 
 
 def test_extractor_refuses_a_changed_artifact(tmp_path):
     _, path = _make_artifact(tmp_path / "enc")
-    extractor = VPCPMExtractor(_box(), encoder=path)
+    kwargs = vpcpm_policy_kwargs(path)["features_extractor_kwargs"]
     _make_artifact(tmp_path / "enc", seed=1)
-    with pytest.raises(ValueError, match="changed since this policy was built"):
-        extractor(th.rand(1, 9, 48, 48))
+    with pytest.raises(ValueError, match="changed since these policy kwargs were made"):
+        VPCPMExtractor(_box(), **kwargs)
 
 
 def test_frozen_extractor():
@@ -192,18 +185,18 @@ def test_frozen_extractor():
 
 
 # --------------------------------------------------------------------------- vpcpm_policy_kwargs
-def test_policy_kwargs(tmp_path, monkeypatch):
+def test_policy_kwargs(tmp_path):
     _, path = _make_artifact(tmp_path / "enc", features_dim=16)
-    monkeypatch.setattr(
-        artifacts, "load_encoder", lambda *a: pytest.fail("weights read by vpcpm_policy_kwargs")
-    )
     kwargs = vpcpm_policy_kwargs(path, freeze=True, n_critics=3, features_extractor_kwargs={"n_layers": 4})
     assert kwargs["net_arch"] == [1024, 1024] and kwargs["n_critics"] == 3
     assert kwargs["features_extractor_class"] is VPCPMExtractor
     extractor_kwargs = kwargs["features_extractor_kwargs"]
-    assert extractor_kwargs["encoder"] == str(path.resolve()) and extractor_kwargs["freeze"] is True
-    assert extractor_kwargs["features_dim"] == 16 and extractor_kwargs["n_layers"] == 4
-    assert extractor_kwargs["encoder_config"] == json.loads((path / "config.json").read_text())
+    reference = extractor_kwargs["encoder"]
+    config = json.loads((path / "config.json").read_text())
+    assert reference.source == str(path.resolve()) and reference.sha256 == config["weights_sha256"]
+    assert extractor_kwargs == {"encoder": reference, "freeze": True, "features_dim": 16, "image_size": 40,
+                                "n_filters": 32, "n_layers": 4}
+    assert len(repr(kwargs)) < 400, "a reference and the architecture, not the artifact's config"
     assert vpcpm_policy_kwargs(path, features_dim=16, net_arch=[8])["net_arch"] == [8]
     with pytest.raises(ValueError, match="features_dim=50 but the encoder"):
         vpcpm_policy_kwargs(path, features_dim=50)
@@ -246,10 +239,21 @@ def finetuned(tmp_path_factory):
     return model, encoder, path, folder
 
 
+def test_every_extractor_holds_the_artifact_right_after_construction(tmp_path):
+    encoder, path = _make_artifact(tmp_path / "enc")
+    env = make_dmc_env("cartpole", "swingup", image_size=48, render_profile="fast", seed=0)
+    for freeze in (False, True):
+        model = _sac(env, vpcpm_policy_kwargs(path, freeze=freeze, net_arch=[16]), crop=40)
+        for extractor in _extractors(model).values():
+            _assert_same(_encoder_tensors(extractor.encoder), _encoder_tensors(encoder))
+        state = model.policy.state_dict()
+        for key, value in _encoder_tensors(encoder).items():
+            assert th.equal(state[f"critic.features_extractor.encoder.{key}"], value), key
+
+
 def test_finetune_changes_every_encoder(finetuned):
     model, encoder, _, _ = finetuned
     for name, extractor in _extractors(model).items():
-        assert extractor.weights_loaded, name
         changed = _encoder_tensors(extractor.encoder)
         assert all(not th.equal(changed[k], v) for k, v in _encoder_tensors(encoder).items()), name
 
@@ -272,7 +276,7 @@ def test_saved_agent_loads_without_the_artifact(finetuned, monkeypatch):
     expected, _ = model.predict(obs, deterministic=True)
     model.save(folder / "agent.zip")
     shutil.rmtree(path)
-    monkeypatch.setattr(artifacts, "load_encoder", lambda *a: pytest.fail("SAC.load re-read the artifact"))
+    monkeypatch.setattr(torch_layers, "load_encoder", lambda *a: pytest.fail("SAC.load re-read the artifact"))
     loaded = SAC.load(folder / "agent.zip", device="cpu")
     actions, _ = loaded.predict(obs, deterministic=True)
     np.testing.assert_array_equal(actions, expected)
@@ -300,4 +304,3 @@ def test_cnn_policy_on_64px_cartpole(tmp_path):
     model = _sac(env, vpcpm_policy_kwargs(path, net_arch=[16]), train_freq=4, learning_starts=100)
     model.learn(200)
     assert model.num_timesteps == 200 and model.replay_buffer.size() > 0
-    assert model.critic.features_extractor.weights_loaded

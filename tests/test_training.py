@@ -98,7 +98,7 @@ def test_evaluate_cli_and_video(tmp_path):
 
 
 def test_zoo_config_runs(tmp_path):
-    cmd = [sys.executable, "-m", "rl_zoo3.train", "--algo", "sac", "--env", "VPCPM/cartpole-swingup-v0",
+    cmd = [sys.executable, "-m", "sb3_vpcpm.cli", "zoo", "--algo", "rad", "--env", "VPCPM/cartpole-swingup-v0",
            "--gym-packages", "sb3_vpcpm", "-conf", "zoo_configs/rad_scratch.py", "-n", "40", "--log-folder",
            str(tmp_path), "--eval-freq", "-1", "--seed", "0",
            "--env-kwargs", "image_size:100", "render_profile:'fast'",

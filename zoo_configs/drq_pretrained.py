@@ -1,9 +1,11 @@
-"""rl-zoo3 config: DRQ settings (METHOD.md Table 1) with the frozen pretrained encoders shipped in models/.
+"""rl-zoo3 config: DrQ on the frozen pretrained encoders shipped in models/ (features cached), the paper's
+settings (Table 1).
 
-    python -m rl_zoo3.train --algo sac --env VPCPM/cartpole-swingup-v0 --gym-packages sb3_vpcpm \
+    sb3-vpcpm zoo --algo drq --env VPCPM/cartpole-swingup-v0 --gym-packages sb3_vpcpm \
         -conf zoo_configs/drq_pretrained.py
 
-A Python config, because YAML cannot name the features extractor, the policy and the buffer.
+``sb3-vpcpm zoo`` is rl-zoo3's ``train`` with RAD and DrQ registered, so the run is the same update as
+``sb3-vpcpm train --algo drq --mode frozen``. A Python config, because YAML cannot name the features extractor.
 """
 
 from pathlib import Path

@@ -20,11 +20,9 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from pathlib import Path
 from typing import Any
 
-import click
 import numpy as np
-from tqdm.auto import tqdm
 
-from sb3_vpcpm.envs import make_dmc_env, parse_task
+from sb3_vpcpm.envs import make_dmc_env
 from sb3_vpcpm.fileio import TEMP_SUFFIX
 from sb3_vpcpm.pretraining.dataset import (
     MANIFEST_NAME,
@@ -35,6 +33,7 @@ from sb3_vpcpm.pretraining.dataset import (
     write_episode,
     write_manifest,
 )
+from sb3_vpcpm.progress import progress_bar
 
 POLICY = "uniform_random"
 #: Transitions of the paper's datasets: 25k, 50k for the two domains with the longest training.
@@ -171,7 +170,7 @@ class _InProcess:
     def __init__(self, env: Any) -> None:
         self.env = env
 
-    def run(self, folder: Path, seed: int, todo: list[tuple[int, int]], pbar: tqdm, done: Callable) -> None:
+    def run(self, folder: Path, seed: int, todo: list[tuple[int, int]], pbar: Any, done: Callable) -> None:
         for index, cap in todo:
             done(_run_episode(self.env, folder, index, seed + index, cap, on_step=pbar.update), counted=True)
 
@@ -205,7 +204,7 @@ class _WorkerPool:
         if self._executor is not None:
             self._executor.shutdown(wait=True, cancel_futures=True)
 
-    def run(self, folder: Path, seed: int, todo: list[tuple[int, int]], pbar: tqdm, done: Callable) -> None:
+    def run(self, folder: Path, seed: int, todo: list[tuple[int, int]], pbar: Any, done: Callable) -> None:
         if self._executor is None:
             workers, domain, task, env_kwargs = self._args
             self._executor = ProcessPoolExecutor(
@@ -231,7 +230,7 @@ class _Collection:
                  entries: dict[int, dict[str, Any]]) -> None:
         self.folder, self.spec, self.seed, self.transitions = folder, spec, seed, transitions
         self.entries = entries
-        self.pbar: tqdm | None = None
+        self.pbar: Any = None
 
     def run(self, max_length: float, runner: Any, progress: bool) -> None:
         self._write_manifest("collecting")
@@ -258,8 +257,8 @@ class _Collection:
 
     def _progress(self, progress: bool, reused: int) -> None:
         if self.pbar is None:
-            self.pbar = tqdm(total=self.transitions, initial=reused, unit="transition", disable=not progress,
-                             desc=f"collect {self.spec['domain']}-{self.spec['task']}", dynamic_ncols=True)
+            self.pbar = progress_bar(self.transitions, reused, unit="transitions", disable=not progress,
+                                     desc=f"collect {self.spec['domain']}-{self.spec['task']}")
         elif reused:
             self.pbar.update(reused)
 
@@ -327,39 +326,3 @@ def _is_episode_file(name: str) -> bool:
         return False
     stem = name[len("episode_"):-len(".npz")]
     return stem.isdigit() and name == episode_filename(int(stem))
-
-
-# ---------------------------------------------------------------------------------------------- CLI
-@click.command("collect")
-@click.option("--task", required=True, help="DOMAIN-TASK of dm_control, e.g. cartpole-swingup.")
-@click.option("--transitions", type=click.IntRange(min=1), default=None,
-              help="Transitions to collect  [default: the paper's 25000, 50000 for cheetah and walker]")
-@click.option("--out", type=click.Path(file_okay=False), required=True, help="Dataset folder to create.")
-@click.option("--image-size", type=click.IntRange(min=16), default=100, show_default=True,
-              help="Height and width of the stored frames (training crops 84x84 from 100).")
-@click.option("--render-profile", type=click.Choice(["paper", "fast"]), default="paper", show_default=True,
-              help="'fast' turns off shadows, reflections and multisampling (several times faster).")
-@click.option("--seed", type=int, default=0, show_default=True, help="Episode i uses seed + i.")
-@click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True,
-              help="Parallel processes (the dataset is the same for any number).")
-@click.option("--resume", is_flag=True, help="Continue an interrupted collection in --out.")
-@click.option("--action-repeat", type=click.IntRange(min=1), default=None,
-              help="Physics steps per action  [default: the paper's per domain]")
-@click.option("--frame-stack", type=click.IntRange(min=1), default=3, show_default=True,
-              help="Frames per observation at training time (recorded; frames are stored once).")
-def collect_command(task: str, transitions: int | None, out: str, image_size: int, render_profile: str,
-                    seed: int, workers: int, resume: bool, action_repeat: int | None, frame_stack: int) -> None:
-    """Collect reward-free transitions with a uniform random policy (stage 1 data)."""
-    try:
-        domain, task_name = parse_task(task)
-    except ValueError as exc:
-        raise click.BadParameter(str(exc), param_hint="--task") from exc
-    try:
-        folder = collect_dataset(domain, task_name, out, transitions=transitions, image_size=image_size,
-                                 render_profile=render_profile, seed=seed, workers=workers, resume=resume,
-                                 frame_stack=frame_stack, action_repeat=action_repeat)
-    except (FileExistsError, DatasetError) as exc:
-        raise click.ClickException(str(exc)) from exc
-    manifest, raw = read_manifest(folder)
-    click.echo(f"{folder}: {manifest['transitions']} transitions in {len(manifest['episodes'])} episodes, "
-               f"fingerprint {hashlib.sha256(raw).hexdigest()[:16]}")

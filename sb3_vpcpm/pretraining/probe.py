@@ -23,21 +23,23 @@ import hashlib
 import json
 import math
 import os
-import re
 import time
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import click
 import numpy as np
 import torch as th
 
+from sb3_vpcpm import hub
+from sb3_vpcpm.artifacts import CONFIG_NAME, HUB_PREFIX, MODEL_CARD_NAME, artifact_folder, load_encoder
 from sb3_vpcpm.augmentations import center_crop
+from sb3_vpcpm.cards import card_text, probe_table
+from sb3_vpcpm.encoder import PixelEncoder
 from sb3_vpcpm.envs import select_gl_backend
 from sb3_vpcpm.fileio import atomic_write_bytes
-from sb3_vpcpm.precision import PRECISIONS, autocast_context, resolve_precision
+from sb3_vpcpm.precision import autocast_context, resolve_precision
 from sb3_vpcpm.precision import resolve_device as _resolve_device
 from sb3_vpcpm.pretraining.dataset import (
     DatasetError,
@@ -45,7 +47,6 @@ from sb3_vpcpm.pretraining.dataset import (
     load_dataset,
     read_manifest,
 )
-from sb3_vpcpm.torch_layers import PixelEncoder
 from sb3_vpcpm.version import __version__
 
 #: Candidate ridge penalties for the cross-validated choice (on standardised features).
@@ -57,8 +58,6 @@ CV_FOLDS = 5
 #: treated as constant: float32 rounding alone makes such a column wiggle, and standardising the wiggle
 #: would turn it into unit-variance noise.
 _CONSTANT_RTOL = 1e-6
-_SECTION_START = "<!-- sb3-vpcpm:probe:start (written by `sb3-vpcpm probe --write-card`) -->"
-_SECTION_END = "<!-- sb3-vpcpm:probe:end -->"
 
 
 @dataclasses.dataclass
@@ -134,26 +133,7 @@ class ProbeResult:
 
     def to_markdown(self) -> str:
         """Table of held-out R^2 per state dimension, encoder vs random encoder, and the mean."""
-        baseline = self.random_r2 is not None
-        header = "| state | encoder R^2 |" + (" random R^2 |" if baseline else "")
-        rule = "|---|---:|" + ("---:|" if baseline else "")
-        rows = [header, rule]
-        randoms = self.random_r2 if baseline else [None] * len(self.r2)
-        for name, r2, random_r2 in zip(self.state_names, self.r2, randoms):
-            rows.append(f"| {name} | {_fmt(r2)} |" + (f" {_fmt(random_r2)} |" if baseline else ""))
-        rows.append(f"| **mean** | **{_fmt(self.r2_mean)}** |" + (f" **{_fmt(self.random_r2_mean)}** |"
-                                                                  if baseline else ""))
-        data = self.dataset_task or "the dataset"
-        if self.dataset_fingerprint:
-            data += f" (fingerprint `{self.dataset_fingerprint[:16]}`)"
-        alphas = f"alpha {self.alpha:g}" + ("" if self.random_alpha is None else f" (random {self.random_alpha:g})")
-        return "\n".join(rows) + (
-            f"\n\nRidge probe ({alphas}, {self.alpha_selection}) from frozen features of {self.image_size}x"
-            f"{self.image_size} center crops of {self.render_size}x{self.render_size} frames, stacks of "
-            f"{self.frame_stack}, to the true state; fitted on {self.n_train_episodes} episodes "
-            f"({self.n_train_frames} frames) of {data}, R^2 on {self.n_test_episodes} held-out episodes "
-            f"({self.n_test_frames} frames).\n"
-        )
+        return probe_table(self.to_dict())
 
 
 # ---------------------------------------------------------------------------------------------- probing
@@ -430,8 +410,8 @@ def write_probe_to_artifact(
     result: ProbeResult,
     data: TransitionDataset | str | os.PathLike[str] | None = None,
 ) -> Path:
-    """Record a probe result in an encoder artifact: ``config.json["probe"]`` and a ``## Probe`` section
-    of its ``README.md`` (created, or replaced when there is one).
+    """Record a probe result in an encoder artifact: ``config.json["probe"]``, then its ``README.md`` model
+    card rendered again from the config (:func:`sb3_vpcpm.cards.card_text`, which has a ``## Probe`` section).
 
     ``encoder.safetensors`` is not rewritten, so the weights and the ``weights_sha256`` in the config stay
     valid; ``config.json`` and then ``README.md`` are each replaced atomically.
@@ -441,12 +421,10 @@ def write_probe_to_artifact(
     :param data: the probed dataset (folder or loaded); when given, it must be the one ``result`` came from
     :return: the artifact folder
     """
-    from sb3_vpcpm.artifacts import CONFIG_NAME, HUB_PREFIX, MODEL_CARD_NAME, load_encoder, resolve_encoder_path
-
     if os.fspath(path).startswith(HUB_PREFIX):
         raise ValueError(f"Cannot write into {os.fspath(path)!r}: hub downloads live in a shared cache. Download "
                          "the artifact into a folder (`sb3-vpcpm download`) and pass that folder.")
-    folder = resolve_encoder_path(path)
+    folder = artifact_folder(path)
     _, config = load_encoder(folder)  # verifies the weights before anything is written next to them
     if result.encoder_sha256 is not None and result.encoder_sha256 != config["weights_sha256"]:
         raise ValueError(f"This probe result was measured for the encoder with weights sha256 "
@@ -463,33 +441,9 @@ def write_probe_to_artifact(
     config["probe"] = record
     config_text = json.dumps(config, indent=2, sort_keys=True, allow_nan=False) + "\n"
 
-    card_path = folder / MODEL_CARD_NAME
-    card = card_path.read_text() if card_path.is_file() else _default_card(config)
     atomic_write_bytes(folder / CONFIG_NAME, config_text.encode())
-    atomic_write_bytes(card_path, replace_probe_section(card, result.to_markdown()).encode())
+    atomic_write_bytes(folder / MODEL_CARD_NAME, card_text(config, os.fspath(path)).encode())
     return folder
-
-
-def replace_probe_section(card: str, table: str) -> str:
-    """``card`` with its ``## Probe`` section replaced by one holding ``table`` (appended when absent)."""
-    section = f"{_SECTION_START}\n## Probe\n\n{table.strip()}\n{_SECTION_END}\n"
-    marked = re.compile(re.escape(_SECTION_START) + r".*?" + re.escape(_SECTION_END) + r"\n?", re.DOTALL)
-    if marked.search(card):
-        return marked.sub(lambda _: section, card, count=1)
-    # A hand-written section: from its heading to the next heading of level 1 or 2.
-    plain = re.compile(r"^## Probe[ \t]*\n.*?(?=^#{1,2} |\Z)", re.DOTALL | re.MULTILINE)
-    if plain.search(card):
-        return plain.sub(lambda _: section + "\n", card, count=1)
-    return card.rstrip("\n") + "\n\n" + section
-
-
-def _default_card(config: dict[str, Any]) -> str:
-    objective = config.get("objective")
-    name = objective.get("name") if isinstance(objective, dict) else objective
-    spec = config.get("pixel_spec") or {}
-    task = f" pretrained on {spec['domain']}-{spec['task']}" if spec.get("domain") else ""
-    return (f"# {name or 'VPCPM'} pixel encoder{task}\n\nLoad it with "
-            "`sb3_vpcpm.artifacts.load_encoder(path)`.\n")
 
 
 # ---------------------------------------------------------------------------------------------- helpers
@@ -504,9 +458,7 @@ def _dataset_identity(data: TransitionDataset | str | os.PathLike[str]) -> tuple
 def _as_encoder(encoder: PixelEncoder | str | os.PathLike[str]) -> tuple[PixelEncoder, dict[str, Any]]:
     if isinstance(encoder, PixelEncoder):
         return encoder, {"architecture": encoder.architecture()}
-    from sb3_vpcpm.artifacts import load_encoder
-
-    return load_encoder(encoder)
+    return hub.load_encoder(encoder)
 
 
 def _thin(indices: np.ndarray, limit: int | None) -> np.ndarray:
@@ -553,50 +505,3 @@ def _json_safe(value: Any) -> Any:
         return [_json_safe(v) for v in value]
     return value
 
-
-def _fmt(value: float | None) -> str:
-    return "n/a" if value is None or math.isnan(value) else f"{value:.3f}"
-
-
-# ---------------------------------------------------------------------------------------------- CLI
-@click.command("probe")
-@click.option("--encoder", required=True, help="Encoder artifact folder or hub:ORG/NAME@REV spec.")
-@click.option("--data", required=True, type=click.Path(file_okay=False), help="Dataset folder (`sb3-vpcpm collect`).")
-@click.option("--holdout", type=click.FloatRange(0, 1, min_open=True, max_open=True), default=0.2,
-              show_default=True, help="Share of the episodes held out for R^2.")
-@click.option("--alpha", type=click.FloatRange(min=0), default=None,
-              help=f"Ridge penalty  [default: cross-validated over {', '.join(f'{a:g}' for a in RIDGE_ALPHAS)}]")
-@click.option("--device", default="auto", show_default=True, help="auto, cpu, cuda, cuda:1, ...")
-@click.option("--precision", type=click.Choice(PRECISIONS), default="auto", show_default=True)
-@click.option("--batch-size", type=click.IntRange(min=1), default=256, show_default=True)
-@click.option("--max-frames", type=click.IntRange(min=2), default=None,
-              help="At most this many frames per split, evenly spaced  [default: all]")
-@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the split and the random encoder.")
-@click.option("--no-random", is_flag=True, help="Skip the random-encoder baseline.")
-@click.option("--write-card", is_flag=True, help="Record the result in the artifact's config.json and README.md.")
-@click.option("--json", "json_out", type=click.Path(dir_okay=False), default=None, help="Write the result as JSON.")
-def probe_command(encoder: str, data: str, holdout: float, alpha: float | None, device: str, precision: str,
-                  batch_size: int, max_frames: int | None, seed: int, no_random: bool, write_card: bool,
-                  json_out: str | None) -> None:
-    """Ridge probe of a frozen encoder: held-out R^2 of the true state, against a random encoder."""
-    from sb3_vpcpm.artifacts import HUB_PREFIX
-
-    if write_card and encoder.startswith(HUB_PREFIX):
-        raise click.UsageError("--write-card needs a local artifact folder; download the hub artifact first.")
-    try:
-        dataset = load_dataset(data)
-        result = probe_encoder(encoder, dataset, holdout_fraction=holdout, ridge_alpha=alpha, batch_size=batch_size,
-                               device=device, precision=precision, seed=seed, random_baseline=not no_random,
-                               max_frames=max_frames)
-    except (DatasetError, ValueError, FileNotFoundError) as exc:
-        raise click.ClickException(str(exc)) from exc
-    click.echo(result.to_markdown())
-    click.echo(f"{result.wall_time_s:.1f} s on {result.device} ({result.precision})")
-    if json_out is not None:
-        out = Path(json_out)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        atomic_write_bytes(out, (json.dumps(result.to_dict(), indent=2, allow_nan=False) + "\n").encode())
-        click.echo(f"wrote {out}")
-    if write_card:
-        folder = write_probe_to_artifact(encoder, result, dataset)
-        click.echo(f"recorded the probe in {folder}")

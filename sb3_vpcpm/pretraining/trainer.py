@@ -34,13 +34,14 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-import click
 import numpy as np
 import torch as th
 from safetensors.torch import load as load_safetensors
 from safetensors.torch import save as save_safetensors
-from tqdm.auto import tqdm
 
+from sb3_vpcpm.artifacts import save_encoder
+from sb3_vpcpm.cards import card_text
+from sb3_vpcpm.encoder import PixelEncoder
 from sb3_vpcpm.fileio import atomic_write_bytes
 from sb3_vpcpm.precision import autocast_context, resolve_precision
 from sb3_vpcpm.precision import resolve_device as _resolve_device
@@ -50,8 +51,8 @@ from sb3_vpcpm.pretraining.dataset import (
     load_dataset,
     load_datasets,
 )
-from sb3_vpcpm.pretraining.objectives import OBJECTIVES, Objective, get_objective_class
-from sb3_vpcpm.torch_layers import PixelEncoder
+from sb3_vpcpm.pretraining.objectives import Objective, get_objective_class
+from sb3_vpcpm.progress import progress_bar
 from sb3_vpcpm.version import __version__
 
 CHECKPOINT_NAME = "checkpoint.json"
@@ -95,7 +96,7 @@ class VPCPMPretrainer:
     :param log_interval: iterations averaged into one logged row
     :param objective_kwargs: keyword arguments of the objective (e.g. ``{"target": "online_detached"}``)
     :param prefetch: batches prepared ahead by the background thread (0: prepare in the loop)
-    :param progress: show a tqdm progress bar
+    :param progress: show progress (a bar on a terminal, a line every 5% otherwise)
     :param verify: check the sha256 of every episode file when loading datasets from folders
     """
 
@@ -229,8 +230,8 @@ class VPCPMPretrainer:
             return self.encoder
         logger = _MetricsLogger(self.log_dir, start=self.iteration) if self.log_dir is not None else None
         prefetcher = _Prefetcher(self._prepare_batch, self.iteration, self.iterations, self.prefetch)
-        bar = tqdm(total=self.iterations, initial=self.iteration, disable=not self.progress,
-                   desc=f"pretrain {self.objective_name}", unit="it", dynamic_ncols=True)
+        bar = progress_bar(self.iterations, self.iteration, desc=f"pretrain {self.objective_name}",
+                           unit="iterations", disable=not self.progress)
         window = _Window()
         try:
             while self.iteration < self.iterations:
@@ -507,11 +508,9 @@ class VPCPMPretrainer:
         :param overwrite: replace an existing artifact at ``out``
         :return: the artifact folder
         """
-        from sb3_vpcpm.artifacts import save_encoder
-
         encoder = copy.deepcopy(self.encoder).to("cpu", memory_format=th.contiguous_format)
-        config = self.artifact_config()
-        return save_encoder(encoder, out, config, model_card=_model_card(config), overwrite=overwrite)
+        return save_encoder(encoder, out, self.artifact_config(), overwrite=overwrite,
+                            model_card=lambda config: card_text(config, os.fspath(out)))
 
 
 # ---------------------------------------------------------------------------------------------- helpers
@@ -709,91 +708,43 @@ class _MetricsLogger:
         self.tensorboard.close()
 
 
-def _model_card(config: dict[str, Any]) -> str:
-    dataset = config["dataset"]
-    tasks = dataset["task"] if isinstance(dataset["task"], str) else ", ".join(dataset["task"])
-    training = config["training"]
-    metrics = "\n".join(f"| {k} | {v:.4g} |" for k, v in sorted(training["final_metrics"].items()))
-    return (
-        f"# {config['objective']['name']} encoder pretrained on {tasks}\n\n"
-        "A VPCPM-style pixel encoder (4 conv layers, Linear, LayerNorm, tanh) pretrained offline with "
-        f"sb3_vpcpm {__version__}, objective `{config['objective']['name']}`.\n\n"
-        f"- data: {dataset['transitions']} transitions ({tasks}), fingerprint `{str(dataset['fingerprint'])[:16]}`\n"
-        f"- iterations: {config['iterations']}, batch {training['batch_size']}, lr {training['lr']}, "
-        f"seed {training['seed']}\n"
-        f"- device: {config['device']} ({training['device_name']}), precision {config['precision']}, "
-        f"wall time {training['wall_time_s']:.0f} s\n\n"
-        "Load it with `sb3_vpcpm.artifacts.load_encoder(path)`.\n\n"
-        + (f"## Final training metrics\n\n| metric | value |\n|---|---|\n{metrics}\n" if metrics else "")
-    )
+def pretrain_encoder(
+    data: DataSource | Sequence[DataSource],
+    out: str | os.PathLike,
+    objective: str = "vpcpm",
+    *,
+    log_dir: str | os.PathLike | None = None,
+    resume: bool = False,
+    overwrite: bool = False,
+    **trainer_kwargs: Any,
+) -> VPCPMPretrainer:
+    """Pretrain an encoder and write it as an artifact: what ``sb3-vpcpm pretrain`` runs.
 
+    ``out`` and the log folder are checked before any work, so a wrong ``out`` fails at once, not after
+    hours of training.
 
-# ---------------------------------------------------------------------------------------------- CLI
-def _parse_options(options: Sequence[str]) -> dict[str, Any]:
-    parsed = {}
-    for option in options:
-        key, sep, value = option.partition("=")
-        if not sep or not key:
-            raise click.BadParameter(f"{option!r} is not KEY=VALUE", param_hint="--objective-option")
-        try:
-            parsed[key] = json.loads(value)
-        except ValueError:
-            parsed[key] = value
-    return parsed
-
-
-@click.command("pretrain")
-@click.option("--data", "data", multiple=True, required=True, type=click.Path(file_okay=False),
-              help="Dataset folder (`sb3-vpcpm collect`); repeat it for --objective classification.")
-@click.option("--objective", type=click.Choice(sorted(OBJECTIVES)), default="vpcpm", show_default=True)
-@click.option("--out", required=True, type=click.Path(file_okay=False), help="Encoder artifact folder to write.")
-@click.option("--iterations", type=click.IntRange(min=1), default=None,
-              help="Iterations  [default: the number of transitions, as in the paper]")
-@click.option("--batch-size", type=click.IntRange(min=1), default=512, show_default=True)
-@click.option("--lr", type=float, default=None,
-              help="Learning rate  [default: 1e-4 walker, 2e-4 cheetah, 1e-3 otherwise; 3e-4 classification]")
-@click.option("--image-size", type=click.IntRange(min=8), default=84, show_default=True,
-              help="Crop size the encoder sees (crops of the stored frames).")
-@click.option("--device", default="auto", show_default=True, help="auto, cpu, cuda, cuda:1, ...")
-@click.option("--precision", type=click.Choice(["auto", "fp32", "bf16"]), default="auto", show_default=True)
-@click.option("--seed", type=int, default=0, show_default=True)
-@click.option("--checkpoint-every", type=click.IntRange(min=0), default=1000, show_default=True)
-@click.option("--log-dir", type=click.Path(file_okay=False), default=None,
-              help="Metrics, TensorBoard and checkpoints  [default: OUT.train next to OUT]")
-@click.option("--log-interval", type=click.IntRange(min=1), default=10, show_default=True)
-@click.option("--objective-option", "-O", "objective_options", multiple=True, metavar="KEY=VALUE",
-              help="Objective keyword (JSON value), e.g. -O target=online_detached -O inverse_loss=mse.")
-@click.option("--resume", is_flag=True, help="Continue from the checkpoint in --log-dir.")
-@click.option("--overwrite", is_flag=True, help="Replace an existing artifact at --out (and a stale log dir).")
-@click.option("--no-progress", is_flag=True, help="No progress bar.")
-def pretrain_command(data: tuple[str, ...], objective: str, out: str, iterations: int | None, batch_size: int,
-                     lr: float | None, image_size: int, device: str, precision: str, seed: int,
-                     checkpoint_every: int, log_dir: str | None, log_interval: int,
-                     objective_options: tuple[str, ...], resume: bool, overwrite: bool, no_progress: bool) -> None:
-    """Pretrain a pixel encoder on reward-free transitions and write it as an artifact."""
-    out_path = Path(out)
-    if out_path.exists() and not overwrite:
-        raise click.UsageError(f"{out_path} already exists; pass --overwrite to replace it or choose another --out.")
-    log_path = Path(log_dir) if log_dir else out_path.with_name(out_path.name + ".train")
-    try:
-        trainer = VPCPMPretrainer(
-            list(data), objective, iterations=iterations, batch_size=batch_size, lr=lr, image_size=image_size,
-            device=device, precision=precision, seed=seed, log_dir=log_path, checkpoint_every=checkpoint_every,
-            log_interval=log_interval, objective_kwargs=_parse_options(objective_options),
-            progress=not no_progress)
-        if resume:
-            trainer.resume()
-        elif overwrite:
-            trainer.reset_log_dir()
-    except (DatasetError, ValueError, FileNotFoundError, TypeError) as exc:
-        raise click.ClickException(str(exc)) from exc
-    click.echo(f"{objective} on {', '.join(data)}: {trainer.iterations} iterations from {trainer.iteration}, "
-               f"batch {batch_size}, lr {trainer.lr:g}, {trainer.device} {trainer.precision}"
-               f"{' channels_last' if trainer.channels_last else ''}; logs in {log_path}")
-    try:
-        trainer.train()
-    except (NonFiniteLossError, FileExistsError) as exc:
-        raise click.ClickException(str(exc)) from exc
-    path = trainer.save(out_path, overwrite=overwrite)
-    click.echo(f"wrote {path} ({trainer.iteration} iterations, {trainer.stats['wall_time_s']:.0f} s, "
-               f"data wait {100 * trainer.data_wait_fraction:.1f}%)")
+    :param data: dataset folder(s), as for :class:`VPCPMPretrainer`
+    :param out: artifact folder to write
+    :param objective: objective name (see :data:`~sb3_vpcpm.pretraining.objectives.OBJECTIVES`)
+    :param log_dir: metrics, TensorBoard and checkpoints; default ``OUT.train`` next to ``out``
+    :param resume: continue from the checkpoint in ``log_dir``
+    :param overwrite: replace an existing artifact at ``out``; without ``resume``, also start the log folder afresh
+    :param trainer_kwargs: the other arguments of :class:`VPCPMPretrainer` (``iterations``, ``batch_size``, ...)
+    :return: the trainer, after training; the artifact is at ``out``
+    """
+    out = Path(out)
+    if out.exists() and not overwrite:
+        raise FileExistsError(f"{out} already exists; pass overwrite=True (--overwrite) to replace it or choose "
+                              "another out (--out).")
+    if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not (out / "config.json").is_file())):
+        raise FileExistsError(f"{out} exists and is not an encoder artifact, so it is never replaced; choose "
+                              "another out (--out).")
+    log_path = Path(log_dir) if log_dir is not None else out.with_name(out.name + ".train")
+    trainer = VPCPMPretrainer(data, objective, log_dir=log_path, **trainer_kwargs)
+    if resume:
+        trainer.resume()
+    elif overwrite:
+        trainer.reset_log_dir()
+    trainer.train()
+    trainer.save(out, overwrite=overwrite)
+    return trainer

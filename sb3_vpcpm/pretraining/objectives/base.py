@@ -25,8 +25,8 @@ import torch as th
 import torch.nn.functional as F
 from torch import nn
 
+from sb3_vpcpm.encoder import PixelEncoder
 from sb3_vpcpm.precision import fp32_context
-from sb3_vpcpm.torch_layers import PixelEncoder
 
 #: Learning rates of the paper's pretraining stage (Section 5.1), by domain; every other domain uses 1e-3.
 _DOMAIN_LR = {"walker": 1e-4, "cheetah": 2e-4}

@@ -12,8 +12,8 @@ from typing import Any
 import torch as th
 import torch.nn.functional as F
 
+from sb3_vpcpm.encoder import PixelEncoder
 from sb3_vpcpm.pretraining.objectives.base import Batch, Objective, View, feature_stats, mlp
-from sb3_vpcpm.torch_layers import PixelEncoder
 
 
 class Classification(Objective):

@@ -11,6 +11,7 @@ from typing import Any
 import torch as th
 from torch import nn
 
+from sb3_vpcpm.encoder import PixelEncoder
 from sb3_vpcpm.pretraining.objectives.base import (
     Batch,
     BilinearSimilarity,
@@ -19,7 +20,6 @@ from sb3_vpcpm.pretraining.objectives.base import (
     feature_stats,
     info_nce,
 )
-from sb3_vpcpm.torch_layers import PixelEncoder
 
 
 class CURL(Objective):

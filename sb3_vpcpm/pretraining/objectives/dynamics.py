@@ -27,6 +27,7 @@ import torch as th
 import torch.nn.functional as F
 from torch import nn
 
+from sb3_vpcpm.encoder import PixelEncoder
 from sb3_vpcpm.precision import fp32_context
 from sb3_vpcpm.pretraining.objectives.base import (
     Batch,
@@ -37,7 +38,6 @@ from sb3_vpcpm.pretraining.objectives.base import (
     info_nce,
     mlp,
 )
-from sb3_vpcpm.torch_layers import PixelEncoder
 
 TARGETS = ("ema", "online_detached")
 FORWARD_LOSSES = ("contrastive", "mse")

@@ -13,8 +13,8 @@ import torch as th
 import torch.nn.functional as F
 from torch import nn
 
+from sb3_vpcpm.encoder import PixelEncoder
 from sb3_vpcpm.pretraining.objectives.base import Batch, Objective, View, feature_stats
-from sb3_vpcpm.torch_layers import PixelEncoder
 
 
 def _decoder_init(module: nn.Module) -> None:

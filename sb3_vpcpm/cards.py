@@ -1,0 +1,280 @@
+"""Model cards of encoder artifacts: the one place a ``README.md`` card is written.
+
+A card is a rendering of the artifact's ``config.json`` and nothing else, so it can always be rebuilt:
+``sb3-vpcpm pretrain`` writes it with the artifact, ``sb3-vpcpm probe --write-card`` rebuilds it after
+recording the probe in the config, ``sb3-vpcpm push`` renders it again for the hub (with the hub spec in
+its usage lines), and ``scripts/model_card.py`` for the shipped encoders. The sections, in order, are
+:data:`SECTIONS`; a section whose data the config lacks is left out.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable, Mapping
+from typing import Any
+
+from huggingface_hub import ModelCard, ModelCardData
+
+from sb3_vpcpm.artifacts import CONFIG_NAME, HUB_PREFIX, WEIGHTS_NAME
+from sb3_vpcpm.envs import default_action_repeat, default_camera_id
+
+LIBRARY_NAME = "sb3-vpcpm"
+BASE_TAGS = ("reinforcement-learning", "stable-baselines3", "dm-control", "vpcpm", "pixel-encoder")
+#: The paper's pretraining scale: batch 512, as many iterations as transitions.
+PAPER_BATCH_SIZE = 512
+
+
+def card_text(config: Mapping[str, Any], source: str) -> str:
+    """The ``README.md`` of an artifact: hub metadata (YAML front matter), then :data:`SECTIONS` in order.
+
+    :param config: the artifact's ``config.json``
+    :param source: what its usage lines load, e.g. ``"models/cartpole-swingup"`` or ``"hub:ORG/NAME@main"``
+    :return: the card
+    """
+    body = "\n\n".join(text.strip() for _, render in SECTIONS if (text := render(config, source)))
+    data = ModelCardData(library_name=LIBRARY_NAME, license="mit", pipeline_tag="reinforcement-learning",
+                         tags=[*BASE_TAGS, *_task_tags(config)])
+    return str(ModelCard(f"---\n{data.to_yaml()}\n---\n\n{body}\n"))
+
+
+# ---------------------------------------------------------------------------------------------- sections
+def _summary(config: Mapping[str, Any], source: str) -> str:
+    task = task_name(config) or "DeepMind Control pixels"
+    return (
+        f"# VPCPM pixel encoder: {task} ({objective_name(config)})\n\n"
+        "A pretrained convolutional pixel encoder for Stable-Baselines3 agents on DeepMind Control, made with "
+        f"[sb3-vpcpm](https://pypi.org/project/sb3-vpcpm/) (VPCPM: visual pretraining via a contrastive "
+        "predictive model, Luu et al., Sensors 2022), pretrained offline on reward-free random-policy data.\n\n"
+        "| | |\n|---|---|\n" + "\n".join(f"| {label} | {value} |" for label, value in _facts(config))
+    )
+
+
+def _use(config: Mapping[str, Any], source: str) -> str:
+    spec = pixel_spec(config)
+    size = f"{config['image_size']}x{config['image_size']}"
+    renders = f"{spec['image_size']}x{spec['image_size']} renders are center-cropped when acting. " if (
+        spec.get("image_size", config["image_size"]) != config["image_size"]) else ""
+    train = (f"`sb3-vpcpm train --task {task_name(config)} --encoder {source} --mode frozen` trains RAD on it.\n\n"
+             if task_name(config) else "")
+    return (
+        "## Use it\n\n"
+        "```python\n"
+        "from stable_baselines3 import SAC\n"
+        "from sb3_vpcpm import make_dmc_env, vpcpm_policy_kwargs\n\n"
+        f"env = {env_call(config)}\n"
+        f'model = SAC("CnnPolicy", env, policy_kwargs=vpcpm_policy_kwargs("{source}", freeze=True))\n'
+        "model.learn(2_000, progress_bar=True)\n"
+        "```\n\n"
+        f"{train}"
+        f"It takes {config['frame_stack'] * 3}x{size} inputs (stacks of {config['frame_stack']} RGB frames); "
+        f"{renders}It was pretrained on the **{spec.get('render_profile', 'paper')}** render profile: an env "
+        "with another profile, camera or image size gets a warning."
+        + (f"\n\nPin a commit for reproducible runs: `{source.rsplit('@', 1)[0]}@<commit sha>`. The files go to "
+           f"the Hugging Face cache and are checked against the sha256 in `{CONFIG_NAME}`; once cached, "
+           "`HF_HUB_OFFLINE=1` works." if source.startswith(HUB_PREFIX) else "")
+    )
+
+
+def _build(config: Mapping[str, Any], source: str) -> str:
+    spec, training, dataset = pixel_spec(config), config.get("training"), config.get("dataset")
+    if not isinstance(training, Mapping) or not isinstance(dataset, Mapping) or not task_name(config):
+        return ""
+    task, transitions = task_name(config), dataset.get("transitions")
+    batch = training.get("batch_size")
+    paper = is_paper_scale(config)
+    augmentation = training.get("augmentation") or {}
+    options = "" if augmentation.get("name", "random_crop") == "random_crop" else (
+        f" --augmentation {augmentation['name'].removeprefix('random_')}")
+    collect = (f"sb3-vpcpm collect --task {task} --image-size {spec['image_size']} --render-profile "
+               f"{spec['render_profile']} --seed 0 --out data/{task}")
+    pretrain = (f"sb3-vpcpm pretrain --data data/{task} --objective {objective_name(config)} --out ENCODER "
+                f"--iterations {config['iterations']} --batch-size {batch}{options}")
+    wall = training.get("wall_time_s")
+    where = "a GPU" if str(config.get("device", "")).startswith("cuda") else "a 2-core CPU"
+    cost = f" in {wall / 60:.0f} min on {where}" if isinstance(wall, (int, float)) else ""
+    scale = ("the paper's scale" if paper else
+             f"CPU scale; the paper's: {_thousands(transitions)} iterations at batch {PAPER_BATCH_SIZE}")
+    return (
+        f"## How it was built ({'paper' if paper else 'CPU'} scale)\n\n"
+        f"```bash\n{collect}\n{pretrain}\nsb3-vpcpm probe --encoder ENCODER --data data/{task} --write-card\n```\n\n"
+        f"{_thousands(transitions)} random-policy transitions, {config['iterations']} iterations at batch {batch}"
+        f"{cost} ({config.get('precision')}; {scale}). In this repository `scripts/build_models.sh {task}` runs "
+        "the three commands."
+    )
+
+
+def _probe(config: Mapping[str, Any], source: str) -> str:
+    probe = config.get("probe")
+    return f"## Probe\n\n{probe_table(probe)}" if isinstance(probe, Mapping) and "r2" in probe else ""
+
+
+def _metrics(config: Mapping[str, Any], source: str) -> str:
+    metrics = (config.get("training") or {}).get("final_metrics") or {}
+    rows = [f"| {key} | {value:.4g} |" for key, value in sorted(metrics.items())
+            if not key.startswith("time/") and isinstance(value, (int, float))]
+    return "## Final training metrics\n\n| metric | value |\n|---|---|\n" + "\n".join(rows) if rows else ""
+
+
+def _files(config: Mapping[str, Any], source: str) -> str:
+    return (
+        "## Files\n\n"
+        f"- `{WEIGHTS_NAME}`: the encoder's state dict (safetensors, no pickle), sha256 "
+        f"`{config.get('weights_sha256')}`, verified on every load\n"
+        f"- `{CONFIG_NAME}`: architecture, pixel spec of the pretraining data, objective, dataset, training "
+        "settings and probe results; this card is rendered from it\n\n"
+        "## License\n\nMIT"
+    )
+
+
+#: The sections of a card, in order: ``(name, render(config, source) -> markdown or "")``.
+SECTIONS: tuple[tuple[str, Callable[[Mapping[str, Any], str], str]], ...] = (
+    ("summary", _summary),
+    ("use", _use),
+    ("build", _build),
+    ("probe", _probe),
+    ("metrics", _metrics),
+    ("files", _files),
+)
+
+
+# ---------------------------------------------------------------------------------------------- probe table
+def probe_table(probe: Mapping[str, Any]) -> str:
+    """Markdown table of a probe record (``ProbeResult.to_dict()``): held-out R^2 per state dimension, encoder
+    against the random encoder, the means, and how it was measured."""
+    r2, randoms = probe["r2"], probe.get("random_r2")
+    names = probe.get("state_names") or [f"state[{i}]" for i in range(len(r2))]
+    baseline = randoms is not None
+    rows = ["| state | encoder R^2 |" + (" random R^2 |" if baseline else ""),
+            "|---|---:|" + ("---:|" if baseline else "")]
+    for i, name in enumerate(names):
+        rows.append(f"| {name} | {_fmt(r2[i])} |" + (f" {_fmt(randoms[i])} |" if baseline else ""))
+    rows.append(f"| **mean** | **{_fmt(probe.get('r2_mean'))}** |"
+                + (f" **{_fmt(probe.get('random_r2_mean'))}** |" if baseline else ""))
+    data = probe.get("dataset_task") or "the dataset"
+    if probe.get("dataset_fingerprint"):
+        data += f" (fingerprint `{str(probe['dataset_fingerprint'])[:16]}`)"
+    alphas = f"alpha {probe.get('alpha'):g}" + (
+        "" if probe.get("random_alpha") is None else f" (random {probe['random_alpha']:g})")
+    n_train, n_test = len(probe.get("train_episodes") or []), len(probe.get("test_episodes") or [])
+    return "\n".join(rows) + (
+        f"\n\nRidge probe ({alphas}, {probe.get('alpha_selection')}) from frozen features of {probe.get('image_size')}x"
+        f"{probe.get('image_size')} center crops of {probe.get('render_size')}x{probe.get('render_size')} frames, "
+        f"stacks of {probe.get('frame_stack')}, to the true state; fitted on {n_train} episodes "
+        f"({probe.get('n_train_frames')} frames) of {data}, R^2 on {n_test} held-out episodes "
+        f"({probe.get('n_test_frames')} frames).\n"
+    )
+
+
+def probe_summary(probe: Any) -> str | None:
+    """One line: the probe's mean R^2 against the random encoder's (None without a probe)."""
+    if not isinstance(probe, Mapping) or not isinstance(probe.get("r2_mean"), (int, float)):
+        return None
+    random = probe.get("random_r2_mean")
+    versus = f" vs {random:.3f} for a random encoder of the same architecture" if isinstance(random, float) else ""
+    return f"{probe['r2_mean']:.3f}{versus} (mean over state dimensions, ridge probe on held-out episodes)"
+
+
+# ---------------------------------------------------------------------------------------------- models/ index
+def index_row(folder_name: str, config: Mapping[str, Any]) -> str:
+    """The row of a shipped encoder in ``models/README.md``."""
+    spec, training, probe = pixel_spec(config), config["training"], config["probe"]
+    device = "GPU" if str(config["device"]).startswith("cuda") else "CPU (2 cores)"
+    augmentation = (training.get("augmentation") or {}).get("name", "random_crop").removeprefix("random_")
+    data = (f"{_thousands(config['dataset']['transitions'])} random transitions, {spec['image_size']}x"
+            f"{spec['image_size']}, {spec['render_profile']} profile, {augmentation}")
+    scale = "paper" if is_paper_scale(config) else "CPU"
+    return (f"| [`{folder_name}`]({folder_name}/README.md) | {objective_name(config)} | {data} | "
+            f"{config['iterations']} x {training['batch_size']} ({scale} scale) | {device}, {config['precision']}, "
+            f"{training['wall_time_s'] / 60:.0f} min | **{probe['r2_mean']:.3f}** / {probe['random_r2_mean']:.3f} |")
+
+
+# ---------------------------------------------------------------------------------------------- config readers
+def pixel_spec(config: Mapping[str, Any]) -> dict[str, Any]:
+    spec = config.get("pixel_spec")
+    return dict(spec) if isinstance(spec, Mapping) else {}
+
+
+def task_name(config: Mapping[str, Any]) -> str | None:
+    spec = pixel_spec(config)
+    return f"{spec['domain']}-{spec['task']}" if spec.get("domain") and spec.get("task") else None
+
+
+def objective_name(config: Mapping[str, Any]) -> str:
+    objective = config.get("objective", "unknown")
+    return str(objective.get("name", "unknown") if isinstance(objective, Mapping) else objective)
+
+
+def is_paper_scale(config: Mapping[str, Any]) -> bool:
+    """Batch 512 and at least as many iterations as transitions (Algorithm 1 of the paper)."""
+    training, dataset = config.get("training") or {}, config.get("dataset") or {}
+    transitions = dataset.get("transitions") if isinstance(dataset, Mapping) else None
+    return (training.get("batch_size") == PAPER_BATCH_SIZE and isinstance(transitions, int)
+            and int(config.get("iterations") or 0) >= transitions)
+
+
+def env_call(config: Mapping[str, Any]) -> str:
+    """``make_dmc_env(...)`` with the arguments that reproduce the pretraining data's pixels."""
+    spec = pixel_spec(config)
+    if not spec.get("domain") or not spec.get("task"):
+        return 'make_dmc_env("cartpole", "swingup")'
+    defaults = {"image_size": 84, "frame_stack": 3, "render_profile": "paper",
+                "action_repeat": default_action_repeat(spec["domain"]), "camera_id": default_camera_id(spec["domain"])}
+    extra = "".join(f", {key}={json.dumps(spec[key])}" for key, default in defaults.items()
+                    if key in spec and spec[key] != default)
+    return f'make_dmc_env("{spec["domain"]}", "{spec["task"]}"{extra})'
+
+
+def _facts(config: Mapping[str, Any]) -> list[tuple[str, str]]:
+    spec = pixel_spec(config)
+    architecture = config.get("architecture", {})
+    training = config.get("training") if isinstance(config.get("training"), Mapping) else {}
+    shape = "x".join(str(size) for size in architecture.get("observation_shape", []))
+    rows = [("Task", task_name(config) or "unknown")]
+    if spec:
+        rows.append(("Pixels", ", ".join(f"{key} {spec[key]}" for key in
+                                         ("image_size", "frame_stack", "action_repeat", "camera_id", "render_profile")
+                                         if key in spec)))
+    rows.append(("Encoder", f"input {shape} uint8 frames, {architecture.get('features_dim')} features, "
+                            f"{architecture.get('n_layers')} conv layers x {architecture.get('n_filters')} filters"))
+    rows.append(("Objective", objective_name(config)))
+    augmentation = training.get("augmentation")
+    if isinstance(augmentation, Mapping):
+        rows.append(("Augmentation", ", ".join(f"{k} {v}" for k, v in augmentation.items() if k != "views")))
+    dataset = config.get("dataset")
+    if isinstance(dataset, Mapping):
+        parts = [f"{key} {dataset[key]}" for key in ("transitions", "task") if key in dataset]
+        if dataset.get("fingerprint"):
+            parts.append(f"fingerprint {str(dataset['fingerprint'])[:16]}")
+        rows.append(("Data", ", ".join(parts)))
+    for label, value in (("Iterations", config.get("iterations")), ("Batch size", training.get("batch_size")),
+                         ("Learning rate", training.get("lr")), ("Seed", training.get("seed"))):
+        if value is not None:
+            rows.append((label, str(value)))
+    device, name = config.get("device"), training.get("device_name")
+    if device is not None:
+        rows.append(("Hardware", f"{device} ({name})" if name and name != device else str(device)))
+    if isinstance(training.get("wall_time_s"), (int, float)):
+        rows.append(("Wall time", f"{training['wall_time_s'] / 60:.0f} min"))
+    dtype = config.get("weights_dtype")
+    stored = f"weights stored as {dtype}" + ("" if dtype == "float32" else " (cast to float32 when loaded)")
+    precision = config.get("precision")
+    rows.append(("Precision", f"trained in {precision}, {stored}" if precision else stored))
+    rows.append(("Probe R^2", probe_summary(config.get("probe")) or "not measured (`sb3-vpcpm probe`)"))
+    rows.append(("License", "MIT"))
+    return [(label, value.replace("|", "\\|")) for label, value in rows]
+
+
+def _task_tags(config: Mapping[str, Any]) -> list[str]:
+    spec = pixel_spec(config)
+    return [tag for tag in (spec.get("domain"), task_name(config)) if tag]
+
+
+def _thousands(n: Any) -> str:
+    if not isinstance(n, int):
+        return str(n)
+    return f"{n // 1000}k" if n % 1000 == 0 else f"{n:,}"
+
+
+def _fmt(value: Any) -> str:
+    return "n/a" if value is None or (isinstance(value, float) and math.isnan(value)) else f"{value:.3f}"

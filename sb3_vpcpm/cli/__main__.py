@@ -1,0 +1,3 @@
+from sb3_vpcpm.cli import main
+
+main()

@@ -1,0 +1,47 @@
+"""Hub commands: ``push`` and ``download``."""
+
+from __future__ import annotations
+
+import click
+
+from sb3_vpcpm.cli._common import user_errors
+
+
+@click.command("push")
+@click.argument("path", type=click.Path(exists=True, file_okay=False))
+@click.option("--repo", "repo_id", required=True, help="Hub repo ORG/NAME (created if missing).")
+@click.option("--revision", default=None, help="Branch to commit to (created if missing).  [default: main]")
+@click.option("--private", is_flag=True, help="Create the repo private.")
+@click.option("--message", "commit_message", default=None, help="Commit message.")
+@user_errors
+def push_command(path: str, repo_id: str, revision: str | None, private: bool, commit_message: str | None) -> None:
+    """Upload the encoder artifact at PATH to the Hugging Face hub, with a model card rendered from its
+    config.json (sb3_vpcpm.hub.push_encoder)."""
+    from sb3_vpcpm.artifacts import HUB_PREFIX
+    from sb3_vpcpm.hub import endpoint, push_encoder
+
+    sha = push_encoder(path, repo_id, revision=revision, private=private, commit_message=commit_message)
+    click.echo(f"Pushed {path} to {endpoint()}/{repo_id} (commit {sha}).")
+    click.echo(f"Use it pinned: vpcpm_policy_kwargs(\"{HUB_PREFIX}{repo_id}@{sha}\")")
+
+
+@click.command("download")
+@click.argument("spec")
+@click.option("--out", required=True, type=click.Path(file_okay=False), help="Folder to copy the artifact into.")
+@click.option("--overwrite", is_flag=True, help="Replace an existing artifact folder at --out.")
+@user_errors
+def download_command(spec: str, out: str, overwrite: bool) -> None:
+    """Download the encoder artifact SPEC (hub:ORG/NAME@REVISION) into the cache and copy it to --out
+    (sb3_vpcpm.hub.download_encoder)."""
+    from sb3_vpcpm.artifacts import HUB_PREFIX
+    from sb3_vpcpm.hub import download_encoder, is_pinned, parse_hub_spec, resolve
+
+    folder = download_encoder(spec, out, overwrite=overwrite)
+    repo_id, revision = parse_hub_spec(spec)
+    commit = resolve(spec).name  # the cache snapshot is named by its commit
+    click.echo(f"Downloaded {spec} (commit {commit}) to {folder}.")
+    if not is_pinned(revision):
+        click.echo(f"Pin it for reproducible runs: {HUB_PREFIX}{repo_id}@{commit}")
+
+
+COMMANDS = (push_command, download_command)

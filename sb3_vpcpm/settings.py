@@ -1,0 +1,162 @@
+"""The paper's RL settings (Table 1 of Luu et al., 2022), typed and frozen: the one place they are written.
+
+``paper_settings("cheetah", "rad")`` is an :class:`AgentSettings` for RAD on cheetah. Everything else derives
+from it: the defaults of :class:`~sb3_vpcpm.algorithms.RAD` and :class:`~sb3_vpcpm.algorithms.DrQ` (which read
+the domain from the env), ``sb3-vpcpm train``, the rl-zoo3 configs (:mod:`sb3_vpcpm.zoo`) and the ``settings``
+that ``run.json`` records. An explicit argument overrides a setting (:meth:`AgentSettings.replace`).
+
+What Table 1 says, plus RAD's and DrQ's code where the paper is silent:
+
+======================  ====================================  ====================================
+setting                 RAD                                   DrQ
+======================  ====================================  ====================================
+render, augmentation    100 px, random crop to 84             84 px, pad 4 + random crop ("shift")
+action repeat           2 finger, walker; 8 cartpole; 4 else  same
+lr                      2e-4 cheetah, 1e-3 otherwise          1e-3
+encoder tau             0.05 (RAD's code)                     0.01: the whole critic (DrQ's code)
+temperature Adam betas  (0.5, 0.999) (RAD's code)             (0.9, 0.999) (DrQ's code)
+K / M augmentations     1 / 1                                 2 / 2
+both                    batch 512, buffer 1e5, 1000 random steps, frame stack 3, discount 0.99, lr alpha
+                        1e-4, initial temperature 0.1, critic tau 0.01, critic target and actor updated
+                        every 2 steps, actor log-std bounds [-10, 2], hidden 1024 (RAD's code)
+======================  ====================================  ====================================
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+#: Algorithms with paper settings.
+ALGOS = ("rad", "drq")
+#: Action repeat of the paper (Table 1); every other domain uses 4.
+_ACTION_REPEAT = {"finger": 2, "walker": 2, "cartpole": 8}
+DEFAULT_ACTION_REPEAT = 4
+#: Actor log-std bounds (tanh-rescaled), hidden widths and initial temperature of both algorithms.
+LOG_STD_BOUNDS = (-10.0, 2.0)
+NET_ARCH = (1024, 1024)
+#: Soft-update rate of the target encoder: RAD's code 0.05; DrQ's code updates the whole critic with the
+#: critic tau, 0.01.
+ENCODER_TAU = {"rad": 0.05, "drq": 0.01}
+
+_ENV, _ALGO, _POLICY = "env", "algo", "policy"
+
+
+def _setting(group: str, default: Any = dataclasses.MISSING) -> Any:
+    return field(default=default, metadata={"group": group})
+
+
+def default_action_repeat(domain: str | None) -> int:
+    """The paper's action repeat for a domain (Table 1): 2 finger and walker, 8 cartpole, 4 otherwise."""
+    return _ACTION_REPEAT.get(domain or "", DEFAULT_ACTION_REPEAT)
+
+
+@dataclass(frozen=True, kw_only=True)
+class AgentSettings:
+    """Settings of a RAD or DrQ agent; the field's group says where it goes: ``env`` (:func:`make_dmc_env`
+    kwargs), ``algo`` (:class:`~sb3_vpcpm.algorithms.PixelSAC` kwargs) or ``policy``
+    (:class:`~sb3_vpcpm.policies.RADSACPolicy` kwargs).
+
+    :param algo: ``"rad"`` or ``"drq"``
+    :param domain: dm_control domain the settings are for (None: no domain-specific value)
+    """
+
+    algo: str
+    domain: str | None
+    # env
+    image_size: int = _setting(_ENV)
+    action_repeat: int = _setting(_ENV)
+    frame_stack: int = _setting(_ENV, 3)
+    # algorithm
+    learning_rate: float = _setting(_ALGO)
+    augmentation: str = _setting(_ALGO)
+    n_target_augmentations: int = _setting(_ALGO)
+    n_q_augmentations: int = _setting(_ALGO)
+    ent_coef_betas: tuple[float, float] = _setting(_ALGO)
+    crop_size: int = _setting(_ALGO, 84)
+    pad: int = _setting(_ALGO, 4)
+    buffer_size: int = _setting(_ALGO, 100_000)
+    learning_starts: int = _setting(_ALGO, 1000)
+    batch_size: int = _setting(_ALGO, 512)
+    gamma: float = _setting(_ALGO, 0.99)
+    tau: float = _setting(_ALGO, 0.01)
+    target_update_interval: int = _setting(_ALGO, 2)
+    actor_update_interval: int = _setting(_ALGO, 2)
+    ent_coef: str | float = _setting(_ALGO, "auto_0.1")
+    ent_coef_lr: float = _setting(_ALGO, 1e-4)
+    # policy
+    encoder_tau: float = _setting(_POLICY)
+    net_arch: tuple[int, ...] = _setting(_POLICY, NET_ARCH)
+    log_std_bounds: tuple[float, float] | None = _setting(_POLICY, LOG_STD_BOUNDS)
+
+    def __post_init__(self) -> None:
+        if self.algo not in ALGOS:
+            raise ValueError(f"Unknown algo {self.algo!r}; valid: {', '.join(ALGOS)}")
+        for name in ("net_arch", "ent_coef_betas", "log_std_bounds"):
+            value = getattr(self, name)
+            if value is not None and not isinstance(value, tuple):
+                object.__setattr__(self, name, tuple(value))
+
+    @classmethod
+    def names(cls, group: str | None = None) -> tuple[str, ...]:
+        """Names of the settings, of one group (``"env"``, ``"algo"``, ``"policy"``) or all."""
+        return tuple(f.name for f in dataclasses.fields(cls)
+                     if "group" in f.metadata and (group is None or f.metadata["group"] == group))
+
+    def _group(self, group: str) -> dict[str, Any]:
+        return {name: getattr(self, name) for name in self.names(group)}
+
+    def env_kwargs(self) -> dict[str, Any]:
+        """``image_size``, ``frame_stack`` and ``action_repeat`` for :func:`~sb3_vpcpm.envs.make_dmc_env`."""
+        return self._group(_ENV)
+
+    def algo_kwargs(self) -> dict[str, Any]:
+        """Keyword arguments of :class:`~sb3_vpcpm.algorithms.PixelSAC` (and SAC's that it passes on)."""
+        return self._group(_ALGO)
+
+    def policy_kwargs(self) -> dict[str, Any]:
+        """``encoder_tau``, ``net_arch`` (a list) and ``log_std_bounds`` of
+        :class:`~sb3_vpcpm.policies.RADSACPolicy`."""
+        kwargs = self._group(_POLICY)
+        kwargs["net_arch"] = list(kwargs["net_arch"])
+        return kwargs
+
+    def replace(self, **changes: Any) -> AgentSettings:
+        """A copy with ``changes`` applied; an unknown name raises ``TypeError`` naming the valid ones."""
+        unknown = sorted(set(changes) - set(self.names()))
+        if unknown:
+            raise TypeError(f"Unknown settings {unknown}; valid: {', '.join(self.names())}")
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-serialisable dict of every setting (tuples as lists), e.g. for ``run.json``."""
+        return {key: list(value) if isinstance(value, tuple) else value
+                for key, value in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, record: dict[str, Any]) -> AgentSettings:
+        """Rebuild settings from :meth:`to_dict`."""
+        return cls(**record)
+
+
+def paper_settings(domain: str | None, algo: str) -> AgentSettings:
+    """The paper's settings (Table 1) of ``algo`` (``"rad"`` or ``"drq"``) on ``domain``.
+
+    :param domain: dm_control domain, e.g. ``"cheetah"``; None gives the values that hold for most domains
+    :param algo: ``"rad"`` or ``"drq"``
+    """
+    if algo not in ALGOS:
+        raise ValueError(f"Unknown algo {algo!r}; valid: {', '.join(ALGOS)}")
+    action_repeat = default_action_repeat(domain)
+    if algo == "rad":
+        return AgentSettings(
+            algo="rad", domain=domain, image_size=100, action_repeat=action_repeat,
+            learning_rate=2e-4 if domain == "cheetah" else 1e-3, augmentation="crop",
+            n_target_augmentations=1, n_q_augmentations=1, ent_coef_betas=(0.5, 0.999), encoder_tau=ENCODER_TAU["rad"],
+        )
+    return AgentSettings(
+        algo="drq", domain=domain, image_size=84, action_repeat=action_repeat, learning_rate=1e-3,
+        augmentation="shift", n_target_augmentations=2, n_q_augmentations=2, ent_coef_betas=(0.9, 0.999),
+        encoder_tau=ENCODER_TAU["drq"],
+    )
