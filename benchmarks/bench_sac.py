@@ -43,7 +43,6 @@ import numpy as np
 import torch as th
 from _timing import time_calls  # benchmarks/ is on sys.path when a script runs
 from gymnasium import spaces
-from sb3_vpcpm.hyperparams import paper_hyperparameters
 from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
@@ -51,6 +50,7 @@ from stable_baselines3.common.torch_layers import NatureCNN
 
 from sb3_vpcpm.algorithms import RAD, DrQ, PixelSAC
 from sb3_vpcpm.buffers import FeatureCacheReplayBuffer, PixelReplayBuffer
+from sb3_vpcpm.settings import paper_settings
 from sb3_vpcpm.torch_layers import vpcpm_policy_kwargs
 
 SECTIONS = ("updates", "run", "memory")
@@ -106,12 +106,12 @@ def update_configs(args: argparse.Namespace) -> list[tuple[str, str, Callable[[]
 
     def ours(algo_cls: type[RAD], algo: str, env: Callable[[], gym.Env], freeze: bool, cache: bool,
              heads: str = "fp32") -> SAC:
-        hp = paper_hyperparameters("cartpole", algo)  # lr 1e-3 for both; the env is synthetic
+        # The env is synthetic (no domain): the paper's settings that hold for most domains (lr 1e-3).
         extractor = {"image_size": CROP} if algo == "rad" else {}
-        policy_kwargs = vpcpm_policy_kwargs(None, freeze=freeze, features_extractor_kwargs=extractor, **hp["policy"])
-        algo_kwargs = dict(hp["algo"], buffer_size=n, batch_size=args.batch_size, learning_starts=never)
+        policy_kwargs = vpcpm_policy_kwargs(None, freeze=freeze, features_extractor_kwargs=extractor)
         return algo_cls("RADSACPolicy", env(), policy_kwargs=policy_kwargs, device=device, seed=0,
-                        cache_features=cache, head_precision=heads, **algo_kwargs)
+                        cache_features=cache, head_precision=heads, buffer_size=n, batch_size=args.batch_size,
+                        learning_starts=never)
 
     def ours_nature_cnn() -> SAC:  # stock's network (NatureCNN, 512 features, heads [256, 256]) in our update loop
         policy_kwargs = dict(features_extractor_class=NatureCNN, net_arch=[256, 256])
@@ -209,19 +209,17 @@ def training_run(label: str, agent_steps: int, learning_starts: int, freeze: boo
                  ) -> dict[str, Any]:
     from sb3_vpcpm.envs import make_dmc_vec_env
 
-    hp = paper_hyperparameters("cartpole", "rad")
-    env = make_dmc_vec_env("cartpole", "swingup", n_envs=1, seed=0, render_profile="fast", **hp["env"])
-    policy_kwargs = vpcpm_policy_kwargs(None, freeze=freeze, features_extractor_kwargs={"image_size": CROP},
-                                        **hp["policy"])
-    algo_kwargs = dict(hp["algo"], learning_starts=learning_starts)
+    settings = paper_settings("cartpole", "rad")
+    env = make_dmc_vec_env("cartpole", "swingup", n_envs=1, seed=0, render_profile="fast", **settings.env_kwargs())
+    policy_kwargs = vpcpm_policy_kwargs(None, freeze=freeze, features_extractor_kwargs={"image_size": CROP})
     with tempfile.TemporaryDirectory() as tmp:
         model = RAD("RADSACPolicy", env, policy_kwargs=policy_kwargs, device=args.device, seed=0,
-                    cache_features=freeze, tensorboard_log=tmp, **algo_kwargs)
+                    cache_features=freeze, tensorboard_log=tmp, learning_starts=learning_starts)
         timer = PhaseTimer(learning_starts)
         model.learn(agent_steps, callback=timer)
         end = time.perf_counter()
     env.close()
-    repeat = hp["env"]["action_repeat"]
+    repeat = settings.action_repeat
     collect_s, train_s = timer.switch - timer.start, end - timer.switch
     updates = agent_steps - learning_starts
     result = dict(label=label, agent_steps=agent_steps, learning_starts=learning_starts, repeat=repeat,
