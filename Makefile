@@ -25,7 +25,7 @@ demo: $(BIN)/.installed
 
 test: $(BIN)/.installed
 	$(BIN)/ruff check sb3_vpcpm tests benchmarks
-	$(BIN)/python -m pytest -q -n 2 -m "not slow" tests
+	$(BIN)/python -m pytest -q -n 2 tests
 
 lint: $(BIN)/.installed
 	$(BIN)/ruff check sb3_vpcpm tests benchmarks

@@ -28,6 +28,9 @@ class RunResult:
     seed: int
     env_steps: np.ndarray
     means: np.ndarray
+    #: std over the evaluation episodes of each row (what a single seed's "±" is)
+    stds: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    episodes: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
     meta: dict[str, Any] = field(default_factory=dict)
 
 
@@ -60,6 +63,8 @@ def find_runs(paths: list[str | os.PathLike[str]]) -> list[RunResult]:
                 seed=int(meta.get("seed", 0)),
                 env_steps=np.array([r["env_steps"] for r in rows]),
                 means=np.array([r["mean"] for r in rows]),
+                stds=np.array([r["std"] for r in rows]),
+                episodes=np.array([len(r["returns"]) for r in rows]),
                 meta=meta,
             ))
     if not results:
@@ -83,8 +88,24 @@ def score_at(result: RunResult, env_steps: int) -> float:
     return float(result.means[mask][-1]) if mask.any() else float("nan")
 
 
+def _cell(runs: list[RunResult], step: int) -> str:
+    """``mean ± std over seeds (n seeds)``; with one seed, ``mean ± std over its episodes (1 seed, k episodes)``."""
+    scores = np.array([score_at(r, step) for r in runs])
+    done = [r for r, score in zip(runs, scores) if not np.isnan(score)]
+    scores = scores[~np.isnan(scores)]
+    if not len(scores):
+        return "–"
+    if len(scores) == 1:
+        run = done[0]
+        row = np.flatnonzero(run.env_steps <= step)[-1]
+        if len(run.stds) > row:
+            return f"{scores[0]:.0f} ± {run.stds[row]:.0f} (1 seed, {int(run.episodes[row])} episodes)"
+    return f"{scores.mean():.0f} ± {scores.std():.0f} ({len(scores)} seeds)"
+
+
 def summary_table(results: list[RunResult], at_steps: list[int]) -> str:
-    """Markdown table: one row per task and step, one column per configuration, ``mean ± std (n seeds)``."""
+    """Markdown table: one row per task and step, one column per configuration, ``mean ± std (n seeds)``
+    (std over seeds; with a single seed, the std over its evaluation episodes, labelled so)."""
     groups = _group(results)
     labels = sorted({label for _, label in groups})
     tasks = sorted({task for task, _ in groups})
@@ -92,12 +113,7 @@ def summary_table(results: list[RunResult], at_steps: list[int]) -> str:
     lines = [header, "|" + "---|" * (2 + len(labels))]
     for task in tasks:
         for step in at_steps:
-            cells = []
-            for label in labels:
-                runs = groups.get((task, label), [])
-                scores = np.array([score_at(r, step) for r in runs])
-                scores = scores[~np.isnan(scores)]
-                cells.append(f"{scores.mean():.0f} ± {scores.std():.0f} ({len(scores)})" if len(scores) else "–")
+            cells = [_cell(groups.get((task, label), []), step) for label in labels]
             lines.append(f"| {task} | {step:,} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -160,7 +176,8 @@ def build_report(run_paths: list[str | os.PathLike[str]], out_dir: str | os.Path
     runs_list = "\n".join(f"- `{r.path}`: {r.task}, {r.label}, seed {r.seed}" for r in results)
     md = out_dir / "results.md"
     tmp = md.with_suffix(".md.tmp")
-    tmp.write_text(f"# Results\n\nEpisode return, mean ± std over seeds (number of seeds).\n\n{table}\n\n"
+    tmp.write_text(f"# Results\n\nEpisode return at each step: mean ± std over seeds (number of seeds); a single "
+                   f"seed shows the std over its evaluation episodes.\n\n{table}\n\n"
                    f"![learning curves](curves.png)\n\n## Runs\n\n{runs_list}\n")
     os.replace(tmp, md)
     png = plot_curves(results, out_dir / "curves.png")

@@ -39,8 +39,8 @@ def test_table_is_mean_and_std_over_seeds(runs):
     assert len(results) == 6
     table = summary_table(results, [20_000])
     # seeds score 500, 510, 520 -> mean 510, population std 8.16
-    assert "510 ± 8 (3)" in table
-    assert "210 ± 8 (3)" in table
+    assert "510 ± 8 (3 seeds)" in table
+    assert "210 ± 8 (3 seeds)" in table
     assert table.splitlines()[0] == "| task | env steps | RAD frozen random | RAD frozen vpcpm |"
 
 
@@ -58,10 +58,17 @@ def test_curves_and_files(runs, tmp_path):
     np.testing.assert_allclose(mean, [110, 310, 510])
     np.testing.assert_allclose(std, np.std([0, 10, 20]))
     md, png = build_report([runs], tmp_path / "report", at_steps=[10_000, 20_000])
-    assert "310 ± 8 (3)" in md.read_text()
+    assert "310 ± 8 (3 seeds)" in md.read_text()
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def test_no_runs_is_a_clear_error(tmp_path):
     with pytest.raises(FileNotFoundError, match=r"No eval\.csv"):
         find_runs([tmp_path])
+
+
+def test_one_seed_shows_the_std_over_its_episodes(tmp_path):
+    _fake_run(tmp_path / "one", "cartpole-swingup", "RAD finetune scratch", 0, [100.0, 210.0])
+    table = summary_table(find_runs([tmp_path]), [10_000])
+    # returns 209 and 211: std over the two episodes is 1, not the "± 0" of a single seed
+    assert "210 ± 1 (1 seed, 2 episodes)" in table
