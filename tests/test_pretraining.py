@@ -23,6 +23,7 @@ from sb3_vpcpm.pretraining.trainer import (
     NonFiniteLossError,
     VPCPMPretrainer,
     _crop,
+    _view,
 )
 
 TINY = dict(batch_size=8, image_size=40, n_filters=8, progress=False, log_interval=1)
@@ -177,6 +178,34 @@ def test_inverse_model_learns_an_action_it_can_see(tmp_path):
 
 
 # ---------------------------------------------------------------------------------------------- data
+def test_shift_views_match_drq_random_shift():
+    images = np.random.default_rng(2).integers(0, 256, (5, 9, 24, 24), dtype=np.uint8)
+    shifted = _view(images, 24, "random", 4, np.random.default_rng(7), nhwc=False)
+    rng = np.random.default_rng(7)
+    top, left = rng.integers(0, 9, size=5), rng.integers(0, 9, size=5)
+    # DrQ: replicate-pad by 4, then a 24x24 window at (top, left) of the padded image
+    padded = np.pad(images, ((0, 0), (0, 0), (4, 4), (4, 4)), mode="edge")
+    expected = np.stack([padded[i, :, y:y + 24, x:x + 24] for i, (y, x) in enumerate(zip(top, left))])
+    assert np.array_equal(shifted, expected) and not np.array_equal(shifted, images)
+    assert np.array_equal(_view(images, 24, "center", 4, None, nhwc=False), images)
+
+
+def test_shift_pretraining_on_84px_style_data(tmp_path):
+    data = synthetic(tmp_path / "d", image_size=40, episodes=((6, 1), (5, 1)))
+    with pytest.raises(ValueError, match=r"single offset.*augmentation='shift'"):
+        VPCPMPretrainer(data, "vpcpm", iterations=1, **TINY)  # a 40-px crop of 40-px frames
+    trainer = VPCPMPretrainer(data, "vpcpm", iterations=2, augmentation="shift",
+                              **{k: v for k, v in TINY.items() if k != "image_size"})
+    assert trainer.image_size == 40
+    trainer.train()
+    trainer.save(tmp_path / "enc")
+    _, config = load_encoder(tmp_path / "enc")
+    assert config["training"]["augmentation"]["name"] == "random_shift"
+    assert config["training"]["augmentation"]["pad"] == 4 and config["image_size"] == 40
+    none = VPCPMPretrainer(data, "vpcpm", iterations=1, augmentation="none", **TINY)
+    assert none.run_config()["augmentation"]["name"] == "none"
+
+
 def test_crops_match_crop_at_and_are_independent_per_view(cartpole):
     images = np.random.default_rng(1).integers(0, 256, (6, 9, 48, 48), dtype=np.uint8)
     crops = _crop(images, 40, "random", np.random.default_rng(5), nhwc=False)

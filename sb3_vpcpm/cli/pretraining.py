@@ -85,7 +85,11 @@ def collect_command(task: str, transitions: int | None, out: str, image_size: in
 @click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=None,
               help="Learning rate  [default: 1e-4 walker, 2e-4 cheetah, 1e-3 otherwise; 3e-4 classification]")
 @click.option("--image-size", type=click.IntRange(min=8), default=None,
-              help="Crop size the encoder sees (crops of the stored frames)  [default: 84]")
+              help="Size the encoder sees (crops of the stored frames)  [default: 84; the frames' size for shift]")
+@click.option("--augmentation", type=click.Choice(["crop", "shift", "none"]), default=None,
+              help="crop: RAD's random crop (the paper's; 100-px data); shift: DrQ's pad-and-crop-back (84-px data, "
+                   "for DrQ agents); none: center crops  [default: crop]")
+@click.option("--pad", type=click.IntRange(min=1), default=None, help="Padding of --augmentation shift  [default: 4]")
 @click.option("--device", default=None, help="auto, cpu, cuda, cuda:1, ...  [default: auto]")
 @click.option("--precision", type=click.Choice(["auto", "fp32", "bf16"]), default=None, help="[default: auto]")
 @click.option("--seed", type=int, default=None, help="[default: 0]")
@@ -100,7 +104,8 @@ def collect_command(task: str, transitions: int | None, out: str, image_size: in
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 @user_errors
 def pretrain_command(data: tuple[str, ...], objective: str, out: str, iterations: int | None,
-                     batch_size: int | None, lr: float | None, image_size: int | None, device: str | None,
+                     batch_size: int | None, lr: float | None, image_size: int | None, augmentation: str | None,
+                     pad: int | None, device: str | None,
                      precision: str | None, seed: int | None, checkpoint_every: int | None, log_dir: str | None,
                      log_interval: int | None, objective_options: tuple[str, ...], resume: bool, overwrite: bool,
                      no_progress: bool) -> None:
@@ -111,7 +116,8 @@ def pretrain_command(data: tuple[str, ...], objective: str, out: str, iterations
     trainer = pretrain_encoder(
         list(data), out, objective, log_dir=log_dir, resume=resume, overwrite=overwrite, progress=not no_progress,
         objective_kwargs=_parse_objective_options(objective_options), **_given(
-            iterations=iterations, batch_size=batch_size, lr=lr, image_size=image_size, device=device,
+            iterations=iterations, batch_size=batch_size, lr=lr, image_size=image_size, augmentation=augmentation,
+            pad=pad, device=device,
             precision=precision, seed=seed, checkpoint_every=checkpoint_every, log_interval=log_interval))
     click.echo(f"wrote {out}: {objective}, {trainer.iteration} iterations at batch {trainer.batch_size}, lr "
                f"{trainer.lr:g}, {trainer.device} {trainer.precision}, {trainer.stats['wall_time_s']:.0f} s, "

@@ -61,7 +61,8 @@ CHECKPOINT_VERSION = 1
 METRICS_NAME = "metrics.csv"
 TENSORBOARD_DIR = "tensorboard"
 #: Settings that must agree between a checkpoint and the trainer resuming it.
-_RESUME_KEYS = ("objective", "hyperparameters", "datasets", "batch_size", "lr", "image_size", "architecture",
+_RESUME_KEYS = ("objective", "hyperparameters", "datasets", "batch_size", "lr", "image_size", "augmentation",
+                "architecture",
                 "seed", "precision", "channels_last")
 
 
@@ -70,6 +71,12 @@ class NonFiniteLossError(FloatingPointError):
 
 
 DataSource = str | os.PathLike | TransitionDataset
+#: How views are cut from the stored frames (see ``augmentation`` of :class:`VPCPMPretrainer`).
+AUGMENTATIONS = ("crop", "shift", "none")
+#: Their names in the artifact's ``training.augmentation`` (what the RL side reads to compare with an agent).
+AUGMENTATION_NAMES = {"crop": "random_crop", "shift": "random_shift", "none": "none"}
+#: What the encoder sees unless told: the paper's 84x84.
+DEFAULT_IMAGE_SIZE = 84
 
 
 class VPCPMPretrainer:
@@ -82,7 +89,14 @@ class VPCPMPretrainer:
     :param batch_size: transitions per iteration (512 in the paper)
     :param lr: learning rate of every optimizer; the paper's by domain when None (1e-4 walker, 2e-4 cheetah,
         1e-3 otherwise; 3e-4 for classification)
-    :param image_size: crop size, what the encoder sees (84: random crops of the 100x100 stored frames)
+    :param image_size: what the encoder sees (84: random crops of the 100x100 stored frames); with
+        ``augmentation="shift"`` it must be the stored frames' size (None: 84, or the frames' size for ``"shift"``)
+    :param augmentation: how each view is cut from its stored frames: ``"crop"`` (RAD's random crop to
+        ``image_size``, the paper's), ``"shift"`` (DrQ's random shift: replicate-pad by ``pad``, random crop back
+        to the frames' size; for DrQ agents, which see 84-px renders) or ``"none"`` (center crops, no
+        augmentation). A crop as large as the frames has one offset, so it is refused: pick ``"shift"`` or
+        ``"none"``.
+    :param pad: padding of ``"shift"`` in pixels (DrQ: 4)
     :param features_dim: encoder output size (50)
     :param n_filters: conv filters (32)
     :param n_layers: conv layers (4)
@@ -108,7 +122,9 @@ class VPCPMPretrainer:
         iterations: int | None = None,
         batch_size: int = 512,
         lr: float | None = None,
-        image_size: int = 84,
+        image_size: int | None = None,
+        augmentation: str = "crop",
+        pad: int = 4,
         features_dim: int = 50,
         n_filters: int = 32,
         n_layers: int = 4,
@@ -129,6 +145,22 @@ class VPCPMPretrainer:
         if len(self.datasets) > 1 and objective_class.name != "classification":
             raise ValueError(f"{len(self.datasets)} datasets were given, but only the classification objective "
                              f"trains on several; pass one dataset for {objective!r}.")
+        frame_size = self.datasets[0].image_size
+        if augmentation not in AUGMENTATIONS:
+            raise ValueError(f"augmentation must be one of {AUGMENTATIONS}, got {augmentation!r}")
+        if image_size is None:
+            image_size = frame_size if augmentation == "shift" else min(DEFAULT_IMAGE_SIZE, frame_size)
+        if augmentation == "shift" and image_size != frame_size:
+            raise ValueError(f"augmentation='shift' keeps the frames' size ({frame_size}), got image_size="
+                             f"{image_size}: leave image_size out, or use augmentation='crop' to cut smaller views.")
+        if augmentation == "crop" and image_size == frame_size:
+            raise ValueError(
+                f"A {image_size}x{image_size} random crop of {frame_size}x{frame_size} frames has a single offset, so "
+                "it would train with no augmentation. Use augmentation='shift' (DrQ's pad-4 random shift, for "
+                f"{frame_size}-px agents such as DrQ), collect larger frames (--image-size {image_size + 16}), or "
+                "augmentation='none' to train without augmentation on purpose.")
+        if augmentation == "shift" and (not isinstance(pad, int) or pad < 1):
+            raise ValueError(f"pad must be an integer >= 1 for augmentation='shift' (DrQ uses 4), got {pad!r}")
         for value, name in ((batch_size, "batch_size"), (image_size, "image_size"), (log_interval, "log_interval")):
             if int(value) < 1:
                 raise ValueError(f"{name} must be >= 1, got {value}")
@@ -147,6 +179,7 @@ class VPCPMPretrainer:
         self.objective_name = objective_class.name
         self.batch_size = int(batch_size)
         self.image_size = int(image_size)
+        self.augmentation, self.pad = augmentation, int(pad) if augmentation == "shift" else 0
         self.seed = int(seed)
         self.iterations = int(iterations) if iterations is not None else sum(ds.num_transitions for ds in self.datasets)
         if self.iterations < 1:
@@ -215,7 +248,8 @@ class VPCPMPretrainer:
                 {k: v for k, v in group.items() if k != "params"} for group in opt.param_groups]}
                 for step, opt in self.optimizers.items()},
             "steps": list(self.objective.steps),
-            "augmentation": {"name": "random_crop", "size": self.image_size,
+            "augmentation": {"name": AUGMENTATION_NAMES[self.augmentation], "size": self.image_size,
+                             **({"pad": self.pad} if self.augmentation == "shift" else {}),
                              "views": {name: vars(view) for name, view in self.objective.views.items()}},
         }
 
@@ -333,7 +367,9 @@ class VPCPMPretrainer:
         on_host = self.device.type == "cpu"
         batch = {}
         for name, view in self.objective.views.items():
-            crop = _crop(sources[view.source], self.image_size, view.crop, rng, nhwc=on_host and self.channels_last)
+            mode = "center" if self.augmentation == "none" else view.crop
+            nhwc = on_host and self.channels_last
+            crop = _view(sources[view.source], self.image_size, mode, self.pad, rng, nhwc=nhwc)
             batch[name] = self._scale(crop) if on_host else th.from_numpy(crop)
         for key in ("actions", "labels"):
             if key in sources:
@@ -543,6 +579,15 @@ def _device_name(device: th.device) -> str:
     if device.type == "cuda":
         return th.cuda.get_device_name(device)
     return platform.processor() or platform.machine()
+
+
+def _view(images: np.ndarray, size: int, mode: str, pad: int, rng: np.random.Generator, nhwc: bool) -> np.ndarray:
+    """A view of ``(B, C, H, W)`` uint8 images: with ``pad``, DrQ's random shift (replicate-pad, then a random
+    crop back to the input size, offsets from ``rng``); otherwise :func:`_crop`."""
+    if pad and mode == "random":
+        padded = np.pad(images, ((0, 0), (0, 0), (pad, pad), (pad, pad)), mode="edge")
+        return _crop(padded, images.shape[-1], mode, rng, nhwc)
+    return _crop(images, size, mode, rng, nhwc)
 
 
 def _crop(images: np.ndarray, size: int, mode: str, rng: np.random.Generator, nhwc: bool) -> np.ndarray:
