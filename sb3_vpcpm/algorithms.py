@@ -344,7 +344,9 @@ class PixelSAC(SAC):
             self.actor.optimizer.step()
             metrics["actor_loss"].append(actor_loss.item())
             if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
-                ent_coef_loss = -(self.log_ent_coef * (log_prob + self.target_entropy).detach()).mean()
+                # RAD's and DrQ's temperature loss, alpha * (-log_pi - H): its gradient in log_alpha is alpha times
+                # SB3's -(log_alpha * (log_pi + H)), a factor that changes over training.
+                ent_coef_loss = (self.log_ent_coef.exp() * (-log_prob - self.target_entropy).detach()).mean()
                 self.ent_coef_optimizer.zero_grad()
                 ent_coef_loss.backward()
                 self.ent_coef_optimizer.step()

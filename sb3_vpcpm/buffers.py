@@ -450,12 +450,18 @@ class FeatureCacheReplayBuffer(PixelReplayBuffer):
 
     def sample_features(self, batch_size: int, n_obs_views: int = 1, n_next_views: int = 1,
                         env: VecNormalize | None = None) -> CachedFeatureSamples:
-        """Sample transitions as cached features, ``n_*_views`` augmentation draws for each side."""
+        """Sample transitions as cached features: ``n_obs_views`` (DrQ's M) and ``n_next_views`` (K) different
+        cached augmentations of each sample's observation and next observation."""
+        if max(n_obs_views, n_next_views) > self.n_views:
+            raise ValueError(f"{max(n_obs_views, n_next_views)} views per sample asked for, but the cache holds "
+                             f"{self.n_views}; raise n_views (n_cached_views) to at least that.")
         slots, envs = self._draw(batch_size)
         obs_slots = (slots - 1) % self.buffer_size
 
         def pick(slot_index: np.ndarray, n: int) -> th.Tensor:
-            views = np.random.randint(0, self.n_views, size=(n, batch_size))  # noqa: NPY002
+            # n different cached views per sample (drawn without replacement, as n fresh augmentations would
+            # almost surely differ): the rank of n uniform draws is a random n-permutation of the views.
+            views = np.random.random((batch_size, self.n_views)).argsort(axis=1)[:, :n].T  # noqa: NPY002
             return self.to_torch(self.features[slot_index[None, :], envs[None, :], views])
 
         dones = self.dones[slots, envs] * (1 - self.timeouts[slots, envs])

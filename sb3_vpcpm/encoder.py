@@ -16,8 +16,9 @@ import torch as th
 from torch import nn
 
 
-def _weight_init(module: nn.Module) -> None:
-    """SAC-AE / CURL init: orthogonal linear layers, delta-orthogonal convolutions, zero biases."""
+def weight_init(module: nn.Module) -> None:
+    """SAC-AE / CURL / RAD / DrQ init (their ``weight_init``): orthogonal linear layers, delta-orthogonal
+    convolutions, zero biases. Use it with ``module.apply(weight_init)``."""
     if isinstance(module, nn.Linear):
         nn.init.orthogonal_(module.weight.data)
         if module.bias is not None:
@@ -103,7 +104,7 @@ class PixelEncoder(nn.Module):
         self.head = nn.Sequential(
             nn.Linear(self.n_flatten, features_dim), nn.LayerNorm(features_dim), nn.Tanh()
         )
-        self.apply(_weight_init)
+        self.apply(weight_init)
 
     def forward_conv(self, observations: th.Tensor) -> th.Tensor:
         """Flattened conv features ``(B, n_flatten)`` of images in [0, 1]."""

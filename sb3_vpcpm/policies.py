@@ -17,6 +17,7 @@ from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.sac.policies import LOG_STD_MAX, LOG_STD_MIN, Actor, SACPolicy
 from torch import nn
 
+from sb3_vpcpm.encoder import weight_init
 from sb3_vpcpm.settings import ENCODER_TAU, LOG_STD_BOUNDS, NET_ARCH
 from sb3_vpcpm.torch_layers import VPCPMExtractor
 
@@ -205,6 +206,11 @@ class RADSACPolicy(SACPolicy):
     def _build(self, lr_schedule: Schedule) -> None:
         self.critic = self.make_critic()
         self.actor = self.make_actor(features_extractor=DetachedFeatures(self.critic.features_extractor))
+        # RAD's and DrQ's init (``weight_init``): orthogonal weights, zero biases in every Linear of the heads.
+        # The encoder keeps its own (PixelEncoder's, the same for Linear layers, or the artifact's weights).
+        for head in (*self.critic.q_networks, self.actor.latent_pi, self.actor.mu, self.actor.log_std):
+            if isinstance(head, nn.Module):  # with gSDE, log_std is a parameter
+                head.apply(weight_init)
         self.actor.optimizer = self.optimizer_class(
             self.actor.parameters(),
             lr=lr_schedule(1),  # type: ignore[call-arg]

@@ -111,12 +111,15 @@ def test_drq_q_loss_is_the_mean_over_m_augmentations(env, monkeypatch):
     th.testing.assert_close(first, model._encode(model.critic.features_extractor, views[0]))
 
 
-def test_cached_features_equal_the_uncached_frozen_features(env):
-    """Each cached view is the frozen encoder applied to one RAD crop of the very stack it stands for."""
+@pytest.mark.parametrize("buffer_size", [400, 60])
+def test_cached_features_equal_the_uncached_frozen_features(env, buffer_size):
+    """Each cached view is the frozen encoder applied to one RAD crop of the very stack it stands for, also after
+    the ring has wrapped (buffer_size 60 < 150 steps: the cache of overwritten slots is the new frames')."""
     model = _model(RAD, env, freeze=True, cache_features=True, crop_size=20, extractor={"image_size": 20},
-                   learning_starts=1000)
+                   learning_starts=1000, buffer_size=buffer_size)
     model.learn(150)  # > one episode (125 steps): covers an episode start
     buffer = model.replay_buffer
+    assert (buffer.writes > buffer.buffer_size).all() == (buffer_size == 60)
     slots, envs = buffer._draw(16)
     obs, next_obs = buffer._stacks(slots, envs)
     samples = buffer.sample_features(16)
@@ -139,6 +142,24 @@ def test_cached_features_equal_the_uncached_frozen_features(env):
                                        (cache[slot, env_idx, view], candidates_next[i])):
                 distance = (candidates - stored).abs().max(dim=1).values.min()
                 assert distance < 1e-5, "cached feature matches no crop of its stack"
+
+
+def test_cached_k_and_m_views_differ(env):
+    """DrQ's K = M = 2 views of one sample are two different cached augmentations, never one twice."""
+    model = _model(DrQ, env, freeze=True, cache_features=True, learning_starts=1000)
+    model.learn(40)
+    buffer = model.replay_buffer
+    buffer.features[:] = np.arange(buffer.n_views, dtype=np.float32)[None, None, :, None]  # feature = view index
+    for _ in range(20):
+        samples = buffer.sample_features(64, n_obs_views=2, n_next_views=2)
+        for side in (samples.features, samples.next_features):
+            assert side.shape == (2, 64, 8)
+            assert (side[0, :, 0] != side[1, :, 0]).all()
+    samples = buffer.sample_features(4000, 1, 1)
+    counts = np.bincount(samples.features[0, :, 0].numpy().astype(int), minlength=buffer.n_views)
+    assert counts.min() > 800, "every cached view is drawn, uniformly"
+    with pytest.raises(ValueError, match="raise n_views"):
+        buffer.sample_features(4, n_obs_views=buffer.n_views + 1)
 
 
 def test_cache_needs_a_frozen_encoder(env):

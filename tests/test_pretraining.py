@@ -376,3 +376,82 @@ def test_pretrain_command(cartpole, tmp_path):
     assert load_encoder(out)[1]["iterations"] == 3
     bad = CliRunner().invoke(pretrain_command, [*args[:3], "vpcpm", *args[4:], "--overwrite", "--resume"])
     assert bad.exit_code != 0 and "other settings" in bad.output
+
+
+# ---------------------------------------------------------------------------------------------- precision, cadence
+def test_infonce_logits_are_fp32_inside_a_bf16_region():
+    """Without a temperature the logits grow with the features; in bf16 a synthetic check erred by up to 0.85."""
+    from sb3_vpcpm.pretraining.objectives import BilinearSimilarity, info_nce
+
+    th.manual_seed(0)
+    similarity = BilinearSimilarity(50)
+    anchors, positives = th.rand(128, 50) * 2 - 1, th.rand(128, 50) * 2 - 1
+    with th.no_grad():
+        reference = anchors @ (similarity.W @ positives.T)
+        reference = reference - reference.max(dim=1, keepdim=True).values
+        with th.autocast("cpu", dtype=th.bfloat16):
+            logits = similarity(anchors.bfloat16(), positives.bfloat16())
+            loss, _ = info_nce(logits)
+    assert logits.dtype == th.float32 and loss.dtype == th.float32
+    # the only difference left is the bf16 rounding of the inputs, not of the products
+    expected = anchors.bfloat16().float() @ (similarity.W @ positives.bfloat16().float().T)
+    expected = expected - expected.max(dim=1, keepdim=True).values
+    assert (logits - expected).abs().max() < 1e-3 < (reference.bfloat16().float() - reference).abs().max()
+
+
+@pytest.mark.parametrize(("objective", "interval"), [("vpcpm", 2), ("curl", 2), ("atc", 3)])
+def test_ema_targets_move_every_target_update_interval(cartpole, objective, interval):
+    kwargs = {} if interval == 2 else {"target_update_interval": interval}
+    trainer = VPCPMPretrainer(cartpole, objective, iterations=7, objective_kwargs=kwargs, **TINY)
+    assert trainer.objective.target_update_interval == interval
+    assert trainer.objective.hyperparameters()["target_update_interval"] == interval
+    moved = []
+    for iteration in range(7):
+        before = trainer.objective.target_encoder.head[0].weight.clone()
+        trainer.train_step(trainer._prepare_batch(iteration))
+        trainer.iteration += 1
+        moved.append(not th.equal(before, trainer.objective.target_encoder.head[0].weight))
+    # iteration 0 blends two equal encoders (no change); then every interval-th iteration moves the target
+    assert moved == [i % interval == 0 and i > 0 for i in range(7)]
+
+
+# ---------------------------------------------------------------------------------------------- numerical guards
+def test_an_absurd_learning_rate_stops_the_run_naming_the_iteration(cartpole):
+    """lr 1e4 used to finish "successfully" with feature std 0.0 and inf Adam states."""
+    from sb3_vpcpm.pretraining.trainer import RepresentationCollapseError
+
+    trainer = VPCPMPretrainer(cartpole, "vpcpm", iterations=300, lr=1e4, collapse_patience=5, **TINY)
+    with pytest.raises((RepresentationCollapseError, NonFiniteLossError), match=r"at iteration \d+ of 300"):
+        trainer.train()
+    assert trainer.iteration < 300
+
+
+def test_collapse_and_non_finite_states_are_caught(cartpole):
+    from sb3_vpcpm.pretraining.trainer import RepresentationCollapseError
+
+    trainer = VPCPMPretrainer(cartpole, "vpcpm", iterations=10, collapse_patience=3, **TINY)
+    for _ in range(2):
+        trainer._check_collapse({"features/std_mean": 0.0})
+    trainer._check_collapse({"features/std_mean": 0.5})  # recovered: the count starts again
+    for _ in range(2):
+        trainer._check_collapse({"features/std_mean": 1e-7})
+    with pytest.raises(RepresentationCollapseError, match=r"collapsed.*for 3 iterations"):
+        trainer._check_collapse({"features/std_mean": 1e-7})
+    trainer.train_step(trainer._prepare_batch(0))
+    state = next(iter(trainer.optimizers["inverse"].state.values()))
+    state["exp_avg_sq"].fill_(float("inf"))
+    with pytest.raises(NonFiniteLossError, match="inverse optimizer of vpcpm holds NaN or infinite"):
+        trainer._check_finite_state("inverse")
+
+
+def test_non_finite_actions_are_a_data_error_naming_the_file(tmp_path):
+    data = synthetic(tmp_path / "d", episodes=((5, 1), (4, 1)))
+    path = data / "episode_000001.npz"
+    with np.load(path) as episode:
+        arrays = dict(episode)
+    arrays["actions"][2, 0] = np.nan
+    from sb3_vpcpm.pretraining.dataset import encode_episode
+
+    path.write_bytes(encode_episode(arrays))
+    with pytest.raises(DatasetError, match=r"episode_000001\.npz: actions hold NaN.*row 2"):
+        load_dataset(data, verify=False)

@@ -347,6 +347,12 @@ def _check_episode(path: Path, arrays: Mapping[str, np.ndarray], length: int, im
     if arrays["actions"].ndim != 2 or arrays["states"].ndim != 2 or arrays["rewards"].ndim != 1:
         raise DatasetError(f"{path}: actions and states must be 2-d and rewards 1-d, got "
                            f"{arrays['actions'].shape}, {arrays['states'].shape}, {arrays['rewards'].shape}")
+    for name in ("actions", "rewards", "states"):
+        bad = np.flatnonzero(~np.isfinite(arrays[name]).reshape(len(arrays[name]), -1).all(axis=1))
+        if len(bad):
+            raise DatasetError(f"{path}: {name} hold NaN or infinite values (first at row {bad[0]} of "
+                               f"{len(arrays[name])}); the file is damaged or was written wrongly: collect this "
+                               "episode again (delete it and run `sb3-vpcpm collect --resume`).")
 
 
 def load_datasets(paths: Sequence[str | os.PathLike], *, verify: bool = True) -> list[TransitionDataset]:

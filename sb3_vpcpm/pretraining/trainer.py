@@ -67,7 +67,18 @@ _RESUME_KEYS = ("objective", "hyperparameters", "datasets", "batch_size", "lr", 
 
 
 class NonFiniteLossError(FloatingPointError):
-    """A loss became NaN or infinite; the message names the iteration, the loss and the last checkpoint."""
+    """A loss, a parameter or an optimizer state became NaN or infinite; the message names the iteration, what
+    went wrong and the last checkpoint."""
+
+
+class RepresentationCollapseError(FloatingPointError):
+    """Every frame maps to (nearly) the same features for ``collapse_patience`` iterations in a row."""
+
+
+#: Per-dimension feature std (over the batch, mean over dimensions) below which features count as collapsed: far
+#: below the ~0.005 of a freshly initialised encoder, which the contrastive loss lifts after a few hundred
+#: iterations.
+COLLAPSE_STD = 1e-5
 
 
 DataSource = str | os.PathLike | TransitionDataset
@@ -112,6 +123,8 @@ class VPCPMPretrainer:
     :param prefetch: batches prepared ahead by the background thread (0: prepare in the loop)
     :param progress: show progress (a bar on a terminal, a line every 5% otherwise)
     :param verify: check the sha256 of every episode file when loading datasets from folders
+    :param collapse_patience: stop with :class:`RepresentationCollapseError` when the features' std stays below
+        :data:`COLLAPSE_STD` this many iterations in a row (0: never)
     """
 
     def __init__(
@@ -139,6 +152,7 @@ class VPCPMPretrainer:
         prefetch: int = 2,
         progress: bool = True,
         verify: bool = True,
+        collapse_patience: int = 100,
     ) -> None:
         objective_class = get_objective_class(objective)
         self.datasets = _load_data(data, verify=verify)
@@ -194,6 +208,8 @@ class VPCPMPretrainer:
         self.log_interval = int(log_interval)
         self.prefetch = int(prefetch)
         self.progress = progress
+        self.collapse_patience = int(collapse_patience)
+        self._collapsed_for = 0
         if self.device.type == "cuda":
             # Fixed shapes every iteration: let cuDNN pick its fastest kernels once.
             th.backends.cudnn.benchmark = True
@@ -272,6 +288,7 @@ class VPCPMPretrainer:
                 start = time.perf_counter()
                 batch, waited = prefetcher.get()
                 metrics = self.train_step(batch)
+                self._check_collapse(metrics)
                 self.iteration += 1
                 elapsed = time.perf_counter() - start
                 self.stats["wall_time_s"] += elapsed
@@ -318,7 +335,27 @@ class VPCPMPretrainer:
             raise NonFiniteLossError(self._non_finite_message(step, value))
         loss.backward()
         self.optimizers[step].step()
+        self._check_finite_state(step)
         return metrics
+
+    def _check_finite_state(self, step: str) -> None:
+        """Raise :class:`NonFiniteLossError` if a parameter or Adam moment of ``step``'s optimizer is not finite
+        (a finite loss can still give inf gradients, and inf Adam states make every later update NaN)."""
+        optimizer = self.optimizers[step]
+        tensors = [t for group in optimizer.param_groups for p in group["params"]
+                   for t in (p, *(v for v in optimizer.state.get(p, {}).values()
+                                  if isinstance(v, th.Tensor) and v.is_floating_point()))]
+        if not th.stack([t.isfinite().all() for t in tensors]).all():
+            raise NonFiniteLossError(self._failure_message(
+                f"The {step} optimizer of {self.objective_name} holds NaN or infinite parameters or Adam moments"))
+
+    def _check_collapse(self, metrics: dict[str, float]) -> None:
+        std = metrics.get("features/std_mean")
+        self._collapsed_for = self._collapsed_for + 1 if std is not None and std < COLLAPSE_STD else 0
+        if self.collapse_patience and self._collapsed_for >= self.collapse_patience:
+            raise RepresentationCollapseError(self._failure_message(
+                f"The features of {self.objective_name} collapsed: their per-dimension std stayed below "
+                f"{COLLAPSE_STD:g} (every frame maps to the same features) for {self._collapsed_for} iterations"))
 
     @th.no_grad()
     def update_targets(self) -> None:
@@ -330,15 +367,19 @@ class VPCPMPretrainer:
                 target_buffer.copy_(buffer)
 
     def _non_finite_message(self, step: str, value: float) -> str:
+        return self._failure_message(f"The {step} loss of {self.objective_name} is {value}")
+
+    def _failure_message(self, what: str) -> str:
         where = f"iteration {self.iteration + 1} of {self.iterations}"
         checkpoint = self.log_dir / CHECKPOINT_NAME if self.log_dir is not None else None
         if checkpoint is not None and checkpoint.exists():
             saved = json.loads(checkpoint.read_text())["iteration"]
             kept = (f"The last good checkpoint ({checkpoint}, iteration {saved}) is untouched: resume from it "
-                    "with a lower --lr or --precision fp32.")
+                    f"with a lower --lr (now {self.lr:g}) or --precision fp32.")
         else:
-            kept = "No checkpoint had been written yet; restart with a lower --lr or --precision fp32."
-        return f"The {step} loss of {self.objective_name} is {value} at {where}. {kept}"
+            kept = (f"No checkpoint had been written yet; restart with a lower --lr (now {self.lr:g}) or "
+                    "--precision fp32.")
+        return f"{what} at {where}. {kept}"
 
     def _learning_rates(self) -> dict[str, float]:
         return {f"lr/{step}": opt.param_groups[0]["lr"] for step, opt in self.optimizers.items()}
