@@ -25,6 +25,7 @@ for the env's domain.
 
 from __future__ import annotations
 
+import warnings
 from typing import Any, ClassVar
 
 import numpy as np
@@ -35,6 +36,7 @@ from stable_baselines3.common.base_class import maybe_make_env
 from stable_baselines3.common.preprocessing import preprocess_obs
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
 
+from sb3_vpcpm.artifacts import check_encoder_compatibility
 from sb3_vpcpm.augmentations import random_crop, random_shift
 from sb3_vpcpm.buffers import FeatureCacheReplayBuffer, PixelReplayBuffer
 from sb3_vpcpm.envs import pixel_spec_of
@@ -190,11 +192,30 @@ class PixelSAC(SAC):
         if self._channels_last:
             self.policy.critic.features_extractor.to(memory_format=th.channels_last)
             self.policy.critic_target.features_extractor.to(memory_format=th.channels_last)
+        self._check_encoder_fit()
         if self.cache_features:
             if not getattr(self.critic.features_extractor, "freeze", False):
                 raise ValueError("cache_features=True needs a frozen encoder: pass "
                                  "policy_kwargs=vpcpm_policy_kwargs(..., freeze=True), or cache_features=False.")
             self._attach_cache()
+
+    def _check_encoder_fit(self) -> list[str]:
+        """Warn when a pretrained encoder was trained on other pixels than this agent sees: another render
+        profile, camera, frame stack, render size or domain (:func:`~sb3_vpcpm.artifacts.check_encoder_compatibility`),
+        or another augmentation (a DrQ agent on an encoder pretrained with RAD's crops sees objects at another
+        scale: pretrain with ``--augmentation shift`` on 84-px data for DrQ)."""
+        config = getattr(self.critic.features_extractor, "artifact_config", None)
+        if config is None:
+            return []
+        messages = check_encoder_compatibility(config, self.observation_space, pixel_spec_of(self.env))
+        pretrained = ((config.get("training") or {}).get("augmentation") or {}).get("name")
+        expected = {"crop": "random_crop", "shift": "random_shift", "none": "none"}[self.augmentation]
+        if pretrained is not None and pretrained != expected:
+            messages.append(f"The encoder was pretrained with {pretrained} views, this agent trains on {expected} "
+                            "views: its features may be off-distribution (for DrQ, pretrain with --augmentation shift "
+                            "on 84-px data).")
+            warnings.warn(messages[-1], UserWarning, stacklevel=3)
+        return messages
 
     def _attach_cache(self) -> None:
         assert isinstance(self.replay_buffer, FeatureCacheReplayBuffer)

@@ -61,10 +61,12 @@ def _use(config: Mapping[str, Any], source: str) -> str:
         "## Use it\n\n"
         "```python\n"
         "from stable_baselines3 import SAC\n"
-        "from sb3_vpcpm import make_dmc_env, vpcpm_policy_kwargs\n\n"
+        "from sb3_vpcpm import PixelReplayBuffer, make_dmc_env, vpcpm_policy_kwargs\n\n"
         f"env = {env_call(config)}\n"
-        f'model = SAC("CnnPolicy", env, policy_kwargs=vpcpm_policy_kwargs("{source}", freeze=True))\n'
-        "model.learn(2_000, progress_bar=True)\n"
+        '# PixelReplayBuffer stores each frame once: 3 GB for 100k transitions of 100x100 stacks\n'
+        'model = SAC("CnnPolicy", env, buffer_size=100_000, replay_buffer_class=PixelReplayBuffer,\n'
+        f'            policy_kwargs=vpcpm_policy_kwargs("{source}", freeze=True))\n'
+        "model.learn(2_000, progress_bar=True)  # SB3's learning_starts: 100\n"
         "```\n\n"
         f"{train}"
         f"It takes {config['frame_stack'] * 3}x{size} inputs (stacks of {config['frame_stack']} RGB frames); "

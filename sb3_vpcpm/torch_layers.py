@@ -177,6 +177,8 @@ class VPCPMExtractor(BaseFeaturesExtractor):
             check_encoder_compatibility({"architecture": architecture}, observation_space)
         super().__init__(observation_space, architecture["features_dim"])
         self.encoder_reference = encoder
+        #: The artifact's config when its weights were read here (None for a random or restored encoder).
+        self.artifact_config = config
         self.freeze = freeze
         self.encoder = PixelEncoder(**architecture)
         if weights is not None:

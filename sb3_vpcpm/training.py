@@ -27,7 +27,6 @@ from stable_baselines3.common.callbacks import CallbackList
 from stable_baselines3.common.vec_env import VecCheckNan, VecEnv
 
 from sb3_vpcpm.algorithms import RAD, DrQ, PixelSAC
-from sb3_vpcpm.artifacts import check_encoder_compatibility
 from sb3_vpcpm.callbacks import CheckpointCallback, PaperEvalCallback, ProgressCallback
 from sb3_vpcpm.envs import make_dmc_vec_env, parse_task
 from sb3_vpcpm.fileio import atomic_write_text, fsync_tree, staging_dir, swap_in
@@ -280,9 +279,6 @@ def train_agent(
 
     envs = _make_envs(domain, task_name, settings, render_profile, seed, debug)
     try:
-        if config is not None:
-            # Refuse what the encoder cannot take, warn about transfer and rendering differences, before any pass.
-            check_encoder_compatibility(config, envs.train.observation_space, envs.train.get_attr("pixel_spec")[0])
         if resuming:
             model = _resumed_model(algo, envs, out, device)
         else:

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The frozen fast path against the uncached frozen path, as learning runs (README, "Feature cache: same
+# The frozen fast path against the uncached frozen path, as learning runs (docs/results.md, "Feature cache: same
 # learning"). RAD, frozen shipped encoder, cartpole-swingup, 20k environment steps, 3 seeds, CPU scale
 # (batch 128, hidden 256): uncached (the encoder runs on every sampled batch), cached (fp32 heads) and
 # cached with bf16 heads. About 50 minutes on one CPU core; finished runs are skipped.

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# RAD fine-tuned from scratch against RAD fine-tuning the shipped VPCPM encoder (README, "Fine-tuning"):
+# RAD fine-tuned from scratch against RAD fine-tuning the shipped VPCPM encoder (docs/results.md, "Fine-tuning"):
 # cartpole-swingup, 20k environment steps, CPU scale (batch 128, hidden 256), SEEDS (default: 0). About 20 minutes
 # per run on one CPU core; finished runs are skipped.
 set -euo pipefail

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Reproduce the CPU-scale results of the README (results/): one dataset, four objectives, six RL runs.
+# Reproduce the CPU-scale results of docs/results.md (results/): one dataset, four objectives, six RL runs.
 # About 4 hours on a 2-core CPU. Every step resumes or skips what exists.
 set -euo pipefail
 export MUJOCO_GL=${MUJOCO_GL:-egl}

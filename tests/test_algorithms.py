@@ -225,3 +225,27 @@ def test_bf16_heads_are_close_to_fp32_and_keep_fp32_outputs(env):
 def test_head_precision_is_checked(env):
     with pytest.raises(ValueError, match="precision must be one of"):
         _model(RAD, env, crop_size=16, extractor={"image_size": 16}, head_precision="fp16")
+
+
+def test_warns_when_the_agent_sees_other_pixels_than_its_encoder(tmp_path):
+    import warnings
+
+    from sb3_vpcpm.artifacts import save_encoder
+    from sb3_vpcpm.encoder import PixelEncoder
+
+    spec = dict(domain="cartpole", task="swingup", image_size=28, frame_stack=3, action_repeat=8, camera_id=0,
+                render_profile="fast")
+    encoder = PixelEncoder((9, 24, 24), features_dim=8, **TINY_ENCODER)
+    path = save_encoder(encoder, tmp_path / "enc", {"pixel_spec": spec, "training": {
+        "augmentation": {"name": "random_crop", "size": 24}}})
+    kwargs = dict(buffer_size=300, policy_kwargs=vpcpm_policy_kwargs(path, freeze=True, net_arch=[16]))
+    rad_env = make_dmc_env("cartpole", "swingup", image_size=28, render_profile="fast")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the pixels it was pretrained on: no warning
+        RAD("CnnPolicy", rad_env, crop_size=24, **kwargs)
+    drq_env = make_dmc_env("cartpole", "swingup", image_size=24, render_profile="fast")
+    with pytest.warns(UserWarning) as record:
+        DrQ("CnnPolicy", drq_env, **kwargs)
+    messages = " ".join(str(w.message) for w in record)
+    assert "image_size=28, the env has image_size=24" in messages
+    assert "pretrained with random_crop views, this agent trains on random_shift views" in messages

@@ -107,3 +107,16 @@ def test_zoo_config_runs(tmp_path):
     result = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-3000:]
     assert list(tmp_path.rglob("VPCPM-cartpole-swingup-v0.zip")), "the zoo saved the trained agent"
+
+
+def test_scratch_means_fine_tuned_and_a_frozen_random_encoder_is_a_labelled_control():
+    import inspect
+
+    from sb3_vpcpm.cli.agents import train_command
+    from sb3_vpcpm.training import default_label
+
+    assert inspect.signature(train_agent).parameters["mode"].default == "finetune"
+    assert next(p for p in train_command.params if p.name == "mode").default == "finetune"
+    assert default_label("rad", "finetune", None) == "RAD finetune scratch"
+    assert default_label("drq", "frozen", None) == "DRQ frozen random (control)"
+    assert default_label("rad", "frozen", "models/cartpole-swingup") == "RAD frozen cartpole-swingup"
