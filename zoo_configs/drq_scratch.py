@@ -1,11 +1,5 @@
-"""rl-zoo3 config: DrQ from scratch (the encoder fine-tuned from a random init), the paper's settings (Table 1).
-
-    sb3-vpcpm zoo --algo drq --env VPCPM/cartpole-swingup-v0 --gym-packages sb3_vpcpm \
-        -conf zoo_configs/drq_scratch.py
-
-``sb3-vpcpm zoo`` is rl-zoo3's ``train`` with RAD and DrQ registered, so the run is the same update as
-``sb3-vpcpm train --algo drq``. A Python config, because YAML cannot name the features extractor.
-"""
+"""rl-zoo3 config: DrQ from scratch (encoder fine-tuned from a random init), the paper's settings
+(``sb3-vpcpm zoo --algo drq``, see sb3_vpcpm.zoo)."""
 
 from sb3_vpcpm.zoo import zoo_hyperparams
 
