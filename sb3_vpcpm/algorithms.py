@@ -44,6 +44,14 @@ from sb3_vpcpm.policies import RADSACPolicy
 from sb3_vpcpm.precision import autocast_context, resolve_precision
 from sb3_vpcpm.settings import AgentSettings, paper_settings
 
+DIVERGED_HINT = ("Nothing was updated with it and the last checkpoint is untouched: resume from it with a lower "
+                 "--lr (learning_rate), or train with --debug to find the first bad gradient.")
+
+
+class TrainingDivergedError(FloatingPointError):
+    """A loss, a gradient or an action of RL training became NaN or infinite."""
+
+
 #: Augmentations drawn in the update: RAD's random crop, DrQ's random shift, or none.
 AUGMENTATIONS = ("crop", "shift", "none")
 
@@ -73,6 +81,7 @@ class PixelSAC(SAC):
     :param cache_features: frozen encoders only: cache features of ``n_cached_views`` augmentations of every
         stored stack in a :class:`~sb3_vpcpm.buffers.FeatureCacheReplayBuffer`, so updates skip the conv net
     :param n_cached_views: augmentations cached per stack
+    :param debug: also check every gradient for NaN/inf (losses and actions are always checked)
     """
 
     policy_aliases: ClassVar[dict[str, type]] = {"RADSACPolicy": RADSACPolicy, "CnnPolicy": RADSACPolicy}
@@ -109,6 +118,7 @@ class PixelSAC(SAC):
         head_precision: str = "fp32",
         cache_features: bool = False,
         n_cached_views: int = 4,
+        debug: bool = False,
         policy_kwargs: dict[str, Any] | None = None,
         verbose: int = 0,
         **kwargs: Any,
@@ -147,6 +157,7 @@ class PixelSAC(SAC):
         self.encoder_precision = encoder_precision
         self.head_precision = head_precision
         self.cache_features = cache_features
+        self.debug = debug
         buffer_kwargs = dict(replay_buffer_kwargs or {})
         if replay_buffer_class is None:
             replay_buffer_class = FeatureCacheReplayBuffer if cache_features else PixelReplayBuffer
@@ -284,6 +295,29 @@ class PixelSAC(SAC):
             for param in params:
                 param.requires_grad_(True)
 
+    # ------------------------------------------------------------------ numerical faults
+    def _checked(self, what: str, loss: th.Tensor, module: th.nn.Module | None = None) -> float:
+        """``loss`` as a float; a NaN/inf loss (or, with ``debug``, gradient of ``module``) stops training
+        before the optimizer step, so no bad update lands and the last checkpoint stays the last good state."""
+        value = loss.item()
+        if not np.isfinite(value):
+            raise TrainingDivergedError(f"The {what} is {value} at update {self._n_updates} "
+                                        f"({self.num_timesteps} agent steps). {DIVERGED_HINT}")
+        if self.debug and module is not None:
+            for name, param in module.named_parameters():
+                if param.grad is not None and not th.isfinite(param.grad).all():
+                    raise TrainingDivergedError(
+                        f"The {what} gives a NaN/inf gradient for {name} at update {self._n_updates} "
+                        f"({self.num_timesteps} agent steps). {DIVERGED_HINT}")
+        return value
+
+    def _sample_action(self, learning_starts: int, action_noise: Any = None, n_envs: int = 1) -> Any:
+        actions, buffer_actions = super()._sample_action(learning_starts, action_noise, n_envs)
+        if not np.isfinite(buffer_actions).all():
+            raise TrainingDivergedError(f"The policy gave a NaN/inf action at {self.num_timesteps} agent steps. "
+                                        f"{DIVERGED_HINT}")
+        return actions, buffer_actions
+
     # ------------------------------------------------------------------ the update
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
         self.policy.set_training_mode(True)
@@ -350,8 +384,8 @@ class PixelSAC(SAC):
         critic_loss, features = self.critic_loss(data, self.target_q_values(data, ent_coef))
         self.critic.optimizer.zero_grad()
         critic_loss.backward()
+        metrics["critic_loss"].append(self._checked("critic loss", critic_loss, self.critic))
         self.critic.optimizer.step()
-        metrics["critic_loss"].append(critic_loss.item())
 
         if self._n_updates % self.actor_update_interval == 0:
             # The critic's features of this batch, detached: the actor never trains the encoder.
@@ -362,16 +396,16 @@ class PixelSAC(SAC):
             actor_loss = (ent_coef * log_prob - min_q).mean()
             self.actor.optimizer.zero_grad()
             actor_loss.backward()
+            metrics["actor_loss"].append(self._checked("actor loss", actor_loss, self.actor))
             self.actor.optimizer.step()
-            metrics["actor_loss"].append(actor_loss.item())
             if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
                 # RAD's and DrQ's temperature loss, alpha * (-log_pi - H): its gradient in log_alpha is alpha times
                 # SB3's -(log_alpha * (log_pi + H)), a factor that changes over training.
                 ent_coef_loss = (self.log_ent_coef.exp() * (-log_prob - self.target_entropy).detach()).mean()
                 self.ent_coef_optimizer.zero_grad()
                 ent_coef_loss.backward()
+                metrics["ent_coef_loss"].append(self._checked("temperature loss", ent_coef_loss))
                 self.ent_coef_optimizer.step()
-                metrics["ent_coef_loss"].append(ent_coef_loss.item())
         metrics["ent_coef"].append(float(ent_coef))
 
         if self._n_updates % self.target_update_interval == 0:

@@ -165,6 +165,7 @@ class PixelReplayBuffer(ReplayBuffer):
         self.frame_shape = (frame_channels, height, width)
 
         shape = (self.buffer_size, self.n_envs)
+        self._refuse_if_too_large(self.buffer_size * self.n_envs * int(np.prod(self.frame_shape)))
         self.frames = np.zeros((*shape, *self.frame_shape), dtype=np.uint8)
         self.actions = np.zeros((*shape, self.action_dim), dtype=self._maybe_cast_dtype(action_space.dtype))
         self.rewards = np.zeros(shape, dtype=np.float32)
@@ -191,6 +192,16 @@ class PixelReplayBuffer(ReplayBuffer):
         """Shape of one sampled observation, after augmentation."""
         return (self.obs_shape[0], self.image_size, self.image_size)
 
+    def _refuse_if_too_large(self, frame_bytes: int) -> None:
+        """One line naming ``buffer_size`` when its frames alone exceed this machine's memory (before allocating:
+        otherwise the allocator fails with an error that names nothing, or the machine swaps)."""
+        total = psutil.virtual_memory().total if psutil is not None else None
+        if total is not None and frame_bytes > total:
+            raise ValueError(
+                f"buffer_size={self.buffer_size * self.n_envs} needs {frame_bytes / 1e9:.1f} GB for its frames alone, "
+                f"more than this machine's {total / 1e9:.1f} GB of memory; lower buffer_size."
+            )
+
     def _warn_if_too_large(self) -> None:
         if psutil is None:
             return
@@ -201,6 +212,39 @@ class PixelReplayBuffer(ReplayBuffer):
                 f"{self.nbytes / 1e9:.2f}GB > {available / 1e9:.2f}GB; lower buffer_size.",
                 stacklevel=3,
             )
+
+    # ------------------------------------------------------------------ saving, without pickle
+    #: Arrays indexed ``[slot, env, ...]``: only the slots written so far are saved.
+    _SLOT_ARRAYS = ("frames", "actions", "rewards", "dones", "timeouts", "episode_starts", "is_transition")
+    #: Arrays indexed by env, saved whole.
+    _ENV_ARRAYS = ("writes", "_episode_start", "_needs_start", "_last_next_obs")
+
+    def state_arrays(self) -> dict[str, np.ndarray]:
+        """The buffer's content as plain arrays, for a pickle-free file (:func:`sb3_vpcpm.agents.save_agent`):
+        the filled slots only, so a checkpoint is as large as the transitions stored, not the allocation."""
+        filled = int(min(self.writes.max(initial=0), self.buffer_size))
+        arrays = {name: getattr(self, name)[:filled] for name in self._SLOT_ARRAYS}
+        arrays.update({name: getattr(self, name) for name in self._ENV_ARRAYS})
+        return {name: np.ascontiguousarray(array) for name, array in arrays.items()}
+
+    def load_state_arrays(self, arrays: dict[str, np.ndarray]) -> None:
+        """Restore :meth:`state_arrays` into this buffer (same spaces, size and env count), checking every shape."""
+        expected = {name: getattr(self, name) for name in (*self._SLOT_ARRAYS, *self._ENV_ARRAYS)}
+        missing = sorted(set(expected) - set(arrays))
+        if missing:
+            raise ValueError(f"The saved replay buffer lacks {missing}.")
+        filled = len(arrays["frames"])
+        for name, target in expected.items():
+            array = arrays[name]
+            shape = (filled, *target.shape[1:]) if name in self._SLOT_ARRAYS else target.shape
+            if filled > self.buffer_size or array.shape != shape or array.dtype != target.dtype:
+                raise ValueError(f"The saved replay buffer's {name} is {array.dtype}{list(array.shape)}, this buffer "
+                                 f"needs {target.dtype}{list(shape)}: it was saved by another configuration.")
+        for name, target in expected.items():
+            if name in self._SLOT_ARRAYS:
+                target[:filled] = arrays[name]
+            else:
+                target[...] = arrays[name]
 
     # ------------------------------------------------------------------ writing
     def reset(self) -> None:
@@ -427,6 +471,20 @@ class FeatureCacheReplayBuffer(PixelReplayBuffer):
                                  f"gives {features_dim}: it was filled by another encoder.")
             self.features = np.zeros(shape, dtype=np.float32)
         self._encode_fn = encode_fn
+
+    def state_arrays(self) -> dict[str, np.ndarray]:
+        arrays = super().state_arrays()
+        if self.features is not None:
+            arrays["features"] = np.ascontiguousarray(self.features[:len(arrays["frames"])])
+        return arrays
+
+    def load_state_arrays(self, arrays: dict[str, np.ndarray]) -> None:
+        arrays = dict(arrays)
+        features = arrays.pop("features", None)
+        super().load_state_arrays(arrays)
+        if features is not None:
+            self.features = np.zeros((self.buffer_size, *features.shape[1:]), dtype=np.float32)
+            self.features[:len(features)] = features
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()

@@ -60,6 +60,8 @@ SUITE_TASKS: tuple[tuple[str, str], ...] = (
 #: Camera 0 for the paper's domains; quadruped's useful view is camera 2.
 _CAMERA_ID = {"quadruped": 2}
 RENDER_PROFILES = ("paper", "fast")
+#: Largest rendered frame accepted (the paper renders 84 and 100; 1024 px frames are already 3 MB each).
+MAX_IMAGE_SIZE = 1024
 
 _GL_PACKAGES = (
     "No OpenGL backend could render. Install one and/or set MUJOCO_GL:\n"
@@ -152,8 +154,8 @@ def _validate(domain: str, task: str, image_size: int, frame_stack: int, action_
     tasks = [t for d, t in SUITE_TASKS if d == domain]
     if task not in tasks:
         raise ValueError(f"Unknown task {task!r} for domain {domain!r}. Valid tasks: {', '.join(tasks)}")
-    if not isinstance(image_size, (int, np.integer)) or image_size < 16:
-        raise ValueError(f"image_size must be an integer >= 16, got {image_size!r}")
+    if not isinstance(image_size, (int, np.integer)) or not 16 <= image_size <= MAX_IMAGE_SIZE:
+        raise ValueError(f"image_size must be an integer in [16, {MAX_IMAGE_SIZE}], got {image_size!r}")
     if not isinstance(frame_stack, (int, np.integer)) or frame_stack < 1:
         raise ValueError(f"frame_stack must be an integer >= 1, got {frame_stack!r}")
     if action_repeat is not None and (not isinstance(action_repeat, (int, np.integer)) or action_repeat < 1):

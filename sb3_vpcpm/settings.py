@@ -41,6 +41,14 @@ NET_ARCH = (1024, 1024)
 ENCODER_TAU = {"rad": 0.05, "drq": 0.01}
 
 _ENV, _ALGO, _POLICY = "env", "algo", "policy"
+#: Bounds that no run can mean to cross: one-line errors instead of allocator errors.
+MAX_WIDTH = 16_384
+_INT_BOUNDS = {"image_size": (16, 1024), "action_repeat": (1, 1000), "frame_stack": (1, 16), "crop_size": (8, 1024),
+               "pad": (0, 64), "buffer_size": (2, 10**7), "learning_starts": (0, 10**9), "batch_size": (1, 10**6),
+               "target_update_interval": (1, 10**6), "actor_update_interval": (1, 10**6),
+               "n_target_augmentations": (1, 16), "n_q_augmentations": (1, 16)}
+_FLOAT_BOUNDS = {"learning_rate": (0.0, 1.0), "gamma": (0.0, 1.0), "tau": (0.0, 1.0), "ent_coef_lr": (0.0, 1.0),
+                 "encoder_tau": (0.0, 1.0)}
 
 
 def _setting(group: str, default: Any = dataclasses.MISSING) -> Any:
@@ -97,6 +105,22 @@ class AgentSettings:
             value = getattr(self, name)
             if value is not None and not isinstance(value, tuple):
                 object.__setattr__(self, name, tuple(value))
+        self._check()
+
+    def _check(self) -> None:
+        """Refuse values no run can mean, with one line naming the setting, before anything is allocated."""
+        for name, (low, high) in _INT_BOUNDS.items():
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or not low <= value <= high:
+                raise ValueError(f"{name} must be an integer in [{low}, {high}], got {value!r}.")
+        if not all(isinstance(n, int) and 1 <= n <= MAX_WIDTH for n in self.net_arch):
+            raise ValueError(f"net_arch must be widths in [1, {MAX_WIDTH}], got {list(self.net_arch)}.")
+        for name, (low, high) in _FLOAT_BOUNDS.items():
+            value = getattr(self, name)
+            if callable(value) and name == "learning_rate":
+                continue  # a schedule
+            if not isinstance(value, (int, float)) or isinstance(value, bool) or not low < value <= high:
+                raise ValueError(f"{name} must be a number in ({low}, {high}], got {value!r}.")
 
     @classmethod
     def names(cls, group: str | None = None) -> tuple[str, ...]:

@@ -1,11 +1,16 @@
 """Train, resume and evaluate RAD/DrQ agents on DMC pixels: the ``sb3-vpcpm train`` / ``evaluate`` jobs.
 
-A run folder holds everything about one run:
+A run folder holds everything about one run, and nothing in it needs unpickling to be read:
 
-- ``run.json``: task, algo, mode, encoder (spec, label, sha256), seed, the effective settings, eval protocol
+- ``run.json``: task, algo, mode, encoder (spec, label, sha256), seed, the effective settings, eval protocol,
+  wall time and the folder's size
 - ``eval.csv``: the paper's evaluation protocol (:class:`~sb3_vpcpm.callbacks.PaperEvalCallback`)
-- ``tb/``: TensorBoard logs; ``checkpoint/``: model zip + replay buffer + step counter, to resume
-- ``model.zip``: the final agent (loads with ``RAD.load`` / ``DrQ.load`` without the encoder artifact)
+- ``tb/``: TensorBoard logs
+- ``checkpoint/``: an agent folder with optimizers and the filled part of the replay buffer
+  (:func:`sb3_vpcpm.agents.save_agent`), every ``checkpoint_every`` env steps, to resume; dropped when the run
+  ends unless ``keep_buffer``
+- ``agent/``: the final agent folder (``sb3-vpcpm evaluate`` loads it), ``model.zip``: the same agent as an SB3
+  zip, for SB3 users (``RAD.load``); this package opens a zip only when told to trust it (``--trust-pickle``)
 - ``results.md`` and ``curves.png``: the run's table and learning curve
 
 :func:`train_agent` goes in steps: settings -> envs -> model (new or resumed) -> run -> finalize.
@@ -13,6 +18,7 @@ A run folder holds everything about one run:
 
 from __future__ import annotations
 
+import io
 import json
 import logging
 import os
@@ -26,11 +32,13 @@ from typing import Any
 from stable_baselines3.common.callbacks import CallbackList
 from stable_baselines3.common.vec_env import VecCheckNan, VecEnv
 
+from sb3_vpcpm.agents import load_agent, save_agent
 from sb3_vpcpm.algorithms import RAD, DrQ, PixelSAC
 from sb3_vpcpm.callbacks import CheckpointCallback, PaperEvalCallback, ProgressCallback
-from sb3_vpcpm.envs import make_dmc_vec_env, parse_task
-from sb3_vpcpm.fileio import atomic_write_text, fsync_tree, staging_dir, swap_in
+from sb3_vpcpm.envs import PixelSpec, default_camera_id, make_dmc_vec_env, parse_task
+from sb3_vpcpm.fileio import atomic_write_bytes, atomic_write_text
 from sb3_vpcpm.hub import read_encoder_config
+from sb3_vpcpm.precision import resolve_device
 from sb3_vpcpm.report import build_report
 from sb3_vpcpm.settings import ALGOS, AgentSettings, paper_settings
 from sb3_vpcpm.torch_layers import vpcpm_policy_kwargs
@@ -40,23 +48,25 @@ logger = logging.getLogger("sb3_vpcpm")
 
 ALGO_CLASSES: dict[str, type[PixelSAC]] = {"rad": RAD, "drq": DrQ}
 MODES = ("frozen", "finetune")
-CHECKPOINT_DIR = "checkpoint"
+RUN_FORMAT = "sb3_vpcpm-run"
 RUN_FILE = "run.json"
+CHECKPOINT_DIR = "checkpoint"
+AGENT_DIR = "agent"
+SB3_ZIP = "model.zip"
+#: Everything a run writes into its folder: the only names ``overwrite`` deletes.
+RUN_OUTPUTS = (RUN_FILE, "eval.csv", "tb", CHECKPOINT_DIR, AGENT_DIR, SB3_ZIP, "results.md", "curves.png")
+#: What ``resume`` must repeat exactly (``env_steps`` may grow with ``extend=True``).
+RESUMED_KEYS = ("task", "algo", "mode", "encoder_weights_sha256", "seed", "pixel_spec", "settings", "algo_extras",
+                "cache_features", "eval_freq", "eval_episodes")
+#: Largest values that are accepted (beyond them a run cannot be meant: one-line errors before any allocation).
+MAX_ENV_STEPS = 10**9
+MAX_SEED = 2**32 - 10_001  # numpy seeds are < 2**32, and the eval env uses seed + 10_000
 
 
 def save_checkpoint(model: PixelSAC, folder: str | os.PathLike[str]) -> None:
-    """Write model, replay buffer and counters to ``folder``: built next to it, fsynced, swapped in
-    (:func:`sb3_vpcpm.fileio.swap_in`), so a crash leaves the previous checkpoint intact."""
-    staging = staging_dir(folder)
-    try:
-        model.save(staging / "model.zip")
-        model.save_replay_buffer(staging / "replay_buffer.pkl")
-        (staging / "state.json").write_text(json.dumps({"num_timesteps": int(model.num_timesteps)}))
-        fsync_tree(staging)
-        swap_in(staging, folder)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
+    """The model, its optimizers and the filled part of its replay buffer, without pickle
+    (:func:`sb3_vpcpm.agents.save_agent`): written next to ``folder``, fsynced, swapped in."""
+    save_agent(model, folder, optimizers=True, replay_buffer=True)
 
 
 def encoder_label(spec: str | None) -> str:
@@ -83,25 +93,83 @@ class _Envs:
         self.eval.close()
 
 
-def _prepare_out(out: Path, resume: bool, overwrite: bool) -> bool:
-    """Return whether to resume; refuse to clobber an existing run."""
+def is_run_folder(path: Path) -> bool:
+    """Whether ``path`` holds a ``run.json`` that ``sb3-vpcpm train`` wrote."""
+    try:
+        return json.loads((path / RUN_FILE).read_text()).get("format") == RUN_FORMAT
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def clear_run_folder(out: Path) -> None:
+    """Delete what a run wrote in ``out`` (:data:`RUN_OUTPUTS` and its staging leftovers), nothing else; refuse a
+    folder that is not recognisably a run folder of this package."""
+    if not is_run_folder(out):
+        raise FileExistsError(
+            f"{out} is not a run folder of sb3-vpcpm train (it has no {RUN_FILE} written by it), so --overwrite does "
+            "not delete anything in it; choose another --out."
+        )
+    for path in out.iterdir():
+        if path.name in RUN_OUTPUTS or (path.name.startswith(".") and ".tmp-" in path.name):
+            if path.is_dir() and not path.is_symlink():
+                shutil.rmtree(path)
+            else:
+                path.unlink()
+
+
+def _check_resumable(out: Path, record: dict[str, Any], extend: bool) -> dict[str, Any]:
+    """The recorded run, after checking that ``record`` asks for the same run (refusing a mismatch by name)."""
+    if not is_run_folder(out):
+        raise FileNotFoundError(f"--resume: {out} is not a run folder of sb3-vpcpm train.")
+    saved = json.loads((out / RUN_FILE).read_text())
+    differ = [key for key in RESUMED_KEYS if saved.get(key) != json.loads(json.dumps(record.get(key)))]
+    if differ:
+        details = "; ".join(f"{key}: the run has {saved.get(key)!r}, now {record.get(key)!r}" for key in differ)
+        raise ValueError(f"--resume: {out} is another run ({details}). Resume with the same options, or train into "
+                         "another --out.")
+    if record["env_steps"] != saved["env_steps"]:
+        if record["env_steps"] < saved["env_steps"] or not extend:
+            raise ValueError(f"--resume: {out} was started for {saved['env_steps']} env steps, now "
+                             f"{record['env_steps']}; pass --extend to train it further (the same run, more steps).")
+    if not (out / CHECKPOINT_DIR / "config.json").is_file():
+        raise FileNotFoundError(
+            f"--resume: {out} has no checkpoint ({out / CHECKPOINT_DIR}): a finished run drops its replay buffer; "
+            "train with --keep-buffer to be able to extend it."
+        )
+    return saved
+
+
+def _prepare_out(out: Path, resume: bool, overwrite: bool, record: dict[str, Any], extend: bool
+                 ) -> dict[str, Any] | None:
+    """The recorded run when resuming (checked against ``record``), None for a new run; refuse to clobber."""
     if resume and overwrite:
         raise ValueError("Pass either --resume or --overwrite, not both.")
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"--out {out} is a file; choose a folder.")
+    if resume:
+        if not out.is_dir():
+            raise FileNotFoundError(f"--resume: no run at {out}.")
+        return _check_resumable(out, record, extend)
     if out.exists() and any(out.iterdir()):
-        if resume:
-            if not (out / CHECKPOINT_DIR / "model.zip").exists():
-                raise FileNotFoundError(f"--resume: {out} has no checkpoint ({out / CHECKPOINT_DIR}) to resume.")
-            return True
         if not overwrite:
             raise FileExistsError(
                 f"The run folder {out} exists. Pass --resume to continue it, --overwrite to replace it, or "
                 "choose another --out."
             )
-        shutil.rmtree(out)
-    elif resume:
-        raise FileNotFoundError(f"--resume: no run at {out}.")
+        clear_run_folder(out)
     out.mkdir(parents=True, exist_ok=True)
-    return False
+    return None
+
+
+def _validate(env_steps: int, seed: int, device: str, eval_freq: int, eval_episodes: int,
+              checkpoint_every: int | None) -> None:
+    checks = (("env_steps", env_steps, 1, MAX_ENV_STEPS), ("seed", seed, 0, MAX_SEED),
+              ("eval_freq", eval_freq, 1, MAX_ENV_STEPS), ("eval_episodes", eval_episodes, 1, 1000),
+              ("checkpoint_every", checkpoint_every or 1, 1, MAX_ENV_STEPS))
+    for name, value, low, high in checks:
+        if not isinstance(value, int) or isinstance(value, bool) or not low <= value <= high:
+            raise ValueError(f"{name} must be an integer in [{low}, {high}], got {value!r}.")
+    resolve_device(device)
 
 
 def _settings(domain: str, algo: str, algo_overrides: dict[str, Any], policy_overrides: dict[str, Any]
@@ -143,18 +211,23 @@ def _new_model(algo: str, envs: _Envs, settings: AgentSettings, encoder: str | N
     )
 
 
-def _resumed_model(algo: str, envs: _Envs, out: Path, device: str) -> PixelSAC:
-    model = ALGO_CLASSES[algo].load(out / CHECKPOINT_DIR / "model.zip", env=envs.train, device=device)
-    model.load_replay_buffer(out / CHECKPOINT_DIR / "replay_buffer.pkl")
+def _resumed_model(envs: _Envs, out: Path, device: str) -> PixelSAC:
+    model = load_agent(out / CHECKPOINT_DIR, envs.train, device=device, replay_buffer=True)
+    model.tensorboard_log = str(out / "tb")
     logger.info("Resuming %s at %d agent steps", out, model.num_timesteps)
     return model
 
 
-def _run_record(model: PixelSAC, task: str, algo: str, mode: str, encoder: str | None, config: dict | None,
-                label: str | None, seed: int, env_steps: int, envs: _Envs, eval_freq: int, eval_episodes: int,
-                extra_algo: dict[str, Any]) -> dict[str, Any]:
+def _run_record(domain: str, task: str, algo: str, mode: str, encoder: str | None, config: dict | None,
+                label: str | None, seed: int, env_steps: int, settings: AgentSettings, render_profile: str,
+                cache_features: bool, eval_freq: int, eval_episodes: int, extra_algo: dict[str, Any]
+                ) -> dict[str, Any]:
+    """What ``run.json`` records about the request; resuming must repeat :data:`RESUMED_KEYS` of it."""
+    spec = PixelSpec(domain=domain, task=task, camera_id=default_camera_id(domain), render_profile=render_profile,
+                     **settings.env_kwargs())
     return {
-        "task": task,
+        "format": RUN_FORMAT,
+        "task": f"{domain}-{task}",
         "algo": algo,
         "mode": mode,
         "encoder": encoder,
@@ -163,10 +236,10 @@ def _run_record(model: PixelSAC, task: str, algo: str, mode: str, encoder: str |
         "label": label or default_label(algo, mode, encoder),
         "seed": seed,
         "env_steps": env_steps,
-        "pixel_spec": envs.train.get_attr("pixel_spec")[0].to_dict(),
-        "settings": model.settings.to_dict(),
+        "pixel_spec": spec.to_dict(),
+        "settings": settings.to_dict(),
         "algo_extras": {k: (list(v) if isinstance(v, tuple) else v) for k, v in extra_algo.items()},
-        "cache_features": bool(model.cache_features),
+        "cache_features": bool(cache_features and mode == "frozen"),
         "eval_freq": eval_freq,
         "eval_episodes": eval_episodes,
         "package_version": __version__,
@@ -174,7 +247,7 @@ def _run_record(model: PixelSAC, task: str, algo: str, mode: str, encoder: str |
 
 
 def _learn(model: PixelSAC, envs: _Envs, out: Path, env_steps: int, resuming: bool, eval_freq: int,
-           eval_episodes: int, checkpoint_every: int, progress_bar: bool, task: str, verbose: int) -> float:
+           eval_episodes: int, checkpoint_every: int, progress_bar: bool, task: str) -> float:
     """Train up to ``env_steps``; return the wall time."""
     action_repeat = envs.train.get_attr("pixel_spec")[0].action_repeat
     callbacks = [
@@ -184,23 +257,47 @@ def _learn(model: PixelSAC, envs: _Envs, out: Path, env_steps: int, resuming: bo
     ]
     if progress_bar:
         callbacks.append(ProgressCallback(env_steps, desc=f"train {task}", action_repeat=action_repeat))
-    remaining = -(-env_steps // action_repeat) - model.num_timesteps
+    total = -(-env_steps // action_repeat)
+    if model.learning_starts >= total and model.num_timesteps < total:
+        warnings.warn(f"learning_starts={model.learning_starts} agent steps is not below the run's {total} agent steps "
+                      f"({env_steps} env steps at action repeat {action_repeat}): no update will happen. Lower "
+                      "--learning-starts or raise --env-steps.", UserWarning, stacklevel=3)
     start = time.perf_counter()
-    if remaining > 0:
-        model.learn(remaining, callback=CallbackList(callbacks), reset_num_timesteps=not resuming, tb_log_name="run")
+    if total > model.num_timesteps:
+        model.learn(total - model.num_timesteps, callback=CallbackList(callbacks), reset_num_timesteps=not resuming,
+                    tb_log_name="run")
     return time.perf_counter() - start
 
 
-def _finalize(model: PixelSAC, out: Path, wall: float, eval_freq: int, env_steps: int) -> None:
-    model.save(out / "model.zip")
-    save_checkpoint(model, out / CHECKPOINT_DIR)
-    meta = json.loads((out / RUN_FILE).read_text())
-    meta["wall_time_s"] = meta.get("wall_time_s", 0.0) + wall
-    atomic_write_text(out / RUN_FILE, json.dumps(meta, indent=2))
+def folder_bytes(path: Path) -> int:
+    """Bytes of the files under ``path``."""
+    return sum(p.stat().st_size for p in path.rglob("*") if p.is_file() and not p.is_symlink())
+
+
+def _finalize(model: PixelSAC, out: Path, wall: float, eval_freq: int, env_steps: int, keep_buffer: bool) -> None:
+    """The final agent (pickle-free folder, and an SB3 zip for SB3 users), the checkpoint kept only with
+    ``keep_buffer``, the report, and ``run.json`` with the wall time and the folder's size."""
+    save_agent(model, out / AGENT_DIR, optimizers=True, replay_buffer=False)
+    atomic_write_bytes(out / SB3_ZIP, _sb3_zip(model))
+    if keep_buffer:
+        save_checkpoint(model, out / CHECKPOINT_DIR)
+    else:
+        shutil.rmtree(out / CHECKPOINT_DIR, ignore_errors=True)
     if (out / "eval.csv").exists():
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             build_report([out], out, at_steps=sorted({eval_freq * (env_steps // eval_freq), env_steps}))
+    meta = json.loads((out / RUN_FILE).read_text())
+    meta["wall_time_s"] = meta.get("wall_time_s", 0.0) + wall
+    meta["folder_bytes"] = folder_bytes(out)
+    atomic_write_text(out / RUN_FILE, json.dumps(meta, indent=2))
+    logger.info("%s holds %.1f MB", out, meta["folder_bytes"] / 1e6)
+
+
+def _sb3_zip(model: PixelSAC) -> bytes:
+    buffer = io.BytesIO()
+    model.save(buffer)
+    return buffer.getvalue()
 
 
 def train_agent(
@@ -214,9 +311,11 @@ def train_agent(
     *,
     resume: bool = False,
     overwrite: bool = False,
+    extend: bool = False,
     eval_freq: int = 10_000,
     eval_episodes: int = 10,
-    checkpoint_every: int = 50_000,
+    checkpoint_every: int | None = None,
+    keep_buffer: bool = False,
     render_profile: str | None = None,
     device: str = "auto",
     cache_features: bool = True,
@@ -239,15 +338,19 @@ def train_agent(
     :param env_steps: environment steps (action repeat counted), 100k / 500k in the paper
     :param seed: seed of the agent and of the training env (the eval env uses ``seed + 10_000``)
     :param out: run folder
-    :param resume: continue the run in ``out`` from its checkpoint
-    :param overwrite: replace the run in ``out``
+    :param resume: continue the run in ``out`` from its checkpoint; every recorded setting must be the same
+    :param overwrite: replace the run in ``out`` (only a run folder, and only what the run wrote, is deleted)
+    :param extend: with ``resume``, allow a larger ``env_steps`` than the run was started with
     :param eval_freq: environment steps between evaluations
     :param eval_episodes: episodes per evaluation
-    :param checkpoint_every: environment steps between checkpoints
+    :param checkpoint_every: environment steps between checkpoints (default a tenth of the run, so a kill loses
+        at most that)
+    :param keep_buffer: keep the last checkpoint, replay buffer included, when the run ends (to extend it later);
+        by default a finished run keeps its agent and drops the buffer
     :param render_profile: ``"paper"`` or ``"fast"``; default: the encoder's, else ``"paper"``
     :param device: torch device
     :param cache_features: with a frozen encoder, cache its features in the replay buffer
-    :param debug: wrap the env in ``VecCheckNan`` (NaN/inf in observations, rewards or actions raise)
+    :param debug: wrap the env in ``VecCheckNan`` and check every gradient for NaN/inf
     :param progress_bar: show progress (a bar on a terminal, a line every 5% in a log file)
     :param label: configuration label for reports (default :func:`default_label`)
     :param algo_overrides: settings (:class:`~sb3_vpcpm.settings.AgentSettings`, e.g. ``batch_size``) and other
@@ -263,8 +366,7 @@ def train_agent(
         raise ValueError(f"Unknown algo {algo!r}; valid: {', '.join(ALGOS)}")
     if mode not in MODES:
         raise ValueError(f"Unknown mode {mode!r}; valid: {', '.join(MODES)}")
-    if env_steps < 1 or eval_freq < 1:
-        raise ValueError("env_steps and eval_freq must be >= 1")
+    _validate(env_steps, seed, device, eval_freq, eval_episodes, checkpoint_every)
     out = Path(out)
     if torch_threads is not None:
         import torch as th
@@ -275,49 +377,68 @@ def train_agent(
     config = read_encoder_config(encoder) if encoder is not None else None
     if render_profile is None:
         render_profile = (config or {}).get("pixel_spec", {}).get("render_profile", "paper")
-    resuming = _prepare_out(out, resume, overwrite)
+    record = _run_record(domain, task_name, algo, mode, encoder, config, label, seed, env_steps, settings,
+                         render_profile, cache_features, eval_freq, eval_episodes, extra_algo)
+    saved = _prepare_out(out, resume, overwrite, record, extend)
+    checkpoint_every = checkpoint_every or max(env_steps // 10, 1)
 
     envs = _make_envs(domain, task_name, settings, render_profile, seed, debug)
     try:
-        if resuming:
-            model = _resumed_model(algo, envs, out, device)
+        if saved is not None:
+            model = _resumed_model(envs, out, device)
+            atomic_write_text(out / RUN_FILE, json.dumps({**saved, "env_steps": env_steps}, indent=2))
         else:
-            model = _new_model(algo, envs, settings, encoder, mode, seed, out, device, cache_features, extra_algo,
-                               extra_policy, verbose)
-            record = _run_record(model, f"{domain}-{task_name}", algo, mode, encoder, config, label, seed,
-                                 env_steps, envs, eval_freq, eval_episodes, extra_algo)
+            model = _new_model(algo, envs, settings, encoder, mode, seed, out, device, cache_features,
+                               dict(extra_algo, debug=debug), extra_policy, verbose)
             atomic_write_text(out / RUN_FILE, json.dumps(record, indent=2))
-        wall = _learn(model, envs, out, env_steps, resuming, eval_freq, eval_episodes, checkpoint_every,
-                      progress_bar, f"{domain}-{task_name}", verbose)
-        _finalize(model, out, wall, eval_freq, env_steps)
+        model.debug = debug
+        wall = _learn(model, envs, out, env_steps, saved is not None, eval_freq, eval_episodes, checkpoint_every,
+                      progress_bar, f"{domain}-{task_name}")
+        _finalize(model, out, wall, eval_freq, env_steps, keep_buffer)
     finally:
         envs.close()
     return model
 
 
-def load_run(path: str | os.PathLike[str], device: str = "auto") -> tuple[PixelSAC, dict[str, Any]]:
-    """Load a run folder's final model (or a model zip next to its ``run.json``) and its metadata."""
+def load_run(path: str | os.PathLike[str], device: str = "auto", *, trust_pickle: bool = False
+             ) -> tuple[PixelSAC, dict[str, Any]]:
+    """Load a run folder's final agent (its pickle-free ``agent/`` folder) and its metadata.
+
+    :param path: the run folder, or its ``model.zip`` (an SB3 zip: only with ``trust_pickle``)
+    :param trust_pickle: open an SB3 zip, which unpickles (runs) whatever code it holds: only for files you made
+    """
     path = Path(path)
-    run_dir, model_path = (path, path / "model.zip") if path.is_dir() else (path.parent, path)
+    run_dir = path if path.is_dir() else path.parent
     meta_path = run_dir / RUN_FILE
-    if not model_path.exists():
-        raise FileNotFoundError(f"No model at {model_path}; pass a run folder of `sb3-vpcpm train` or its model.zip.")
-    if not meta_path.exists():
-        raise FileNotFoundError(f"No run.json next to {model_path}: evaluate needs it to rebuild the env.")
+    if not is_run_folder(run_dir):
+        raise FileNotFoundError(f"{run_dir} is not a run folder of `sb3-vpcpm train` (it has no {RUN_FILE} written by "
+                                "it); pass the --out folder of a training run.")
     meta = json.loads(meta_path.read_text())
-    model = ALGO_CLASSES[meta["algo"]].load(model_path, device=device)
-    return model, meta
+    if meta.get("algo") not in ALGO_CLASSES:
+        raise ValueError(f"{meta_path}: algo must be one of {sorted(ALGO_CLASSES)}, got {meta.get('algo')!r}.")
+    if path.is_dir():
+        if not (path / AGENT_DIR).is_dir():
+            raise FileNotFoundError(f"No trained agent in {path} ({path / AGENT_DIR} is missing): the run has not "
+                                    "finished; --resume it.")
+        return load_agent(path / AGENT_DIR, device=device, optimizers=False), meta
+    if not trust_pickle:
+        raise ValueError(
+            f"{path} is an SB3 zip: loading one unpickles it, which runs whatever code it holds. Pass the run folder "
+            f"({run_dir}) to load its pickle-free agent, or --trust-pickle if you made this file yourself."
+        )
+    return ALGO_CLASSES[meta["algo"]].load(path, device=device), meta
 
 
 def evaluate_run(path: str | os.PathLike[str], episodes: int = 10, seed: int = 12345, video: str | None = None,
-                 device: str = "auto") -> list[float]:
+                 device: str = "auto", *, trust_pickle: bool = False) -> list[float]:
     """Run ``episodes`` deterministic episodes of a trained agent; optionally write a video of the first one.
 
+    :param path: a run folder (or, with ``trust_pickle``, its ``model.zip``)
     :return: the episode returns
     """
     import numpy as np
 
-    model, meta = load_run(path, device=device)
+    model, meta = load_run(path, device=device, trust_pickle=trust_pickle)
     spec = meta["pixel_spec"]
     env = make_dmc_vec_env(spec["domain"], spec["task"], n_envs=1, seed=seed,
                            **{k: spec[k] for k in ("image_size", "frame_stack", "action_repeat", "camera_id",

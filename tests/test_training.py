@@ -41,16 +41,19 @@ def test_train_resume_and_report(tmp_path):
     common = dict(task="cartpole-swingup", algo="drq", encoder=None, mode="finetune", seed=0, out=out,
                   eval_freq=400, eval_episodes=1, checkpoint_every=400, render_profile="fast", progress_bar=False,
                   algo_overrides=SMALL, policy_overrides=SMALL_POLICY)
-    model = train_agent(env_steps=400, **common)
+    model = train_agent(env_steps=400, keep_buffer=True, **common)
     assert model.num_timesteps == 50
-    for name in ("run.json", "eval.csv", "model.zip", "results.md", "curves.png", "checkpoint/model.zip",
-                 "checkpoint/replay_buffer.pkl"):
+    for name in ("run.json", "eval.csv", "model.zip", "results.md", "curves.png", "agent/policy.safetensors",
+                 "checkpoint/policy.safetensors", "checkpoint/replay_buffer.safetensors"):
         assert (out / name).exists(), name
+    assert not list(out.rglob("*.pkl"))
     meta = json.loads((out / "run.json").read_text())
     assert meta["pixel_spec"]["action_repeat"] == 8 and meta["pixel_spec"]["image_size"] == 84
     with pytest.raises(FileExistsError, match="--resume"):
         train_agent(env_steps=800, **common)
-    resumed = train_agent(env_steps=800, resume=True, **common)
+    with pytest.raises(ValueError, match="--extend"):
+        train_agent(env_steps=800, resume=True, **common)
+    resumed = train_agent(env_steps=800, resume=True, extend=True, **common)
     assert resumed.num_timesteps == 100
     assert resumed.replay_buffer.size() >= 90, "the replay buffer came back with the checkpoint"
     assert [r["env_steps"] for r in read_eval_csv(out / "eval.csv")] == [0, 400, 800]
@@ -72,7 +75,7 @@ def test_cli_errors(tmp_path):
     assert result.exit_code != 0 and "--overwrite" in result.output
     assert (tmp_path / "taken" / "run.json").read_text() == "{}"
     result = runner.invoke(main, ["evaluate", str(tmp_path / "taken")])
-    assert result.exit_code != 0 and "model" in result.output
+    assert result.exit_code != 0 and "not a run folder" in result.output
 
 
 def test_nan_check_in_debug_mode(tmp_path):

@@ -21,13 +21,17 @@ from sb3_vpcpm.cli._common import encoder_spec, parse_task_option, user_errors
               help="Environment steps, action repeat counted.")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--out", type=click.Path(file_okay=False), required=True, help="Run folder.")
-@click.option("--resume", is_flag=True, help="Continue the run in --out from its checkpoint.")
-@click.option("--overwrite", is_flag=True, help="Replace the run in --out.")
+@click.option("--resume", is_flag=True, help="Continue the run in --out from its checkpoint (same options).")
+@click.option("--extend", is_flag=True, help="With --resume: allow a larger --env-steps than the run started with.")
+@click.option("--overwrite", is_flag=True,
+              help="Replace the run in --out (only a run folder, and only the files the run wrote, are deleted).")
 @click.option("--eval-freq", type=click.IntRange(min=1), default=10_000, show_default=True,
               help="Environment steps between evaluations.")
 @click.option("--eval-episodes", type=click.IntRange(min=1), default=10, show_default=True)
-@click.option("--checkpoint-every", type=click.IntRange(min=1), default=50_000, show_default=True,
-              help="Environment steps between checkpoints.")
+@click.option("--checkpoint-every", type=click.IntRange(min=1), default=None,
+              help="Environment steps between checkpoints  [default: a tenth of --env-steps]")
+@click.option("--keep-buffer", is_flag=True,
+              help="Keep the last checkpoint (replay buffer included) when the run ends, to --extend it later.")
 @click.option("--render-profile", type=click.Choice(["paper", "fast"]), default=None,
               help="Default: the encoder's, else paper.")
 @click.option("--batch-size", type=click.IntRange(min=1), default=None, help="Default: the paper's (512).")
@@ -46,9 +50,10 @@ from sb3_vpcpm.cli._common import encoder_spec, parse_task_option, user_errors
 @click.option("--debug", is_flag=True, help="Raise on NaN/inf in observations, rewards and actions.")
 @click.option("--quiet", is_flag=True, help="No progress.")
 @user_errors
-def train_command(task, algo, encoder, mode, env_steps, seed, out, resume, overwrite, eval_freq, eval_episodes,
-                  checkpoint_every, render_profile, batch_size, buffer_size, learning_starts, lr, hidden, no_cache,
-                  head_precision, device, torch_threads, label, debug, quiet) -> None:
+def train_command(task, algo, encoder, mode, env_steps, seed, out, resume, extend, overwrite, eval_freq,
+                  eval_episodes, checkpoint_every, keep_buffer, render_profile, batch_size, buffer_size,
+                  learning_starts, lr, hidden, no_cache, head_precision, device, torch_threads, label, debug,
+                  quiet) -> None:
     """Train a RAD/DrQ agent on a DMC task with the paper's settings (sb3_vpcpm.training.train_agent)."""
     from sb3_vpcpm.training import train_agent
 
@@ -57,9 +62,10 @@ def train_command(task, algo, encoder, mode, env_steps, seed, out, resume, overw
                                        learning_starts=learning_starts).items() if v is not None}
     overrides["head_precision"] = head_precision
     policy_overrides = {"net_arch": [hidden, hidden]} if hidden else None
-    train_agent(task, algo, encoder_spec(encoder), mode, env_steps, seed, out, resume=resume,
+    train_agent(task, algo, encoder_spec(encoder), mode, env_steps, seed, out, resume=resume, extend=extend,
                 overwrite=overwrite, eval_freq=eval_freq, eval_episodes=eval_episodes,
-                checkpoint_every=checkpoint_every, render_profile=render_profile, device=device,
+                checkpoint_every=checkpoint_every, keep_buffer=keep_buffer, render_profile=render_profile,
+                device=device,
                 cache_features=not no_cache, debug=debug, progress_bar=not quiet, label=label,
                 algo_overrides=overrides, policy_overrides=policy_overrides, torch_threads=torch_threads)
     results = Path(out) / "results.md"
@@ -72,15 +78,17 @@ def train_command(task, algo, encoder, mode, env_steps, seed, out, resume, overw
 @click.option("--seed", type=int, default=12345, show_default=True)
 @click.option("--video", type=click.Path(dir_okay=False), default=None, help="Write the first episode (.mp4/.gif).")
 @click.option("--device", default="auto", show_default=True)
+@click.option("--trust-pickle", is_flag=True,
+              help="Allow RUN to be an SB3 model.zip: loading one unpickles it, which runs any code it holds.")
 @user_errors
-def evaluate_command(run, episodes, seed, video, device) -> None:
-    """Evaluate a trained agent (a run folder or its model.zip) with deterministic actions
+def evaluate_command(run, episodes, seed, video, device, trust_pickle) -> None:
+    """Evaluate a trained agent (a run folder; its pickle-free agent/ is loaded) with deterministic actions
     (sb3_vpcpm.training.evaluate_run)."""
     import numpy as np
 
     from sb3_vpcpm.training import evaluate_run
 
-    returns = evaluate_run(run, episodes=episodes, seed=seed, video=video, device=device)
+    returns = evaluate_run(run, episodes=episodes, seed=seed, video=video, device=device, trust_pickle=trust_pickle)
     click.echo(f"{episodes} episodes: {np.mean(returns):.1f} ± {np.std(returns):.1f} "
                f"(returns {[round(r, 1) for r in returns]})")
     if video:

@@ -53,6 +53,7 @@ from sb3_vpcpm.pretraining.dataset import (
 )
 from sb3_vpcpm.pretraining.objectives import Objective, get_objective_class
 from sb3_vpcpm.progress import progress_bar
+from sb3_vpcpm.serialization import load_optimizer_state, optimizer_state
 from sb3_vpcpm.version import __version__
 
 CHECKPOINT_NAME = "checkpoint.json"
@@ -448,16 +449,8 @@ class VPCPMPretrainer:
         tensors: dict[str, th.Tensor] = {f"model/{k}": v for k, v in self.objective.state_dict().items()}
         optimizers = {}
         for step, opt in self.optimizers.items():
-            state = opt.state_dict()
-            scalars: dict[str, dict[str, Any]] = {}
-            for index, param_state in state["state"].items():
-                for key, value in param_state.items():
-                    if isinstance(value, th.Tensor):
-                        tensors[f"optim/{step}/{index}/{key}"] = value
-                    else:
-                        scalars.setdefault(str(index), {})[key] = value
-            optimizers[step] = {"param_groups": state["param_groups"], "scalars": scalars,
-                                "indices": sorted(state["state"])}
+            optimizer_tensors, optimizers[step] = optimizer_state(opt, f"optim/{step}")
+            tensors.update(optimizer_tensors)
         tensors["rng/torch_cpu"] = th.get_rng_state()
         if self.device.type == "cuda":
             tensors["rng/torch_cuda"] = th.cuda.get_rng_state(self.device)
@@ -510,16 +503,7 @@ class VPCPMPretrainer:
         model = {k.removeprefix("model/"): v for k, v in tensors.items() if k.startswith("model/")}
         self.objective.load_state_dict(model, strict=True)
         for step, opt in self.optimizers.items():
-            saved = record["optimizers"][step]
-            state: dict[int, dict[str, Any]] = {}
-            for index in saved["indices"]:
-                entry = dict(saved["scalars"].get(str(index), {}))
-                prefix = f"optim/{step}/{index}/"
-                entry.update({k.removeprefix(prefix): v for k, v in tensors.items() if k.startswith(prefix)})
-                state[int(index)] = entry
-            groups = [{**g, "betas": tuple(g["betas"])} if "betas" in g else g for g in saved["param_groups"]]
-            opt.load_state_dict({"state": state, "param_groups": groups})
-            _match_param_layout(opt)
+            load_optimizer_state(opt, tensors, record["optimizers"][step], f"optim/{step}")
         th.set_rng_state(tensors["rng/torch_cpu"])
         if self.device.type == "cuda" and "rng/torch_cuda" in tensors:
             th.cuda.set_rng_state(tensors["rng/torch_cuda"], self.device)
@@ -652,16 +636,6 @@ def _adam(groups: list[dict[str, Any]], lr: float, device: th.device) -> th.opti
         return th.optim.Adam(groups, lr=lr, fused=device.type in ("cpu", "cuda"))
     except (RuntimeError, TypeError, ValueError):
         return th.optim.Adam(groups, lr=lr)
-
-
-def _match_param_layout(opt: th.optim.Optimizer) -> None:
-    # Loaded moments are contiguous; give them their parameter's memory format, as Adam made them.
-    for group in opt.param_groups:
-        for param in group["params"]:
-            state = opt.state.get(param, {})
-            for key, value in state.items():
-                if isinstance(value, th.Tensor) and value.shape == param.shape:
-                    state[key] = th.empty_like(param).copy_(value)
 
 
 class _Prefetcher:

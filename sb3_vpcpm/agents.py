@@ -1,0 +1,240 @@
+"""Agent folders: a RAD/DrQ agent saved and loaded without pickle.
+
+SB3's ``model.save`` writes a zip of pickles (``cloudpickle`` for the settings, ``torch.save`` for the
+weights): loading one runs whatever code it holds. An agent folder holds the same agent as files that load
+without unpickling::
+
+    config.json                 format, algorithm, the effective settings, policy kwargs (JSON), spaces, counters,
+                                optimizer records, package version, sha256 of every file
+    policy.safetensors          the policy's state dict (actor, critic and target critic, encoder included)
+    optimizers.safetensors      Adam moments of the actor, critic and temperature (for continued training)
+    replay_buffer.safetensors   the filled part of the replay buffer (checkpoints that resume training)
+
+:func:`save_agent` writes one atomically, :func:`load_agent` rebuilds a ready ``RAD`` / ``DrQ`` from it,
+checking every file's sha256. The classes a config may name (extractor, optimizer) come from a fixed list,
+so a crafted config cannot make the loader import anything else.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch as th
+from safetensors.numpy import load as load_numpy
+from safetensors.numpy import save as save_numpy
+from stable_baselines3.common.torch_layers import NatureCNN
+
+from sb3_vpcpm.algorithms import RAD, DrQ, PixelSAC
+from sb3_vpcpm.fileio import fsync_tree, staging_dir, swap_in
+from sb3_vpcpm.serialization import (
+    box_from_json,
+    box_to_json,
+    load_optimizer_state,
+    optimizer_state,
+    sha256_file,
+    tensors_from_file,
+    tensors_to_bytes,
+)
+from sb3_vpcpm.settings import AgentSettings
+from sb3_vpcpm.torch_layers import EncoderReference, VPCPMExtractor
+from sb3_vpcpm.version import __version__
+
+AGENT_FORMAT = "sb3_vpcpm-agent"
+FORMAT_VERSION = 1
+CONFIG_NAME = "config.json"
+POLICY_NAME = "policy.safetensors"
+OPTIMIZERS_NAME = "optimizers.safetensors"
+BUFFER_NAME = "replay_buffer.safetensors"
+ALGO_CLASSES: dict[str, type[PixelSAC]] = {"rad": RAD, "drq": DrQ}
+#: The only classes a config may name.
+_CLASSES: dict[str, type] = {"VPCPMExtractor": VPCPMExtractor, "NatureCNN": NatureCNN, "Adam": th.optim.Adam,
+                             "AdamW": th.optim.AdamW}
+#: Algorithm attributes that are not settings, saved so that the agent continues exactly as it was.
+_EXTRAS = ("encoder_precision", "head_precision", "cache_features", "target_entropy", "train_freq",
+           "gradient_steps", "seed")
+
+
+def _json_value(value: Any, where: str) -> Any:
+    if isinstance(value, (str, bool, int, float)) or value is None:
+        return value
+    if isinstance(value, (list, tuple)):
+        return [_json_value(v, where) for v in value]
+    if isinstance(value, dict):
+        return {str(k): _json_value(v, f"{where}.{k}") for k, v in value.items()}
+    if isinstance(value, EncoderReference):
+        return {"encoder_reference": {"source": value.source, "sha256": value.sha256}}
+    if isinstance(value, type) and value.__name__ in _CLASSES and _CLASSES[value.__name__] is value:
+        return {"class": value.__name__}
+    raise TypeError(f"{where} = {value!r} cannot be saved in an agent folder (JSON values, an EncoderReference or "
+                    f"one of the classes {sorted(_CLASSES)} only).")
+
+
+def _from_json(value: Any) -> Any:
+    if isinstance(value, list):
+        return [_from_json(v) for v in value]
+    if isinstance(value, dict):
+        if set(value) == {"encoder_reference"}:
+            ref = value["encoder_reference"]
+            return EncoderReference(str(ref["source"]), str(ref["sha256"]), from_saved_model=True)
+        if set(value) == {"class"}:
+            if value["class"] not in _CLASSES:
+                raise ValueError(f"An agent config names the class {value['class']!r}; only {sorted(_CLASSES)} "
+                                 "are loaded.")
+            return _CLASSES[value["class"]]
+        return {k: _from_json(v) for k, v in value.items()}
+    return value
+
+
+def _extra(model: PixelSAC, name: str) -> Any:
+    value = getattr(model, name)
+    if name == "train_freq" and hasattr(value, "unit"):  # SB3's TrainFreq(frequency, unit)
+        return [int(value.frequency), value.unit.value]
+    return value
+
+
+def _tensors(model: PixelSAC) -> tuple[dict[str, th.Tensor], dict[str, Any]]:
+    tensors, records = {}, {}
+    for name, optimizer in (("actor", model.actor.optimizer), ("critic", model.critic.optimizer),
+                            ("ent_coef", model.ent_coef_optimizer)):
+        if optimizer is not None:
+            optimizer_tensors, records[name] = optimizer_state(optimizer, name)
+            tensors.update(optimizer_tensors)
+    if model.log_ent_coef is not None:
+        tensors["log_ent_coef"] = model.log_ent_coef.detach()
+    return tensors, records
+
+
+def save_agent(model: PixelSAC, path: str | os.PathLike[str], *, optimizers: bool = True,
+               replay_buffer: bool = False, metadata: dict[str, Any] | None = None) -> Path:
+    """Write ``model`` as an agent folder (see the module docstring): built next to ``path``, fsynced, swapped
+    in, so a crash leaves the previous folder intact.
+
+    :param model: a ``RAD``, ``DrQ`` or ``PixelSAC``
+    :param path: the folder (replaced if it holds an agent)
+    :param optimizers: also save the optimizers' states (to continue training exactly)
+    :param replay_buffer: also save the filled part of the replay buffer (checkpoints)
+    :param metadata: JSON-serialisable extra keys of ``config.json`` (e.g. evaluation results)
+    :return: the folder
+    """
+    path = Path(path)
+    if path.exists() and not (path / CONFIG_NAME).is_file() and any(path.iterdir()):
+        raise FileExistsError(f"{path} exists and is not an agent folder, so it is not replaced; choose another path.")
+    files: dict[str, bytes] = {POLICY_NAME: tensors_to_bytes(model.policy.state_dict(), "sb3_vpcpm.agent.policy")}
+    config: dict[str, Any] = {
+        "format": AGENT_FORMAT,
+        "format_version": FORMAT_VERSION,
+        "package_version": __version__,
+        "algo": next(name for name, cls in ALGO_CLASSES.items() if isinstance(model, cls)),
+        "settings": model.settings.to_dict(),
+        "extras": {name: _json_value(_extra(model, name), name) for name in _EXTRAS},
+        "n_cached_views": getattr(model.replay_buffer, "n_views", None),
+        "policy_kwargs": _json_value(model.policy_kwargs, "policy_kwargs"),
+        "observation_space": box_to_json(model.observation_space),
+        "action_space": box_to_json(model.action_space),
+        "counters": {"num_timesteps": int(model.num_timesteps), "n_updates": int(model._n_updates),
+                     "episode_num": int(model._episode_num)},
+        **(metadata or {}),
+    }
+    if optimizers:
+        tensors, config["optimizers"] = _tensors(model)
+        files[OPTIMIZERS_NAME] = tensors_to_bytes(tensors, "sb3_vpcpm.agent.optimizers")
+    staging = staging_dir(path)
+    try:
+        for name, data in files.items():
+            (staging / name).write_bytes(data)
+        if replay_buffer:
+            arrays = model.replay_buffer.state_arrays()
+            (staging / BUFFER_NAME).write_bytes(save_numpy(arrays, metadata={"format": "sb3_vpcpm.agent.buffer"}))
+        config["files"] = {p.name: sha256_file(p) for p in sorted(staging.iterdir())}
+        (staging / CONFIG_NAME).write_text(json.dumps(config, indent=2, allow_nan=False) + "\n")
+        fsync_tree(staging)
+        swap_in(staging, path)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return path
+
+
+def read_agent_config(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """The validated ``config.json`` of an agent folder (no weights read)."""
+    config_path = Path(path) / CONFIG_NAME
+    if not config_path.is_file():
+        raise FileNotFoundError(f"{config_path} is missing: {path} is not an agent folder (save_agent writes one).")
+    try:
+        config = json.loads(config_path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{config_path} is not valid JSON ({exc}).") from None
+    if not isinstance(config, dict) or config.get("format") != AGENT_FORMAT:
+        raise ValueError(f"{config_path} is not an sb3_vpcpm agent config (format {AGENT_FORMAT!r}).")
+    if config.get("format_version") != FORMAT_VERSION:
+        raise ValueError(f"{config_path} has format_version {config.get('format_version')!r}; this sb3_vpcpm "
+                         f"({__version__}) reads {FORMAT_VERSION}.")
+    if config.get("algo") not in ALGO_CLASSES:
+        raise ValueError(f"{config_path}: algo must be one of {sorted(ALGO_CLASSES)}, got {config.get('algo')!r}.")
+    if not isinstance(config.get("files"), dict) or POLICY_NAME not in config["files"]:
+        raise ValueError(f"{config_path} lists no {POLICY_NAME} with its sha256.")
+    return config
+
+
+def load_agent(path: str | os.PathLike[str], env: Any = None, *, device: str = "auto",
+               optimizers: bool = True, replay_buffer: bool = False) -> PixelSAC:
+    """Rebuild the ``RAD`` / ``DrQ`` of an agent folder, without unpickling anything.
+
+    :param path: the agent folder
+    :param env: env to continue training on (its spaces must be the saved ones); None for acting only
+    :param device: torch device
+    :param optimizers: restore the optimizers' states when saved
+    :param replay_buffer: restore the replay buffer (it must have been saved)
+    :return: the model, ``num_timesteps`` and update counters as saved
+    """
+    folder = Path(path)
+    config = read_agent_config(folder)
+    sha = config["files"]
+    observation_space = box_from_json(config["observation_space"], "observation_space")
+    action_space = box_from_json(config["action_space"], "action_space")
+    settings = AgentSettings.from_dict(config["settings"])
+    extras = _from_json(config["extras"])
+    kwargs = dict(settings.algo_kwargs(), **{k: v for k, v in extras.items() if k not in ("seed",)})
+    if isinstance(kwargs.get("train_freq"), list):
+        kwargs["train_freq"] = tuple(kwargs["train_freq"])
+    kwargs["n_cached_views"] = config.get("n_cached_views") or 4
+    cls = ALGO_CLASSES[config["algo"]]
+    model = cls("RADSACPolicy", env, device=device, seed=extras.get("seed"), _init_setup_model=False,
+                policy_kwargs=_from_json(config["policy_kwargs"]), **kwargs)
+    if env is None:
+        model.observation_space, model.action_space, model.n_envs = observation_space, action_space, 1
+    elif model.observation_space != observation_space or model.action_space != action_space:
+        raise ValueError(f"The env's spaces ({model.observation_space}, {model.action_space}) are not the saved "
+                         f"agent's ({observation_space}, {action_space}).")
+    model.settings = settings
+    model._setup_model()
+    model.policy.load_state_dict(tensors_from_file(folder / POLICY_NAME, "sb3_vpcpm.agent.policy",
+                                                   sha[POLICY_NAME]), strict=True)
+    if optimizers and OPTIMIZERS_NAME in sha:
+        tensors = tensors_from_file(folder / OPTIMIZERS_NAME, "sb3_vpcpm.agent.optimizers", sha[OPTIMIZERS_NAME])
+        for name, optimizer in (("actor", model.actor.optimizer), ("critic", model.critic.optimizer),
+                                ("ent_coef", model.ent_coef_optimizer)):
+            if optimizer is not None and name in config["optimizers"]:
+                load_optimizer_state(optimizer, tensors, config["optimizers"][name], name)
+        if model.log_ent_coef is not None and "log_ent_coef" in tensors:
+            with th.no_grad():
+                model.log_ent_coef.copy_(tensors["log_ent_coef"])
+    if replay_buffer:
+        if BUFFER_NAME not in sha:
+            raise FileNotFoundError(f"{folder} holds no {BUFFER_NAME} to resume training from.")
+        buffer_path = folder / BUFFER_NAME
+        if sha256_file(buffer_path) != sha[BUFFER_NAME]:
+            raise ValueError(f"{buffer_path} does not match the sha256 its config records: the file is damaged.")
+        arrays = load_numpy(buffer_path.read_bytes())
+        model.replay_buffer.load_state_arrays({k: np.asarray(v) for k, v in arrays.items()})
+        if model.cache_features:
+            model._attach_cache()
+    counters = config["counters"]
+    model.num_timesteps, model._n_updates = int(counters["num_timesteps"]), int(counters["n_updates"])
+    model._episode_num = int(counters["episode_num"])
+    return model

@@ -1,0 +1,114 @@
+"""Pickle-free state: tensors as safetensors, everything else as JSON.
+
+Shared by the pretraining checkpoints and the agent files (:mod:`sb3_vpcpm.agents`): optimizer states, gymnasium
+Box spaces and safetensors files with a format marker. Nothing here unpickles, so opening a file someone else
+wrote never runs their code.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from safetensors.torch import load as load_safetensors
+from safetensors.torch import save as save_safetensors
+
+#: The dtypes a saved Box space may have.
+_SPACE_DTYPES = ("uint8", "float32", "float64", "int64")
+
+
+def optimizer_state(optimizer: th.optim.Optimizer, prefix: str) -> tuple[dict[str, th.Tensor], dict[str, Any]]:
+    """Split an optimizer's state into tensors (keyed ``prefix/index/name``) and a JSON record (param groups,
+    scalar state entries, the indices that have state)."""
+    state = optimizer.state_dict()
+    tensors, scalars = {}, {}
+    for index, param_state in state["state"].items():
+        for key, value in param_state.items():
+            if isinstance(value, th.Tensor):
+                tensors[f"{prefix}/{index}/{key}"] = value.detach().to("cpu").contiguous()
+            else:
+                scalars.setdefault(str(index), {})[key] = value
+    record = {"param_groups": state["param_groups"], "scalars": scalars, "indices": sorted(state["state"])}
+    return tensors, record
+
+
+def load_optimizer_state(optimizer: th.optim.Optimizer, tensors: dict[str, th.Tensor], record: dict[str, Any],
+                         prefix: str) -> None:
+    """Restore what :func:`optimizer_state` saved; moments take their parameter's device and memory format."""
+    state: dict[int, dict[str, Any]] = {}
+    for index in record["indices"]:
+        entry = dict(record["scalars"].get(str(index), {}))
+        key_prefix = f"{prefix}/{index}/"
+        entry.update({k.removeprefix(key_prefix): v for k, v in tensors.items() if k.startswith(key_prefix)})
+        state[int(index)] = entry
+    groups = [{**g, "betas": tuple(g["betas"])} if "betas" in g else g for g in record["param_groups"]]
+    optimizer.load_state_dict({"state": state, "param_groups": groups})
+    for group in optimizer.param_groups:
+        for param in group["params"]:
+            param_state = optimizer.state.get(param, {})
+            for key, value in param_state.items():
+                if isinstance(value, th.Tensor) and value.shape == param.shape:
+                    param_state[key] = th.empty_like(param).copy_(value)
+
+
+def box_to_json(space: spaces.Space) -> dict[str, Any]:
+    """A Box space as JSON: shape, dtype and bounds (a single number when every bound is the same)."""
+    if not isinstance(space, spaces.Box):
+        raise TypeError(f"Only Box spaces are saved, got {space}")
+
+    def bound(values: np.ndarray) -> Any:
+        flat = np.unique(values)
+        return flat.item() if flat.size == 1 else values.tolist()
+
+    return {"type": "Box", "shape": list(space.shape), "dtype": str(space.dtype), "low": bound(space.low),
+            "high": bound(space.high)}
+
+
+def box_from_json(record: Any, what: str) -> spaces.Box:
+    """The Box of :func:`box_to_json`, checked (``what`` names it in errors)."""
+    if not isinstance(record, dict) or record.get("type") != "Box" or record.get("dtype") not in _SPACE_DTYPES:
+        raise ValueError(f"{what} must be a Box of {', '.join(_SPACE_DTYPES)}, got {record!r}")
+    shape = record.get("shape")
+    if not isinstance(shape, list) or not 1 <= len(shape) <= 3 or not all(
+            isinstance(n, int) and 0 < n <= 4096 for n in shape):
+        raise ValueError(f"{what}: shape must be 1 to 3 sizes in 1..4096, got {shape!r}")
+    dtype = np.dtype(record["dtype"])
+    low, high = (np.broadcast_to(np.asarray(record[k], dtype=dtype), tuple(shape)) for k in ("low", "high"))
+    return spaces.Box(low, high, tuple(shape), dtype)
+
+
+def sha256_file(path: str | os.PathLike[str]) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as file:
+        for block in iter(lambda: file.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def tensors_to_bytes(tensors: dict[str, th.Tensor], fmt: str, metadata: dict[str, str] | None = None) -> bytes:
+    """safetensors bytes with ``{"format": fmt}`` (plus ``metadata``) in the header."""
+    return save_safetensors({k: v.detach().to("cpu").contiguous() for k, v in tensors.items()},
+                            metadata={"format": fmt, **(metadata or {})})
+
+
+def tensors_from_file(path: Path, fmt: str, expected_sha256: str | None = None) -> dict[str, th.Tensor]:
+    """The tensors of a safetensors file written with :func:`tensors_to_bytes` (format and sha256 checked)."""
+    data = path.read_bytes()
+    if expected_sha256 is not None and hashlib.sha256(data).hexdigest() != expected_sha256:
+        raise ValueError(f"{path} does not match the sha256 its config records: the file is damaged or was "
+                         "replaced.")
+    try:
+        header_size = int.from_bytes(data[:8], "little")
+        metadata = json.loads(data[8:8 + header_size]).get("__metadata__") or {}
+        tensors = load_safetensors(data)
+    except Exception as exc:  # safetensors raises its own error types
+        raise ValueError(f"{path} is not a valid safetensors file ({type(exc).__name__}: {exc}).") from None
+    if metadata.get("format") != fmt:
+        raise ValueError(f"{path} has format {metadata.get('format')!r}, expected {fmt!r}.")
+    return tensors
