@@ -19,8 +19,10 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import shutil
+import stat
 import tempfile
 import warnings
 from collections.abc import Callable, Mapping
@@ -47,6 +49,12 @@ WEIGHTS_FORMAT = "sb3_vpcpm.encoder"
 FORMAT_VERSION = 1
 HUB_PREFIX = "hub:"
 _DTYPES = {"float32": th.float32, "float16": th.float16}
+#: What a config.json may hold (they are read from strangers: bounds come before any allocation).
+ARCHITECTURE_BOUNDS = {"observation_shape": ((1, 48), (8, 1024)), "features_dim": (1, 4096), "n_filters": (1, 512),
+                       "n_layers": (1, 16)}
+MAX_PARAMETERS = 50_000_000
+MAX_CONFIG_BYTES = 1 << 20
+MAX_HEADER_BYTES = 1 << 20
 
 
 def artifact_folder(path: str | os.PathLike[str]) -> Path:
@@ -184,15 +192,42 @@ def read_encoder_config(path: str | os.PathLike[str]) -> dict[str, Any]:
     :param path: artifact folder (see :func:`artifact_folder`)
     :return: the config dict
     """
-    config_path = artifact_folder(path) / CONFIG_NAME
-    if not config_path.is_file():
-        raise FileNotFoundError(f"{config_path} is missing: the folder is not an encoder artifact.")
+    folder = artifact_folder(path)
+    config_path = artifact_file(folder, CONFIG_NAME, max_bytes=MAX_CONFIG_BYTES)
     try:
-        config = json.loads(config_path.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{config_path} is not valid JSON ({exc}); re-create the artifact.") from exc
+        config = json.loads(config_path.read_bytes())
+    except (UnicodeDecodeError, ValueError, RecursionError) as exc:  # ValueError: bad JSON, 5000-digit integers
+        raise ValueError(f"{config_path} is not valid JSON ({type(exc).__name__}: {str(exc)[:200]}); "
+                         "re-create or re-download the artifact.") from None
     validate_encoder_config(config, source=str(config_path))
     return config
+
+
+def artifact_file(folder: Path, name: str, max_bytes: int | None = None) -> Path:
+    """``folder / name`` if it is a regular file of the artifact: a symlink may point inside the folder, or, for a
+    Hugging Face cache snapshot (``<repo>/snapshots/<commit>``), into that repo's ``blobs``; anything else (a
+    link leaving the folder, a FIFO, a device, a folder) is refused, named as what it is."""
+    path = folder / name
+    if not os.path.lexists(path):
+        raise FileNotFoundError(f"{path} is missing: the folder is not a complete encoder artifact; re-create or "
+                                "re-download it.")
+    target = path.resolve()
+    if path.is_symlink():
+        allowed = [folder.resolve()]
+        if folder.parent.name == "snapshots":
+            allowed.append((folder.parent.parent / "blobs").resolve())
+        if not any(target.is_relative_to(root) for root in allowed):
+            raise ValueError(f"{path} is a symlink to {target}, outside the artifact folder: refused.")
+    mode = os.stat(target).st_mode if target.exists() else None
+    if mode is None or not stat.S_ISREG(mode):
+        kind = ("a missing target" if mode is None else "a FIFO" if stat.S_ISFIFO(mode) else
+                "a device" if stat.S_ISCHR(mode) or stat.S_ISBLK(mode) else "a socket" if stat.S_ISSOCK(mode) else
+                "a folder" if stat.S_ISDIR(mode) else "not a regular file")
+        raise ValueError(f"{path} is {kind}, not a regular file: refused.")
+    if max_bytes is not None and os.stat(target).st_size > max_bytes:
+        raise ValueError(f"{path} is {os.stat(target).st_size} bytes, more than the {max_bytes} an artifact's "
+                         f"{name} may have: refused.")
+    return path
 
 
 def validate_encoder_config(config: Any, source: str = "encoder config") -> None:
@@ -216,9 +251,21 @@ def validate_encoder_config(config: Any, source: str = "encoder config") -> None
     if missing:
         raise ValueError(f"{source} lacks the keys {missing}; re-create the artifact with save_encoder.")
     architecture = config["architecture"]
-    shape = architecture.get("observation_shape") if isinstance(architecture, dict) else None
+    if not isinstance(architecture, dict) or set(architecture) != set(ARCHITECTURE_BOUNDS):
+        keys = sorted(architecture) if isinstance(architecture, dict) else architecture
+        raise ValueError(f"{source}: architecture must have exactly the keys {sorted(ARCHITECTURE_BOUNDS)}, got "
+                         f"{keys!r}.")
+    shape = architecture["observation_shape"]
     if not isinstance(shape, list) or len(shape) != 3:
         raise ValueError(f"{source}: architecture.observation_shape must be [C, H, W], got {shape!r}.")
+    channels, size = ARCHITECTURE_BOUNDS["observation_shape"]
+    checks = [("channels", shape[0], channels), ("image size", shape[1], size), ("image size", shape[2], size)]
+    checks += [(key, architecture[key], ARCHITECTURE_BOUNDS[key]) for key in ("features_dim", "n_filters", "n_layers")]
+    for name, value, (low, high) in checks:
+        if not isinstance(value, int) or isinstance(value, bool) or not low <= value <= high:
+            raise ValueError(f"{source}: architecture {name} must be an integer in [{low}, {high}], got {value!r}.")
+    if shape[1] != shape[2]:
+        raise ValueError(f"{source}: architecture.observation_shape must be square, got {shape}.")
     if shape[1] != config["image_size"]:
         raise ValueError(
             f"{source}: image_size {config['image_size']} does not match "
@@ -228,6 +275,43 @@ def validate_encoder_config(config: Any, source: str = "encoder config") -> None
         raise ValueError(
             f"{source}: weights_dtype must be one of {sorted(_DTYPES)}, got {config['weights_dtype']!r}."
         )
+
+
+def expected_state(architecture: Mapping[str, Any], source: str) -> dict[str, tuple[int, ...]]:
+    """Names and shapes of the state dict of ``PixelEncoder(**architecture)``, built on the meta device (no
+    memory); an encoder of more than :data:`MAX_PARAMETERS` is refused before anything is allocated."""
+    try:
+        with th.device("meta"):
+            state = PixelEncoder(**architecture).state_dict()
+    except ValueError as exc:
+        raise ValueError(f"{source}: {exc}") from None
+    shapes = {key: tuple(value.shape) for key, value in state.items()}
+    count = sum(math.prod(shape) for shape in shapes.values())
+    if count > MAX_PARAMETERS:
+        raise ValueError(f"{source}: the architecture has {count:,} parameters, more than the {MAX_PARAMETERS:,} an "
+                         "encoder artifact may have: refused.")
+    return shapes
+
+
+def _weights_header(weights_path: Path) -> dict[str, Any]:
+    """The safetensors header (JSON) of the weights, read without the tensors (bounded in size)."""
+    with open(weights_path, "rb") as file:
+        prefix = file.read(8)
+        size = int.from_bytes(prefix, "little") if len(prefix) == 8 else -1
+        header = None
+        if 0 < size <= MAX_HEADER_BYTES:
+            try:
+                header = json.loads(file.read(size))
+            except (UnicodeDecodeError, ValueError, RecursionError):
+                header = None
+    if not isinstance(header, dict):
+        hint = ""
+        if prefix[:4] == b"PK\x03\x04" or prefix[:1] == b"\x80":
+            hint = " It looks like a pickle / torch.save file, which sb3_vpcpm never loads."
+        raise ValueError(f"{weights_path} is not a valid safetensors file (no readable header of at most "
+                         f"{MAX_HEADER_BYTES} bytes).{hint} Re-create the artifact with save_encoder or re-download "
+                         "it.")
+    return header
 
 
 def _parse_weights(weights_path: Path, data: bytes) -> dict[str, th.Tensor]:
@@ -251,18 +335,23 @@ def _parse_weights(weights_path: Path, data: bytes) -> dict[str, th.Tensor]:
     return tensors
 
 
-def _state_dict_problems(
-    tensors: Mapping[str, th.Tensor], expected: Mapping[str, th.Tensor], dtype: th.dtype
-) -> list[str]:
+#: safetensors' dtype codes, by torch dtype.
+_CODES = {th.float64: "F64", th.float32: "F32", th.float16: "F16", th.bfloat16: "BF16"}
+
+
+def _header_problems(header: Mapping[str, Any], expected: Mapping[str, tuple[int, ...]], dtype: th.dtype
+                     ) -> list[str]:
+    tensors = {key: value for key, value in header.items() if key != "__metadata__"}
     problems = [f"missing key {key!r}" for key in expected if key not in tensors]
     problems += [f"unexpected key {key!r}" for key in tensors if key not in expected]
     for key in expected.keys() & tensors.keys():
-        if tuple(tensors[key].shape) != tuple(expected[key].shape):
-            problems.append(
-                f"{key!r} has shape {tuple(tensors[key].shape)}, expected {tuple(expected[key].shape)}"
-            )
-        if tensors[key].dtype != dtype:
-            problems.append(f"{key!r} has dtype {tensors[key].dtype}, expected {dtype}")
+        entry = tensors[key] if isinstance(tensors[key], dict) else {}
+        shape = tuple(entry.get("shape") or ()) if isinstance(entry.get("shape"), list) else None
+        if shape != expected[key]:
+            problems.append(f"{key!r} has shape {shape}, expected {expected[key]}")
+        if entry.get("dtype") != _CODES[dtype]:
+            found = next((str(t) for t, code in _CODES.items() if code == entry.get("dtype")), entry.get("dtype"))
+            problems.append(f"{key!r} has dtype {found}, expected {dtype}")
     return sorted(problems)
 
 
@@ -279,24 +368,26 @@ def load_encoder(path: str | os.PathLike[str]) -> tuple[PixelEncoder, dict[str, 
     """
     folder = artifact_folder(path)
     config = read_encoder_config(folder)
-    weights_path = folder / WEIGHTS_NAME
-    if not weights_path.is_file():
-        raise FileNotFoundError(f"{weights_path} is missing; re-create or re-download the artifact.")
-    data = weights_path.read_bytes()
-    tensors = _parse_weights(weights_path, data)
-
-    encoder = PixelEncoder(**config["architecture"])
-    problems = _state_dict_problems(tensors, encoder.state_dict(), _DTYPES[config["weights_dtype"]])
+    weights_path = artifact_file(folder, WEIGHTS_NAME)
+    expected = expected_state(config["architecture"], f"{folder / CONFIG_NAME}")
+    header = _weights_header(weights_path)
+    problems = _header_problems(header, expected, _DTYPES[config["weights_dtype"]])
     if problems:
         raise ValueError(
             f"{weights_path} does not match the architecture in {CONFIG_NAME}: " + "; ".join(problems)
         )
+    data = weights_path.read_bytes()
+    tensors = _parse_weights(weights_path, data)
     digest = hashlib.sha256(data).hexdigest()
     if digest != config["weights_sha256"]:
         raise ValueError(
             f"{weights_path} has sha256 {digest} but {CONFIG_NAME} records {config['weights_sha256']}: "
             "the file is corrupted or was replaced. Re-download or re-create the artifact."
         )
+    bad = sorted(key for key, tensor in tensors.items() if not th.isfinite(tensor).all())
+    if bad:
+        raise ValueError(f"{weights_path} holds NaN or infinite weights ({', '.join(bad)}): refused.")
+    encoder = PixelEncoder(**config["architecture"])
     encoder.load_state_dict({key: tensor.float() for key, tensor in tensors.items()}, strict=True)
     return encoder, config
 
