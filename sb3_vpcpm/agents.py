@@ -30,7 +30,7 @@ from safetensors.numpy import save as save_numpy
 from stable_baselines3.common.torch_layers import NatureCNN
 
 from sb3_vpcpm.algorithms import RAD, DrQ, PixelSAC
-from sb3_vpcpm.fileio import fsync_tree, staging_dir, swap_in
+from sb3_vpcpm.fileio import fsync_tree, fsync_write, staging_dir, swap_in
 from sb3_vpcpm.serialization import (
     box_from_json,
     box_to_json,
@@ -146,12 +146,12 @@ def save_agent(model: PixelSAC, path: str | os.PathLike[str], *, optimizers: boo
     staging = staging_dir(path)
     try:
         for name, data in files.items():
-            (staging / name).write_bytes(data)
+            fsync_write(staging / name, data)
         if replay_buffer:
             arrays = model.replay_buffer.state_arrays()
-            (staging / BUFFER_NAME).write_bytes(save_numpy(arrays, metadata={"format": "sb3_vpcpm.agent.buffer"}))
+            fsync_write(staging / BUFFER_NAME, save_numpy(arrays, metadata={"format": "sb3_vpcpm.agent.buffer"}))
         config["files"] = {p.name: sha256_file(p) for p in sorted(staging.iterdir())}
-        (staging / CONFIG_NAME).write_text(json.dumps(config, indent=2, allow_nan=False) + "\n")
+        fsync_write(staging / CONFIG_NAME, (json.dumps(config, indent=2, allow_nan=False) + "\n").encode())
         fsync_tree(staging)
         swap_in(staging, path)
     except BaseException:

@@ -8,6 +8,7 @@ Every ``eval_freq`` **environment** steps (action repeat counted, all training e
 from __future__ import annotations
 
 import csv
+import io
 import os
 from collections.abc import Callable
 from pathlib import Path
@@ -18,6 +19,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.evaluation import evaluate_policy
 
 from sb3_vpcpm.envs import pixel_spec_of
+from sb3_vpcpm.fileio import atomic_write_text, naming
 from sb3_vpcpm.progress import progress_bar
 
 EVAL_FIELDS = ("env_steps", "agent_steps", "mean", "std")
@@ -115,10 +117,9 @@ class PaperEvalCallback(BaseCallback):
         if not rows:
             return set()
         header, body = rows[0], [r for r in rows[1:] if r and int(r[0]) <= env_steps]
-        tmp = self.log_path.with_suffix(".csv.tmp")
-        with open(tmp, "w", newline="") as handle:
-            csv.writer(handle).writerows([header, *body])
-        os.replace(tmp, self.log_path)
+        text = io.StringIO()
+        csv.writer(text).writerows([header, *body])
+        atomic_write_text(self.log_path, text.getvalue())
         return {int(r[0]) for r in body}
 
     def _on_step(self) -> bool:
@@ -141,7 +142,7 @@ class PaperEvalCallback(BaseCallback):
         row = [self.env_steps(), int(self.model.num_timesteps), self.last_mean, float(returns.std())]
         row += [float(r) for r in returns]
         new_file = not self.log_path.exists() or self.log_path.stat().st_size == 0
-        with open(self.log_path, "a", newline="") as handle:
+        with naming(self.log_path), open(self.log_path, "a", newline="") as handle:
             writer = csv.writer(handle)
             if new_file:
                 writer.writerow([*EVAL_FIELDS, *(f"return_{i}" for i in range(self.n_eval_episodes))])

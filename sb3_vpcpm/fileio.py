@@ -7,10 +7,12 @@ renamed into place, and the folder is fsynced so the rename itself survives a cr
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import tempfile
 import uuid
+from collections.abc import Iterator
 from pathlib import Path
 
 #: Suffix of temporary files: loaders never count a file that ends with it.
@@ -34,9 +36,21 @@ def fsync_dir(folder: str | os.PathLike[str]) -> None:
         os.close(fd)
 
 
+@contextlib.contextmanager
+def naming(path: str | os.PathLike[str]) -> Iterator[None]:
+    """Re-raise an ``OSError`` that names no file (a full disk: ``[Errno 28] No space left on device``) with
+    ``path`` in it, so that the one-line message says where."""
+    try:
+        yield
+    except OSError as exc:
+        if exc.filename is None and exc.errno is not None:
+            raise OSError(exc.errno, f"{exc.strerror} (while writing)", os.fspath(path)) from exc
+        raise
+
+
 def fsync_write(path: str | os.PathLike[str], data: bytes) -> None:
     """Write ``data`` to ``path`` and fsync it (for files inside a staging folder that is renamed later)."""
-    with open(path, "wb") as file:
+    with naming(path), open(path, "wb") as file:
         file.write(data)
         file.flush()
         os.fsync(file.fileno())
@@ -46,7 +60,7 @@ def fsync_tree(folder: str | os.PathLike[str]) -> None:
     """fsync every file under ``folder`` and every folder in it (before the folder is renamed into place)."""
     for root, _, files in os.walk(folder):
         for name in files:
-            with open(os.path.join(root, name), "rb") as file:
+            with naming(os.path.join(root, name)), open(os.path.join(root, name), "rb") as file:
                 os.fsync(file.fileno())
         fsync_dir(root)
 
@@ -61,6 +75,11 @@ def staging_dir(path: str | os.PathLike[str]) -> Path:
 def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
     """Write ``data`` to ``path`` atomically; the temporary file starts with a dot and ends with ``.tmp``."""
     path = Path(path)
+    with naming(path):
+        _atomic_write_bytes(path, data)
+
+
+def _atomic_write_bytes(path: Path, data: bytes) -> None:
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=TEMP_SUFFIX)
     try:
         with os.fdopen(fd, "wb") as file:

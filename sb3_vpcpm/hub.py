@@ -36,9 +36,18 @@ from huggingface_hub.errors import (
 from huggingface_hub.utils import HFValidationError, validate_repo_id
 
 from sb3_vpcpm import artifacts
-from sb3_vpcpm.artifacts import CONFIG_NAME, HUB_PREFIX, MODEL_CARD_NAME, WEIGHTS_NAME, validate_encoder_config
+from sb3_vpcpm.artifacts import (
+    CONFIG_NAME,
+    HUB_PREFIX,
+    MAX_CONFIG_BYTES,
+    MAX_PARAMETERS,
+    MODEL_CARD_NAME,
+    WEIGHTS_NAME,
+    validate_encoder_config,
+)
 from sb3_vpcpm.cards import LIBRARY_NAME, card_text, objective_name, task_name
 from sb3_vpcpm.encoder import PixelEncoder
+from sb3_vpcpm.fileio import atomic_write_text
 from sb3_vpcpm.fileio import swap_in as _swap_in
 from sb3_vpcpm.version import __version__
 
@@ -49,6 +58,12 @@ ARTIFACT_FILES = (WEIGHTS_NAME, CONFIG_NAME, MODEL_CARD_NAME)
 #: Weight formats that unpickle on load (SB3 ``.zip`` models hold pickled parameters too).
 PICKLE_SUFFIXES = (".bin", ".pt", ".pth", ".pkl", ".pickle", ".ckpt", ".joblib", ".zip")
 _COMMIT_RE = re.compile(r"[0-9a-f]{40}")
+#: A branch or tag name as a spec may give it: no "..", no absolute path, nothing that leaves the cache's refs/.
+_REVISION_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._/-]*")
+#: Largest files downloaded (checked in the repo's file list before any download): a config and a card are
+#: small, the weights at most an encoder of MAX_PARAMETERS float32 values.
+MAX_DOWNLOAD_BYTES = {CONFIG_NAME: MAX_CONFIG_BYTES, MODEL_CARD_NAME: 1 << 20,
+                      WEIGHTS_NAME: 4 * MAX_PARAMETERS + (1 << 20)}
 
 
 def parse_hub_spec(spec: str | os.PathLike[str]) -> tuple[str, str | None]:
@@ -68,8 +83,10 @@ def parse_hub_spec(spec: str | os.PathLike[str]) -> tuple[str, str | None]:
         validate_repo_id(repo_id)
     except HFValidationError as exc:
         raise ValueError(f"{text!r}: {repo_id!r} is not a valid hub repo id ({exc}); {usage}.") from None
-    if at and (not revision or any(char.isspace() for char in revision)):
-        raise ValueError(f"{text!r}: empty or malformed revision {revision!r} after '@'; {usage}.")
+    if at and (not _REVISION_RE.fullmatch(revision) or ".." in revision or "//" in revision
+               or revision.endswith(("/", ".lock"))):
+        raise ValueError(f"{text!r}: empty or malformed revision {revision!r} after '@' (letters, digits, '.', "
+                         f"'_', '-' and single '/' between names); {usage}.")
     return repo_id, (revision if at else None)
 
 
@@ -132,7 +149,7 @@ def resolve(spec: str | os.PathLike[str]) -> Path:
         if offline:
             raise _offline_error(spec, repo_id, revision, evicted=cached is not None)
     try:
-        _check_repo_files(repo_id, revision, spec)
+        commit = _check_repo_files(repo_id, revision, spec)
     except ConnectionError:
         # Like huggingface_hub itself: an unreachable hub falls back to what the cache has for a branch.
         cached = None if is_pinned(revision) else _cached_snapshot(repo_id, revision)
@@ -144,9 +161,16 @@ def resolve(spec: str | os.PathLike[str]) -> Path:
     # A second download repairs a corrupted cache entry or a transfer altered on the way; a repo whose
     # config disagrees with its own weights fails both times.
     for _ in range(2):
-        folder = _download_snapshot(repo_id, revision, spec)
+        # Pinned to the commit checked above: the files land in snapshots/<commit>, whatever else the hub says.
+        folder = _download_snapshot(repo_id, commit, spec)
+        if folder.name != commit:
+            raise ValueError(f"{spec}: the hub at {endpoint()} served commit {folder.name!r} for {commit}: refused.")
         problem = _verified_or_evicted(folder, spec)
         if problem is None:
+            if not is_pinned(revision):  # what huggingface_hub records for a branch, written from validated names
+                refs = folder.parent.parent / "refs" / (revision or constants.DEFAULT_REVISION)
+                refs.parent.mkdir(parents=True, exist_ok=True)
+                atomic_write_text(refs, commit)
             _log_resolution(spec, repo_id, revision, folder.name)
             return folder
     raise ValueError(
@@ -268,13 +292,21 @@ def _offline_error(spec: str, repo_id: str, revision: str | None, *, evicted: bo
     )
 
 
-def _check_repo_files(repo_id: str, revision: str | None, spec: str) -> None:
-    """Refuse, before any download, a repo that is not an encoder artifact or holds only pickled weights."""
+def _check_repo_files(repo_id: str, revision: str | None, spec: str) -> str:
+    """Refuse, before any download, a repo that is not an encoder artifact, holds only pickled weights or
+    oversized files, or names its commit with anything but 40 hex digits; return that commit."""
     api = HfApi(library_name=LIBRARY_NAME, library_version=__version__)
     try:
-        info = api.model_info(repo_id, revision=revision, files_metadata=False, timeout=constants.HF_HUB_ETAG_TIMEOUT)
+        info = api.model_info(repo_id, revision=revision, files_metadata=True, timeout=constants.HF_HUB_ETAG_TIMEOUT)
     except Exception as exc:
         raise _hub_error(exc, spec, repo_id, revision) from exc
+    if not isinstance(info.sha, str) or not _COMMIT_RE.fullmatch(info.sha):
+        raise ValueError(f"{spec}: the hub at {endpoint()} names the commit {info.sha!r}, not a 40-hex sha: refused.")
+    for sibling in info.siblings or []:
+        limit = MAX_DOWNLOAD_BYTES.get(sibling.rfilename)
+        if limit is not None and isinstance(sibling.size, int) and sibling.size > limit:
+            raise ValueError(f"{spec}: {sibling.rfilename} is {sibling.size} bytes, more than the {limit} an "
+                             "encoder artifact's may have: refused before downloading it.")
     files = sorted(sibling.rfilename for sibling in info.siblings or [])
     pickled = [name for name in files if name.lower().endswith(PICKLE_SUFFIXES)]
     if WEIGHTS_NAME not in files and pickled:
@@ -289,6 +321,7 @@ def _check_repo_files(repo_id: str, revision: str | None, spec: str) -> None:
             f"{spec} is not an sb3_vpcpm encoder artifact: the repo lacks {', '.join(missing)} (it has: "
             f"{', '.join(files) or 'no files'}). Artifacts are published with `sb3-vpcpm push`."
         )
+    return info.sha
 
 
 def _hub_error(exc: BaseException, spec: str, repo_id: str, revision: str | None) -> BaseException:

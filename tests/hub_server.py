@@ -57,6 +57,8 @@ class FakeHub:
         self._cuts: dict[str, _Cut] = {}
         self._lfs: dict[str, tuple[str, bytes]] = {}
         self._connections: set[socket.socket] = set()
+        #: commit -> the sha the model-info API claims for it (a hostile hub can lie)
+        self.reported_sha: dict[str, str] = {}
         self._lock = threading.Lock()
         self._server: ThreadingHTTPServer | None = None
         self._thread: threading.Thread | None = None
@@ -235,7 +237,8 @@ class _Handler(BaseHTTPRequestHandler):
             return self._error(404, "RevisionNotFound")
         files = self.fake.repos[repo_id]["commits"][commit]
         if kind == "revision":
-            body = {"id": repo_id, "sha": commit, "private": False, "siblings": [{"rfilename": n} for n in files]}
+            body = {"id": repo_id, "sha": self.fake.reported_sha.get(commit, commit), "private": False,
+                    "siblings": [{"rfilename": n, "size": len(data)} for n, data in files.items()]}
         elif sub:
             return self._json([])  # repos here are flat: no sub-folders to list
         else:

@@ -61,6 +61,9 @@ CHECKPOINT_FORMAT = "sb3_vpcpm-pretrain-checkpoint"
 CHECKPOINT_VERSION = 1
 METRICS_NAME = "metrics.csv"
 TENSORBOARD_DIR = "tensorboard"
+#: Written into a log folder when training starts: what makes it recognisably this trainer's (for --overwrite).
+LOG_MARKER = "pretrain.json"
+LOG_FORMAT = "sb3_vpcpm-pretrain-log"
 #: Settings that must agree between a checkpoint and the trainer resuming it.
 _RESUME_KEYS = ("objective", "hyperparameters", "datasets", "batch_size", "lr", "image_size", "augmentation",
                 "architecture",
@@ -273,12 +276,15 @@ class VPCPMPretrainer:
     # ------------------------------------------------------------------------------------------ training
     def train(self) -> PixelEncoder:
         """Train from the current iteration up to ``iterations`` and return the online encoder."""
-        if self.iteration == 0 and self.log_dir is not None and (self.log_dir / CHECKPOINT_NAME).exists():
+        if self.iteration == 0 and self.log_dir is not None and self._log_files():
             raise FileExistsError(
-                f"{self.log_dir} already holds a checkpoint of another run; call resume() (--resume) to "
-                "continue it, choose another log_dir, or clear it with reset_log_dir() (--overwrite).")
+                f"{self.log_dir} already holds {', '.join(self._log_files())} of another run; call resume() "
+                "(--resume) to continue it, choose another log_dir, or clear it with reset_log_dir() (--overwrite).")
         if self.iteration >= self.iterations:
             return self.encoder
+        if self.log_dir is not None:
+            self.log_dir.mkdir(parents=True, exist_ok=True)
+            atomic_write_bytes(self.log_dir / LOG_MARKER, json.dumps({"format": LOG_FORMAT}).encode())
         logger = _MetricsLogger(self.log_dir, start=self.iteration) if self.log_dir is not None else None
         prefetcher = _Prefetcher(self._prepare_batch, self.iteration, self.iterations, self.prefetch)
         bar = progress_bar(self.iterations, self.iteration, desc=f"pretrain {self.objective_name}",
@@ -521,15 +527,32 @@ class VPCPMPretrainer:
             raise ValueError(f"{path} was written by a run with other settings ({details}). Resume with the "
                              "same options, or start a new run in another log_dir.")
 
+    def _log_files(self) -> list[str]:
+        """The names in ``log_dir`` that a training run writes and that exist now."""
+        if self.log_dir is None or not self.log_dir.is_dir():
+            return []
+        return sorted(path.name for path in self.log_dir.iterdir()
+                      if path.name in (CHECKPOINT_NAME, METRICS_NAME, TENSORBOARD_DIR, LOG_MARKER)
+                      or (path.name.startswith("checkpoint-") and path.name.endswith(".safetensors")))
+
     def reset_log_dir(self) -> None:
-        """Delete the checkpoint, metrics and TensorBoard files this trainer writes in ``log_dir``."""
-        if self.log_dir is None or not self.log_dir.exists():
+        """Delete the checkpoint, metrics and TensorBoard files a trainer wrote in ``log_dir``, and nothing else.
+
+        A folder that holds such names but was not written by a trainer (no ``pretrain.json`` marker, no
+        checkpoint of this format) is left alone: ``FileExistsError``.
+        """
+        present = self._log_files()
+        if not present:
             return
-        for name in (CHECKPOINT_NAME, METRICS_NAME):
-            (self.log_dir / name).unlink(missing_ok=True)
-        for old in self.log_dir.glob("checkpoint-*.safetensors"):
-            old.unlink()
-        shutil.rmtree(self.log_dir / TENSORBOARD_DIR, ignore_errors=True)
+        if not (self.log_dir / LOG_MARKER).is_file() and not (self.log_dir / CHECKPOINT_NAME).is_file():
+            raise FileExistsError(f"{self.log_dir} holds {', '.join(present)} that sb3-vpcpm pretrain did not write, "
+                                  "so --overwrite deletes nothing there; choose another --log-dir.")
+        for name in present:
+            path = self.log_dir / name
+            if path.is_dir() and not path.is_symlink():
+                shutil.rmtree(path)
+            else:
+                path.unlink()
 
     # ------------------------------------------------------------------------------------------ artifact
     def artifact_config(self) -> dict[str, Any]:
