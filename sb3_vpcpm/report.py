@@ -8,6 +8,7 @@ mean evaluation return and the table reports mean ± std over seeds (the paper's
 
 from __future__ import annotations
 
+import io
 import json
 import os
 from collections import defaultdict
@@ -18,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from sb3_vpcpm.callbacks import read_eval_csv
+from sb3_vpcpm.fileio import atomic_write_bytes, atomic_write_text
 
 
 @dataclass
@@ -157,10 +159,10 @@ def plot_curves(results: list[RunResult], out: str | os.PathLike[str], title: st
     fig.tight_layout()
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.stem + ".tmp" + out.suffix)
-    fig.savefig(tmp, dpi=120)
+    image = io.BytesIO()
+    fig.savefig(image, format=out.suffix.lstrip(".") or "png", dpi=120)
     plt.close(fig)
-    os.replace(tmp, out)
+    atomic_write_bytes(out, image.getvalue())
     return out
 
 
@@ -175,10 +177,8 @@ def build_report(run_paths: list[str | os.PathLike[str]], out_dir: str | os.Path
     table = summary_table(results, at_steps)
     runs_list = "\n".join(f"- `{r.path}`: {r.task}, {r.label}, seed {r.seed}" for r in results)
     md = out_dir / "results.md"
-    tmp = md.with_suffix(".md.tmp")
-    tmp.write_text(f"# Results\n\nEpisode return at each step: mean ± std over seeds (number of seeds); a single "
-                   f"seed shows the std over its evaluation episodes.\n\n{table}\n\n"
-                   f"![learning curves](curves.png)\n\n## Runs\n\n{runs_list}\n")
-    os.replace(tmp, md)
+    atomic_write_text(md, "# Results\n\nEpisode return at each step: mean ± std over seeds (number of seeds); a "
+                          f"single seed shows the std over its evaluation episodes.\n\n{table}\n\n"
+                          f"![learning curves](curves.png)\n\n## Runs\n\n{runs_list}\n")
     png = plot_curves(results, out_dir / "curves.png")
     return md, png

@@ -9,8 +9,9 @@ A run folder holds everything about one run, and nothing in it needs unpickling 
 - ``checkpoint/``: an agent folder with optimizers and the filled part of the replay buffer
   (:func:`sb3_vpcpm.agents.save_agent`), every ``checkpoint_every`` env steps, to resume; dropped when the run
   ends unless ``keep_buffer``
-- ``agent/``: the final agent folder (``sb3-vpcpm evaluate`` loads it), ``model.zip``: the same agent as an SB3
-  zip, for SB3 users (``RAD.load``); this package opens a zip only when told to trust it (``--trust-pickle``)
+- ``agent/``: the final agent folder (``sb3-vpcpm evaluate`` loads it); with ``sb3_zip``, ``model.zip``: the same
+  agent as an SB3 zip, for SB3 users (``RAD.load``); this package opens a zip only when told to trust it
+  (``--trust-pickle``)
 - ``results.md`` and ``curves.png``: the run's table and learning curve
 
 :func:`train_agent` goes in steps: settings -> envs -> model (new or resumed) -> run -> finalize.
@@ -274,11 +275,13 @@ def folder_bytes(path: Path) -> int:
     return sum(p.stat().st_size for p in path.rglob("*") if p.is_file() and not p.is_symlink())
 
 
-def _finalize(model: PixelSAC, out: Path, wall: float, eval_freq: int, env_steps: int, keep_buffer: bool) -> None:
-    """The final agent (pickle-free folder, and an SB3 zip for SB3 users), the checkpoint kept only with
-    ``keep_buffer``, the report, and ``run.json`` with the wall time and the folder's size."""
-    save_agent(model, out / AGENT_DIR, optimizers=True, replay_buffer=False)
-    atomic_write_bytes(out / SB3_ZIP, _sb3_zip(model))
+def _finalize(model: PixelSAC, out: Path, wall: float, eval_freq: int, env_steps: int, keep_buffer: bool,
+              sb3_zip: bool) -> None:
+    """The final agent (a pickle-free folder of its weights; an SB3 zip too with ``sb3_zip``), the checkpoint
+    kept only with ``keep_buffer``, the report, and ``run.json`` with the wall time and the folder's size."""
+    save_agent(model, out / AGENT_DIR, optimizers=False, replay_buffer=False)
+    if sb3_zip:
+        atomic_write_bytes(out / SB3_ZIP, _sb3_zip(model))
     if keep_buffer:
         save_checkpoint(model, out / CHECKPOINT_DIR)
     else:
@@ -316,6 +319,7 @@ def train_agent(
     eval_episodes: int = 10,
     checkpoint_every: int | None = None,
     keep_buffer: bool = False,
+    sb3_zip: bool = False,
     render_profile: str | None = None,
     device: str = "auto",
     cache_features: bool = True,
@@ -347,6 +351,8 @@ def train_agent(
         at most that)
     :param keep_buffer: keep the last checkpoint, replay buffer included, when the run ends (to extend it later);
         by default a finished run keeps its agent and drops the buffer
+    :param sb3_zip: also write the final agent as an SB3 zip (``model.zip``, for ``RAD.load``); it holds pickles
+        and the optimizers' states, so it is off by default
     :param render_profile: ``"paper"`` or ``"fast"``; default: the encoder's, else ``"paper"``
     :param device: torch device
     :param cache_features: with a frozen encoder, cache its features in the replay buffer
@@ -394,7 +400,7 @@ def train_agent(
         model.debug = debug
         wall = _learn(model, envs, out, env_steps, saved is not None, eval_freq, eval_episodes, checkpoint_every,
                       progress_bar, f"{domain}-{task_name}")
-        _finalize(model, out, wall, eval_freq, env_steps, keep_buffer)
+        _finalize(model, out, wall, eval_freq, env_steps, keep_buffer, sb3_zip)
     finally:
         envs.close()
     return model

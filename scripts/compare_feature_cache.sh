@@ -17,7 +17,7 @@ for arm in cached cached-bf16 uncached; do
   esac
   for seed in 0 1 2; do
     out=$runs/$arm-s$seed
-    [ -f "$out/model.zip" ] || sb3-vpcpm train "${common[@]}" "${extra[@]}" --seed "$seed" --out "$out"
+    [ -f "$out/agent/config.json" ] || sb3-vpcpm train "${common[@]}" "${extra[@]}" --seed "$seed" --out "$out"
   done
 done
 # Keep the eval CSVs and run metadata (not the models) in results/, and report from there.

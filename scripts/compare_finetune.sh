@@ -13,7 +13,7 @@ for seed in $seeds; do
   for enc in none models/cartpole-swingup; do
     label=$([ $enc = none ] && echo scratch || echo vpcpm)
     out=$runs/$label-s$seed
-    if [ ! -f "$out/model.zip" ]; then
+    if [ ! -f "$out/agent/config.json" ]; then
       sb3-vpcpm train "${common[@]}" --encoder $enc --label "RAD fine-tune $label" --seed "$seed" --out "$out" &
       pids+=($!)
     fi

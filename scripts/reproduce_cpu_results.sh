@@ -21,7 +21,7 @@ for seed in 0 1 2; do
   for enc in models/cartpole-swingup none; do
     label=$([ $enc = none ] && echo random || echo vpcpm)
     out=runs/rad-frozen-$label-s$seed
-    [ -f $out/model.zip ] || sb3-vpcpm train --task cartpole-swingup --algo rad --encoder $enc --mode frozen \
+    [ -f $out/agent/config.json ] || sb3-vpcpm train --task cartpole-swingup --algo rad --encoder $enc --mode frozen \
       --env-steps 100000 --render-profile fast --eval-freq 10000 --eval-episodes 10 --batch-size 128 --hidden 256 \
       --seed $seed --torch-threads 1 --label "RAD frozen $label" --out $out --quiet --overwrite
   done

@@ -43,7 +43,7 @@ def test_train_resume_and_report(tmp_path):
                   algo_overrides=SMALL, policy_overrides=SMALL_POLICY)
     model = train_agent(env_steps=400, keep_buffer=True, **common)
     assert model.num_timesteps == 50
-    for name in ("run.json", "eval.csv", "model.zip", "results.md", "curves.png", "agent/policy.safetensors",
+    for name in ("run.json", "eval.csv", "results.md", "curves.png", "agent/policy.safetensors",
                  "checkpoint/policy.safetensors", "checkpoint/replay_buffer.safetensors"):
         assert (out / name).exists(), name
     assert not list(out.rglob("*.pkl"))

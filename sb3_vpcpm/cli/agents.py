@@ -32,6 +32,7 @@ from sb3_vpcpm.cli._common import encoder_spec, parse_task_option, user_errors
               help="Environment steps between checkpoints  [default: a tenth of --env-steps]")
 @click.option("--keep-buffer", is_flag=True,
               help="Keep the last checkpoint (replay buffer included) when the run ends, to --extend it later.")
+@click.option("--sb3-zip", is_flag=True, help="Also write the final agent as an SB3 model.zip (for RAD.load).")
 @click.option("--render-profile", type=click.Choice(["paper", "fast"]), default=None,
               help="Default: the encoder's, else paper.")
 @click.option("--batch-size", type=click.IntRange(min=1), default=None, help="Default: the paper's (512).")
@@ -51,7 +52,7 @@ from sb3_vpcpm.cli._common import encoder_spec, parse_task_option, user_errors
 @click.option("--quiet", is_flag=True, help="No progress.")
 @user_errors
 def train_command(task, algo, encoder, mode, env_steps, seed, out, resume, extend, overwrite, eval_freq,
-                  eval_episodes, checkpoint_every, keep_buffer, render_profile, batch_size, buffer_size,
+                  eval_episodes, checkpoint_every, keep_buffer, sb3_zip, render_profile, batch_size, buffer_size,
                   learning_starts, lr, hidden, no_cache, head_precision, device, torch_threads, label, debug,
                   quiet) -> None:
     """Train a RAD/DrQ agent on a DMC task with the paper's settings (sb3_vpcpm.training.train_agent)."""
@@ -64,7 +65,8 @@ def train_command(task, algo, encoder, mode, env_steps, seed, out, resume, exten
     policy_overrides = {"net_arch": [hidden, hidden]} if hidden else None
     train_agent(task, algo, encoder_spec(encoder), mode, env_steps, seed, out, resume=resume, extend=extend,
                 overwrite=overwrite, eval_freq=eval_freq, eval_episodes=eval_episodes,
-                checkpoint_every=checkpoint_every, keep_buffer=keep_buffer, render_profile=render_profile,
+                checkpoint_every=checkpoint_every, keep_buffer=keep_buffer, sb3_zip=sb3_zip,
+                render_profile=render_profile,
                 device=device,
                 cache_features=not no_cache, debug=debug, progress_bar=not quiet, label=label,
                 algo_overrides=overrides, policy_overrides=policy_overrides, torch_threads=torch_threads)
