@@ -9,6 +9,7 @@ shift on ``self.device``, after the uint8 transfer.
 
 from __future__ import annotations
 
+import os
 import warnings
 from collections.abc import Callable
 from typing import Any, NamedTuple
@@ -27,6 +28,13 @@ try:
     import psutil
 except ImportError:  # pragma: no cover - SB3 treats psutil as optional too
     psutil = None
+
+def _physical_memory() -> int | None:
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (AttributeError, OSError, ValueError):
+        return None
+
 
 #: Valid values of ``augmentation``: RAD's random crop, DrQ's random shift, or raw frames.
 AUGMENTATIONS = ("crop", "shift", None)
@@ -195,7 +203,7 @@ class PixelReplayBuffer(ReplayBuffer):
     def _refuse_if_too_large(self, frame_bytes: int) -> None:
         """One line naming ``buffer_size`` when its frames alone exceed this machine's memory (before allocating:
         otherwise the allocator fails with an error that names nothing, or the machine swaps)."""
-        total = psutil.virtual_memory().total if psutil is not None else None
+        total = psutil.virtual_memory().total if psutil is not None else _physical_memory()
         if total is not None and frame_bytes > total:
             raise ValueError(
                 f"buffer_size={self.buffer_size * self.n_envs} needs {frame_bytes / 1e9:.1f} GB for its frames alone, "

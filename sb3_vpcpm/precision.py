@@ -57,7 +57,10 @@ def resolve_device(device: th.device | str) -> th.device:
     """``"auto"`` -> CUDA when available, else CPU; a CUDA device asked for without CUDA is refused."""
     if str(device) == "auto":
         return th.device("cuda" if th.cuda.is_available() else "cpu")
-    device = th.device(device)
+    try:
+        device = th.device(device)
+    except (RuntimeError, TypeError):
+        raise ValueError(f"device={device!r} is not a torch device; use auto, cpu, cuda or cuda:N.") from None
     if device.type == "cuda" and not th.cuda.is_available():
         raise ValueError(f"device={device} was asked for but CUDA is not available; use --device cpu or auto.")
     return device

@@ -270,9 +270,10 @@ def _learn(model: PixelSAC, envs: _Envs, out: Path, env_steps: int, resuming: bo
     return time.perf_counter() - start
 
 
-def folder_bytes(path: Path) -> int:
-    """Bytes of the files under ``path``."""
-    return sum(p.stat().st_size for p in path.rglob("*") if p.is_file() and not p.is_symlink())
+def folder_bytes(path: Path, exclude: tuple[str, ...] = ()) -> int:
+    """Bytes of the files under ``path`` (but the top-level names in ``exclude``)."""
+    return sum(p.stat().st_size for p in path.rglob("*") if p.is_file() and not p.is_symlink()
+               and p.relative_to(path).parts[0] not in exclude)
 
 
 def _finalize(model: PixelSAC, out: Path, wall: float, eval_freq: int, env_steps: int, keep_buffer: bool,
@@ -292,7 +293,7 @@ def _finalize(model: PixelSAC, out: Path, wall: float, eval_freq: int, env_steps
             build_report([out], out, at_steps=sorted({eval_freq * (env_steps // eval_freq), env_steps}))
     meta = json.loads((out / RUN_FILE).read_text())
     meta["wall_time_s"] = meta.get("wall_time_s", 0.0) + wall
-    meta["folder_bytes"] = folder_bytes(out)
+    meta["folder_bytes"] = folder_bytes(out, exclude=(RUN_FILE,))  # what the run left, run.json aside
     atomic_write_text(out / RUN_FILE, json.dumps(meta, indent=2))
     logger.info("%s holds %.1f MB", out, meta["folder_bytes"] / 1e6)
 

@@ -1,0 +1,363 @@
+"""Runs that cannot hurt the disk or the user: every fault of the reliability review, at tiny sizes.
+
+Unrelated folders survive ``--overwrite``; checkpoints hold the filled buffer only, without pickle; opening a run
+folder, a checkpoint or an artifact never unpickles (a sentinel file that hostile pickles would create never
+appears); ``--resume`` refuses another run; kill -9 and full disks leave usable files and one-line errors;
+hostile configs are refused before anything is allocated; NaN losses stop training; absurd arguments are one
+line each.
+"""
+
+from __future__ import annotations
+
+import errno
+import json
+import os
+import pickle
+import stat
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch as th
+from click.testing import CliRunner
+
+from sb3_vpcpm.agents import load_agent, read_agent_config
+from sb3_vpcpm.algorithms import PixelSAC, TrainingDivergedError
+from sb3_vpcpm.artifacts import CONFIG_NAME, WEIGHTS_NAME, load_encoder, save_encoder
+from sb3_vpcpm.cli import main
+from sb3_vpcpm.encoder import PixelEncoder
+from sb3_vpcpm.envs import make_dmc_env
+from sb3_vpcpm.pretraining.dataset import write_dataset
+from sb3_vpcpm.pretraining.trainer import pretrain_encoder
+from sb3_vpcpm.training import clear_run_folder, folder_bytes, train_agent
+
+TINY = dict(task="cartpole-swingup", algo="rad", encoder=None, mode="finetune", env_steps=160, eval_freq=10_000,
+            eval_episodes=1, render_profile="fast", progress_bar=False,
+            algo_overrides=dict(batch_size=8, buffer_size=500, learning_starts=10, image_size=40, crop_size=32),
+            policy_overrides=dict(net_arch=[16], features_extractor_kwargs={"n_filters": 4, "n_layers": 2}))
+TINY_CLI = ["--task", "cartpole-swingup", "--env-steps", "160", "--eval-freq", "10000", "--eval-episodes", "1",
+            "--render-profile", "fast", "--batch-size", "8", "--buffer-size", "500", "--learning-starts", "10",
+            "--hidden", "16", "--quiet"]
+
+
+def run(out, **changes):
+    return train_agent(out=out, **{**TINY, **changes})
+
+
+class Sentinel:
+    """Unpickling this creates a file: what a hostile pickle would do instead of ``touch``."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+
+    def __reduce__(self):
+        return (Path.touch, (self.path,))
+
+
+# ---------------------------------------------------------------------------------------------- 1. overwrite
+def test_overwrite_never_deletes_an_unrelated_folder(tmp_path):
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("keep me")
+    with pytest.raises(FileExistsError, match="not a run folder"):
+        run(mine, overwrite=True)
+    result = CliRunner().invoke(main, ["train", *TINY_CLI, "--out", str(mine), "--overwrite"])
+    assert result.exit_code == 1 and "not a run folder" in result.output
+    assert (mine / "notes.txt").read_text() == "keep me"
+    with pytest.raises(FileExistsError, match="not a run folder"):
+        clear_run_folder(Path("/"))  # `--out /` used to reach rmtree('/')
+
+
+def test_overwrite_deletes_only_what_the_run_wrote(tmp_path):
+    out = tmp_path / "run"
+    run(out)
+    (out / "my-notes.txt").write_text("keep me")
+    run(out, overwrite=True, seed=1)
+    assert (out / "my-notes.txt").read_text() == "keep me"
+    assert json.loads((out / "run.json").read_text())["seed"] == 1
+
+
+def _dataset(path):
+    rng = np.random.default_rng(0)
+    spec = dict(domain="cartpole", task="swingup", image_size=48, frame_stack=3, action_repeat=8, camera_id=0,
+                render_profile="fast")
+    episodes = [{"frames": rng.integers(0, 256, (9, 3, 48, 48), dtype=np.uint8),
+                 "actions": rng.uniform(-1, 1, (8, 1)).astype(np.float32)} for _ in range(2)]
+    return write_dataset(path, episodes, spec)
+
+
+PRETRAIN = dict(iterations=2, batch_size=8, image_size=40, n_filters=4, n_layers=2, progress=False)
+
+
+def test_pretrain_never_clobbers_a_log_dir_it_did_not_write(tmp_path):
+    data = _dataset(tmp_path / "data")
+    logs = tmp_path / "logs"
+    (logs / "tensorboard").mkdir(parents=True)
+    (logs / "tensorboard" / "mine.txt").write_text("mine")
+    (logs / "metrics.csv").write_text("my metrics")
+    with pytest.raises(FileExistsError, match=r"metrics\.csv, tensorboard of another run"):  # not replaced
+        pretrain_encoder(data, tmp_path / "enc", log_dir=logs, **PRETRAIN)
+    with pytest.raises(FileExistsError, match="did not write"):
+        pretrain_encoder(data, tmp_path / "enc", log_dir=logs, overwrite=True, **PRETRAIN)
+    assert (logs / "metrics.csv").read_text() == "my metrics" and (logs / "tensorboard" / "mine.txt").exists()
+    # Its own log dir it may replace.
+    pretrain_encoder(data, tmp_path / "enc", log_dir=tmp_path / "own", **PRETRAIN)
+    pretrain_encoder(data, tmp_path / "enc", log_dir=tmp_path / "own", overwrite=True, **PRETRAIN)
+
+
+def test_pretrain_checks_out_before_any_work(tmp_path, monkeypatch):
+    data = _dataset(tmp_path / "data")
+    (tmp_path / "taken").mkdir()
+    (tmp_path / "taken" / "notes.txt").write_text("keep me")
+    monkeypatch.setattr("sb3_vpcpm.pretraining.trainer.VPCPMPretrainer.train",
+                        lambda self: pytest.fail("trained before checking --out"))
+    result = CliRunner().invoke(main, ["pretrain", "--data", str(data), "--out", str(tmp_path / "taken"),
+                                       "--overwrite", "--iterations", "2", "--image-size", "40"])
+    assert result.exit_code == 1 and "not an encoder artifact" in result.output
+    assert (tmp_path / "taken" / "notes.txt").read_text() == "keep me"
+
+
+# ---------------------------------------------------------------------------------------------- 2. disk
+def test_checkpoints_hold_the_filled_buffer_once_without_pickle(tmp_path):
+    out = tmp_path / "run"
+    # The default 1e5 buffer: SB3's pickled checkpoint was 3.08 GB after 50 agent steps.
+    overrides = {k: v for k, v in TINY["algo_overrides"].items() if k != "buffer_size"}
+    run(out, env_steps=400, checkpoint_every=400, keep_buffer=True, algo_overrides=overrides)
+    checkpoint = out / "checkpoint"
+    assert read_agent_config(checkpoint)["settings"]["buffer_size"] == 100_000
+    assert folder_bytes(checkpoint) < 2_000_000, folder_bytes(checkpoint)
+    assert not list(out.rglob("*.pkl")) and not list(out.rglob("*.zip"))
+    finished = tmp_path / "finished"
+    run(finished, env_steps=400, algo_overrides=overrides)
+    assert not (finished / "checkpoint").exists(), "a finished run drops its buffer"
+    recorded = json.loads((finished / "run.json").read_text())["folder_bytes"]
+    assert recorded == folder_bytes(finished) - (finished / "run.json").stat().st_size
+
+
+# ---------------------------------------------------------------------------------------------- 3. pickle
+def test_run_folders_and_checkpoints_are_opened_without_unpickling(tmp_path):
+    out, sentinel = tmp_path / "run", tmp_path / "SENTINEL"
+    run(out, keep_buffer=True, sb3_zip=True)
+    (out / "model.zip").write_bytes(pickle.dumps(Sentinel(sentinel)))
+    (out / "checkpoint" / "replay_buffer.pkl").write_bytes(pickle.dumps(Sentinel(sentinel)))
+    result = CliRunner().invoke(main, ["evaluate", str(out), "--episodes", "1"])
+    assert result.exit_code == 0, result.output
+    result = CliRunner().invoke(main, ["evaluate", str(out / "model.zip"), "--episodes", "1"])
+    assert result.exit_code == 1 and "--trust-pickle" in result.output
+    run(out, resume=True, extend=True, env_steps=240)
+    assert not sentinel.exists()
+
+
+def test_an_agent_config_cannot_name_other_classes(tmp_path):
+    out = tmp_path / "run"
+    run(out)
+    config = json.loads((out / "agent" / "config.json").read_text())
+    config["policy_kwargs"]["features_extractor_class"] = {"class": "system"}
+    (out / "agent" / "config.json").write_text(json.dumps(config))
+    with pytest.raises(ValueError, match="names the class 'system'"):
+        load_agent(out / "agent")
+
+
+# ---------------------------------------------------------------------------------------------- 4. resume
+@pytest.mark.parametrize(("change", "setting"), [
+    (dict(task="cartpole-balance"), "task"),
+    (dict(algo_overrides={**TINY["algo_overrides"], "batch_size": 16}), "settings"),
+    (dict(policy_overrides={**TINY["policy_overrides"], "net_arch": [32]}), "settings"),
+    (dict(seed=3), "seed"),
+    (dict(env_steps=320), "--extend"),
+])
+def test_resume_refuses_another_run(tmp_path, change, setting):
+    out = tmp_path / "run"
+    run(out, keep_buffer=True)
+    before = {name: (out / name).read_bytes() for name in ("run.json", "eval.csv")}
+    with pytest.raises(ValueError, match=setting):
+        run(out, resume=True, **change)
+    assert {name: (out / name).read_bytes() for name in before} == before
+
+
+def test_resume_accumulates_wall_time_and_checkpoints_every_tenth(tmp_path, monkeypatch):
+    from sb3_vpcpm import training
+
+    saved = []
+    real = training.save_checkpoint
+    monkeypatch.setattr(training, "save_checkpoint", lambda model, folder: saved.append(model.num_timesteps)
+                        or real(model, folder))
+    out = tmp_path / "run"
+    run(out, env_steps=800, keep_buffer=True)
+    assert saved[:10] == [10 * i for i in range(1, 11)], "every 80 env steps (10 agent steps): a tenth of the run"
+    first = json.loads((out / "run.json").read_text())["wall_time_s"]
+    run(out, env_steps=880, resume=True, extend=True, keep_buffer=True)
+    meta = json.loads((out / "run.json").read_text())
+    assert meta["env_steps"] == 880 and meta["wall_time_s"] > first
+
+
+# ---------------------------------------------------------------------------------------------- 5. crashes, disks
+KILL_DURING_FINAL_SAVE = """
+import os, signal, sys
+from pathlib import Path
+from sb3_vpcpm import agents
+from sb3_vpcpm.training import train_agent
+real = agents.swap_in
+def swap_in(staging, path):
+    if Path(path).name == "agent":  # the final save: killed after the files are written, before they are in place
+        os.kill(os.getpid(), signal.SIGKILL)
+    real(staging, path)
+agents.swap_in = swap_in
+kwargs = {kwargs}
+train_agent(out=sys.argv[1], **kwargs)
+"""
+
+
+def test_kill_9_during_the_final_save_leaves_the_checkpoint_and_no_broken_file(tmp_path):
+    out = tmp_path / "run"
+    kwargs = {**TINY, "checkpoint_every": 80}
+    script = KILL_DURING_FINAL_SAVE.format(kwargs=repr(kwargs))
+    result = subprocess.run([sys.executable, "-c", script, str(out)], capture_output=True, text=True, timeout=300)
+    assert result.returncode == -9, result.stderr[-2000:]
+    assert not (out / "agent").exists()
+    assert all(p.stat().st_size > 0 for p in out.rglob("*") if p.is_file()), "no 0-byte file"
+    model = load_agent(out / "checkpoint", replay_buffer=False)  # the last checkpoint is complete
+    assert model.num_timesteps == 20
+    run(out, resume=True)  # and the run finishes from it
+    assert (out / "agent" / "config.json").is_file()
+
+
+@pytest.mark.parametrize("command", ["collect", "pretrain", "train"])
+def test_a_full_disk_is_one_line_naming_the_path_and_leaves_no_temp_file(tmp_path, monkeypatch, command):
+    data = _dataset(tmp_path / "data")
+    real = os.fsync
+
+    def full(fd):
+        real(fd)
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    args = {"collect": ["collect", "--task", "cartpole-swingup", "--transitions", "20", "--image-size", "32",
+                        "--render-profile", "fast", "--out", str(tmp_path / "out")],
+            "pretrain": ["pretrain", "--data", str(data), "--out", str(tmp_path / "out"), "--iterations", "2",
+                         "--batch-size", "8", "--image-size", "40", "--no-progress"],
+            "train": ["train", *TINY_CLI, "--out", str(tmp_path / "out")]}[command]
+    monkeypatch.setattr(os, "fsync", full)
+    result = CliRunner().invoke(main, args)
+    monkeypatch.undo()
+    assert result.exit_code == 1 and "Traceback" not in result.output, result.output
+    lines = result.output.strip().splitlines()
+    assert lines[-1].startswith("Error: [Errno 28] No space left on device") and str(tmp_path) in lines[-1]
+    leftovers = [p for p in tmp_path.rglob("*") if p.name.endswith(".tmp") or ".tmp-" in p.name]
+    assert leftovers == []
+
+
+# ---------------------------------------------------------------------------------------------- 6. hostile files
+def _artifact(folder):
+    th.manual_seed(0)
+    return save_encoder(PixelEncoder((9, 40, 40), features_dim=8, n_filters=4, n_layers=2), folder)
+
+
+def _edit(folder, edit):
+    path = folder / CONFIG_NAME
+    config = json.loads(path.read_text())
+    text = edit(config)
+    path.write_text(text if isinstance(text, str) else json.dumps(config))
+
+
+@pytest.mark.parametrize(("edit", "message"), [
+    (lambda c: c["architecture"].update(features_dim=40_000), r"features_dim must be an integer in \[1, 4096\]"),
+    (lambda c: c["architecture"].update(n_layers=10**7), r"n_layers must be an integer in \[1, 16\]"),
+    (lambda c: c["architecture"].update(features_dim=10**12), "features_dim must be"),
+    (lambda c: c["architecture"].update(observation_shape=[9, 10**6, 10**6]), "image size must be"),
+    (lambda c: c["architecture"].update(n_filters=512, observation_shape=[9, 1024, 1024]) or c.update(
+        image_size=1024), "parameters, more than"),
+    (lambda c: c["architecture"].update(extra=1), "exactly the keys"),
+    (lambda c: "[" * 100_000 + "]" * 100_000, r"config\.json is not valid JSON"),
+    (lambda c: '{"format": ' + "9" * 5000 + "}", r"config\.json is not valid JSON"),
+])
+def test_hostile_configs_are_refused_before_any_allocation(tmp_path, edit, message):
+    folder = _artifact(tmp_path / "enc")
+    _edit(folder, edit)
+    with pytest.raises(ValueError, match=message):
+        load_encoder(folder)
+
+
+def test_non_finite_weights_links_fifos_and_devices_are_refused(tmp_path):
+    encoder = PixelEncoder((9, 40, 40), features_dim=8, n_filters=4, n_layers=2)
+    with th.no_grad():
+        encoder.head[0].weight[0, 0] = float("nan")
+    with pytest.raises(ValueError, match="NaN or infinite weights"):
+        load_encoder(save_encoder(encoder, tmp_path / "nan"))
+    outside = _artifact(tmp_path / "outside")
+    linked = _artifact(tmp_path / "linked")
+    (linked / WEIGHTS_NAME).unlink()
+    (linked / WEIGHTS_NAME).symlink_to(outside / WEIGHTS_NAME)
+    with pytest.raises(ValueError, match=r"symlink to .* outside the artifact folder"):
+        load_encoder(linked)
+    fifo = _artifact(tmp_path / "fifo")
+    (fifo / WEIGHTS_NAME).unlink()
+    os.mkfifo(fifo / WEIGHTS_NAME)
+    with pytest.raises(ValueError, match="is a FIFO"):
+        load_encoder(fifo)
+    device = _artifact(tmp_path / "device")
+    (device / CONFIG_NAME).unlink()
+    try:
+        os.mknod(device / CONFIG_NAME, stat.S_IFCHR | 0o600, os.makedev(1, 3))  # /dev/null's numbers
+    except (PermissionError, OSError):
+        pytest.skip("creating a device node needs privileges")
+    with pytest.raises(ValueError, match="is a device"):
+        load_encoder(device)
+
+
+# ---------------------------------------------------------------------------------------------- 7. NaN in RL
+def test_a_nan_loss_stops_training_and_keeps_the_last_checkpoint(tmp_path, monkeypatch):
+    real = PixelSAC.critic_loss
+
+    def poisoned(self, data, target_q):
+        loss, features = real(self, data, target_q)
+        return (loss * float("nan"), features) if self._n_updates >= 15 else (loss, features)
+
+    monkeypatch.setattr(PixelSAC, "critic_loss", poisoned)
+    out = tmp_path / "run"
+    with pytest.raises(TrainingDivergedError, match=r"critic loss is nan at update 15 \(25 agent steps\)"):
+        run(out, env_steps=320, checkpoint_every=80)
+    assert not (out / "agent").exists()
+    good = load_agent(out / "checkpoint")
+    assert good.num_timesteps == 20
+    assert all(th.isfinite(p).all() for p in good.policy.parameters())
+
+
+# ---------------------------------------------------------------------------------------------- 8. absurd arguments
+@pytest.mark.parametrize(("args", "message"), [
+    (["--seed", "-1"], "seed must be an integer in"),
+    (["--seed", str(2**70)], "seed must be an integer in"),
+    (["--device", "potato"], "device='potato' is not a torch device"),
+    (["--buffer-size", "1000000000"], "buffer_size must be an integer in"),
+    (["--batch-size", "1000000000"], "batch_size must be an integer in"),
+    (["--hidden", "1000000"], "net_arch must be widths in"),
+    (["--env-steps", "1000000000000000"], "env_steps must be an integer in"),
+])
+def test_absurd_train_arguments_are_one_line_before_any_allocation(tmp_path, args, message):
+    result = CliRunner().invoke(main, ["train", *TINY_CLI, "--out", str(tmp_path / "run"), *args])
+    assert result.exit_code == 1 and message in result.output, result.output
+    assert len(result.output.strip().splitlines()) == 1 and not (tmp_path / "run").exists()
+
+
+def test_absurd_image_sizes_and_buffers_are_refused(tmp_path):
+    result = CliRunner().invoke(main, ["collect", "--task", "cartpole-swingup", "--image-size", "4096",
+                                       "--out", str(tmp_path / "d")])
+    assert result.exit_code == 1 and "image_size must be an integer in [16, 1024]" in result.output
+    with pytest.raises(ValueError, match="image_size must be an integer in"):
+        make_dmc_env("cartpole", "swingup", image_size=100_000)
+    from sb3_vpcpm.buffers import PixelReplayBuffer
+
+    env = make_dmc_env("cartpole", "swingup", image_size=84, render_profile="fast")
+    with pytest.raises(ValueError, match=r"buffer_size=1000000000 needs .* GB for its frames alone"):
+        PixelReplayBuffer(10**9, env.observation_space, env.action_space, device="cpu")
+
+
+def test_learning_starts_beyond_the_run_warns(tmp_path):
+    with pytest.warns(UserWarning, match="no update will happen"):
+        run(tmp_path / "run", algo_overrides={**TINY["algo_overrides"], "learning_starts": 1000})
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)
+        run(tmp_path / "ok")
+
