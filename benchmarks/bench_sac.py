@@ -36,6 +36,7 @@ import statistics
 import tempfile
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -49,9 +50,12 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.torch_layers import NatureCNN
 
 from sb3_vpcpm.algorithms import RAD, DrQ, PixelSAC
+from sb3_vpcpm.artifacts import save_encoder
 from sb3_vpcpm.buffers import FeatureCacheReplayBuffer, PixelReplayBuffer
+from sb3_vpcpm.encoder import PixelEncoder
+from sb3_vpcpm.precision import resolve_precision
 from sb3_vpcpm.settings import paper_settings
-from sb3_vpcpm.torch_layers import vpcpm_policy_kwargs
+from sb3_vpcpm.torch_layers import VPCPMExtractor, vpcpm_policy_kwargs
 
 SECTIONS = ("updates", "run", "memory")
 CROP = 84
@@ -96,10 +100,25 @@ class RandomPixelEnv(gym.Env):
 
 
 # ---------------------------------------------------------------------------------------------- 1. updates
+def random_artifact() -> str:
+    """A randomly initialised encoder of the paper's architecture (9x84x84) saved as an artifact: what the stock
+    path loads (the weights do not change the timings)."""
+    folder = Path(tempfile.mkdtemp(prefix="bench-encoder-")) / "encoder"
+    th.manual_seed(0)
+    return str(save_encoder(PixelEncoder((9, CROP, CROP)), folder))
+
+
+def extractor_precision(model: SAC) -> str:
+    extractor = model.critic.features_extractor
+    if isinstance(extractor, VPCPMExtractor):
+        return "bf16" if resolve_precision(extractor.precision, model.device) == "bf16" else "fp32"
+    return "bf16" if getattr(model, "_bf16", False) else "fp32"
+
 def update_configs(args: argparse.Namespace) -> list[tuple[str, str, Callable[[], SAC]]]:
     """(key, label, builder) of each configuration, at batch 512, with a buffer of ``args.transitions``."""
     device, n = args.device, args.transitions
     never = 10**9  # learn() only collects: updates are timed separately
+    artifact = random_artifact()
     env84 = lambda: RandomPixelEnv(84, args.action_dim)  # noqa: E731
     env100 = lambda: RandomPixelEnv(100, args.action_dim)  # noqa: E731
     stock = dict(buffer_size=n, batch_size=args.batch_size, learning_starts=never, device=device, seed=0)
@@ -113,6 +132,16 @@ def update_configs(args: argparse.Namespace) -> list[tuple[str, str, Callable[[]
                         cache_features=cache, head_precision=heads, buffer_size=n, batch_size=args.batch_size,
                         learning_starts=never)
 
+    def stock_vpcpm(freeze: bool, cache: bool = False, share: bool = False) -> SAC:
+        """The design card's path: SB3's own SAC("CnnPolicy") on the paper's encoder (an artifact), crops 100 -> 84."""
+        policy_kwargs = vpcpm_policy_kwargs(artifact, freeze=freeze, share_features_extractor=share)
+        buffer_kwargs: dict[str, Any] = dict(augmentation="crop", image_size=CROP)
+        if cache:
+            buffer_kwargs["encoder"] = artifact
+        return SAC("CnnPolicy", env100(), policy_kwargs=policy_kwargs, **stock,
+                   replay_buffer_class=FeatureCacheReplayBuffer if cache else PixelReplayBuffer,
+                   replay_buffer_kwargs=buffer_kwargs)
+
     def ours_nature_cnn() -> SAC:  # stock's network (NatureCNN, 512 features, heads [256, 256]) in our update loop
         policy_kwargs = dict(features_extractor_class=NatureCNN, net_arch=[256, 256])
         return PixelSAC("RADSACPolicy", env84(), augmentation="shift", policy_kwargs=policy_kwargs, device=device,
@@ -120,10 +149,15 @@ def update_configs(args: argparse.Namespace) -> list[tuple[str, str, Callable[[]
 
     return [
         ("stock", "SB3 SAC CnnPolicy (NatureCNN, SB3 defaults)", lambda: SAC("CnnPolicy", env84(), **stock)),
-        ("stock_ours", "SB3 SAC CnnPolicy + VPCPM encoder, hidden 1024",
-         lambda: SAC("CnnPolicy", env84(), policy_kwargs=vpcpm_policy_kwargs(None, net_arch=[1024, 1024]), **stock)),
         ("ours_nature", "PixelSAC fine-tune (shift, K=M=1), NatureCNN + heads [256, 256] like stock",
          ours_nature_cnn),
+        ("stock_finetune", "SB3 SAC CnnPolicy + vpcpm_policy_kwargs, fine-tune (separate encoders)",
+         lambda: stock_vpcpm(freeze=False)),
+        ("stock_finetune_shared", "SB3 SAC CnnPolicy + vpcpm_policy_kwargs, fine-tune, share_features_extractor",
+         lambda: stock_vpcpm(freeze=False, share=True)),
+        ("stock_frozen", "SB3 SAC CnnPolicy + vpcpm_policy_kwargs, frozen, uncached", lambda: stock_vpcpm(freeze=True)),
+        ("stock_cached", "SB3 SAC CnnPolicy + vpcpm_policy_kwargs, frozen, FeatureCacheReplayBuffer(encoder=...)",
+         lambda: stock_vpcpm(freeze=True, cache=True)),
         ("rad", "RAD fine-tune (crop 100->84)", lambda: ours(RAD, "rad", env100, freeze=False, cache=False)),
         ("rad_bf16", "RAD fine-tune, bf16 heads",
          lambda: ours(RAD, "rad", env100, freeze=False, cache=False, heads="bf16")),
@@ -153,9 +187,9 @@ def measure_updates(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
         per_step = [t / STEPS_PER_CALL for t in times]
         results[key] = dict(
             label=label, median=statistics.median(per_step), min=min(per_step), fill_s=fill_s, load=load(),
-            precision="bf16" if getattr(model, "_bf16", False) else "fp32",
+            precision=extractor_precision(model),
             heads="bf16" if getattr(model, "_heads_bf16", False) else "fp32",
-            channels_last=bool(getattr(model, "_channels_last", False)),
+            channels_last=isinstance(model.critic.features_extractor, VPCPMExtractor) or model.device.type == "cpu",
             buffer=type(model.replay_buffer).__name__,
         )
         print(f"  measured {label}: {results[key]['median']:.0f} ms/step (load {results[key]['load']:.2f})",
@@ -175,10 +209,12 @@ def updates_tables(results: dict[str, dict[str, Any]], args: argparse.Namespace)
 
     ratios = [("stock", "ours_nature", "> 1 (ours faster), same network"),
               ("stock", "rad", "> 1 (ours faster)"), ("stock", "drq", "> 1 (ours faster)"),
-              ("stock_ours", "rad", "same encoder"), ("stock_ours", "drq", "same encoder"),
+              ("stock_finetune", "drq", "same encoder"),
               ("rad", "cached", ">= 20x"), ("rad_bf16", "cached_bf16", ">= 20x, both bf16 heads"),
               ("rad", "cached_bf16", ">= 20x"), ("frozen", "cached", ""),
-              ("drq", "drq_cached", ">= 20x"), ("drq", "drq_cached_bf16", ">= 20x")]
+              ("drq", "drq_cached", ">= 20x"), ("drq", "drq_cached_bf16", ">= 20x"),
+              ("stock_cached", "cached", "<= 2x"), ("stock_frozen", "frozen", "<= 1.5x"),
+              ("stock_finetune", "rad", "<= 2.5x"), ("stock_finetune_shared", "rad", "")]
     rows += ["", "| ratio (median ms/step) | value | target |", "|---|---|---|"]
     for slow, fast, target in ratios:
         if slow in results and fast in results:

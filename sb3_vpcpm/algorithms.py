@@ -41,8 +41,9 @@ from sb3_vpcpm.augmentations import random_crop, random_shift
 from sb3_vpcpm.buffers import FeatureCacheReplayBuffer, PixelReplayBuffer
 from sb3_vpcpm.envs import pixel_spec_of
 from sb3_vpcpm.policies import RADSACPolicy
-from sb3_vpcpm.precision import autocast_context, resolve_precision
+from sb3_vpcpm.precision import autocast_context, resolve_precision, run_encoder
 from sb3_vpcpm.settings import AgentSettings, paper_settings
+from sb3_vpcpm.torch_layers import VPCPMExtractor
 
 DIVERGED_HINT = ("Nothing was updated with it and the last checkpoint is untouched: resume from it with a lower "
                  "--lr (learning_rate), or train with --debug to find the first bad gradient.")
@@ -199,10 +200,11 @@ class PixelSAC(SAC):
             self.ent_coef_optimizer = th.optim.Adam([self.log_ent_coef], lr=self.ent_coef_lr, betas=self.ent_coef_betas)
         self._bf16 = resolve_precision(self.encoder_precision, self.device) == "bf16"
         self._heads_bf16 = resolve_precision(self.head_precision, self.device) == "bf16"
-        self._channels_last = self.device.type == "cpu" or self._bf16
-        if self._channels_last:
-            self.policy.critic.features_extractor.to(memory_format=th.channels_last)
-            self.policy.critic_target.features_extractor.to(memory_format=th.channels_last)
+        for extractor in (self.policy.critic.features_extractor, self.policy.critic_target.features_extractor):
+            if isinstance(extractor, VPCPMExtractor):
+                extractor.precision, extractor._bf16 = self.encoder_precision, {}
+            elif self.device.type == "cpu" or self._bf16:
+                extractor.to(memory_format=th.channels_last)
         self._check_encoder_fit()
         if self.cache_features:
             if not getattr(self.critic.features_extractor, "freeze", False):
@@ -246,13 +248,12 @@ class PixelSAC(SAC):
 
     # ------------------------------------------------------------------ encoder passes
     def _encode(self, extractor: th.nn.Module, observations: th.Tensor) -> th.Tensor:
-        """Features of uint8 observations: one /255, channels_last, bf16 autocast; fp32 output."""
+        """Features of uint8 observations: one /255, then the precision policy (channels_last, bf16 autocast, fp32
+        features out: :func:`~sb3_vpcpm.precision.run_encoder`, inside a ``VPCPMExtractor``)."""
         obs = preprocess_obs(observations, self.observation_space, normalize_images=self.policy.normalize_images)
-        if self._channels_last:
-            obs = obs.contiguous(memory_format=th.channels_last)
-        with autocast_context(self.device, self._bf16):
-            features = extractor(obs)
-        return features.float()
+        if isinstance(extractor, VPCPMExtractor):
+            return extractor(obs)
+        return run_encoder(extractor, obs, self._bf16)
 
     def _augment(self, observations: th.Tensor) -> th.Tensor:
         """A fresh augmentation of raw uint8 frames, one random offset per sample."""

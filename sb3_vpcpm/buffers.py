@@ -23,6 +23,7 @@ from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_vpcpm.augmentations import random_crop, random_shift
+from sb3_vpcpm.torch_layers import VPCPMExtractor
 
 try:
     import psutil
@@ -455,17 +456,42 @@ class FeatureCacheReplayBuffer(PixelReplayBuffer):
     ``n_views * features_dim * 4`` bytes per frame (800 B for 4 views of 50 features, against 21 KB of
     frame at 84x84).
 
+    Two ways to use it:
+
+    - ``RAD`` / ``DrQ`` with ``cache_features=True`` attach their frozen encoder and augmentation, and sample
+      with :meth:`sample_features` (K/M views);
+    - SB3's own ``SAC`` with ``replay_buffer_kwargs=dict(encoder=ARTIFACT, augmentation="crop", image_size=84)``:
+      the buffer loads the frozen encoder itself, caches ``n_views`` augmentations (its ``augmentation``) of
+      every stack, and :meth:`sample` returns one cached view per transition in place of the pixels, which a
+      frozen :class:`~sb3_vpcpm.torch_layers.VPCPMExtractor` of the same artifact takes as they are (acting
+      still works from pixels). The features are returned times 255: SB3's image preprocessing divides by 255.
+
     :param n_views: augmentations cached per stack
+    :param encoder: with SB3's ``SAC``: the frozen encoder's artifact (folder or ``hub:`` spec, the one given to
+        ``vpcpm_policy_kwargs(..., freeze=True)``)
+    :param precision: precision of that encoder's passes (see :class:`~sb3_vpcpm.torch_layers.VPCPMExtractor`)
     :param kwargs: the arguments of :class:`PixelReplayBuffer`
     """
 
-    def __init__(self, *args: Any, n_views: int = 4, **kwargs: Any) -> None:
+    def __init__(self, *args: Any, n_views: int = 4, encoder: Any = None, precision: str = "auto",
+                 **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         if n_views < 1:
             raise ValueError(f"n_views must be >= 1, got {n_views}")
         self.n_views = n_views
         self.features: np.ndarray | None = None  # allocated by attach_encoder, once features_dim is known
         self._encode_fn: Callable[[th.Tensor], th.Tensor] | None = None
+        self.extractor: VPCPMExtractor | None = None
+        if encoder is not None:
+            self.extractor = VPCPMExtractor(self.observation_space, encoder=encoder, freeze=True,
+                                            precision=precision).to(self.device)
+            self.attach_encoder(self._encoded_views, self.extractor.features_dim)
+
+    def _encoded_views(self, stacks: th.Tensor) -> th.Tensor:
+        """Features of ``n_views`` augmentations (this buffer's) of uint8 stacks, by its own frozen encoder."""
+        views = self._augment(stacks.repeat_interleave(self.n_views, dim=0))
+        features = self.extractor(views.float().div_(255))  # type: ignore[misc]
+        return features.view(len(stacks), self.n_views, -1)
 
     def attach_encoder(self, encode_fn: Callable[[th.Tensor], th.Tensor], features_dim: int) -> None:
         """Set the function mapping uint8 stacks ``(N, C, H, W)`` to features ``(N, n_views, features_dim)``.
@@ -498,6 +524,21 @@ class FeatureCacheReplayBuffer(PixelReplayBuffer):
         state = self.__dict__.copy()
         state["_encode_fn"] = None  # a closure over the model: re-attached after loading
         return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        if self.extractor is not None:
+            self._encode_fn = self._encoded_views
+
+    def sample(self, batch_size: int, env: VecNormalize | None = None) -> ReplayBufferSamples:
+        """Pixels (see :class:`PixelReplayBuffer`); with ``encoder``, one cached view of each side instead,
+        times 255 (see the class docstring)."""
+        if self.extractor is None:
+            return super().sample(batch_size, env=env)
+        samples = self.sample_features(batch_size, 1, 1, env=env)
+        return ReplayBufferSamples(observations=samples.features[0] * 255, actions=samples.actions,
+                                   next_observations=samples.next_features[0] * 255, dones=samples.dones,
+                                   rewards=samples.rewards)
 
     def add(self, obs, next_obs, action, reward, done, infos) -> None:  # type: ignore[override]
         if self._encode_fn is None:

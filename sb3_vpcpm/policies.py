@@ -19,7 +19,7 @@ from torch import nn
 
 from sb3_vpcpm.encoder import weight_init
 from sb3_vpcpm.settings import ENCODER_TAU, LOG_STD_BOUNDS, NET_ARCH
-from sb3_vpcpm.torch_layers import VPCPMExtractor
+from sb3_vpcpm.torch_layers import VPCPMExtractor, default_optimizer_kwargs
 
 
 class DetachedFeatures(nn.Module):
@@ -118,21 +118,6 @@ class RADActor(Actor):
         """Squashed actions and their log probabilities from the output of ``latent_pi``."""
         mean_actions, log_std, kwargs = self.dist_params_from_latent(latent_pi)
         return self.action_dist.log_prob_from_params(mean_actions, log_std, **kwargs)
-
-
-def default_optimizer_kwargs(
-    optimizer_class: type[th.optim.Optimizer], optimizer_kwargs: dict[str, Any] | None
-) -> dict[str, Any]:
-    """``optimizer_kwargs`` with ``fused=True`` added for Adam/AdamW when the caller chose no implementation
-    (``fused``/``foreach``) and this torch has fused Adam on CPU (2.4+)."""
-    kwargs = dict(optimizer_kwargs or {})
-    chose = {"fused", "foreach"} & kwargs.keys()
-    if optimizer_class in (th.optim.Adam, th.optim.AdamW) and not chose and _FUSED_ADAM_ON_CPU:
-        kwargs["fused"] = True
-    return kwargs
-
-
-_FUSED_ADAM_ON_CPU = tuple(int(part) for part in th.__version__.split("+")[0].split(".")[:2]) >= (2, 4)
 
 
 class RADSACPolicy(SACPolicy):

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+from collections.abc import Callable
 
 import torch as th
 
@@ -45,6 +46,15 @@ def autocast_context(device: th.device | str, bf16: bool) -> contextlib.Abstract
     if not bf16:
         return contextlib.nullcontext()
     return th.autocast(device_type=th.device(device).type, dtype=th.bfloat16)
+
+
+def run_encoder(encoder: Callable[[th.Tensor], th.Tensor], images: th.Tensor, bf16: bool) -> th.Tensor:
+    """The precision policy of conv encoder passes: channels_last memory on CPU and under bf16, bf16 autocast
+    when ``bf16``, fp32 features out."""
+    if images.device.type == "cpu" or bf16:
+        images = images.contiguous(memory_format=th.channels_last)
+    with autocast_context(images.device, bf16):
+        return encoder(images).float()
 
 
 def fp32_context(device: th.device | str) -> contextlib.AbstractContextManager:

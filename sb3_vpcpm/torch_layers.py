@@ -11,6 +11,7 @@ the extractor without reading the artifact: it may have been deleted or be on an
 from __future__ import annotations
 
 import functools
+import hashlib
 import os
 from pathlib import Path
 from typing import Any
@@ -24,6 +25,7 @@ from sb3_vpcpm.artifacts import CONFIG_NAME, HUB_PREFIX, WEIGHTS_NAME, check_enc
 from sb3_vpcpm.augmentations import center_crop
 from sb3_vpcpm.encoder import PixelEncoder
 from sb3_vpcpm.hub import pin_spec, resolve_encoder_path
+from sb3_vpcpm.precision import PRECISIONS, resolve_precision, run_encoder
 
 #: Output size of the paper's encoder.
 DEFAULT_FEATURES_DIM = 50
@@ -129,6 +131,8 @@ class VPCPMExtractor(BaseFeaturesExtractor):
     :param image_size: size the encoder sees (default: the artifact's, or the observation size)
     :param n_filters: conv filters (default: the artifact's, else 32)
     :param n_layers: conv layers (default: the artifact's, else 4)
+    :param precision: ``"auto"`` (bf16 autocast where the hardware runs it natively), ``"bf16"`` or ``"fp32"``;
+        features are fp32 either way (see :meth:`encode`)
     """
 
     def __init__(
@@ -140,6 +144,7 @@ class VPCPMExtractor(BaseFeaturesExtractor):
         image_size: int | None = None,
         n_filters: int | None = None,
         n_layers: int | None = None,
+        precision: str = "auto",
     ) -> None:
         obs_shape = tuple(observation_space.shape or ())
         if len(obs_shape) != 3:
@@ -184,6 +189,12 @@ class VPCPMExtractor(BaseFeaturesExtractor):
         if weights is not None:
             self.encoder.load_state_dict(weights, strict=True)
         self.image_size = self.encoder.image_size
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+        self.precision = precision
+        self._bf16: dict[th.device, bool] = {}  # precision resolved per device, once
+        self._weights_key: str | None = None
+        self.encoder.to(memory_format=th.channels_last)  # oneDNN's and cuDNN's fast layout for these convolutions
         if freeze:
             _parameters_to_buffers(self.encoder)
             self.encoder.eval()
@@ -200,12 +211,110 @@ class VPCPMExtractor(BaseFeaturesExtractor):
             return observations
         return center_crop(observations, self.image_size)
 
+    def _load_from_state_dict(self, *args: Any, **kwargs: Any) -> None:
+        super()._load_from_state_dict(*args, **kwargs)
+        self._weights_key = None  # new weights: the memo key is computed again
+
+    def weights_key(self) -> str:
+        """A digest of the frozen weights: extractors with equal frozen weights (the actor's, the critic's and
+        the target critic's copies of one artifact) share encoded batches through :data:`_MEMO`."""
+        if self._weights_key is None:
+            digest = hashlib.sha1()
+            for name, tensor in sorted(self.encoder.state_dict().items()):
+                digest.update(name.encode())
+                digest.update(tensor.detach().to("cpu").contiguous().numpy().tobytes())
+            self._weights_key = digest.hexdigest()
+        return self._weights_key
+
+    def encode(self, observations: th.Tensor) -> th.Tensor:
+        """The encoder under the package's precision policy (:mod:`sb3_vpcpm.precision`): channels_last memory on
+        CPU and under bf16, bf16 autocast where the hardware runs it natively (``precision="auto"``), fp32
+        output. Inputs are images in [0, 1] of the encoder's size."""
+        bf16 = self._bf16.get(observations.device)
+        if bf16 is None:
+            bf16 = self._bf16[observations.device] = resolve_precision(self.precision, observations.device) == "bf16"
+        return run_encoder(self.encoder, observations, bf16)
+
     def forward(self, observations: th.Tensor) -> th.Tensor:
+        if observations.dim() == 2:
+            return self._cached(observations)
         observations = self.crop(observations)
-        if self.freeze:
+        if not self.freeze:
+            return self.encode(observations)
+        key = (self.weights_key(), self.precision, observations.device)
+        features = _MEMO.get(key, observations)
+        if features is None:
             with th.no_grad():
-                return self.encoder(observations)
-        return self.encoder(observations)
+                features = self.encode(observations)
+            _MEMO.put(key, observations, features)
+        return features
+
+    def _cached(self, features: th.Tensor) -> th.Tensor:
+        """Features of a :class:`~sb3_vpcpm.buffers.FeatureCacheReplayBuffer` in stock SAC: it returns them times
+        255, which SB3's image preprocessing divides away."""
+        if features.shape[1] != self.features_dim or not self.freeze:
+            raise ValueError(f"VPCPMExtractor got {tuple(features.shape)} features: cached features need a frozen "
+                             f"encoder with features_dim={features.shape[1]}.")
+        if features.abs().max() > 1.0 + 1e-3:
+            raise ValueError("Cached features arrived unscaled: keep SB3's normalize_images=True (the default) with "
+                             "FeatureCacheReplayBuffer(encoder=...).")
+        return features
+
+
+class _EncodedBatches:
+    """The last few batches each set of frozen weights encoded, found again by content.
+
+    SB3's SAC update runs the actor's, the critic's and the target critic's extractors five times on two
+    batches (obs and next obs), each time on a fresh ``preprocess_obs`` copy of them. With frozen weights the
+    result only depends on the weights and the input, so an input equal to one seen last gives its features
+    back: two encoder passes per update instead of five. A strided sample is compared first, so a miss costs a
+    few microseconds; a hit is confirmed with a full ``torch.equal``.
+    """
+
+    def __init__(self, per_key: int = 2, keys: int = 4) -> None:
+        self.per_key, self.keys = per_key, keys
+        self._entries: dict[tuple, list[tuple[th.Tensor, th.Tensor, th.Tensor]]] = {}
+
+    @staticmethod
+    def _sample(observations: th.Tensor) -> th.Tensor:
+        flat = observations.reshape(-1)
+        return flat[:: max(len(flat) // 4096, 1)]
+
+    def get(self, key: tuple, observations: th.Tensor) -> th.Tensor | None:
+        sample = self._sample(observations)
+        for stored, stored_sample, features in self._entries.get(key, []):
+            if (stored.shape == observations.shape and stored.dtype == observations.dtype
+                    and th.equal(stored_sample, sample) and th.equal(stored, observations)):
+                return features
+        return None
+
+    def put(self, key: tuple, observations: th.Tensor, features: th.Tensor) -> None:
+        if len(observations) < 2:
+            return  # acting: one observation at a time is never asked for twice
+        entries = self._entries.pop(key, [])
+        entries.insert(0, (observations, self._sample(observations), features))
+        self._entries[key] = entries[: self.per_key]
+        while len(self._entries) > self.keys:
+            self._entries.pop(next(iter(self._entries)))
+
+
+#: Shared by every frozen VPCPMExtractor of this process (see :class:`_EncodedBatches`).
+_MEMO = _EncodedBatches()
+
+
+def default_optimizer_kwargs(
+    optimizer_class: type[th.optim.Optimizer], optimizer_kwargs: dict[str, Any] | None
+) -> dict[str, Any]:
+    """``optimizer_kwargs`` with ``fused=True`` added for Adam/AdamW when the caller chose no implementation
+    (``fused``/``foreach``) and this torch has fused Adam on CPU (2.4+)."""
+    kwargs = dict(optimizer_kwargs or {})
+    chose = {"fused", "foreach"} & kwargs.keys()
+    if optimizer_class in (th.optim.Adam, th.optim.AdamW) and not chose and _FUSED_ADAM_ON_CPU:
+        kwargs["fused"] = True
+    return kwargs
+
+
+_FUSED_ADAM_ON_CPU = tuple(int(part) for part in th.__version__.split("+")[0].split(".")[:2]) >= (2, 4)
 
 
 def vpcpm_policy_kwargs(
@@ -224,8 +333,15 @@ def vpcpm_policy_kwargs(
     :param freeze: keep the encoder fixed (see :class:`VPCPMExtractor`)
     :param features_dim: output size of the encoder; default the artifact's, or 50 without one
     :param policy_kwargs: other policy kwargs, passed through (``net_arch`` defaults to the paper's
-        ``[1024, 1024]``); ``features_extractor_kwargs`` are merged into the extractor's
+        ``[1024, 1024]``; Adam is fused unless ``optimizer_kwargs`` say otherwise); ``features_extractor_kwargs``
+        are merged into the extractor's
     :return: the policy kwargs
+
+    With SB3's ``"CnnPolicy"``, actor and critic get separate encoders (SB3's ``share_features_extractor=False``),
+    each trained by its own loss when fine-tuned: that is kept, because sharing one (``share_features_extractor=
+    True``) makes SB3 train it with the actor loss only, the reverse of RAD's (``RADSACPolicy``: the critic loss
+    trains the shared encoder). Frozen, the choice changes nothing: the copies hold the same weights and each
+    batch is encoded once (:class:`VPCPMExtractor`).
     """
     extractor_kwargs: dict[str, Any] = {"encoder": None, "freeze": freeze}
     if encoder is not None:
@@ -241,10 +357,13 @@ def vpcpm_policy_kwargs(
                                 n_filters=architecture["n_filters"], n_layers=architecture["n_layers"])
     extractor_kwargs["features_dim"] = DEFAULT_FEATURES_DIM if features_dim is None else features_dim
     extractor_kwargs.update(policy_kwargs.pop("features_extractor_kwargs", None) or {})
+    optimizer_kwargs = default_optimizer_kwargs(policy_kwargs.get("optimizer_class", th.optim.Adam),
+                                                policy_kwargs.pop("optimizer_kwargs", None))
     return {
         "net_arch": [1024, 1024],
         "features_extractor_class": VPCPMExtractor,
         **policy_kwargs,
+        **({"optimizer_kwargs": optimizer_kwargs} if optimizer_kwargs else {}),
         "features_extractor_kwargs": extractor_kwargs,
     }
 

@@ -110,7 +110,7 @@ def test_encoder_bad_shapes(shape, match):
 
 # --------------------------------------------------------------------------- VPCPMExtractor
 def test_extractor_output_and_center_crop():
-    extractor = VPCPMExtractor(_box(9, 48), features_dim=24, image_size=40)
+    extractor = VPCPMExtractor(_box(9, 48), features_dim=24, image_size=40, precision="fp32")
     assert extractor.features_dim == 24 and extractor.image_size == 40
     x = th.rand(4, 9, 48, 48)
     out = extractor(x)
@@ -137,14 +137,14 @@ def test_extractor_rejects_incompatible_shapes(artifact):
 def test_extractor_holds_the_artifact_weights_from_construction(artifact, monkeypatch):
     encoder, path = artifact
     expected = _encoder_tensors(encoder)
-    extractor = VPCPMExtractor(_box(), encoder=path)
+    extractor = VPCPMExtractor(_box(), encoder=path, precision="fp32")
     _assert_same(_encoder_tensors(extractor.encoder), expected)  # before any forward pass
     x = th.rand(2, 9, 48, 48)
-    assert th.equal(extractor(x), encoder(center_crop(x, 40)))
+    th.testing.assert_close(extractor(x), encoder(center_crop(x, 40)), atol=1e-6, rtol=1e-5)
     # forward never reads the artifact
     monkeypatch.setattr(torch_layers, "load_encoder", lambda *a: pytest.fail("forward read the artifact"))
     shutil.rmtree(path)
-    assert th.equal(extractor(x), encoder(center_crop(x, 40)))
+    th.testing.assert_close(extractor(x), encoder(center_crop(x, 40)), atol=1e-6, rtol=1e-5)
 
 
 def test_an_unpickled_reference_builds_without_the_artifact(artifact):
@@ -265,7 +265,7 @@ def test_acting_center_crops_48_to_40(finetuned):
     assert actions.shape == (3, 1)
     cropped = th.as_tensor(obs[..., 4:44, 4:44]).float() / 255
     with th.no_grad():
-        features = model.actor.features_extractor.encoder(cropped)
+        features = model.actor.features_extractor.encode(cropped)  # under the precision policy, as acting
         expected = th.tanh(model.actor.mu(model.actor.latent_pi(features))).numpy()
     np.testing.assert_allclose(actions, expected, atol=1e-6)
 
@@ -304,3 +304,41 @@ def test_cnn_policy_on_64px_cartpole(tmp_path):
     model = _sac(env, vpcpm_policy_kwargs(path, net_arch=[16]), train_freq=4, learning_starts=100)
     model.learn(200)
     assert model.num_timesteps == 200 and model.replay_buffer.size() > 0
+
+
+def test_the_extractor_runs_under_the_precision_policy(monkeypatch):
+    from sb3_vpcpm import precision
+
+    extractor = VPCPMExtractor(_box(9, 40), features_dim=16, precision="bf16")
+    x = th.rand(4, 9, 40, 40)
+    features = extractor(x)
+    assert features.dtype == th.float32 and extractor.encoder.convs[0].weight.is_contiguous(
+        memory_format=th.channels_last)
+    th.testing.assert_close(features, extractor.encoder(x), atol=0.05, rtol=0)  # bf16 against fp32
+    assert not th.equal(features, extractor.encoder(x))
+    monkeypatch.setattr(precision, "cpu_has_native_bf16", lambda: False)
+    auto = VPCPMExtractor(_box(9, 40), features_dim=16)
+    auto.load_state_dict(extractor.state_dict())
+    assert th.equal(auto(x), auto.encoder(x)), "auto is fp32 where bf16 is emulated"
+
+
+def test_frozen_extractors_encode_each_batch_once(artifact, monkeypatch):
+    """The actor's, critic's and target's copies of one frozen artifact share the encoded batches."""
+    _, path = artifact
+    kwargs = vpcpm_policy_kwargs(path, freeze=True)["features_extractor_kwargs"]
+    extractors = [VPCPMExtractor(_box(), **kwargs) for _ in range(3)]
+    calls = []
+    real = PixelEncoder.forward
+    monkeypatch.setattr(PixelEncoder, "forward", lambda self, x: calls.append(len(x)) or real(self, x))
+    obs, next_obs = th.rand(8, 9, 48, 48), th.rand(8, 9, 48, 48)
+    outputs = [extractor(batch.clone()) for batch in (obs, next_obs, obs, next_obs) for extractor in extractors]
+    assert calls == [8, 8], "two distinct batches: two encoder passes"
+    for i in range(3):
+        assert th.equal(outputs[i], outputs[6 + i]) and th.equal(outputs[3 + i], outputs[9 + i])
+    changed = obs.clone()
+    changed[3, 0, 10, 10] += 0.5  # one pixel differs: encoded again
+    extractors[0](changed)
+    assert calls == [8, 8, 8]
+    random = VPCPMExtractor(_box(), image_size=40, freeze=True)  # other weights: never the artifact's features
+    random(obs)
+    assert calls == [8, 8, 8, 8]

@@ -1,0 +1,93 @@
+"""The design card's path: SB3's own ``SAC("CnnPolicy", env, policy_kwargs=vpcpm_policy_kwargs(...))``.
+
+Frozen, each distinct batch goes through the conv encoder once per update (the actor's, critic's and target's
+copies share it), and the same update as before comes out; with ``FeatureCacheReplayBuffer(encoder=...)`` the
+update runs on cached features and equals the uncached one when both see the same crop.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch as th
+from stable_baselines3 import SAC
+
+from sb3_vpcpm import FeatureCacheReplayBuffer, PixelReplayBuffer, make_dmc_env, vpcpm_policy_kwargs
+from sb3_vpcpm.artifacts import save_encoder
+from sb3_vpcpm.encoder import PixelEncoder
+from sb3_vpcpm.torch_layers import _MEMO
+
+
+@pytest.fixture(scope="module")
+def artifact(tmp_path_factory):
+    th.manual_seed(0)
+    spec = dict(domain="cartpole", task="swingup", image_size=32, frame_stack=3, action_repeat=8, camera_id=0,
+                render_profile="fast")
+    return save_encoder(PixelEncoder((9, 32, 32), features_dim=8, n_filters=8, n_layers=2),
+                        tmp_path_factory.mktemp("enc") / "enc", {"pixel_spec": spec})
+
+
+def _sac(artifact, buffer_class=PixelReplayBuffer, freeze=True, **buffer_kwargs):
+    env = make_dmc_env("cartpole", "swingup", image_size=32, render_profile="fast", seed=0)
+    return SAC("CnnPolicy", env, policy_kwargs=vpcpm_policy_kwargs(artifact, freeze=freeze, net_arch=[16],
+                                                                   features_extractor_kwargs={"precision": "fp32"}),
+               replay_buffer_class=buffer_class, replay_buffer_kwargs=buffer_kwargs, buffer_size=300, batch_size=16,
+               learning_starts=10_000, seed=0, device="cpu")
+
+
+def _one_update(model, slots, seed=0):
+    """One SB3 update on the transitions at ``slots`` (fixed batch), the losses SB3 logged and the parameters."""
+    model.replay_buffer._draw = lambda batch_size: (slots, np.zeros(len(slots), dtype=np.int64))
+    th.manual_seed(seed)
+    model.train(gradient_steps=1, batch_size=len(slots))
+    values = {k: v for k, v in model.logger.name_to_value.items() if k.endswith("loss")}
+    return values, {k: v.clone() for k, v in model.policy.state_dict().items()}
+
+
+def test_frozen_stock_sac_encodes_each_batch_once_and_gives_the_same_update(artifact, monkeypatch):
+    slots = np.arange(5, 21)
+    reference, shared = _sac(artifact), _sac(artifact)
+    for model in (reference, shared):
+        model.learn(40)
+    calls = []
+    real = PixelEncoder.forward
+    monkeypatch.setattr(PixelEncoder, "forward", lambda self, x: calls.append(len(x)) or real(self, x))
+    losses, params = _one_update(shared, slots)
+    assert calls == [16, 16], f"SB3's five encoder calls of an update became two: {calls}"
+    calls.clear()
+    monkeypatch.setattr(_MEMO, "get", lambda key, observations: None)  # as before: every call encodes
+    expected_losses, expected_params = _one_update(reference, slots)
+    assert calls == [16] * 5
+    assert losses == expected_losses and losses
+    for key, value in expected_params.items():
+        assert th.equal(params[key], value), key
+
+
+def test_cached_stock_sac_equals_the_uncached_update_on_one_crop(artifact):
+    slots = np.arange(5, 21)
+    uncached = _sac(artifact)
+    cached = _sac(artifact, FeatureCacheReplayBuffer, encoder=artifact, n_views=1, precision="fp32")
+    for model in (uncached, cached):
+        model.learn(40)
+    np.testing.assert_array_equal(cached.replay_buffer.frames[:41], uncached.replay_buffer.frames[:41])
+    cached.policy.load_state_dict(uncached.policy.state_dict())  # the same heads (the buffer's encoder drew RNG)
+    samples = cached.replay_buffer.sample(4)
+    assert samples.observations.shape == (4, 8)  # features in place of pixels
+    losses, params = _one_update(cached, slots)
+    expected_losses, expected_params = _one_update(uncached, slots)
+    assert losses.keys() == expected_losses.keys() and losses
+    for key in losses:
+        assert losses[key] == pytest.approx(expected_losses[key], rel=1e-5, abs=1e-6), key
+    for key, value in expected_params.items():
+        th.testing.assert_close(params[key], value, rtol=1e-5, atol=1e-6, msg=key)
+    obs, _ = make_dmc_env("cartpole", "swingup", image_size=32, render_profile="fast", seed=1).reset(seed=1)
+    assert cached.predict(obs, deterministic=True)[0].shape == (1,), "acting still works from pixels"
+
+
+def test_a_cached_buffer_refuses_unscaled_features(artifact):
+    model = _sac(artifact, FeatureCacheReplayBuffer, encoder=artifact, precision="fp32")
+    model.learn(30)
+    features = model.replay_buffer.sample(4).observations  # times 255, as SB3's preprocessing expects
+    with pytest.raises(ValueError, match="normalize_images=True"):
+        model.critic.features_extractor(features)
+    assert model.critic.features_extractor(features / 255).shape == (4, 8)
