@@ -55,21 +55,26 @@ def _use(config: Mapping[str, Any], source: str) -> str:
     size = f"{config['image_size']}x{config['image_size']}"
     renders = f"{spec['image_size']}x{spec['image_size']} renders are center-cropped when acting. " if (
         spec.get("image_size", config["image_size"]) != config["image_size"]) else ""
-    train = (f"`sb3-vpcpm train --task {task_name(config)} --encoder {source} --mode frozen` trains RAD on it.\n\n"
-             if task_name(config) else "")
+    algo = "drq" if augmentation_name(config) == "random_shift" else "rad"
+    buffer_augmentation = ('augmentation="shift", pad=4' if algo == "drq" else
+                           f'augmentation="crop", image_size={config["image_size"]}')
+    train = (f"`sb3-vpcpm train --task {task_name(config)} --algo {algo} --encoder {source} --mode frozen` trains "
+             f"{algo.upper() if algo == 'rad' else 'DrQ'} on it.\n\n" if task_name(config) else "")
     return (
         "## Use it\n\n"
         "```python\n"
         "from stable_baselines3 import SAC\n"
-        "from sb3_vpcpm import PixelReplayBuffer, make_dmc_env, vpcpm_policy_kwargs\n\n"
+        "from sb3_vpcpm import FeatureCacheReplayBuffer, make_dmc_env, vpcpm_policy_kwargs\n\n"
+        f'encoder = "{source}"\n'
         f"env = {env_call(config)}\n"
-        '# PixelReplayBuffer stores each frame once: 3 GB for 100k transitions of 100x100 stacks\n'
-        'model = SAC("CnnPolicy", env, buffer_size=100_000, replay_buffer_class=PixelReplayBuffer,\n'
-        f'            policy_kwargs=vpcpm_policy_kwargs("{source}", freeze=True))\n'
-        "model.learn(2_000, progress_bar=True)  # SB3's learning_starts: 100\n"
+        'model = SAC("CnnPolicy", env, policy_kwargs=vpcpm_policy_kwargs(encoder, freeze=True),\n'
+        "            replay_buffer_class=FeatureCacheReplayBuffer,  # caches the frozen encoder's features\n"
+        f"            replay_buffer_kwargs=dict(encoder=encoder, {buffer_augmentation}),\n"
+        "            buffer_size=100_000, learning_starts=100)\n"
+        "model.learn(300, progress_bar=True)\n"
         "```\n\n"
         f"{train}"
-        f"It takes {config['frame_stack'] * 3}x{size} inputs (stacks of {config['frame_stack']} RGB frames); "
+        f"It takes {config['frame_stack'] * 3}x{size} inputs (stacks of {config['frame_stack']} RGB frames). "
         f"{renders}It was pretrained on the **{spec.get('render_profile', 'paper')}** render profile: an env "
         "with another profile, camera or image size gets a warning."
         + (f"\n\nPin a commit for reproducible runs: `{source.rsplit('@', 1)[0]}@<commit sha>`. The files go to "
@@ -182,7 +187,7 @@ def index_row(folder_name: str, config: Mapping[str, Any]) -> str:
     """The row of a shipped encoder in ``models/README.md``."""
     spec, training, probe = pixel_spec(config), config["training"], config["probe"]
     device = "GPU" if str(config["device"]).startswith("cuda") else "CPU (2 cores)"
-    augmentation = (training.get("augmentation") or {}).get("name", "random_crop").removeprefix("random_")
+    augmentation = augmentation_name(config).removeprefix("random_")
     data = (f"{_thousands(config['dataset']['transitions'])} random transitions, {spec['image_size']}x"
             f"{spec['image_size']}, {spec['render_profile']} profile, {augmentation}")
     scale = "paper" if is_paper_scale(config) else "CPU"
@@ -205,6 +210,18 @@ def task_name(config: Mapping[str, Any]) -> str | None:
 def objective_name(config: Mapping[str, Any]) -> str:
     objective = config.get("objective", "unknown")
     return str(objective.get("name", "unknown") if isinstance(objective, Mapping) else objective)
+
+
+def augmentation_name(config: Mapping[str, Any]) -> str:
+    """How the pretraining views were cut: ``random_crop`` (RAD's), ``random_shift`` (DrQ's) or ``none``."""
+    training = config.get("training") if isinstance(config.get("training"), Mapping) else {}
+    augmentation = training.get("augmentation") if isinstance(training.get("augmentation"), Mapping) else {}
+    return str(augmentation.get("name", "random_crop"))
+
+
+def shipped_name(config: Mapping[str, Any]) -> str:
+    """The folder name of a shipped encoder: ``<domain>-<task>``, with ``-drq`` for DrQ-matched (shift) ones."""
+    return (task_name(config) or "encoder") + ("-drq" if augmentation_name(config) == "random_shift" else "")
 
 
 def is_paper_scale(config: Mapping[str, Any]) -> bool:

@@ -31,7 +31,7 @@ def update_index(index: Path, folder: Path, config: dict) -> None:
     else:
         lines.insert(rows[-1] + 1 if rows else len(lines), row)
     shipped = {line.split("`")[1] for line in lines if line.startswith("| [`")}
-    missing = [f"{d}-{t}" for d, t in PAPER_TASKS if f"{d}-{t}" not in shipped]
+    missing = [f"{d}-{t}" for d, t in PAPER_TASKS if f"{d}-{t}" not in shipped]  # RAD-style ones (crop)
     note = f"Not shipped yet: {', '.join(missing)}; `scripts/build_models.sh TASK` builds each.\n" if missing else ""
     text = re.sub(r"Not shipped yet:.*?builds each\.\n", note, "\n".join(lines) + "\n", flags=re.S)
     atomic_write_text(index, text)

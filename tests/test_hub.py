@@ -384,16 +384,16 @@ def test_push_hands_exact_files_and_metadata(tmp_path):
     assert card.data.tags == [*BASE_TAGS, "cartpole", "cartpole-swingup"]
     assert card.data.to_dict().get("datasets") is None
     text = card.text
-    usage = ('env = make_dmc_env("cartpole", "swingup", image_size=40, render_profile="fast")\n'
-             '# PixelReplayBuffer stores each frame once: 3 GB for 100k transitions of 100x100 stacks\n'
-             'model = SAC("CnnPolicy", env, buffer_size=100_000, replay_buffer_class=PixelReplayBuffer,')
+    usage = (f'encoder = "hub:{REPO}@main"\n'
+             'env = make_dmc_env("cartpole", "swingup", image_size=40, render_profile="fast")\n'
+             'model = SAC("CnnPolicy", env, policy_kwargs=vpcpm_policy_kwargs(encoder, freeze=True),')
     for expected in ("| Task | cartpole-swingup |", "| Objective | vpcpm |", "| Iterations | 10 |",
                      "| Batch size | 512 |", "| Hardware | cuda (NVIDIA H100) |", "| Wall time | 0 min |",
                      "| Data | transitions 250, task cartpole-swingup, fingerprint abababababababab |",
                      "| Precision | trained in fp32, weights stored as float32 |",
                      "| Probe R^2 | 0.750 vs 0.300 for a random encoder", usage,
-                     "from sb3_vpcpm import PixelReplayBuffer, make_dmc_env, vpcpm_policy_kwargs",
-                     f'policy_kwargs=vpcpm_policy_kwargs("hub:{REPO}@main", freeze=True))', "MIT",
+                     "from sb3_vpcpm import FeatureCacheReplayBuffer, make_dmc_env, vpcpm_policy_kwargs",
+                     "replay_buffer_kwargs=dict(encoder=encoder, ", "MIT",
                      load_encoder(folder)[1]["weights_sha256"]):
         assert expected in text, expected
     assert "/home/me" not in text
@@ -410,7 +410,7 @@ def test_push_renders_the_card_from_the_config_and_creates_the_branch(tmp_path):
     card = files[MODEL_CARD_NAME].decode()
     config = load_encoder(folder)[1]
     assert card == card_text(config, f"hub:{REPO}@dev") and "stale" not in card
-    assert f'vpcpm_policy_kwargs("hub:{REPO}@dev", freeze=True)' in card
+    assert f'encoder = "hub:{REPO}@dev"' in card
     assert ModelCard(card).data.library_name == "sb3-vpcpm"
     assert "| Iterations | 99 |" in card_text({**config, "iterations": 99}, f"hub:{REPO}@dev")
 

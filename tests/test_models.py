@@ -31,7 +31,7 @@ from sb3_vpcpm.artifacts import (
     load_encoder,
     save_encoder,
 )
-from sb3_vpcpm.cards import card_text
+from sb3_vpcpm.cards import card_text, shipped_name
 from sb3_vpcpm.encoder import PixelEncoder
 from sb3_vpcpm.envs import make_dmc_env, parse_task
 from sb3_vpcpm.torch_layers import VPCPMExtractor
@@ -39,8 +39,8 @@ from sb3_vpcpm.torch_layers import VPCPMExtractor
 REPO_ROOT = Path(__file__).resolve().parents[1]
 MODELS_ENV_VAR = "SB3_VPCPM_MODELS_DIR"
 MODELS_DIR = Path(os.environ.get(MODELS_ENV_VAR, REPO_ROOT / "models"))
-#: Issue 6: the shipped encoders must keep the repository small.
-MAX_MODELS_BYTES = 60 * 1024 * 1024
+#: models/ stays under 100 MB in all (encoders and agents), to keep the repository small.
+MAX_MODELS_BYTES = 100_000_000
 
 
 def model_folders(root: Path) -> list[Path]:
@@ -74,12 +74,13 @@ def check_loads(folder: Path) -> dict[str, Any]:
 
 
 def check_name(folder: Path, config: dict[str, Any]) -> tuple[str, str]:
-    """The folder is named ``<domain>-<task>`` after ``config["pixel_spec"]``, a dm_control suite task."""
+    """The folder is named after ``config["pixel_spec"]``, a dm_control suite task: ``<domain>-<task>``, with
+    ``-drq`` for a DrQ-matched encoder (pretrained with shift views)."""
     spec = config.get("pixel_spec")
     assert isinstance(spec, dict), f"{folder / CONFIG_NAME} has no pixel_spec: it does not say which env it fits"
-    expected = f"{spec.get('domain')}-{spec.get('task')}"
+    expected = shipped_name(config)
     assert folder.name == expected, f"folder {folder.name!r} holds an encoder of {expected!r}: rename it {expected}"
-    assert parse_task(folder.name) == (spec["domain"], spec["task"])
+    assert parse_task(folder.name.removesuffix("-drq")) == (spec["domain"], spec["task"])
     return spec["domain"], spec["task"]
 
 
@@ -315,7 +316,7 @@ def test_model_card_script_writes_card_sections_and_index_rows(tmp_path):
         for folder, card in zip(folders, cards):
             assert card == card_text(json.loads((folder / CONFIG_NAME).read_text()), f"models/{folder.name}")
             assert "stale" not in card and card.count("## Use it") == 1 and card.count("## How it was built") == 1
-            assert f'vpcpm_policy_kwargs("models/{folder.name}", freeze=True)' in card
+            assert f'encoder = "models/{folder.name}"' in card and "vpcpm_policy_kwargs(encoder, freeze=True)" in card
             assert f"scripts/build_models.sh {folder.name}" in card
             assert card.index("## Use it") < card.index("## Probe")  # before the probe section
         for folder in folders:
