@@ -393,7 +393,9 @@ def train_agent(
     try:
         if saved is not None:
             model = _resumed_model(envs, out, device)
-            atomic_write_text(out / RUN_FILE, json.dumps({**saved, "env_steps": env_steps}, indent=2))
+            resumes = [*saved.get("resumes", []), int(model.num_timesteps)]  # agent steps at each resume
+            atomic_write_text(out / RUN_FILE, json.dumps({**saved, "env_steps": env_steps, "resumes": resumes},
+                                                         indent=2))
         else:
             model = _new_model(algo, envs, settings, encoder, mode, seed, out, device, cache_features,
                                dict(extra_algo, debug=debug), extra_policy, verbose)

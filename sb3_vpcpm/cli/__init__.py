@@ -16,6 +16,7 @@ train         :func:`sb3_vpcpm.training.train_agent`
 evaluate      :func:`sb3_vpcpm.training.evaluate_run`
 report        :func:`sb3_vpcpm.report.build_report`
 zoo           :func:`sb3_vpcpm.zoo.zoo_train` (rl-zoo3 with RAD and DrQ)
+sweep         :func:`sb3_vpcpm.sweep.run_sweep` (Ray; the ``sweep`` extra)
 ============  ========================================================================
 """
 
@@ -23,7 +24,7 @@ from __future__ import annotations
 
 import click
 
-from sb3_vpcpm.cli import agents, envs, hub, pretraining
+from sb3_vpcpm.cli import agents, envs, hub, pretraining, sweep
 from sb3_vpcpm.version import __version__
 
 
@@ -37,7 +38,7 @@ def main() -> None:
     """
 
 
-for _module in (envs, pretraining, hub, agents):
+for _module in (envs, pretraining, hub, agents, sweep):
     for _command in _module.COMMANDS:
         main.add_command(_command)
 

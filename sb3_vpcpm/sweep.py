@@ -1,0 +1,377 @@
+"""Sweeps on Ray: the paper's tables as one command, on one machine or a cluster (``sb3-vpcpm sweep SPEC``).
+
+A spec (YAML or TOML) is a grid over the four stages, ``collect -> pretrain -> probe -> train``::
+
+    name: table2-cpu
+    root: runs/sweeps/table2-cpu          # or --root; a local path or a shared filesystem
+    tasks: [cartpole-swingup]
+    objectives: [vpcpm]
+    collect:  {resources: {num_cpus: 1}, args: {image_size: 100, render_profile: fast}}
+    pretrain: {resources: {num_cpus: 1, num_gpus: 0}, args: {iterations: 2500, batch_size: 128}}
+    probe:    {resources: {num_cpus: 1}}
+    train:
+      resources: {num_cpus: 1}
+      grid: {algo: [rad, drq], encoder: [scratch, pretrained], mode: [finetune], seed: [0, 1]}
+      args: {env_steps: 20000, eval_freq: 5000}
+
+Each job is the package's own job (``collect_dataset``, ``pretrain_encoder``, ``probe_encoder``,
+``train_agent``) writing to ``ROOT/<run-id>``: ``data/<task>``, ``encoders/<task>-<objective>``,
+``probes/<task>-<objective>.json``, ``runs/<task>-<algo>-<encoder>-<mode>-s<seed>``. A train job on a
+pretrained encoder waits for it, an encoder for its dataset (Ray object references carry the order). A job
+whose output is complete is skipped, so starting a sweep again runs only what is missing; a job whose worker
+or node dies is retried by Ray and continues from its checkpoint (collection and pretraining resume, training
+resumes from its last checkpoint, its ``eval.csv`` trimmed to it). A job that raises is reported as failed and
+the others go on.
+
+Why Ray core tasks and not Ray Tune: the sweep is a fixed DAG of long, resumable jobs, not a search. Tasks give
+the dependencies (object references), per-stage resources (fractions of CPUs and GPUs) and retries of dead
+workers directly; Tune's trial scheduler and its own checkpointing would duplicate what the jobs already do.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import json
+import os
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+STAGES = ("collect", "pretrain", "probe", "train")
+#: Keys of a spec.
+SPEC_KEYS = {"name", "root", "tasks", "objectives", "transfer", *STAGES}
+STAGE_KEYS = {"resources", "args", "grid"}
+TRAIN_GRID = {"algo": ["rad"], "encoder": ["pretrained"], "mode": ["finetune"], "seed": [0]}
+RESOURCE_KEYS = {"num_cpus", "num_gpus"}
+#: How long a finished sweep waits between two refreshes of the progress table.
+REFRESH_S = 1.0
+
+
+@dataclasses.dataclass(frozen=True)
+class Job:
+    """One job of a sweep: a stage, its run id (its folder or file under ROOT), its arguments and upstream jobs."""
+
+    stage: str
+    run_id: str
+    args: dict[str, Any]
+    needs: tuple[str, ...] = ()
+    resources: dict[str, float] = dataclasses.field(default_factory=dict)
+
+
+def load_spec(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """Read a sweep spec (``.yaml``/``.yml`` with ``yaml.safe_load``, or ``.toml``) and check its keys."""
+    path = Path(path)
+    text = path.read_text()
+    if path.suffix in (".yaml", ".yml"):
+        import yaml
+
+        spec = yaml.safe_load(text)
+    elif path.suffix == ".toml":
+        import tomllib
+
+        spec = tomllib.loads(text)
+    else:
+        raise ValueError(f"{path}: a sweep spec is .yaml, .yml or .toml, got {path.suffix!r}.")
+    return check_spec(spec, str(path))
+
+
+def check_spec(spec: Any, source: str = "spec") -> dict[str, Any]:
+    """Refuse unknown keys and malformed values, naming them."""
+    if not isinstance(spec, dict):
+        raise ValueError(f"{source} must be a mapping of {sorted(SPEC_KEYS)}.")
+    unknown = sorted(set(spec) - SPEC_KEYS)
+    if unknown:
+        raise ValueError(f"{source}: unknown keys {unknown}; a spec has {sorted(SPEC_KEYS)}.")
+    if not spec.get("tasks") or not isinstance(spec["tasks"], list):
+        raise ValueError(f"{source}: 'tasks' must be a non-empty list of DOMAIN-TASK names.")
+    for stage in STAGES:
+        section = spec.get(stage) or {}
+        if not isinstance(section, dict) or set(section) - STAGE_KEYS:
+            raise ValueError(f"{source}: '{stage}' may have {sorted(STAGE_KEYS)}, got {section!r}.")
+        resources = section.get("resources") or {}
+        if set(resources) - RESOURCE_KEYS or not all(isinstance(v, (int, float)) and v >= 0
+                                                     for v in resources.values()):
+            raise ValueError(f"{source}: {stage}.resources may have num_cpus and num_gpus (numbers, fractions "
+                             f"allowed), got {resources!r}.")
+        if section.get("grid") and stage != "train":
+            raise ValueError(f"{source}: only 'train' has a grid (the others run once per task or objective).")
+    for grid in _grids(spec):
+        if set(grid) - set(TRAIN_GRID) or not all(isinstance(v, list) and v for v in grid.values()):
+            raise ValueError(f"{source}: train.grid has lists of {sorted(TRAIN_GRID)} (or is a list of such "
+                             f"grids), got {grid!r}.")
+        for encoder in grid.get("encoder", []):
+            if encoder not in ("scratch", "pretrained"):
+                raise ValueError(f"{source}: train.grid.encoder values are 'scratch' or 'pretrained', got "
+                                 f"{encoder!r}.")
+    transfer = spec.get("transfer") or {}
+    if not isinstance(transfer, dict) or not all(isinstance(v, list) for v in transfer.values()):
+        raise ValueError(f"{source}: 'transfer' maps a pretraining task to the tasks its encoder trains on.")
+    return spec
+
+
+def narrow(spec: dict[str, Any], tasks: list[str] | None = None, seeds: list[int] | None = None) -> dict[str, Any]:
+    """The spec for some of its tasks and other seeds (``sb3-vpcpm sweep --task ... --seeds ...``)."""
+    spec = dict(spec)
+    if tasks:
+        unknown = sorted(set(tasks) - set(spec["tasks"]))
+        if unknown:
+            raise ValueError(f"--task {unknown} is not in the spec's tasks {spec['tasks']}.")
+        spec["tasks"] = [task for task in spec["tasks"] if task in tasks]
+    if seeds:
+        train = dict(spec.get("train") or {})
+        train["grid"] = [{**grid, "seed": list(seeds)} for grid in _grids(spec)]
+        spec["train"] = train
+    return check_spec(spec)
+
+
+def _grids(spec: dict[str, Any]) -> list[dict[str, Any]]:
+    """The train grids of a spec, each completed with :data:`TRAIN_GRID`'s defaults (a list is their union)."""
+    grid = (spec.get("train") or {}).get("grid") or {}
+    return [{**TRAIN_GRID, **g} if isinstance(g, dict) else g for g in (grid if isinstance(grid, list) else [grid])]
+
+
+def plan(spec: dict[str, Any]) -> list[Job]:
+    """Every job of a spec, upstream jobs first."""
+    sections = {stage: spec.get(stage) or {} for stage in STAGES}
+    objectives = spec.get("objectives") or ["vpcpm"]
+    grids = _grids(spec)
+    transfer = spec.get("transfer") or {}
+    jobs: list[Job] = []
+
+    def job(stage: str, run_id: str, args: dict[str, Any], needs: tuple[str, ...] = ()) -> Job:
+        made = Job(stage, run_id, {**(sections[stage].get("args") or {}), **args}, needs,
+                   dict(sections[stage].get("resources") or {}))
+        jobs.append(made)
+        return made
+
+    pretrained = any(e == "pretrained" for grid in grids for e in grid["encoder"])
+    for task in spec["tasks"]:
+        if pretrained:
+            data = job("collect", f"data/{task}", {"task": task})
+            for objective in objectives:
+                encoder = job("pretrain", f"encoders/{task}-{objective}", {"objective": objective, "data": data.run_id},
+                              (data.run_id,))
+                job("probe", f"probes/{task}-{objective}.json", {"encoder": encoder.run_id, "data": data.run_id},
+                    (encoder.run_id,))
+        combos = dict.fromkeys(combo for grid in grids for combo in itertools.product(
+            grid["algo"], grid["encoder"], grid["mode"], grid["seed"]))
+        for target in transfer.get(task, [task]):
+            for algo, init, mode, seed in combos:
+                for objective in (objectives if init == "pretrained" else ["scratch"]):
+                    name = objective if init == "pretrained" else "scratch"
+                    source = f"encoders/{task}-{objective}" if init == "pretrained" else None
+                    label = ("random (control)" if source is None and mode == "frozen" else name) + (
+                        "" if target == task or source is None else f" (from {task})")
+                    job("train", f"runs/{target}-{algo}-{name}-{mode}-s{seed}",
+                        {"task": target, "algo": algo, "encoder": source, "mode": mode, "seed": seed,
+                         "label": f"{algo.upper()} {mode} {label}"}, () if source is None else (source,))
+    return jobs
+
+
+# ---------------------------------------------------------------------------------------------- one job
+def pid_file(root: Path, job: Job) -> Path:
+    """Where a running train job records its worker's process id (for tests and for whoever must stop one)."""
+    return root / ".workers" / (job.run_id.replace("/", "--") + ".pid")
+
+
+def is_done(job: Job, root: Path) -> bool:
+    """Whether a job's output is complete (then starting the sweep again skips it)."""
+    out = root / job.run_id
+    if job.stage == "collect":
+        try:
+            return json.loads((out / "manifest.json").read_text()).get("status") == "complete"
+        except (OSError, ValueError):
+            return False
+    if job.stage == "pretrain":
+        return (out / "config.json").is_file()
+    if job.stage == "probe":
+        return out.is_file()
+    return (out / "agent" / "config.json").is_file()
+
+
+def run_job(job: Job, root: str, threads: int, device: str, *upstream: Any) -> dict[str, Any]:
+    """Run (or continue) one job in this process; what a Ray worker executes (``upstream``: the results of the
+    jobs it waits for, which Ray hands over once they are done)."""
+    import torch as th
+
+    th.set_num_threads(max(1, threads))
+    root_path = Path(root)
+    out = root_path / job.run_id
+    if is_done(job, root_path):
+        return {"run_id": job.run_id, "status": "skipped"}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    args = dict(job.args)
+    if job.stage == "collect":
+        from sb3_vpcpm.envs import parse_task
+        from sb3_vpcpm.pretraining.collect import collect_dataset
+
+        domain, task = parse_task(args.pop("task"))
+        collect_dataset(domain, task, out, resume=out.exists(), progress=False, **args)
+    elif job.stage == "pretrain":
+        from sb3_vpcpm.pretraining.trainer import pretrain_encoder
+
+        log_dir = out.with_name(out.name + ".train")
+        pretrain_encoder(root_path / args.pop("data"), out, args.pop("objective"), log_dir=log_dir,
+                         resume=(log_dir / "checkpoint.json").is_file(), overwrite=True, progress=False,
+                         device=device, **args)
+    elif job.stage == "probe":
+        from sb3_vpcpm.fileio import atomic_write_text
+        from sb3_vpcpm.pretraining.probe import probe_encoder
+
+        result = probe_encoder(root_path / args.pop("encoder"), root_path / args.pop("data"), device=device, **args)
+        atomic_write_text(out, json.dumps(result.to_dict(), indent=2, allow_nan=False) + "\n")
+    else:
+        from sb3_vpcpm.training import CHECKPOINT_DIR, is_run_folder, train_agent
+
+        if args.get("encoder") is not None:
+            args["encoder"] = str(root_path / args["encoder"])
+        resume = (out / CHECKPOINT_DIR / "config.json").is_file()
+        # A run killed before its first checkpoint starts again (only what the run wrote is deleted).
+        overwrite = not resume and is_run_folder(out)
+        pid_file(root_path, job).parent.mkdir(parents=True, exist_ok=True)
+        pid_file(root_path, job).write_text(str(os.getpid()))
+        train_agent(out=out, resume=resume, overwrite=overwrite, device=device, progress_bar=False,
+                    torch_threads=max(1, threads), **args)
+    return {"run_id": job.run_id, "status": "done", "seconds": time.perf_counter() - start}
+
+
+# ---------------------------------------------------------------------------------------------- the sweep
+def run_sweep(spec: dict[str, Any], root: str | os.PathLike[str] | None = None, *, address: str | None = None,
+              max_retries: int = 3, report: bool = True, on_update: Callable[[dict[str, str]], None] | None = None,
+              ) -> dict[str, str]:
+    """Run every job of a spec on Ray; return each run id's final status (``done``, ``skipped``, ``failed: ...``).
+
+    :param spec: the spec (see :func:`load_spec`)
+    :param root: where runs go (default the spec's ``root``)
+    :param address: a Ray cluster to join (``"auto"``, ``"ray://HOST:10001"``); None starts a local Ray on this
+        machine's cores (or uses the one this process already started)
+    :param max_retries: retries of a job whose worker or node died
+    :param report: at the end, write ``ROOT/report`` (``sb3-vpcpm report`` over ``ROOT/runs``) and the probes' table
+    :param on_update: called with the statuses whenever one changes (default: a live table on stderr)
+    """
+    import ray
+
+    root = Path(root or spec.get("root") or f"runs/sweeps/{spec.get('name', 'sweep')}").absolute()
+    root.mkdir(parents=True, exist_ok=True)
+    if not ray.is_initialized():
+        ray.init(address=address, include_dashboard=False, log_to_driver=False)
+    remote = ray.remote(run_job)
+    jobs = plan(spec)
+    status = {job.run_id: "pending" for job in jobs}
+    refs: dict[str, Any] = {}
+    stage_of: dict[Any, Job] = {}
+    for job in jobs:
+        if is_done(job, root):
+            status[job.run_id] = "skipped"
+            continue
+        cpus = float(job.resources.get("num_cpus", 1))
+        gpus = float(job.resources.get("num_gpus", 0))
+        upstream = [refs[need] for need in job.needs if need in refs]
+        # Upstream references as arguments: Ray starts the job once they are done (and fails it if one failed).
+        ref = remote.options(num_cpus=cpus, num_gpus=gpus, max_retries=max_retries, name=job.run_id).remote(
+            job, str(root), int(cpus) or 1, "cuda" if gpus else "cpu", *upstream)
+        refs[job.run_id], stage_of[ref] = ref, job
+    show = on_update or _ProgressTable(len(jobs)).show
+    pending = list(stage_of)
+    show(status)
+    while pending:
+        ready, pending = ray.wait(pending, num_returns=1, timeout=REFRESH_S)
+        for ref in ready:
+            job = stage_of[ref]
+            try:
+                status[job.run_id] = ray.get(ref)["status"]
+            except Exception as exc:  # an exception of the job itself, or of an upstream job it waited for
+                status[job.run_id] = f"failed: {_cause(exc)}"
+        running = {job.run_id for ref, job in stage_of.items() if ref in pending and _started(job, root)}
+        for run_id in running:
+            if status[run_id] == "pending":
+                status[run_id] = "running"
+        show(status)
+    if report:
+        write_report(root)
+    return status
+
+
+def _started(job: Job, root: Path) -> bool:
+    return (root / job.run_id).exists() or (root / job.run_id).with_name(Path(job.run_id).name + ".train").exists()
+
+
+def _cause(exc: BaseException) -> str:
+    text = str(getattr(exc, "cause", None) or exc).strip().splitlines()
+    return (text[-1] if text else type(exc).__name__)[:300]
+
+
+STATES = ("done", "skipped", "running", "pending", "failed")
+
+
+class _ProgressTable:
+    """The sweep's state by stage (done, skipped, running, pending, failed): a live table (rich) on a terminal,
+    a line at each change otherwise (a log file, CI)."""
+
+    def __init__(self, total: int) -> None:
+        self.total, self._last = total, None
+        self._reported: set[str] = set()
+        self._live = None
+        if sys.stderr.isatty():
+            from rich.console import Console
+            from rich.live import Live
+
+            self._live = Live(console=Console(stderr=True), auto_refresh=False)
+            self._live.start()
+
+    def show(self, status: dict[str, str]) -> None:
+        counts = {stage: {state: 0 for state in STATES} for stage in STAGES}
+        for run_id, state in status.items():
+            counts[_stage(run_id)][state.split(":")[0]] += 1
+        key = tuple(tuple(c.values()) for c in counts.values())
+        if key == self._last:
+            return
+        self._last = key
+        failed = {run_id: state for run_id, state in status.items() if state.startswith("failed")}
+        if self._live is not None:
+            from rich.table import Table
+
+            table = Table(title=f"sweep ({self.total} jobs)")
+            for column in ("stage", *STATES):
+                table.add_column(column)
+            for stage, row in counts.items():
+                table.add_row(stage, *(str(n) for n in row.values()))
+            self._live.update(table, refresh=True)
+            if all(s.split(":")[0] in ("done", "skipped", "failed") for s in status.values()):
+                self._live.stop()
+        else:
+            total = {state: sum(c[state] for c in counts.values()) for state in STATES}
+            print("sweep: " + ", ".join(f"{n} {state}" for state, n in total.items()) + f" (of {self.total})",
+                  file=sys.stderr, flush=True)
+        for run_id, state in failed.items():
+            if run_id not in self._reported:
+                self._reported.add(run_id)
+                print(f"  {run_id}: {state}", file=sys.stderr, flush=True)
+
+
+def _stage(run_id: str) -> str:
+    return {"data": "collect", "encoders": "pretrain", "probes": "probe"}.get(run_id.split("/")[0], "train")
+
+
+def write_report(root: Path) -> Path | None:
+    """``ROOT/report``: the runs' table and curves (``sb3-vpcpm report``) and the probes' table."""
+    from sb3_vpcpm.fileio import atomic_write_text
+    from sb3_vpcpm.report import build_report
+
+    out = root / "report"
+    out.mkdir(parents=True, exist_ok=True)
+    probes = sorted((root / "probes").glob("*.json")) if (root / "probes").is_dir() else []
+    if probes:
+        rows = ["| encoder | probe R^2 (mean) | random encoder |", "|---|---|---|"]
+        for path in probes:
+            record = json.loads(path.read_text())
+            random = record.get("random_r2_mean")
+            rows.append(f"| {path.stem} | {record['r2_mean']:.3f} | {'–' if random is None else f'{random:.3f}'} |")
+        atomic_write_text(out / "probes.md", "# Probes\n\n" + "\n".join(rows) + "\n")
+    if (root / "runs").is_dir() and list((root / "runs").rglob("eval.csv")):
+        return build_report([root / "runs"], out)[0]
+    return None

@@ -1,0 +1,111 @@
+"""Sweeps on a local Ray with 2 CPUs, at tiny scale: they complete, start again skipping everything, retry a
+killed worker (whose run resumes from its checkpoint) and report a failing run while the others finish."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+ray = pytest.importorskip("ray")
+
+from sb3_vpcpm.callbacks import read_eval_csv  # noqa: E402
+from sb3_vpcpm.sweep import check_spec, load_spec, pid_file, plan, run_sweep  # noqa: E402
+
+SPECS = Path(__file__).resolve().parents[1] / "sweeps"
+TRAIN_ARGS = {"env_steps": 160, "eval_freq": 10_000, "eval_episodes": 1, "render_profile": "fast",
+              "algo_overrides": {"batch_size": 8, "buffer_size": 500, "learning_starts": 10, "image_size": 48,
+                                 "crop_size": 40},
+              "policy_overrides": {"net_arch": [16], "features_extractor_kwargs": {"n_filters": 4, "n_layers": 2}}}
+
+
+def tiny_spec(**train):
+    return check_spec({
+        "name": "tiny",
+        "tasks": ["cartpole-swingup", "cartpole-balance"],
+        "collect": {"args": {"transitions": 250, "image_size": 48, "render_profile": "fast"}},
+        "pretrain": {"args": {"iterations": 2, "batch_size": 8, "image_size": 40, "n_filters": 4, "n_layers": 2}},
+        "probe": {"args": {"max_frames": 40}},
+        "train": {"grid": {"algo": ["rad"], "encoder": ["pretrained"], "mode": ["frozen"], "seed": [0, 1]},
+                  "args": {**TRAIN_ARGS, **train}},
+    })
+
+
+@pytest.fixture(scope="module")
+def local_ray():
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield
+    ray.shutdown()
+
+
+def test_a_sweep_completes_and_a_second_start_skips_everything(local_ray, tmp_path):
+    spec = tiny_spec()
+    status = run_sweep(spec, tmp_path, on_update=lambda s: None)
+    assert len(status) == 10 and set(status.values()) == {"done"}, status
+    for run_id in status:
+        assert (tmp_path / run_id).exists(), run_id
+    assert (tmp_path / "report" / "results.md").is_file() and (tmp_path / "report" / "probes.md").is_file()
+    again = run_sweep(spec, tmp_path, on_update=lambda s: None)
+    assert set(again.values()) == {"skipped"}
+
+
+def test_a_killed_worker_is_retried_and_its_run_resumes(local_ray, tmp_path):
+    spec = check_spec({"tasks": ["cartpole-swingup"],
+                       "train": {"grid": {"encoder": ["scratch"]},
+                                 "args": {**TRAIN_ARGS, "env_steps": 1600, "eval_freq": 400, "checkpoint_every": 160,
+                                          "keep_buffer": False}}})
+    (job,) = plan(spec)
+    result: dict = {}
+    thread = threading.Thread(target=lambda: result.update(run_sweep(spec, tmp_path, on_update=lambda s: None)))
+    thread.start()
+    out, deadline = tmp_path / job.run_id, time.monotonic() + 240
+    while not ((out / "checkpoint" / "config.json").is_file() and pid_file(tmp_path, job).is_file()):
+        assert time.monotonic() < deadline and thread.is_alive(), "the run never checkpointed"
+        time.sleep(0.2)
+    os.kill(int(pid_file(tmp_path, job).read_text()), signal.SIGKILL)
+    thread.join(timeout=300)
+    assert result == {job.run_id: "done"}
+    meta = json.loads((out / "run.json").read_text())
+    assert len(meta["resumes"]) == 1 and 0 < meta["resumes"][0] < 200, meta.get("resumes")
+    steps = [row["env_steps"] for row in read_eval_csv(out / "eval.csv")]
+    assert steps == [0, 400, 800, 1200, 1600], "eval.csv complete, without duplicate rows"
+
+
+def test_a_failing_run_is_reported_and_the_others_finish(local_ray, tmp_path):
+    spec = check_spec({"tasks": ["cartpole-swingup"],
+                       "train": {"grid": {"encoder": ["scratch"], "seed": [0, -1]}, "args": TRAIN_ARGS}})
+    status = run_sweep(spec, tmp_path, on_update=lambda s: None)
+    good, bad = "runs/cartpole-swingup-rad-scratch-finetune-s0", "runs/cartpole-swingup-rad-scratch-finetune-s-1"
+    assert status[good] == "done" and status[bad].startswith("failed: ") and "seed must be" in status[bad]
+
+
+@pytest.mark.parametrize("path", sorted(SPECS.glob("*.yaml")), ids=lambda p: p.stem)
+def test_the_shipped_specs_plan(path):
+    jobs = plan(load_spec(path))
+    ids = [job.run_id for job in jobs]
+    assert len(ids) == len(set(ids)) and jobs
+    for job in jobs:  # every upstream job is planned before the jobs that wait for it
+        assert all(ids.index(need) < ids.index(job.run_id) for need in job.needs), job.run_id
+
+
+def test_table2_plans_the_papers_grid():
+    jobs = plan(load_spec(SPECS / "table2.yaml"))
+    train = [job for job in jobs if job.stage == "train"]
+    assert len(train) == 6 * 2 * 2 * 5  # tasks x algorithms x initialisations x seeds
+    assert {job.args["env_steps"] for job in train} == {100_000}
+    pretrained = [job for job in train if job.args["encoder"] is not None]
+    assert all(job.needs == (job.args["encoder"],) for job in pretrained)
+
+
+def test_bad_specs_are_refused_naming_the_key():
+    with pytest.raises(ValueError, match="unknown keys"):
+        check_spec({"tasks": ["cartpole-swingup"], "trian": {}})
+    with pytest.raises(ValueError, match="num_cpus and num_gpus"):
+        check_spec({"tasks": ["cartpole-swingup"], "train": {"resources": {"cpus": 1}}})
+    with pytest.raises(ValueError, match="'scratch' or 'pretrained'"):
+        check_spec({"tasks": ["cartpole-swingup"], "train": {"grid": {"encoder": ["random"]}}})
