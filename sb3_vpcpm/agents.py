@@ -36,6 +36,7 @@ from sb3_vpcpm.serialization import (
     box_to_json,
     load_optimizer_state,
     optimizer_state,
+    parse_versioned_json,
     sha256_file,
     tensors_from_file,
     tensors_to_bytes,
@@ -165,15 +166,8 @@ def read_agent_config(path: str | os.PathLike[str]) -> dict[str, Any]:
     config_path = Path(path) / CONFIG_NAME
     if not config_path.is_file():
         raise FileNotFoundError(f"{config_path} is missing: {path} is not an agent folder (save_agent writes one).")
-    try:
-        config = json.loads(config_path.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{config_path} is not valid JSON ({exc}).") from None
-    if not isinstance(config, dict) or config.get("format") != AGENT_FORMAT:
-        raise ValueError(f"{config_path} is not an sb3_vpcpm agent config (format {AGENT_FORMAT!r}).")
-    if config.get("format_version") != FORMAT_VERSION:
-        raise ValueError(f"{config_path} has format_version {config.get('format_version')!r}; this sb3_vpcpm "
-                         f"({__version__}) reads {FORMAT_VERSION}.")
+    config = parse_versioned_json(config_path.read_bytes(), config_path, AGENT_FORMAT, FORMAT_VERSION,
+                                  "save the agent again with save_agent")
     if config.get("algo") not in ALGO_CLASSES:
         raise ValueError(f"{config_path}: algo must be one of {sorted(ALGO_CLASSES)}, got {config.get('algo')!r}.")
     if not isinstance(config.get("files"), dict) or POLICY_NAME not in config["files"]:

@@ -83,6 +83,25 @@ def box_from_json(record: Any, what: str) -> spaces.Box:
     return spaces.Box(low, high, tuple(shape), dtype)
 
 
+def parse_versioned_json(raw: bytes, source: Path, fmt: str, version: int, fix: str,
+                         error: type[ValueError] = ValueError) -> dict[str, Any]:
+    """A JSON object with ``"format": fmt`` and ``"format_version": version`` (the files this package writes),
+    or ``error`` naming ``source``, what is wrong and ``fix`` (what to do)."""
+    from sb3_vpcpm.version import __version__
+
+    try:
+        record = json.loads(raw)
+    except (UnicodeDecodeError, ValueError, RecursionError) as exc:
+        raise error(f"{source} is not valid JSON ({type(exc).__name__}: {str(exc)[:200]}); {fix}.") from None
+    if not isinstance(record, dict) or record.get("format") != fmt:
+        found = record.get("format") if isinstance(record, dict) else type(record).__name__
+        raise error(f"{source} is not an {fmt} file (format {found!r}); {fix}.")
+    if record.get("format_version") != version:
+        raise error(f"{source} has format_version {record.get('format_version')!r}; this sb3_vpcpm ({__version__}) "
+                    f"reads version {version}; {fix}.")
+    return record
+
+
 def sha256_file(path: str | os.PathLike[str]) -> str:
     digest = hashlib.sha256()
     with open(path, "rb") as file:

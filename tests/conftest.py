@@ -14,3 +14,17 @@ def _one_torch_thread():
     th.set_num_threads(1)
     yield
     th.set_num_threads(previous)
+
+
+def random_dataset(path, *, image_size=48, episodes=2, length=8, seed=0):
+    """A dataset of random frames and actions in the collector's format (cartpole-swingup's pixel spec)."""
+    import numpy as np
+
+    from sb3_vpcpm.pretraining.dataset import write_dataset
+
+    rng = np.random.default_rng(seed)
+    spec = dict(domain="cartpole", task="swingup", image_size=image_size, frame_stack=3, action_repeat=8,
+                camera_id=0, render_profile="fast")
+    arrays = [{"frames": rng.integers(0, 256, (length + 1, 3, image_size, image_size), dtype=np.uint8),
+               "actions": rng.uniform(-1, 1, (length, 1)).astype(np.float32)} for _ in range(episodes)]
+    return write_dataset(path, arrays, spec)

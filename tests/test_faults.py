@@ -19,7 +19,6 @@ import sys
 import warnings
 from pathlib import Path
 
-import numpy as np
 import pytest
 import torch as th
 from click.testing import CliRunner
@@ -30,9 +29,13 @@ from sb3_vpcpm.artifacts import CONFIG_NAME, WEIGHTS_NAME, load_encoder, save_en
 from sb3_vpcpm.cli import main
 from sb3_vpcpm.encoder import PixelEncoder
 from sb3_vpcpm.envs import make_dmc_env
-from sb3_vpcpm.pretraining.dataset import write_dataset
 from sb3_vpcpm.pretraining.trainer import pretrain_encoder
 from sb3_vpcpm.training import clear_run_folder, folder_bytes, train_agent
+
+try:
+    from conftest import random_dataset
+except ImportError:  # tests/ imported as a package
+    from tests.conftest import random_dataset
 
 TINY = dict(task="cartpole-swingup", algo="rad", encoder=None, mode="finetune", env_steps=160, eval_freq=10_000,
             eval_episodes=1, render_profile="fast", progress_bar=False,
@@ -81,12 +84,7 @@ def test_overwrite_deletes_only_what_the_run_wrote(tmp_path):
 
 
 def _dataset(path):
-    rng = np.random.default_rng(0)
-    spec = dict(domain="cartpole", task="swingup", image_size=48, frame_stack=3, action_repeat=8, camera_id=0,
-                render_profile="fast")
-    episodes = [{"frames": rng.integers(0, 256, (9, 3, 48, 48), dtype=np.uint8),
-                 "actions": rng.uniform(-1, 1, (8, 1)).astype(np.float32)} for _ in range(2)]
-    return write_dataset(path, episodes, spec)
+    return random_dataset(path)
 
 
 PRETRAIN = dict(iterations=2, batch_size=8, image_size=40, n_filters=4, n_layers=2, progress=False)

@@ -11,15 +11,18 @@ from __future__ import annotations
 import copy
 import math
 
-import numpy as np
 import pytest
 import torch as th
 import torch.nn.functional as F
 
 from sb3_vpcpm import RAD, DrQ, make_dmc_env, vpcpm_policy_kwargs
 from sb3_vpcpm.augmentations import crop_at, random_shift
-from sb3_vpcpm.pretraining.dataset import write_dataset
 from sb3_vpcpm.pretraining.trainer import VPCPMPretrainer
+
+try:
+    from conftest import random_dataset
+except ImportError:  # tests/ imported as a package
+    from tests.conftest import random_dataset
 
 ATOL, RTOL = 2e-5, 1e-4
 
@@ -181,12 +184,7 @@ def reference_vpcpm_iteration(nets, optimizers, batch, iteration, tau):
 
 
 def test_vpcpm_iterations_match_the_authors_update(tmp_path):
-    rng = np.random.default_rng(0)
-    spec = dict(domain="cartpole", task="swingup", image_size=32, frame_stack=3, action_repeat=8, camera_id=0,
-                render_profile="fast")
-    episodes = [{"frames": rng.integers(0, 256, (30, 3, 32, 32), dtype=np.uint8),
-                 "actions": rng.uniform(-1, 1, (29, 1)).astype(np.float32)} for _ in range(2)]
-    data = write_dataset(tmp_path / "data", episodes, spec)
+    data = random_dataset(tmp_path / "data", image_size=32, length=29)
     trainer = VPCPMPretrainer(data, "vpcpm", iterations=3, batch_size=16, image_size=28, n_filters=4, n_layers=2,
                               features_dim=8, precision="fp32", channels_last=False, prefetch=0, progress=False,
                               objective_kwargs={"inverse_hidden_dims": [32], "encoder_tau": 0.2})

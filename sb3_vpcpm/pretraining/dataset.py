@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from sb3_vpcpm.fileio import atomic_write_bytes
+from sb3_vpcpm.serialization import parse_versioned_json
 from sb3_vpcpm.version import __version__
 
 FORMAT = "sb3_vpcpm-dataset"
@@ -228,15 +229,8 @@ def read_manifest(path: str | os.PathLike) -> tuple[dict[str, Any], bytes]:
         raise DatasetError(f"No {MANIFEST_NAME} in {manifest_path.parent}{hint}: not a dataset. "
                            "Create one with `sb3-vpcpm collect --task DOMAIN-TASK --out FOLDER`.")
     raw = manifest_path.read_bytes()
-    try:
-        manifest = json.loads(raw)
-    except ValueError as exc:
-        raise DatasetError(f"{manifest_path} is not valid JSON ({exc}); re-collect the dataset") from exc
-    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
-        raise DatasetError(f"{manifest_path} is not an {FORMAT} manifest (format {manifest.get('format')!r})")
-    if manifest.get("format_version") != FORMAT_VERSION:
-        raise DatasetError(f"{manifest_path} has format_version {manifest.get('format_version')!r}; this "
-                           f"sb3_vpcpm ({__version__}) reads version {FORMAT_VERSION}")
+    manifest = parse_versioned_json(raw, manifest_path, FORMAT, FORMAT_VERSION, "re-collect the dataset",
+                                    DatasetError)
     missing = [k for k in ("pixel_spec", "episodes", "transitions") if k not in manifest]
     if missing:
         raise DatasetError(f"{manifest_path} lacks {', '.join(missing)}; re-collect the dataset")
