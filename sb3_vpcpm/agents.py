@@ -105,9 +105,37 @@ def _tensors(model: PixelSAC) -> tuple[dict[str, th.Tensor], dict[str, Any]]:
         if optimizer is not None:
             optimizer_tensors, records[name] = optimizer_state(optimizer, name)
             tensors.update(optimizer_tensors)
-    if model.log_ent_coef is not None:
-        tensors["log_ent_coef"] = model.log_ent_coef.detach()
     return tensors, records
+
+
+def _algo_name(model: PixelSAC) -> str:
+    for name, cls in ALGO_CLASSES.items():
+        if isinstance(model, cls):
+            return name
+    raise TypeError(f"save_agent saves RAD and DrQ agents, got {type(model).__name__}: build the model with "
+                    "sb3_vpcpm.RAD or sb3_vpcpm.DrQ, or save it with SB3's model.save.")
+
+
+def agent_config(model: PixelSAC) -> dict[str, Any]:
+    """The ``config.json`` record of ``model`` (files and optimizer records aside): raises ``TypeError`` where
+    the model holds something an agent folder cannot save, so a run can check it before training."""
+    log_ent_coef = None if model.log_ent_coef is None else float(model.log_ent_coef.detach().cpu().item())
+    return {
+        "format": AGENT_FORMAT,
+        "format_version": FORMAT_VERSION,
+        "package_version": __version__,
+        "algo": _algo_name(model),
+        "settings": model.settings.to_dict(),
+        "extras": {name: _json_value(_extra(model, name), name) for name in _EXTRAS},
+        "n_cached_views": getattr(model.replay_buffer, "n_views", None),
+        "policy_kwargs": _json_value(model.policy_kwargs, "policy_kwargs"),
+        "observation_space": box_to_json(model.observation_space),
+        "action_space": box_to_json(model.action_space),
+        "counters": {"num_timesteps": int(model.num_timesteps), "n_updates": int(model._n_updates),
+                     "episode_num": int(model._episode_num)},
+        # the learned temperature is part of the agent, saved with or without the optimizers
+        "log_ent_coef": log_ent_coef,
+    }
 
 
 def save_agent(model: PixelSAC, path: str | os.PathLike[str], *, optimizers: bool = True,
@@ -115,7 +143,7 @@ def save_agent(model: PixelSAC, path: str | os.PathLike[str], *, optimizers: boo
     """Write ``model`` as an agent folder (see the module docstring): built next to ``path``, fsynced, swapped
     in, so a crash leaves the previous folder intact.
 
-    :param model: a ``RAD``, ``DrQ`` or ``PixelSAC``
+    :param model: a ``RAD`` or ``DrQ``
     :param path: the folder (replaced if it holds an agent)
     :param optimizers: also save the optimizers' states (to continue training exactly)
     :param replay_buffer: also save the filled part of the replay buffer (checkpoints)
@@ -125,22 +153,8 @@ def save_agent(model: PixelSAC, path: str | os.PathLike[str], *, optimizers: boo
     path = Path(path)
     if path.exists() and not (path / CONFIG_NAME).is_file() and any(path.iterdir()):
         raise FileExistsError(f"{path} exists and is not an agent folder, so it is not replaced; choose another path.")
+    config = {**agent_config(model), **(metadata or {})}
     files: dict[str, bytes] = {POLICY_NAME: tensors_to_bytes(model.policy.state_dict(), "sb3_vpcpm.agent.policy")}
-    config: dict[str, Any] = {
-        "format": AGENT_FORMAT,
-        "format_version": FORMAT_VERSION,
-        "package_version": __version__,
-        "algo": next(name for name, cls in ALGO_CLASSES.items() if isinstance(model, cls)),
-        "settings": model.settings.to_dict(),
-        "extras": {name: _json_value(_extra(model, name), name) for name in _EXTRAS},
-        "n_cached_views": getattr(model.replay_buffer, "n_views", None),
-        "policy_kwargs": _json_value(model.policy_kwargs, "policy_kwargs"),
-        "observation_space": box_to_json(model.observation_space),
-        "action_space": box_to_json(model.action_space),
-        "counters": {"num_timesteps": int(model.num_timesteps), "n_updates": int(model._n_updates),
-                     "episode_num": int(model._episode_num)},
-        **(metadata or {}),
-    }
     if optimizers:
         tensors, config["optimizers"] = _tensors(model)
         files[OPTIMIZERS_NAME] = tensors_to_bytes(tensors, "sb3_vpcpm.agent.optimizers")
@@ -215,9 +229,9 @@ def load_agent(path: str | os.PathLike[str], env: Any = None, *, device: str = "
                                 ("ent_coef", model.ent_coef_optimizer)):
             if optimizer is not None and name in config["optimizers"]:
                 load_optimizer_state(optimizer, tensors, config["optimizers"][name], name)
-        if model.log_ent_coef is not None and "log_ent_coef" in tensors:
-            with th.no_grad():
-                model.log_ent_coef.copy_(tensors["log_ent_coef"])
+    if model.log_ent_coef is not None and config.get("log_ent_coef") is not None:
+        with th.no_grad():
+            model.log_ent_coef.fill_(float(config["log_ent_coef"]))
     if replay_buffer:
         if BUFFER_NAME not in sha:
             raise FileNotFoundError(f"{folder} holds no {BUFFER_NAME} to resume training from.")

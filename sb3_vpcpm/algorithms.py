@@ -75,7 +75,7 @@ class PixelSAC(SAC):
     :param ent_coef_lr: learning rate of the temperature
     :param ent_coef_betas: Adam betas of the temperature optimizer
     :param encoder_precision: ``"auto"`` (bf16 autocast for the encoder on CUDA or bf16-capable CPUs),
-        ``"bf16"`` or ``"fp32"``
+        ``"bf16"`` or ``"fp32"``; default the ``precision`` of ``features_extractor_kwargs``, else ``"auto"``
     :param head_precision: ``"fp32"``, ``"bf16"`` (the hidden layers of the actor and Q heads under bf16
         autocast; their output layers, the losses and the optimizers stay fp32) or ``"auto"`` (bf16 where the
         hardware runs it natively). With cached features the heads are nearly all that is left of an update.
@@ -115,7 +115,7 @@ class PixelSAC(SAC):
         pad: int | None = None,
         ent_coef_lr: float | None = None,
         ent_coef_betas: tuple[float, float] | None = None,
-        encoder_precision: str = "auto",
+        encoder_precision: str | None = None,
         head_precision: str = "fp32",
         cache_features: bool = False,
         n_cached_views: int = 4,
@@ -155,6 +155,25 @@ class PixelSAC(SAC):
         self.pad = settings.pad
         self.ent_coef_lr = settings.ent_coef_lr
         self.ent_coef_betas = tuple(settings.ent_coef_betas)
+        extractor_kwargs = dict(policy_kwargs.get("features_extractor_kwargs") or {})
+        if encoder_precision is None:
+            encoder_precision = extractor_kwargs.get("precision", "auto")
+        elif extractor_kwargs.get("precision", encoder_precision) != encoder_precision:
+            raise ValueError(f"encoder_precision={encoder_precision!r} but features_extractor_kwargs has precision="
+                             f"{extractor_kwargs['precision']!r}; give one of them.")
+        obs_size = None if env is None else env.observation_space.shape[-1]
+        if settings.augmentation == "crop":
+            if obs_size is not None and settings.crop_size >= obs_size:
+                raise ValueError(
+                    f"crop_size={settings.crop_size} is not below the {obs_size}-px observations, so RAD's random "
+                    f"crops would not augment: render larger images (the paper renders {settings.crop_size + 16} "
+                    "for 84-px crops: make_dmc_env(..., image_size=100)), lower crop_size, or use "
+                    "augmentation='shift' (DrQ)."
+                )
+            if policy_kwargs.get("features_extractor_class", VPCPMExtractor) is VPCPMExtractor and \
+                    extractor_kwargs.get("encoder") is None:
+                extractor_kwargs.setdefault("image_size", settings.crop_size)  # a random encoder sees the crops
+                policy_kwargs["features_extractor_kwargs"] = extractor_kwargs
         self.encoder_precision = encoder_precision
         self.head_precision = head_precision
         self.cache_features = cache_features

@@ -376,7 +376,10 @@ def load_encoder(path: str | os.PathLike[str]) -> tuple[PixelEncoder, dict[str, 
         raise ValueError(
             f"{weights_path} does not match the architecture in {CONFIG_NAME}: " + "; ".join(problems)
         )
-    data = weights_path.read_bytes()
+    # The tensors the header declares, and at most a header's worth besides: nothing larger is read into memory.
+    itemsize = th.empty((), dtype=_DTYPES[config["weights_dtype"]]).element_size()
+    limit = 8 + MAX_HEADER_BYTES + itemsize * sum(math.prod(shape) for shape in expected.values())
+    data = artifact_file(folder, WEIGHTS_NAME, max_bytes=limit).read_bytes()
     tensors = _parse_weights(weights_path, data)
     digest = hashlib.sha256(data).hexdigest()
     if digest != config["weights_sha256"]:

@@ -23,7 +23,7 @@ from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_vpcpm.augmentations import random_crop, random_shift
-from sb3_vpcpm.torch_layers import VPCPMExtractor
+from sb3_vpcpm.torch_layers import VPCPMExtractor, register_caching_encoder
 
 try:
     import psutil
@@ -485,6 +485,7 @@ class FeatureCacheReplayBuffer(PixelReplayBuffer):
         if encoder is not None:
             self.extractor = VPCPMExtractor(self.observation_space, encoder=encoder, freeze=True,
                                             precision=precision).to(self.device)
+            register_caching_encoder(self.extractor)
             self.attach_encoder(self._encoded_views, self.extractor.features_dim)
 
     def _encoded_views(self, stacks: th.Tensor) -> th.Tensor:
@@ -529,6 +530,7 @@ class FeatureCacheReplayBuffer(PixelReplayBuffer):
         self.__dict__.update(state)
         if self.extractor is not None:
             self._encode_fn = self._encoded_views
+            register_caching_encoder(self.extractor)
 
     def sample(self, batch_size: int, env: VecNormalize | None = None) -> ReplayBufferSamples:
         """Pixels (see :class:`PixelReplayBuffer`); with ``encoder``, one cached view of each side instead,

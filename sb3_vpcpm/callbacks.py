@@ -191,27 +191,34 @@ class ProgressCallback(BaseCallback):
 
 
 class CheckpointCallback(BaseCallback):
-    """Every ``every`` environment steps, call ``save(model, folder)`` (e.g. an atomic checkpoint writer).
+    """Every ``every`` environment steps, call ``save(model, folder)`` (e.g. an atomic checkpoint writer), at the
+    end of a rollout: that step's transition is in the replay buffer.
 
     :param folder: where the checkpoint goes
     :param every: environment steps between checkpoints
     :param action_repeat: action repeat of the training env
     :param save: ``save(model, folder)``, which must leave the previous checkpoint intact if it fails
+    :param last: environment steps at which the run ends: no checkpoint there (the run's end saves what it keeps)
     """
 
     def __init__(self, folder: str | os.PathLike[str], every: int, action_repeat: int,
-                 save: Callable[[Any, Path], None]) -> None:
+                 save: Callable[[Any, Path], None], last: int | None = None) -> None:
         super().__init__()
         if every < 1:
             raise ValueError(f"every must be >= 1 environment step, got {every}")
         self.folder, self.every, self.action_repeat, self.save = Path(folder), every, action_repeat, save
+        self.last = last
         self._next = every
 
     def _init_callback(self) -> None:
         self._next = (self.model.num_timesteps * self.action_repeat // self.every + 1) * self.every
 
     def _on_step(self) -> bool:
-        if self.model.num_timesteps * self.action_repeat >= self._next:
-            self.save(self.model, self.folder)
-            self._next += self.every
         return True
+
+    def _on_rollout_end(self) -> None:
+        env_steps = self.model.num_timesteps * self.action_repeat
+        if env_steps >= self._next:
+            if self.last is None or env_steps < self.last:
+                self.save(self.model, self.folder)
+            self._next = (env_steps // self.every + 1) * self.every

@@ -116,3 +116,40 @@ def swap_in(staging: str | os.PathLike[str], path: str | os.PathLike[str]) -> No
         raise
     fsync_dir(path.parent)
     shutil.rmtree(aside, ignore_errors=True)
+
+
+def _swapped_aside(path: Path) -> list[Path]:
+    return sorted(path.parent.glob(f".{path.name}.old-*"), key=lambda p: p.stat().st_mtime_ns, reverse=True)
+
+
+def recover_swapped(path: str | os.PathLike[str]) -> bool:
+    """Put back the folder :func:`swap_in` had set aside, where a crash came between its two renames (``path``
+    missing, ``.NAME.old-*`` next to it); True if one was put back."""
+    path = Path(path)
+    if path.exists():
+        return False
+    aside = _swapped_aside(path)
+    if not aside:
+        return False
+    os.rename(aside[0], path)
+    fsync_dir(path.parent)
+    return True
+
+
+def write_leftovers(folder: str | os.PathLike[str], names: tuple[str, ...]) -> list[Path]:
+    """What interrupted writes of ``names`` in ``folder`` left behind: staging folders (:func:`staging_dir`),
+    folders set aside by :func:`swap_in` and temporary files of :func:`atomic_write_bytes`."""
+    folder = Path(folder)
+    found: list[Path] = []
+    for name in names:
+        for pattern in (f".{name}.tmp-*", f".{name}.old-*", f".{name}.*{TEMP_SUFFIX}"):
+            found.extend(p for p in folder.glob(pattern) if p not in found)
+    return found
+
+
+def remove(path: Path) -> None:
+    """Delete a file, a link or a folder tree."""
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path)
+    else:
+        path.unlink(missing_ok=True)

@@ -105,6 +105,25 @@ def resolve_encoder_path(spec: str | os.PathLike[str]) -> Path:
     return resolve(spec) if os.fspath(spec).startswith(HUB_PREFIX) else artifacts.artifact_folder(spec)
 
 
+def local_encoder_path(spec: str | os.PathLike[str]) -> Path | None:
+    """The local folder of an encoder spec without any network call, or None where there is none: a folder
+    that is not a readable artifact, a hub spec not pinned to a commit or not (verified) in the cache.
+
+    :param spec: artifact folder or ``"hub:ORG/NAME@COMMIT"``
+    """
+    spec = os.fspath(spec)
+    try:
+        if not spec.startswith(HUB_PREFIX):
+            return artifacts.artifact_folder(spec)
+        repo_id, revision = parse_hub_spec(spec)
+        if not is_pinned(revision):
+            return None
+        cached = _cached_snapshot(repo_id, revision)
+        return cached if cached is not None and _verified_or_evicted(cached, spec) is None else None
+    except (OSError, ValueError):
+        return None
+
+
 def load_encoder(spec: str | os.PathLike[str]) -> tuple[PixelEncoder, dict[str, Any]]:
     """Load and verify the encoder artifact of a spec (see :func:`sb3_vpcpm.artifacts.load_encoder`).
 
@@ -304,7 +323,10 @@ def _check_repo_files(repo_id: str, revision: str | None, spec: str) -> str:
         raise ValueError(f"{spec}: the hub at {endpoint()} names the commit {info.sha!r}, not a 40-hex sha: refused.")
     for sibling in info.siblings or []:
         limit = MAX_DOWNLOAD_BYTES.get(sibling.rfilename)
-        if limit is not None and isinstance(sibling.size, int) and sibling.size > limit:
+        if limit is not None and not isinstance(sibling.size, int):
+            raise ValueError(f"{spec}: the hub at {endpoint()} gives no size for {sibling.rfilename}, so its download "
+                             "cannot be bounded: refused.")
+        if limit is not None and sibling.size > limit:
             raise ValueError(f"{spec}: {sibling.rfilename} is {sibling.size} bytes, more than the {limit} an "
                              "encoder artifact's may have: refused before downloading it.")
     files = sorted(sibling.rfilename for sibling in info.siblings or [])
@@ -359,11 +381,19 @@ def _verified_or_evicted(folder: Path, spec: str) -> str | None:
 
     A config that is valid JSON but not an encoder config raises: downloading again cannot fix it.
     """
+    config, problem = None, None
     try:
-        config = json.loads((folder / CONFIG_NAME).read_bytes())
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        problem = f"{spec}: {CONFIG_NAME} (commit {folder.name}) is not valid JSON ({exc})."
+        # the same file checks as a local artifact (regular files, links into the repo's blobs, bounded sizes)
+        raw = artifacts.artifact_file(folder, CONFIG_NAME, MAX_DOWNLOAD_BYTES[CONFIG_NAME]).read_bytes()
+        artifacts.artifact_file(folder, WEIGHTS_NAME, MAX_DOWNLOAD_BYTES[WEIGHTS_NAME])
+    except (OSError, ValueError) as exc:
+        problem = f"{spec} (commit {folder.name}): {exc}"
     else:
+        try:
+            config = json.loads(raw)
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            problem = f"{spec}: {CONFIG_NAME} (commit {folder.name}) is not valid JSON ({exc})."
+    if problem is None:
         validate_encoder_config(config, source=f"{spec} {CONFIG_NAME} (commit {folder.name})")
         digest = _sha256(folder / WEIGHTS_NAME)
         if digest == config["weights_sha256"]:

@@ -141,9 +141,17 @@ def plan(spec: dict[str, Any]) -> list[Job]:
     transfer = spec.get("transfer") or {}
     jobs: list[Job] = []
 
+    planned: dict[str, Job] = {}
+
     def job(stage: str, run_id: str, args: dict[str, Any], needs: tuple[str, ...] = ()) -> Job:
         made = Job(stage, run_id, {**(sections[stage].get("args") or {}), **args}, needs,
                    dict(sections[stage].get("resources") or {}))
+        if run_id in planned:  # the same run reached twice (a scratch run on a task that is also a transfer target)
+            if planned[run_id] != made:
+                raise ValueError(f"The spec plans {run_id} twice, as different jobs ({planned[run_id].args} and "
+                                 f"{made.args}); give its tasks and transfer targets distinct names.")
+            return made
+        planned[run_id] = made
         jobs.append(made)
         return made
 
@@ -163,9 +171,11 @@ def plan(spec: dict[str, Any]) -> list[Job]:
                 for objective in (objectives if init == "pretrained" else ["scratch"]):
                     name = objective if init == "pretrained" else "scratch"
                     source = f"encoders/{task}-{objective}" if init == "pretrained" else None
+                    transferred = target != task and source is not None
                     label = ("random (control)" if source is None and mode == "frozen" else name) + (
-                        "" if target == task or source is None else f" (from {task})")
-                    job("train", f"runs/{target}-{algo}-{name}-{mode}-s{seed}",
+                        f" (from {task})" if transferred else "")
+                    origin = f"-from-{task}" if transferred else ""
+                    job("train", f"runs/{target}-{algo}-{name}{origin}-{mode}-s{seed}",
                         {"task": target, "algo": algo, "encoder": source, "mode": mode, "seed": seed,
                          "label": f"{algo.upper()} {mode} {label}"}, () if source is None else (source,))
     return jobs

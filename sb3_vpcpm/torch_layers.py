@@ -13,6 +13,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import os
+import weakref
 from pathlib import Path
 from typing import Any
 
@@ -24,7 +25,7 @@ from torch import nn
 from sb3_vpcpm.artifacts import CONFIG_NAME, HUB_PREFIX, WEIGHTS_NAME, check_encoder_compatibility, load_encoder
 from sb3_vpcpm.augmentations import center_crop
 from sb3_vpcpm.encoder import PixelEncoder
-from sb3_vpcpm.hub import pin_spec, resolve_encoder_path
+from sb3_vpcpm.hub import local_encoder_path, pin_spec, resolve_encoder_path
 from sb3_vpcpm.precision import PRECISIONS, resolve_precision, run_encoder
 
 #: Output size of the paper's encoder.
@@ -36,8 +37,10 @@ class EncoderReference:
     ``hub:ORG/NAME@COMMIT`` spec, and the sha256 of its weights.
 
     This is what ``policy_kwargs`` carry instead of the artifact's config. A reference restored by
-    unpickling (SB3's ``load`` unpickles ``policy_kwargs`` from the model zip) is marked :attr:`from_saved_model`:
-    the saved state dict then holds the weights, and the extractor does not read the artifact.
+    unpickling (SB3's ``load`` unpickles ``policy_kwargs`` from the model zip; Ray and multiprocessing do the
+    same with kwargs sent to a worker) is marked :attr:`from_saved_model`: the extractor then reads the artifact
+    only where this machine has it (a folder, or a hub commit in the cache: no network call) with the same
+    sha256, and otherwise waits for a state dict (``SAC.load`` loads the saved one) and refuses to run before.
 
     :param source: artifact folder or pinned hub spec
     :param sha256: sha256 of the artifact's ``encoder.safetensors``
@@ -101,6 +104,29 @@ def _cached_artifact(folder: str, _version: tuple) -> tuple[dict[str, th.Tensor]
     return {k: v.detach().clone() for k, v in encoder.state_dict().items()}, config
 
 
+def _restored_weights(reference: EncoderReference) -> tuple[dict[str, th.Tensor] | None, dict[str, Any] | None]:
+    """The artifact of a restored reference where this machine has it, unchanged (same sha256); else Nones."""
+    folder = local_encoder_path(reference.source)
+    if folder is None:
+        return None, None
+    try:
+        weights, config = _read_artifact(folder)
+    except (OSError, ValueError):
+        return None, None
+    return (weights, config) if config["weights_sha256"] == reference.sha256 else (None, None)
+
+
+#: The encoders of the live FeatureCacheReplayBuffer(encoder=...) buffers of this process: a frozen extractor
+#: accepts cached features only with the weights and precision of one of them (see :meth:`VPCPMExtractor.forward`).
+_CACHING_ENCODERS: weakref.WeakSet[VPCPMExtractor] = weakref.WeakSet()
+
+
+def register_caching_encoder(extractor: VPCPMExtractor) -> None:
+    """Record that ``extractor`` fills a feature cache: frozen extractors with the same weights and precision
+    accept its 2-D cached features (``FeatureCacheReplayBuffer(encoder=...)`` calls this)."""
+    _CACHING_ENCODERS.add(extractor)
+
+
 def _parameters_to_buffers(module: nn.Module) -> None:
     """Re-register every parameter of ``module`` as a buffer of the same name (a frozen constant)."""
     for submodule in module.modules():
@@ -117,8 +143,9 @@ class VPCPMExtractor(BaseFeaturesExtractor):
 
     With an artifact, the weights are read and verified (sha256) here, in ``__init__``: right after
     ``SAC(...)``, every extractor's ``state_dict`` equals the artifact's. When SB3 rebuilds a saved agent
-    (``SAC.load``), the reference is marked as restored and the artifact is not read: the saved state dict
-    supplies the weights.
+    (``SAC.load``), the reference is marked as restored and the artifact is read only where it is on this
+    machine, unchanged; without it, the extractor refuses to run until a state dict is loaded (``SAC.load``
+    loads the saved one right away).
 
     :param observation_space: image observation space ``(C, H, W)``, uint8 (SB3 scales it to [0, 1])
     :param features_dim: output size (default: the artifact's, else 50, the paper's)
@@ -152,8 +179,11 @@ class VPCPMExtractor(BaseFeaturesExtractor):
                 f"VPCPMExtractor needs (C, H, W) image observations, got shape {obs_shape}; "
                 "use a pixel env such as sb3_vpcpm.make_dmc_env."
             )
-        weights, config = None, None
-        if encoder is not None and not (isinstance(encoder, EncoderReference) and encoder.from_saved_model):
+        weights, config, awaiting_weights = None, None, False
+        if isinstance(encoder, EncoderReference) and encoder.from_saved_model:
+            weights, config = _restored_weights(encoder)
+            awaiting_weights = weights is None
+        elif encoder is not None:
             reference, config = encoder_reference(encoder)
             if isinstance(encoder, EncoderReference) and encoder.sha256 != reference.sha256:
                 raise ValueError(
@@ -182,8 +212,10 @@ class VPCPMExtractor(BaseFeaturesExtractor):
             check_encoder_compatibility({"architecture": architecture}, observation_space)
         super().__init__(observation_space, architecture["features_dim"])
         self.encoder_reference = encoder
-        #: The artifact's config when its weights were read here (None for a random or restored encoder).
+        #: The artifact's config when its weights were read here (None for a random encoder, or a restored one
+        #: whose artifact this machine lacks).
         self.artifact_config = config
+        self._awaiting_weights = awaiting_weights
         self.freeze = freeze
         self.encoder = PixelEncoder(**architecture)
         if weights is not None:
@@ -193,7 +225,7 @@ class VPCPMExtractor(BaseFeaturesExtractor):
             raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
         self.precision = precision
         self._bf16: dict[th.device, bool] = {}  # precision resolved per device, once
-        self._weights_key: str | None = None
+        self._weights_key: tuple[tuple[tuple[int, int], ...], str] | None = None
         self.encoder.to(memory_format=th.channels_last)  # oneDNN's and cuDNN's fast layout for these convolutions
         if freeze:
             _parameters_to_buffers(self.encoder)
@@ -214,17 +246,20 @@ class VPCPMExtractor(BaseFeaturesExtractor):
     def _load_from_state_dict(self, *args: Any, **kwargs: Any) -> None:
         super()._load_from_state_dict(*args, **kwargs)
         self._weights_key = None  # new weights: the memo key is computed again
+        self._awaiting_weights = False
 
     def weights_key(self) -> str:
-        """A digest of the frozen weights: extractors with equal frozen weights (the actor's, the critic's and
-        the target critic's copies of one artifact) share encoded batches through :data:`_MEMO`."""
-        if self._weights_key is None:
+        """A digest of the encoder's weights: extractors with equal frozen weights (the actor's, the critic's and
+        the target critic's copies of one artifact) share encoded batches through :data:`_MEMO`. Computed again
+        whenever a weight tensor was replaced or changed in place (its storage or version counter moved)."""
+        stamp = tuple((t.data_ptr(), t._version) for t in self.encoder.state_dict(keep_vars=True).values())
+        if self._weights_key is None or self._weights_key[0] != stamp:
             digest = hashlib.sha1()
             for name, tensor in sorted(self.encoder.state_dict().items()):
                 digest.update(name.encode())
                 digest.update(tensor.detach().to("cpu").contiguous().numpy().tobytes())
-            self._weights_key = digest.hexdigest()
-        return self._weights_key
+            self._weights_key = (stamp, digest.hexdigest())
+        return self._weights_key[1]
 
     def encode(self, observations: th.Tensor) -> th.Tensor:
         """The encoder under the package's precision policy (:mod:`sb3_vpcpm.precision`): channels_last memory on
@@ -236,6 +271,12 @@ class VPCPMExtractor(BaseFeaturesExtractor):
         return run_encoder(self.encoder, observations, bf16)
 
     def forward(self, observations: th.Tensor) -> th.Tensor:
+        if self._awaiting_weights:
+            raise RuntimeError(
+                f"This extractor was rebuilt from pickled policy kwargs, and the encoder {self.encoder_reference} "
+                "is not on this machine with the same weights: load the saved agent's state dict "
+                "(SAC.load does), or rebuild the policy kwargs with vpcpm_policy_kwargs where the artifact is."
+            )
         if observations.dim() == 2:
             return self._cached(observations)
         observations = self.crop(observations)
@@ -255,6 +296,13 @@ class VPCPMExtractor(BaseFeaturesExtractor):
         if features.shape[1] != self.features_dim or not self.freeze:
             raise ValueError(f"VPCPMExtractor got {tuple(features.shape)} features: cached features need a frozen "
                              f"encoder with features_dim={features.shape[1]}.")
+        key = self.weights_key()
+        if not any(e.precision == self.precision and e.weights_key() == key for e in list(_CACHING_ENCODERS)):
+            raise ValueError(
+                "VPCPMExtractor got cached features, but no FeatureCacheReplayBuffer(encoder=...) of this process "
+                f"encodes with this policy's weights at precision={self.precision!r}: give the buffer the policy's "
+                "encoder (the same artifact, freeze=True) and the same precision."
+            )
         if features.abs().max() > 1.0 + 1e-3:
             raise ValueError("Cached features arrived unscaled: keep SB3's normalize_images=True (the default) with "
                              "FeatureCacheReplayBuffer(encoder=...).")
@@ -268,12 +316,14 @@ class _EncodedBatches:
     batches (obs and next obs), each time on a fresh ``preprocess_obs`` copy of them. With frozen weights the
     result only depends on the weights and the input, so an input equal to one seen last gives its features
     back: two encoder passes per update instead of five. A strided sample is compared first, so a miss costs a
-    few microseconds; a hit is confirmed with a full ``torch.equal``.
+    few microseconds; a hit is confirmed with a full ``torch.equal``. An input changed in place since it was
+    stored (its version counter moved) is dropped, and nothing computed under ``torch.inference_mode`` is kept
+    (such tensors cannot be saved for backward outside it).
     """
 
     def __init__(self, per_key: int = 2, keys: int = 4) -> None:
         self.per_key, self.keys = per_key, keys
-        self._entries: dict[tuple, list[tuple[th.Tensor, th.Tensor, th.Tensor]]] = {}
+        self._entries: dict[tuple, list[tuple[th.Tensor, int, th.Tensor, th.Tensor]]] = {}
 
     @staticmethod
     def _sample(observations: th.Tensor) -> th.Tensor:
@@ -282,17 +332,18 @@ class _EncodedBatches:
 
     def get(self, key: tuple, observations: th.Tensor) -> th.Tensor | None:
         sample = self._sample(observations)
-        for stored, stored_sample, features in self._entries.get(key, []):
-            if (stored.shape == observations.shape and stored.dtype == observations.dtype
+        for stored, version, stored_sample, features in self._entries.get(key, []):
+            if (stored._version == version and stored.shape == observations.shape
+                    and stored.dtype == observations.dtype
                     and th.equal(stored_sample, sample) and th.equal(stored, observations)):
                 return features
         return None
 
     def put(self, key: tuple, observations: th.Tensor, features: th.Tensor) -> None:
-        if len(observations) < 2:
+        if len(observations) < 2 or th.is_inference_mode_enabled():
             return  # acting: one observation at a time is never asked for twice
         entries = self._entries.pop(key, [])
-        entries.insert(0, (observations, self._sample(observations), features))
+        entries.insert(0, (observations, observations._version, self._sample(observations).clone(), features))
         self._entries[key] = entries[: self.per_key]
         while len(self._entries) > self.keys:
             self._entries.pop(next(iter(self._entries)))

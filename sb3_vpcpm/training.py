@@ -30,14 +30,16 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+import torch as th
 from stable_baselines3.common.callbacks import CallbackList
 from stable_baselines3.common.vec_env import VecCheckNan, VecEnv
 
-from sb3_vpcpm.agents import load_agent, save_agent
-from sb3_vpcpm.algorithms import RAD, DrQ, PixelSAC
+from sb3_vpcpm.agents import ALGO_CLASSES, agent_config, load_agent, save_agent
+from sb3_vpcpm.algorithms import PixelSAC, TrainingDivergedError
 from sb3_vpcpm.callbacks import CheckpointCallback, PaperEvalCallback, ProgressCallback
 from sb3_vpcpm.envs import PixelSpec, default_camera_id, make_dmc_vec_env, parse_task
-from sb3_vpcpm.fileio import atomic_write_bytes, atomic_write_text
+from sb3_vpcpm.fileio import atomic_write_bytes, atomic_write_text, recover_swapped, remove, write_leftovers
 from sb3_vpcpm.hub import read_encoder_config
 from sb3_vpcpm.precision import resolve_device
 from sb3_vpcpm.report import build_report
@@ -47,7 +49,6 @@ from sb3_vpcpm.version import __version__
 
 logger = logging.getLogger("sb3_vpcpm")
 
-ALGO_CLASSES: dict[str, type[PixelSAC]] = {"rad": RAD, "drq": DrQ}
 MODES = ("frozen", "finetune")
 RUN_FORMAT = "sb3_vpcpm-run"
 RUN_FILE = "run.json"
@@ -66,8 +67,23 @@ MAX_SEED = 2**32 - 10_001  # numpy seeds are < 2**32, and the eval env uses seed
 
 def save_checkpoint(model: PixelSAC, folder: str | os.PathLike[str]) -> None:
     """The model, its optimizers and the filled part of its replay buffer, without pickle
-    (:func:`sb3_vpcpm.agents.save_agent`): written next to ``folder``, fsynced, swapped in."""
+    (:func:`sb3_vpcpm.agents.save_agent`): written next to ``folder``, fsynced, swapped in. Weights that are not
+    finite are refused (:class:`~sb3_vpcpm.algorithms.TrainingDivergedError`), so the previous checkpoint stays
+    the last good state."""
+    _check_finite(model)
     save_agent(model, folder, optimizers=True, replay_buffer=True)
+
+
+def _check_finite(model: PixelSAC) -> None:
+    bad = [name for name, tensor in model.policy.state_dict().items()
+           if tensor.is_floating_point() and not th.isfinite(tensor).all()]
+    if bad:
+        raise TrainingDivergedError(
+            f"The weights {', '.join(bad[:3])}{' ...' if len(bad) > 3 else ''} are NaN/inf at update "
+            f"{model._n_updates} ({model.num_timesteps} agent steps), so they were not saved and the last checkpoint "
+            "is untouched: resume from it with a lower learning rate, or train with debug=True (--debug) to stop "
+            "at the first NaN/inf gradient."
+        )
 
 
 def encoder_label(spec: str | None) -> str:
@@ -110,18 +126,19 @@ def clear_run_folder(out: Path) -> None:
             f"{out} is not a run folder of sb3-vpcpm train (it has no {RUN_FILE} written by it), so --overwrite does "
             "not delete anything in it; choose another --out."
         )
-    for path in out.iterdir():
-        if path.name in RUN_OUTPUTS or (path.name.startswith(".") and ".tmp-" in path.name):
-            if path.is_dir() and not path.is_symlink():
-                shutil.rmtree(path)
-            else:
-                path.unlink()
+    for path in [*(out / name for name in RUN_OUTPUTS), *write_leftovers(out, RUN_OUTPUTS)]:
+        if path.exists() or path.is_symlink():
+            remove(path)
 
 
 def _check_resumable(out: Path, record: dict[str, Any], extend: bool) -> dict[str, Any]:
     """The recorded run, after checking that ``record`` asks for the same run (refusing a mismatch by name)."""
     if not is_run_folder(out):
         raise FileNotFoundError(f"--resume: {out} is not a run folder of sb3-vpcpm train.")
+    # A crash between swap_in's two renames left the last checkpoint aside: put it back (the rest of what
+    # interrupted writes left is deleted once the run is known to be this one).
+    if recover_swapped(out / CHECKPOINT_DIR):
+        logger.warning("%s: put back the checkpoint an interrupted save had set aside.", out / CHECKPOINT_DIR)
     saved = json.loads((out / RUN_FILE).read_text())
     differ = [key for key in RESUMED_KEYS if saved.get(key) != json.loads(json.dumps(record.get(key)))]
     if differ:
@@ -150,7 +167,10 @@ def _prepare_out(out: Path, resume: bool, overwrite: bool, record: dict[str, Any
     if resume:
         if not out.is_dir():
             raise FileNotFoundError(f"--resume: no run at {out}.")
-        return _check_resumable(out, record, extend)
+        saved = _check_resumable(out, record, extend)
+        for path in write_leftovers(out, RUN_OUTPUTS):
+            remove(path)
+        return saved
     if out.exists() and any(out.iterdir()):
         if not overwrite:
             raise FileExistsError(
@@ -201,8 +221,6 @@ def _new_model(algo: str, envs: _Envs, settings: AgentSettings, encoder: str | N
                out: Path, device: str, cache_features: bool, extra_algo: dict[str, Any],
                extra_policy: dict[str, Any], verbose: int) -> PixelSAC:
     extractor_kwargs = dict(extra_policy.pop("features_extractor_kwargs", {}))
-    if encoder is None and settings.augmentation == "crop":
-        extractor_kwargs.setdefault("image_size", settings.crop_size)
     policy_kwargs = vpcpm_policy_kwargs(encoder, freeze=mode == "frozen", features_extractor_kwargs=extractor_kwargs,
                                         **settings.policy_kwargs(), **extra_policy)
     return ALGO_CLASSES[algo](
@@ -212,8 +230,17 @@ def _new_model(algo: str, envs: _Envs, settings: AgentSettings, encoder: str | N
     )
 
 
+def resume_seed(seed: int | None, num_timesteps: int) -> int:
+    """The seed a run resumed after ``num_timesteps`` agent steps continues with: fixed by the checkpoint, and
+    unrelated to the seed the run started with."""
+    return int(np.random.SeedSequence([seed or 0, num_timesteps]).generate_state(1)[0] % (MAX_SEED + 1))
+
+
 def _resumed_model(envs: _Envs, out: Path, device: str) -> PixelSAC:
     model = load_agent(out / CHECKPOINT_DIR, envs.train, device=device, replay_buffer=True)
+    # load_agent seeded everything (RNGs, action space, env) with the run's seed, as at its start: a resumed run
+    # would replay the first episodes' initial states and draws. Seed from (seed, steps done) instead.
+    model.set_random_seed(resume_seed(model.seed, model.num_timesteps))
     model.tensorboard_log = str(out / "tb")
     logger.info("Resuming %s at %d agent steps", out, model.num_timesteps)
     return model
@@ -254,7 +281,8 @@ def _learn(model: PixelSAC, envs: _Envs, out: Path, env_steps: int, resuming: bo
     callbacks = [
         PaperEvalCallback(envs.eval, out / "eval.csv", eval_freq=eval_freq, n_eval_episodes=eval_episodes,
                           action_repeat=action_repeat, verbose=1),
-        CheckpointCallback(out / CHECKPOINT_DIR, checkpoint_every, action_repeat, save=save_checkpoint),
+        CheckpointCallback(out / CHECKPOINT_DIR, checkpoint_every, action_repeat, save=save_checkpoint,
+                           last=env_steps),
     ]
     if progress_bar:
         callbacks.append(ProgressCallback(env_steps, desc=f"train {task}", action_repeat=action_repeat))
@@ -280,6 +308,7 @@ def _finalize(model: PixelSAC, out: Path, wall: float, eval_freq: int, env_steps
               sb3_zip: bool) -> None:
     """The final agent (a pickle-free folder of its weights; an SB3 zip too with ``sb3_zip``), the checkpoint
     kept only with ``keep_buffer``, the report, and ``run.json`` with the wall time and the folder's size."""
+    _check_finite(model)
     save_agent(model, out / AGENT_DIR, optimizers=False, replay_buffer=False)
     if sb3_zip:
         atomic_write_bytes(out / SB3_ZIP, _sb3_zip(model))
@@ -399,6 +428,7 @@ def train_agent(
         else:
             model = _new_model(algo, envs, settings, encoder, mode, seed, out, device, cache_features,
                                dict(extra_algo, debug=debug), extra_policy, verbose)
+            agent_config(model)  # what the agent folder cannot hold fails now, not at the first checkpoint
             atomic_write_text(out / RUN_FILE, json.dumps(record, indent=2))
         model.debug = debug
         wall = _learn(model, envs, out, env_steps, saved is not None, eval_freq, eval_episodes, checkpoint_every,

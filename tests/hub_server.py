@@ -59,6 +59,8 @@ class FakeHub:
         self._connections: set[socket.socket] = set()
         #: commit -> the sha the model-info API claims for it (a hostile hub can lie)
         self.reported_sha: dict[str, str] = {}
+        #: file name -> the size the model-info API claims for it (None: no size at all)
+        self.reported_size: dict[str, int | None] = {}
         self._lock = threading.Lock()
         self._server: ThreadingHTTPServer | None = None
         self._thread: threading.Thread | None = None
@@ -238,7 +240,8 @@ class _Handler(BaseHTTPRequestHandler):
         files = self.fake.repos[repo_id]["commits"][commit]
         if kind == "revision":
             body = {"id": repo_id, "sha": self.fake.reported_sha.get(commit, commit), "private": False,
-                    "siblings": [{"rfilename": n, "size": len(data)} for n, data in files.items()]}
+                    "siblings": [{"rfilename": n, "size": self.fake.reported_size.get(n, len(data))}
+                                 for n, data in files.items()]}
         elif sub:
             return self._json([])  # repos here are flat: no sub-folders to list
         else:

@@ -249,3 +249,22 @@ def test_warns_when_the_agent_sees_other_pixels_than_its_encoder(tmp_path):
     messages = " ".join(str(w.message) for w in record)
     assert "image_size=28, the env has image_size=24" in messages
     assert "pretrained with random_crop views, this agent trains on random_shift views" in messages
+
+
+def test_rad_through_the_python_api_crops_and_refuses_crops_that_do_not_augment(env):
+    """RAD("RADSACPolicy", env) on larger renders: the random encoder sees the crops (no crash at the first
+    update); crops as large as the renders would not augment and are refused at construction."""
+    model = RAD("RADSACPolicy", env, crop_size=16, buffer_size=100, learning_starts=10, batch_size=4, seed=0,
+                policy_kwargs={"net_arch": [8], "features_extractor_kwargs": TINY_ENCODER})
+    assert model.critic.features_extractor.image_size == 16
+    model.learn(14)
+    assert model._n_updates > 0
+    with pytest.raises(ValueError, match="crop_size=24 is not below the 24-px observations"):
+        RAD("RADSACPolicy", env, crop_size=24, buffer_size=100)
+
+
+def test_an_explicit_extractor_precision_is_kept_or_conflicts(env):
+    model = _model(DrQ, env, extractor={"precision": "fp32"})
+    assert model.encoder_precision == "fp32" and model.critic.features_extractor.precision == "fp32"
+    with pytest.raises(ValueError, match="encoder_precision='bf16' but features_extractor_kwargs has precision"):
+        _model(DrQ, env, extractor={"precision": "fp32"}, encoder_precision="bf16")

@@ -19,11 +19,12 @@ import sys
 import warnings
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch as th
 from click.testing import CliRunner
 
-from sb3_vpcpm.agents import load_agent, read_agent_config
+from sb3_vpcpm.agents import load_agent, read_agent_config, save_agent
 from sb3_vpcpm.algorithms import PixelSAC, TrainingDivergedError
 from sb3_vpcpm.artifacts import CONFIG_NAME, WEIGHTS_NAME, load_encoder, save_encoder
 from sb3_vpcpm.cli import main
@@ -218,7 +219,7 @@ def test_kill_9_during_the_final_save_leaves_the_checkpoint_and_no_broken_file(t
     assert not (out / "agent").exists()
     assert all(p.stat().st_size > 0 for p in out.rglob("*") if p.is_file()), "no 0-byte file"
     model = load_agent(out / "checkpoint", replay_buffer=False)  # the last checkpoint is complete
-    assert model.num_timesteps == 20
+    assert model.num_timesteps == 10, "none at the last step: the run's end saves what it keeps"
     run(out, resume=True)  # and the run finishes from it
     assert (out / "agent" / "config.json").is_file()
 
@@ -284,6 +285,11 @@ def test_non_finite_weights_links_fifos_and_devices_are_refused(tmp_path):
         encoder.head[0].weight[0, 0] = float("nan")
     with pytest.raises(ValueError, match="NaN or infinite weights"):
         load_encoder(save_encoder(encoder, tmp_path / "nan"))
+    padded = _artifact(tmp_path / "padded")  # a valid header, then gigabytes (here 2 MiB) of trailing bytes
+    with open(padded / WEIGHTS_NAME, "ab") as file:
+        file.write(bytes(2 << 20))
+    with pytest.raises(ValueError, match=r"more than the .* an artifact's encoder\.safetensors may have"):
+        load_encoder(padded)
     outside = _artifact(tmp_path / "outside")
     linked = _artifact(tmp_path / "linked")
     (linked / WEIGHTS_NAME).unlink()
@@ -359,3 +365,82 @@ def test_learning_starts_beyond_the_run_warns(tmp_path):
         warnings.simplefilter("error", UserWarning)
         run(tmp_path / "ok")
 
+
+
+# ---------------------------------------------------------------------------------------------- 9. review faults
+def test_a_crash_inside_the_checkpoint_swap_loses_nothing(tmp_path):
+    """Killed between swap_in's two renames, the last checkpoint sits aside: resume puts it back, and every
+    leftover of an interrupted write is deleted (by resume and by --overwrite)."""
+    out = tmp_path / "run"
+    run(out, keep_buffer=True)
+    aside = out / ".checkpoint.old-deadbeef"
+    (out / "checkpoint").rename(aside)
+    (out / ".checkpoint.tmp-x1").mkdir()
+    (out / ".eval.csv.abc123.tmp").write_text("partial")
+    (out / ".unrelated").write_text("mine")
+    run(out, resume=True, extend=True, env_steps=240)
+    assert json.loads((out / "run.json").read_text())["resumes"] == [20], "resumed from the checkpoint put back"
+    assert sorted(p.name for p in out.iterdir() if p.name.startswith(".")) == [".unrelated"]
+    (out / ".agent.tmp-y2").mkdir()
+    (out / ".run.json.zz.tmp").write_text("partial")
+    run(out, overwrite=True)
+    assert sorted(p.name for p in out.iterdir() if p.name.startswith(".")) == [".unrelated"]
+
+
+def test_a_resumed_run_does_not_replay_its_first_episodes(tmp_path):
+    from sb3_vpcpm import training
+
+    out = tmp_path / "run"
+    run(out, keep_buffer=True)
+    record = json.loads((out / "run.json").read_text())
+    settings = training.AgentSettings.from_dict(record["settings"])
+    starts = []
+    for resumed in (False, True):
+        envs = training._make_envs("cartpole", "swingup", settings, "fast", 0, False)
+        try:
+            if resumed:
+                model = training._resumed_model(envs, out, "cpu")
+                assert model.seed == 0
+                starts.append(model.env.reset())
+            else:
+                envs.train.seed(0)
+                starts.append(envs.train.reset())
+        finally:
+            envs.close()
+    assert not np.array_equal(starts[0], starts[1])
+    assert training.resume_seed(0, 20) == training.resume_seed(0, 20) != training.resume_seed(0, 30)
+
+
+def test_the_final_agent_keeps_the_learned_temperature(tmp_path):
+    out = tmp_path / "run"
+    model = run(out)
+    learned = float(model.log_ent_coef.detach())
+    assert learned != pytest.approx(float(np.log(0.1)))
+    assert float(load_agent(out / "agent").log_ent_coef.detach()) == learned
+
+
+def test_unsaveable_models_fail_before_training(tmp_path):
+    with pytest.raises(TypeError, match="save_agent saves RAD and DrQ agents, got PixelSAC"):
+        save_agent(PixelSAC("RADSACPolicy", make_dmc_env("cartpole", "swingup", image_size=40,
+                                                         render_profile="fast"), crop_size=32, buffer_size=100),
+                   tmp_path / "agent")
+    overrides = {**TINY["policy_overrides"], "activation_fn": th.nn.ELU}
+    with pytest.raises(TypeError, match="cannot be saved in an agent folder"):
+        run(tmp_path / "run", policy_overrides=overrides)
+    assert not (tmp_path / "run" / "checkpoint").exists() and not (tmp_path / "run" / "eval.csv").exists()
+
+
+def test_non_finite_weights_are_never_checkpointed(tmp_path):
+    """A finite loss with an inf gradient can leave NaN weights before any loss shows it: the checkpoint then
+    refuses them and the previous one stays."""
+    from sb3_vpcpm.training import save_checkpoint
+
+    out = tmp_path / "run"
+    run(out, keep_buffer=True)
+    before = {p.name: p.read_bytes() for p in (out / "checkpoint").iterdir()}
+    model = load_agent(out / "checkpoint", replay_buffer=True)
+    with th.no_grad():
+        model.critic.q_networks[0][0].weight[0, 0] = float("inf")
+    with pytest.raises(TrainingDivergedError, match=r"are NaN/inf at update \d+ \(20 agent steps\)"):
+        save_checkpoint(model, out / "checkpoint")
+    assert {p.name: p.read_bytes() for p in (out / "checkpoint").iterdir()} == before

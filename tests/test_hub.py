@@ -213,6 +213,16 @@ def test_corrupted_cache_entry_is_downloaded_again(published, monkeypatch):
     assert not weights.exists()
 
 
+def test_oversized_or_unsized_files_are_refused_before_downloading(hub, tmp_path):
+    folder = make_artifact(tmp_path / "art")
+    hub.add_commit(REPO, files_of(folder))
+    for size, message in ((10**12, "is 1000000000000 bytes, more than the"), (None, "gives no size for")):
+        hub.reported_size[WEIGHTS_NAME] = size
+        with pytest.raises(ValueError, match=message):
+            load_encoder(f"hub:{REPO}@main")
+        assert not [r for r in hub.requests if "/resolve/" in r.path]
+
+
 def test_pickle_only_repo_is_refused_without_fetching(hub, tmp_path):
     hub.add_commit("org/pickled", {"pytorch_model.bin": b"\x80\x04fake pickle", "config.json": b"{}",
                                    "README.md": b"# pickled\n"})

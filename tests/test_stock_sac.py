@@ -91,3 +91,18 @@ def test_a_cached_buffer_refuses_unscaled_features(artifact):
     with pytest.raises(ValueError, match="normalize_images=True"):
         model.critic.features_extractor(features)
     assert model.critic.features_extractor(features / 255).shape == (4, 8)
+
+
+def test_a_cached_buffer_refuses_a_policy_with_other_weights(tmp_path):
+    """The buffer caches one encoder's features: a policy on another encoder (or precision) refuses them instead
+    of training its heads on features it never acts on."""
+    spec = dict(domain="cartpole", task="swingup", image_size=32, frame_stack=3, action_repeat=8, camera_id=0,
+                render_profile="fast")
+    a, b, c = (save_encoder(PixelEncoder((9, 32, 32), features_dim=8, n_filters=8, n_layers=2), tmp_path / name,
+                            {"pixel_spec": spec}) for name in "abc")
+    for policy_encoder, buffer_kwargs in ((a, {"encoder": b, "precision": "fp32"}),
+                                          (c, {"encoder": c, "precision": "bf16"})):
+        model = _sac(policy_encoder, FeatureCacheReplayBuffer, **buffer_kwargs)
+        model.learn(30)
+        with pytest.raises(ValueError, match="encodes with this policy's weights"):
+            model.train(gradient_steps=1, batch_size=8)

@@ -102,6 +102,24 @@ def test_table2_plans_the_papers_grid():
     assert all(job.needs == (job.args["encoder"],) for job in pretrained)
 
 
+def test_a_task_that_is_also_a_transfer_target_plans_each_run_once():
+    spec = check_spec({"tasks": ["cartpole-swingup", "cartpole-balance"],
+                       "transfer": {"cartpole-swingup": ["cartpole-swingup", "cartpole-balance"]},
+                       "train": {"grid": {"algo": ["rad"], "encoder": ["scratch", "pretrained"], "mode": ["finetune"],
+                                          "seed": [0]}}})
+    train = {job.run_id: job for job in plan(spec) if job.stage == "train"}
+    assert sorted(train) == [
+        "runs/cartpole-balance-rad-scratch-finetune-s0",
+        "runs/cartpole-balance-rad-vpcpm-finetune-s0",
+        "runs/cartpole-balance-rad-vpcpm-from-cartpole-swingup-finetune-s0",
+        "runs/cartpole-swingup-rad-scratch-finetune-s0",
+        "runs/cartpole-swingup-rad-vpcpm-finetune-s0",
+    ]
+    assert train["runs/cartpole-balance-rad-vpcpm-from-cartpole-swingup-finetune-s0"].args["encoder"] == \
+        "encoders/cartpole-swingup-vpcpm"
+    assert train["runs/cartpole-balance-rad-vpcpm-finetune-s0"].args["encoder"] == "encoders/cartpole-balance-vpcpm"
+
+
 def test_bad_specs_are_refused_naming_the_key():
     with pytest.raises(ValueError, match="unknown keys"):
         check_spec({"tasks": ["cartpole-swingup"], "trian": {}})

@@ -147,18 +147,37 @@ def test_extractor_holds_the_artifact_weights_from_construction(artifact, monkey
     th.testing.assert_close(extractor(x), encoder(center_crop(x, 40)), atol=1e-6, rtol=1e-5)
 
 
-def test_an_unpickled_reference_builds_without_the_artifact(artifact):
-    """SB3's load unpickles policy_kwargs: the restored reference builds the extractor without reading the
-    artifact (the saved state dict brings the weights), a copy of a fresh one does not."""
+def test_unpickled_kwargs_hold_the_artifact_weights(artifact):
+    """Policy kwargs sent through pickle (a Ray or multiprocessing worker, SB3's load) still build the artifact's
+    encoder where the artifact is; a copy of a fresh reference stays fresh."""
     encoder, path = artifact
     kwargs = vpcpm_policy_kwargs(path)["features_extractor_kwargs"]
     reference = kwargs["encoder"]
     assert not reference.from_saved_model and copy.deepcopy(reference) is reference
     restored = pickle.loads(pickle.dumps(kwargs))
     assert restored["encoder"].from_saved_model and restored["encoder"] == reference
+    built = VPCPMExtractor(_box(), **restored)
+    _assert_same(_encoder_tensors(built.encoder), _encoder_tensors(encoder))
+
+
+def test_unpickled_kwargs_without_the_artifact_wait_for_a_state_dict(artifact):
+    """Without the artifact (deleted, another machine, changed) the extractor builds, refuses to run with its
+    random weights, and runs once a state dict (SAC.load's) is loaded."""
+    encoder, path = artifact
+    kwargs = vpcpm_policy_kwargs(path, features_extractor_kwargs={"precision": "fp32"})["features_extractor_kwargs"]
+    restored = pickle.loads(pickle.dumps(kwargs))
+    saved = VPCPMExtractor(_box(), **kwargs).state_dict()
+    _make_artifact(path, seed=1)  # changed: not these weights
+    changed = VPCPMExtractor(_box(), **pickle.loads(pickle.dumps(kwargs)))
     shutil.rmtree(path)
     built = VPCPMExtractor(_box(), **restored)
     assert built.encoder.image_size == 40
+    x = th.rand(2, 9, 48, 48)
+    for extractor in (built, changed):
+        with pytest.raises(RuntimeError, match="rebuilt from pickled policy kwargs"):
+            extractor(x)
+        extractor.load_state_dict(saved)
+        th.testing.assert_close(extractor(x), encoder(center_crop(x, 40)), atol=1e-6, rtol=1e-5)
     with pytest.raises(FileNotFoundError, match="No encoder artifact"):
         VPCPMExtractor(_box(), **kwargs)
 
@@ -342,3 +361,27 @@ def test_frozen_extractors_encode_each_batch_once(artifact, monkeypatch):
     random = VPCPMExtractor(_box(), image_size=40, freeze=True)  # other weights: never the artifact's features
     random(obs)
     assert calls == [8, 8, 8, 8]
+
+
+def test_the_memo_never_returns_stale_features(artifact):
+    """An input changed in place, weights changed in place, and features computed under inference mode are
+    never served from the memo."""
+    _, path = artifact
+    kwargs = vpcpm_policy_kwargs(path, freeze=True, features_extractor_kwargs={"precision": "fp32"})
+    extractor = VPCPMExtractor(_box(), **kwargs["features_extractor_kwargs"])
+    x = th.rand(8, 9, 48, 48)
+    first = extractor(x)
+    x.copy_(th.rand(8, 9, 48, 48))
+    th.testing.assert_close(extractor(x), extractor.encoder(center_crop(x, 40)), atol=1e-6, rtol=1e-5)
+    assert not th.allclose(extractor(x), first)
+    other = _make_artifact(path.parent / "other", seed=3)[0]
+    before = extractor(x)
+    extractor.encoder.load_state_dict(other.state_dict())  # in place, below the extractor
+    th.testing.assert_close(extractor(x), other(center_crop(x, 40)), atol=1e-6, rtol=1e-5)
+    assert not th.allclose(extractor(x), before)
+    y = th.rand(8, 9, 48, 48)
+    with th.inference_mode():
+        extractor(y)
+    head = th.nn.Linear(extractor.features_dim, 1)
+    head(extractor(y)).sum().backward()  # an inference tensor here could not be saved for backward
+    assert head.weight.grad is not None
