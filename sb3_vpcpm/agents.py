@@ -223,6 +223,7 @@ def load_agent(path: str | os.PathLike[str], env: Any = None, *, device: str = "
     model._setup_model()
     model.policy.load_state_dict(tensors_from_file(folder / POLICY_NAME, "sb3_vpcpm.agent.policy",
                                                    sha[POLICY_NAME]), strict=True)
+    tensors: dict[str, th.Tensor] = {}
     if optimizers and OPTIMIZERS_NAME in sha:
         tensors = tensors_from_file(folder / OPTIMIZERS_NAME, "sb3_vpcpm.agent.optimizers", sha[OPTIMIZERS_NAME])
         for name, optimizer in (("actor", model.actor.optimizer), ("critic", model.critic.optimizer),
@@ -232,6 +233,9 @@ def load_agent(path: str | os.PathLike[str], env: Any = None, *, device: str = "
     if model.log_ent_coef is not None and config.get("log_ent_coef") is not None:
         with th.no_grad():
             model.log_ent_coef.fill_(float(config["log_ent_coef"]))
+    elif model.log_ent_coef is not None and "log_ent_coef" in tensors:  # older folders kept it with the optimizers
+        with th.no_grad():
+            model.log_ent_coef.copy_(tensors["log_ent_coef"])
     if replay_buffer:
         if BUFFER_NAME not in sha:
             raise FileNotFoundError(f"{folder} holds no {BUFFER_NAME} to resume training from.")

@@ -161,19 +161,6 @@ class PixelSAC(SAC):
         elif extractor_kwargs.get("precision", encoder_precision) != encoder_precision:
             raise ValueError(f"encoder_precision={encoder_precision!r} but features_extractor_kwargs has precision="
                              f"{extractor_kwargs['precision']!r}; give one of them.")
-        obs_size = None if env is None else env.observation_space.shape[-1]
-        if settings.augmentation == "crop":
-            if obs_size is not None and settings.crop_size >= obs_size:
-                raise ValueError(
-                    f"crop_size={settings.crop_size} is not below the {obs_size}-px observations, so RAD's random "
-                    f"crops would not augment: render larger images (the paper renders {settings.crop_size + 16} "
-                    "for 84-px crops: make_dmc_env(..., image_size=100)), lower crop_size, or use "
-                    "augmentation='shift' (DrQ)."
-                )
-            if policy_kwargs.get("features_extractor_class", VPCPMExtractor) is VPCPMExtractor and \
-                    extractor_kwargs.get("encoder") is None:
-                extractor_kwargs.setdefault("image_size", settings.crop_size)  # a random encoder sees the crops
-                policy_kwargs["features_extractor_kwargs"] = extractor_kwargs
         self.encoder_precision = encoder_precision
         self.head_precision = head_precision
         self.cache_features = cache_features
@@ -209,6 +196,10 @@ class PixelSAC(SAC):
         )
 
     def _setup_model(self) -> None:
+        # Here, not in __init__: SB3's load restores the settings and policy kwargs just before this, and the
+        # observation space is channels-first by now (VecTransposeImage).
+        if self.augmentation == "crop":
+            self._check_crop()
         super()._setup_model()
         if not isinstance(self.policy, RADSACPolicy):
             raise TypeError(
@@ -230,6 +221,21 @@ class PixelSAC(SAC):
                 raise ValueError("cache_features=True needs a frozen encoder: pass "
                                  "policy_kwargs=vpcpm_policy_kwargs(..., freeze=True), or cache_features=False.")
             self._attach_cache()
+
+    def _check_crop(self) -> None:
+        """Refuse crops that cannot augment; let a random VPCPM encoder see the crops (its image size)."""
+        obs_size = self.observation_space.shape[-1]
+        if self.crop_size >= obs_size:
+            raise ValueError(
+                f"crop_size={self.crop_size} is not below the {obs_size}-px observations, so RAD's random crops "
+                "would not augment: render larger images than the crops (the paper renders 100 px for 84-px crops: "
+                "make_dmc_env(..., image_size=100)), lower crop_size, or use augmentation='shift' (DrQ)."
+            )
+        extractor_kwargs = dict(self.policy_kwargs.get("features_extractor_kwargs") or {})
+        if self.policy_kwargs.get("features_extractor_class", VPCPMExtractor) is VPCPMExtractor and \
+                extractor_kwargs.get("encoder") is None and "image_size" not in extractor_kwargs:
+            self.policy_kwargs = {**self.policy_kwargs,
+                                  "features_extractor_kwargs": {**extractor_kwargs, "image_size": self.crop_size}}
 
     def _check_encoder_fit(self) -> list[str]:
         """Warn when a pretrained encoder was trained on other pixels than this agent sees: another render

@@ -12,8 +12,9 @@ import os
 import shutil
 import tempfile
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 #: Suffix of temporary files: loaders never count a file that ends with it.
 TEMP_SUFFIX = ".tmp"
@@ -118,20 +119,20 @@ def swap_in(staging: str | os.PathLike[str], path: str | os.PathLike[str]) -> No
     shutil.rmtree(aside, ignore_errors=True)
 
 
-def _swapped_aside(path: Path) -> list[Path]:
-    return sorted(path.parent.glob(f".{path.name}.old-*"), key=lambda p: p.stat().st_mtime_ns, reverse=True)
-
-
-def recover_swapped(path: str | os.PathLike[str]) -> bool:
+def recover_swapped(path: str | os.PathLike[str], rank: Callable[[Path], Any]) -> bool:
     """Put back the folder :func:`swap_in` had set aside, where a crash came between its two renames (``path``
-    missing, ``.NAME.old-*`` next to it); True if one was put back."""
+    missing, ``.NAME.old-*`` next to it); True if one was put back.
+
+    :param rank: of a set-aside folder, a sortable rank (the highest is put back), or None where it is not usable
+        (a half-deleted leftover of an earlier swap)
+    """
     path = Path(path)
     if path.exists():
         return False
-    aside = _swapped_aside(path)
-    if not aside:
+    ranked = [(r, p) for p in path.parent.glob(f".{path.name}.old-*") if (r := rank(p)) is not None]
+    if not ranked:
         return False
-    os.rename(aside[0], path)
+    os.rename(max(ranked, key=lambda item: item[0])[1], path)
     fsync_dir(path.parent)
     return True
 

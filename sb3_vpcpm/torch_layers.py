@@ -215,17 +215,19 @@ class VPCPMExtractor(BaseFeaturesExtractor):
         #: The artifact's config when its weights were read here (None for a random encoder, or a restored one
         #: whose artifact this machine lacks).
         self.artifact_config = config
-        self._awaiting_weights = awaiting_weights
         self.freeze = freeze
+        self._weights_key: tuple[tuple[tuple[int, int], ...], str] | None = None
         self.encoder = PixelEncoder(**architecture)
         if weights is not None:
             self.encoder.load_state_dict(weights, strict=True)
+        self._awaiting_weights = awaiting_weights
+        # Any state dict load that brings the encoder's weights (the policy's, the extractor's or the encoder's own)
+        self.encoder.register_load_state_dict_pre_hook(self._weights_arrive)
         self.image_size = self.encoder.image_size
         if precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
         self.precision = precision
         self._bf16: dict[th.device, bool] = {}  # precision resolved per device, once
-        self._weights_key: tuple[tuple[tuple[int, int], ...], str] | None = None
         self.encoder.to(memory_format=th.channels_last)  # oneDNN's and cuDNN's fast layout for these convolutions
         if freeze:
             _parameters_to_buffers(self.encoder)
@@ -243,10 +245,11 @@ class VPCPMExtractor(BaseFeaturesExtractor):
             return observations
         return center_crop(observations, self.image_size)
 
-    def _load_from_state_dict(self, *args: Any, **kwargs: Any) -> None:
-        super()._load_from_state_dict(*args, **kwargs)
-        self._weights_key = None  # new weights: the memo key is computed again
-        self._awaiting_weights = False
+    def _weights_arrive(self, module: nn.Module, state_dict: dict[str, Any], prefix: str, *args: Any) -> None:
+        """Load pre-hook of the encoder: a state dict with its weights ends the wait of a restored extractor."""
+        if any(key.startswith(prefix) for key in state_dict):
+            self._weights_key = None
+            self._awaiting_weights = False
 
     def weights_key(self) -> str:
         """A digest of the encoder's weights: extractors with equal frozen weights (the actor's, the critic's and

@@ -35,7 +35,7 @@ import torch as th
 from stable_baselines3.common.callbacks import CallbackList
 from stable_baselines3.common.vec_env import VecCheckNan, VecEnv
 
-from sb3_vpcpm.agents import ALGO_CLASSES, agent_config, load_agent, save_agent
+from sb3_vpcpm.agents import ALGO_CLASSES, agent_config, load_agent, read_agent_config, save_agent
 from sb3_vpcpm.algorithms import PixelSAC, TrainingDivergedError
 from sb3_vpcpm.callbacks import CheckpointCallback, PaperEvalCallback, ProgressCallback
 from sb3_vpcpm.envs import PixelSpec, default_camera_id, make_dmc_vec_env, parse_task
@@ -131,13 +131,24 @@ def clear_run_folder(out: Path) -> None:
             remove(path)
 
 
+def _checkpoint_steps(folder: Path) -> int | None:
+    """Agent steps of a complete checkpoint folder, None for anything else."""
+    try:
+        config = read_agent_config(folder)
+        if all((folder / name).is_file() for name in config["files"]):
+            return int(config["counters"]["num_timesteps"])
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
+    return None
+
+
 def _check_resumable(out: Path, record: dict[str, Any], extend: bool) -> dict[str, Any]:
     """The recorded run, after checking that ``record`` asks for the same run (refusing a mismatch by name)."""
     if not is_run_folder(out):
         raise FileNotFoundError(f"--resume: {out} is not a run folder of sb3-vpcpm train.")
-    # A crash between swap_in's two renames left the last checkpoint aside: put it back (the rest of what
-    # interrupted writes left is deleted once the run is known to be this one).
-    if recover_swapped(out / CHECKPOINT_DIR):
+    # A crash between swap_in's two renames left the last checkpoint aside: put back the most advanced complete one
+    # (the rest of what interrupted writes left is deleted once the run is known to be this one).
+    if recover_swapped(out / CHECKPOINT_DIR, _checkpoint_steps):
         logger.warning("%s: put back the checkpoint an interrupted save had set aside.", out / CHECKPOINT_DIR)
     saved = json.loads((out / RUN_FILE).read_text())
     differ = [key for key in RESUMED_KEYS if saved.get(key) != json.loads(json.dumps(record.get(key)))]

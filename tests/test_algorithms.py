@@ -1,3 +1,4 @@
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
@@ -268,3 +269,27 @@ def test_an_explicit_extractor_precision_is_kept_or_conflicts(env):
     assert model.encoder_precision == "fp32" and model.critic.features_extractor.precision == "fp32"
     with pytest.raises(ValueError, match="encoder_precision='bf16' but features_extractor_kwargs has precision"):
         _model(DrQ, env, extractor={"precision": "fp32"}, encoder_precision="bf16")
+
+
+def test_sb3_load_keeps_a_small_crop_and_channels_last_envs_are_transposed_first(env, tmp_path):
+    """SB3's load restores crop_size before the crop check; a (H, W, C) env is checked once transposed."""
+    model = RAD("RADSACPolicy", env, crop_size=16, buffer_size=100, learning_starts=10, batch_size=4, seed=0,
+                policy_kwargs={"net_arch": [8], "features_extractor_kwargs": TINY_ENCODER})
+    model.learn(12)
+    model.save(tmp_path / "rad.zip")
+    loaded = RAD.load(tmp_path / "rad.zip", env=env)
+    assert loaded.crop_size == 16 and loaded.critic.features_extractor.image_size == 16
+    loaded.learn(4, reset_num_timesteps=False)
+
+    class ChannelsLast(gym.ObservationWrapper):
+        def __init__(self, inner):
+            super().__init__(inner)
+            c, h, w = inner.observation_space.shape
+            self.observation_space = gym.spaces.Box(0, 255, (h, w, c), np.uint8)
+
+        def observation(self, observation):
+            return np.transpose(observation, (1, 2, 0))
+
+    hwc = RAD("RADSACPolicy", ChannelsLast(env), crop_size=16, buffer_size=100, learning_starts=10, batch_size=4,
+              policy_kwargs={"net_arch": [8], "features_extractor_kwargs": TINY_ENCODER})
+    assert hwc.observation_space.shape == (9, 24, 24)

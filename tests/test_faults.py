@@ -375,6 +375,9 @@ def test_a_crash_inside_the_checkpoint_swap_loses_nothing(tmp_path):
     run(out, keep_buffer=True)
     aside = out / ".checkpoint.old-deadbeef"
     (out / "checkpoint").rename(aside)
+    half_deleted = out / ".checkpoint.old-0badf00d"  # an earlier swap's leftover, newer but incomplete
+    half_deleted.mkdir()
+    (half_deleted / "config.json").write_text((aside / "config.json").read_text())
     (out / ".checkpoint.tmp-x1").mkdir()
     (out / ".eval.csv.abc123.tmp").write_text("partial")
     (out / ".unrelated").write_text("mine")

@@ -176,8 +176,16 @@ def test_unpickled_kwargs_without_the_artifact_wait_for_a_state_dict(artifact):
     for extractor in (built, changed):
         with pytest.raises(RuntimeError, match="rebuilt from pickled policy kwargs"):
             extractor(x)
+        holder = th.nn.ModuleDict({"extractor": extractor, "head": th.nn.Linear(extractor.features_dim, 1)})
+        holder.load_state_dict({"head.weight": th.zeros(1, extractor.features_dim), "head.bias": th.zeros(1)},
+                               strict=False)  # the heads only (set_parameters(exact_match=False)): still waiting
+        with pytest.raises(RuntimeError, match="rebuilt from pickled policy kwargs"):
+            extractor(x)
         extractor.load_state_dict(saved)
         th.testing.assert_close(extractor(x), encoder(center_crop(x, 40)), atol=1e-6, rtol=1e-5)
+    direct = VPCPMExtractor(_box(), **restored)
+    direct.encoder.load_state_dict(encoder.state_dict())  # into the encoder itself: the weights arrived too
+    th.testing.assert_close(direct(x), encoder(center_crop(x, 40)), atol=1e-6, rtol=1e-5)
     with pytest.raises(FileNotFoundError, match="No encoder artifact"):
         VPCPMExtractor(_box(), **kwargs)
 
