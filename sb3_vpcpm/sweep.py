@@ -41,6 +41,8 @@ from pathlib import Path
 from typing import Any
 
 STAGES = ("collect", "pretrain", "probe", "train")
+#: Job arguments that name another job's output (relative to the sweep's root): a job waits for each of them.
+UPSTREAM_ARGS = ("data", "encoder")
 #: Keys of a spec.
 SPEC_KEYS = {"name", "root", "tasks", "objectives", "transfer", *STAGES}
 STAGE_KEYS = {"resources", "args", "grid"}
@@ -143,7 +145,9 @@ def plan(spec: dict[str, Any]) -> list[Job]:
 
     planned: dict[str, Job] = {}
 
-    def job(stage: str, run_id: str, args: dict[str, Any], needs: tuple[str, ...] = ()) -> Job:
+    def job(stage: str, run_id: str, args: dict[str, Any]) -> Job:
+        # A job waits for every job whose output it reads (a probe for its encoder and its dataset).
+        needs = tuple(args[key] for key in UPSTREAM_ARGS if args.get(key) is not None)
         made = Job(stage, run_id, {**(sections[stage].get("args") or {}), **args}, needs,
                    dict(sections[stage].get("resources") or {}))
         if run_id in planned:  # the same run reached twice (a scratch run on a task that is also a transfer target)
@@ -160,10 +164,8 @@ def plan(spec: dict[str, Any]) -> list[Job]:
         if pretrained:
             data = job("collect", f"data/{task}", {"task": task})
             for objective in objectives:
-                encoder = job("pretrain", f"encoders/{task}-{objective}", {"objective": objective, "data": data.run_id},
-                              (data.run_id,))
-                job("probe", f"probes/{task}-{objective}.json", {"encoder": encoder.run_id, "data": data.run_id},
-                    (encoder.run_id,))
+                encoder = job("pretrain", f"encoders/{task}-{objective}", {"objective": objective, "data": data.run_id})
+                job("probe", f"probes/{task}-{objective}.json", {"encoder": encoder.run_id, "data": data.run_id})
         combos = dict.fromkeys(combo for grid in grids for combo in itertools.product(
             grid["algo"], grid["encoder"], grid["mode"], grid["seed"]))
         for target in transfer.get(task, [task]):
@@ -177,7 +179,7 @@ def plan(spec: dict[str, Any]) -> list[Job]:
                     origin = f"-from-{task}" if transferred else ""
                     job("train", f"runs/{target}-{algo}-{name}{origin}-{mode}-s{seed}",
                         {"task": target, "algo": algo, "encoder": source, "mode": mode, "seed": seed,
-                         "label": f"{algo.upper()} {mode} {label}"}, () if source is None else (source,))
+                         "label": f"{algo.upper()} {mode} {label}"})
     return jobs
 
 

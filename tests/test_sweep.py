@@ -91,6 +91,10 @@ def test_the_shipped_specs_plan(path):
     assert len(ids) == len(set(ids)) and jobs
     for job in jobs:  # every upstream job is planned before the jobs that wait for it
         assert all(ids.index(need) < ids.index(job.run_id) for need in job.needs), job.run_id
+        # and a job waits for every output it reads: a probe whose encoder is already there (so its pretrain
+        # job is skipped) once started while its dataset was still being collected
+        reads = {job.args[key] for key in ("data", "encoder") if job.args.get(key) is not None}
+        assert reads == set(job.needs), job.run_id
 
 
 def test_table2_plans_the_papers_grid():
