@@ -144,12 +144,16 @@ def plan(spec: dict[str, Any]) -> list[Job]:
     jobs: list[Job] = []
 
     planned: dict[str, Job] = {}
+    collect_args = sections["collect"].get("args") or {}
 
     def job(stage: str, run_id: str, args: dict[str, Any]) -> Job:
         # A job waits for every job whose output it reads (a probe for its encoder and its dataset).
         needs = tuple(args[key] for key in UPSTREAM_ARGS if args.get(key) is not None)
-        made = Job(stage, run_id, {**(sections[stage].get("args") or {}), **args}, needs,
-                   dict(sections[stage].get("resources") or {}))
+        merged = {**(sections[stage].get("args") or {}), **args}
+        if stage == "train" and "render_profile" in collect_args:
+            # every arm renders like the pretraining data (a scratch run would otherwise render train's default)
+            merged.setdefault("render_profile", collect_args["render_profile"])
+        made = Job(stage, run_id, merged, needs, dict(sections[stage].get("resources") or {}))
         if run_id in planned:  # the same run reached twice (a scratch run on a task that is also a transfer target)
             if planned[run_id] != made:
                 raise ValueError(f"The spec plans {run_id} twice, as different jobs ({planned[run_id].args} and "

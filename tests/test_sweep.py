@@ -97,6 +97,16 @@ def test_the_shipped_specs_plan(path):
         assert reads == set(job.needs), job.run_id
 
 
+@pytest.mark.parametrize(("name", "profile"), [("table2", "paper"), ("table2-cpu", "fast"), ("table3-cpu", "fast")])
+def test_every_arm_renders_like_the_pretraining_data(name, profile):
+    # the scratch arm once rendered train's default profile while the pretrained arm rendered its encoder's
+    train = [job for job in plan(load_spec(SPECS / f"{name}.yaml")) if job.stage == "train"]
+    assert {job.args["render_profile"] for job in train} == {profile}
+    spec = load_spec(SPECS / f"{name}.yaml")
+    spec["train"]["args"] = {**spec["train"].get("args", {}), "render_profile": "paper"}
+    assert {job.args["render_profile"] for job in plan(spec) if job.stage == "train"} == {"paper"}  # train's own wins
+
+
 def test_table2_plans_the_papers_grid():
     jobs = plan(load_spec(SPECS / "table2.yaml"))
     train = [job for job in jobs if job.stage == "train"]
