@@ -189,7 +189,8 @@ def plan(spec: dict[str, Any]) -> list[Job]:
 
 # ---------------------------------------------------------------------------------------------- one job
 def pid_file(root: Path, job: Job) -> Path:
-    """Where a running train job records its worker's process id (for tests and for whoever must stop one)."""
+    """Where a running job records its worker's process id (the live table's "running"; for whoever must stop
+    one)."""
     return root / ".workers" / (job.run_id.replace("/", "--") + ".pid")
 
 
@@ -219,6 +220,8 @@ def run_job(job: Job, root: str, threads: int, device: str, *upstream: Any) -> d
     if is_done(job, root_path):
         return {"run_id": job.run_id, "status": "skipped"}
     out.parent.mkdir(parents=True, exist_ok=True)
+    pid_file(root_path, job).parent.mkdir(parents=True, exist_ok=True)
+    pid_file(root_path, job).write_text(str(os.getpid()))
     start = time.perf_counter()
     args = dict(job.args)
     if job.stage == "collect":
@@ -248,8 +251,6 @@ def run_job(job: Job, root: str, threads: int, device: str, *upstream: Any) -> d
         resume = (out / CHECKPOINT_DIR / "config.json").is_file()
         # A run killed before its first checkpoint starts again (only what the run wrote is deleted).
         overwrite = not resume and is_run_folder(out)
-        pid_file(root_path, job).parent.mkdir(parents=True, exist_ok=True)
-        pid_file(root_path, job).write_text(str(os.getpid()))
         train_agent(out=out, resume=resume, overwrite=overwrite, device=device, progress_bar=False,
                     torch_threads=max(1, threads), **args)
     return {"run_id": job.run_id, "status": "done", "seconds": time.perf_counter() - start}
@@ -277,6 +278,8 @@ def run_sweep(spec: dict[str, Any], root: str | os.PathLike[str] | None = None, 
         ray.init(address=address, include_dashboard=False, log_to_driver=False)
     remote = ray.remote(run_job)
     jobs = plan(spec)
+    for job in jobs:  # what an earlier start left: a job is running once its worker writes its file again
+        pid_file(root, job).unlink(missing_ok=True)
     status = {job.run_id: "pending" for job in jobs}
     refs: dict[str, Any] = {}
     stage_of: dict[Any, Job] = {}
@@ -313,7 +316,7 @@ def run_sweep(spec: dict[str, Any], root: str | os.PathLike[str] | None = None, 
 
 
 def _started(job: Job, root: Path) -> bool:
-    return (root / job.run_id).exists() or (root / job.run_id).with_name(Path(job.run_id).name + ".train").exists()
+    return pid_file(root, job).is_file()
 
 
 def _cause(exc: BaseException) -> str:

@@ -15,7 +15,7 @@ import pytest
 ray = pytest.importorskip("ray")
 
 from sb3_vpcpm.callbacks import read_eval_csv  # noqa: E402
-from sb3_vpcpm.sweep import check_spec, load_spec, pid_file, plan, run_sweep  # noqa: E402
+from sb3_vpcpm.sweep import check_spec, load_spec, pid_file, plan, run_job, run_sweep  # noqa: E402
 
 SPECS = Path(__file__).resolve().parents[1] / "sweeps"
 TRAIN_ARGS = {"env_steps": 160, "eval_freq": 10_000, "eval_episodes": 1, "render_profile": "fast",
@@ -141,3 +141,20 @@ def test_bad_specs_are_refused_naming_the_key():
         check_spec({"tasks": ["cartpole-swingup"], "train": {"resources": {"cpus": 1}}})
     with pytest.raises(ValueError, match="'scratch' or 'pretrained'"):
         check_spec({"tasks": ["cartpole-swingup"], "train": {"grid": {"encoder": ["random"]}}})
+
+
+def test_every_stage_marks_itself_running_before_its_work(tmp_path, monkeypatch):
+    # A probe writes its output only at the end: the live table once showed it pending while it ran.
+    import sb3_vpcpm.pretraining.probe as probe_module
+
+    job = next(job for job in plan(tiny_spec()) if job.stage == "probe")
+    seen = []
+
+    def fake_probe(encoder, data, **kwargs):
+        seen.append(pid_file(tmp_path, job).read_text())
+        raise RuntimeError("stop here")
+
+    monkeypatch.setattr(probe_module, "probe_encoder", fake_probe)
+    with pytest.raises(RuntimeError, match="stop here"):
+        run_job(job, str(tmp_path), 1, "cpu")
+    assert seen == [str(os.getpid())]
