@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -29,14 +30,25 @@ from safetensors.numpy import load as load_numpy
 from safetensors.numpy import save as save_numpy
 from stable_baselines3.common.torch_layers import NatureCNN
 
+from sb3_vpcpm import hub
+from sb3_vpcpm.agent_format import (
+    AGENT_FORMAT,
+    BUFFER_NAME,
+    CONFIG_NAME,
+    FORMAT_VERSION,
+    MODEL_CARD_NAME,
+    OPTIMIZERS_NAME,
+    POLICY_NAME,
+    parse_agent_config,
+)
 from sb3_vpcpm.algorithms import RAD, DrQ, PixelSAC
+from sb3_vpcpm.artifacts import HUB_PREFIX
 from sb3_vpcpm.fileio import fsync_tree, fsync_write, staging_dir, swap_in
 from sb3_vpcpm.serialization import (
     box_from_json,
     box_to_json,
     load_optimizer_state,
     optimizer_state,
-    parse_versioned_json,
     sha256_file,
     tensors_from_file,
     tensors_to_bytes,
@@ -45,12 +57,6 @@ from sb3_vpcpm.settings import AgentSettings
 from sb3_vpcpm.torch_layers import EncoderReference, VPCPMExtractor
 from sb3_vpcpm.version import __version__
 
-AGENT_FORMAT = "sb3_vpcpm-agent"
-FORMAT_VERSION = 1
-CONFIG_NAME = "config.json"
-POLICY_NAME = "policy.safetensors"
-OPTIMIZERS_NAME = "optimizers.safetensors"
-BUFFER_NAME = "replay_buffer.safetensors"
 ALGO_CLASSES: dict[str, type[PixelSAC]] = {"rad": RAD, "drq": DrQ}
 #: The only classes a config may name.
 _CLASSES: dict[str, type] = {"VPCPMExtractor": VPCPMExtractor, "NatureCNN": NatureCNN, "Adam": th.optim.Adam,
@@ -139,7 +145,8 @@ def agent_config(model: PixelSAC) -> dict[str, Any]:
 
 
 def save_agent(model: PixelSAC, path: str | os.PathLike[str], *, optimizers: bool = True,
-               replay_buffer: bool = False, metadata: dict[str, Any] | None = None) -> Path:
+               replay_buffer: bool = False, metadata: dict[str, Any] | None = None,
+               files: dict[str, bytes] | None = None, card: Callable[[dict[str, Any]], str] | None = None) -> Path:
     """Write ``model`` as an agent folder (see the module docstring): built next to ``path``, fsynced, swapped
     in, so a crash leaves the previous folder intact.
 
@@ -148,25 +155,34 @@ def save_agent(model: PixelSAC, path: str | os.PathLike[str], *, optimizers: boo
     :param optimizers: also save the optimizers' states (to continue training exactly)
     :param replay_buffer: also save the filled part of the replay buffer (checkpoints)
     :param metadata: JSON-serialisable extra keys of ``config.json`` (e.g. evaluation results)
+    :param files: more files to write in the folder (name -> bytes; e.g. a learning curve), listed with their
+        sha256 like the weights
+    :param card: renders the folder's ``README.md`` from its final ``config.json``
     :return: the folder
     """
     path = Path(path)
     if path.exists() and not (path / CONFIG_NAME).is_file() and any(path.iterdir()):
         raise FileExistsError(f"{path} exists and is not an agent folder, so it is not replaced; choose another path.")
     config = {**agent_config(model), **(metadata or {})}
-    files: dict[str, bytes] = {POLICY_NAME: tensors_to_bytes(model.policy.state_dict(), "sb3_vpcpm.agent.policy")}
+    reserved = {CONFIG_NAME, MODEL_CARD_NAME, POLICY_NAME, OPTIMIZERS_NAME, BUFFER_NAME} & set(files or {})
+    if reserved or any("/" in name or name.startswith(".") for name in files or {}):
+        raise ValueError(f"files may not name {sorted(reserved) or 'paths or hidden files'}: save_agent writes "
+                         "those itself; pass plain file names.")
+    contents = {POLICY_NAME: tensors_to_bytes(model.policy.state_dict(), "sb3_vpcpm.agent.policy"), **(files or {})}
     if optimizers:
         tensors, config["optimizers"] = _tensors(model)
-        files[OPTIMIZERS_NAME] = tensors_to_bytes(tensors, "sb3_vpcpm.agent.optimizers")
+        contents[OPTIMIZERS_NAME] = tensors_to_bytes(tensors, "sb3_vpcpm.agent.optimizers")
     staging = staging_dir(path)
     try:
-        for name, data in files.items():
+        for name, data in contents.items():
             fsync_write(staging / name, data)
         if replay_buffer:
             arrays = model.replay_buffer.state_arrays()
             fsync_write(staging / BUFFER_NAME, save_numpy(arrays, metadata={"format": "sb3_vpcpm.agent.buffer"}))
         config["files"] = {p.name: sha256_file(p) for p in sorted(staging.iterdir())}
         fsync_write(staging / CONFIG_NAME, (json.dumps(config, indent=2, allow_nan=False) + "\n").encode())
+        if card is not None:
+            fsync_write(staging / MODEL_CARD_NAME, card(config).encode())
         fsync_tree(staging)
         swap_in(staging, path)
     except BaseException:
@@ -180,12 +196,9 @@ def read_agent_config(path: str | os.PathLike[str]) -> dict[str, Any]:
     config_path = Path(path) / CONFIG_NAME
     if not config_path.is_file():
         raise FileNotFoundError(f"{config_path} is missing: {path} is not an agent folder (save_agent writes one).")
-    config = parse_versioned_json(config_path.read_bytes(), config_path, AGENT_FORMAT, FORMAT_VERSION,
-                                  "save the agent again with save_agent")
+    config = parse_agent_config(config_path.read_bytes(), config_path)
     if config.get("algo") not in ALGO_CLASSES:
         raise ValueError(f"{config_path}: algo must be one of {sorted(ALGO_CLASSES)}, got {config.get('algo')!r}.")
-    if not isinstance(config.get("files"), dict) or POLICY_NAME not in config["files"]:
-        raise ValueError(f"{config_path} lists no {POLICY_NAME} with its sha256.")
     return config
 
 
@@ -193,14 +206,15 @@ def load_agent(path: str | os.PathLike[str], env: Any = None, *, device: str = "
                optimizers: bool = True, replay_buffer: bool = False) -> PixelSAC:
     """Rebuild the ``RAD`` / ``DrQ`` of an agent folder, without unpickling anything.
 
-    :param path: the agent folder
+    :param path: the agent folder, or ``"hub:ORG/NAME@REVISION"`` (downloaded into the Hugging Face cache and
+        verified, see :func:`sb3_vpcpm.hub.resolve`)
     :param env: env to continue training on (its spaces must be the saved ones); None for acting only
     :param device: torch device
     :param optimizers: restore the optimizers' states when saved
     :param replay_buffer: restore the replay buffer (it must have been saved)
     :return: the model, ``num_timesteps`` and update counters as saved
     """
-    folder = Path(path)
+    folder = hub.resolve(path, kind="agent") if os.fspath(path).startswith(HUB_PREFIX) else Path(path)
     config = read_agent_config(folder)
     sha = config["files"]
     observation_space = box_from_json(config["observation_space"], "observation_space")

@@ -1,10 +1,11 @@
-"""Model cards of encoder artifacts: the one place a ``README.md`` card is written.
+"""Model cards of encoder artifacts and shared agents: the one place a ``README.md`` card is written.
 
 A card is a rendering of the artifact's ``config.json`` and nothing else, so it can always be rebuilt:
 ``sb3-vpcpm pretrain`` writes it with the artifact, ``sb3-vpcpm probe --write-card`` rebuilds it after
 recording the probe in the config, ``sb3-vpcpm push`` renders it again for the hub (with the hub spec in
 its usage lines), and ``scripts/model_card.py`` for the shipped encoders. The sections, in order, are
-:data:`SECTIONS`; a section whose data the config lacks is left out.
+:data:`SECTIONS`; a section whose data the config lacks is left out. An agent's card (:func:`agent_card_text`,
+written by ``sb3-vpcpm export`` and ``push``) has the sections of :data:`AGENT_SECTIONS`.
 """
 
 from __future__ import annotations
@@ -14,8 +15,9 @@ import math
 from collections.abc import Callable, Mapping
 from typing import Any
 
-from huggingface_hub import ModelCard, ModelCardData
+from huggingface_hub import EvalResult, ModelCard, ModelCardData
 
+from sb3_vpcpm import agent_format
 from sb3_vpcpm.artifacts import CONFIG_NAME, HUB_PREFIX, WEIGHTS_NAME
 from sb3_vpcpm.envs import default_action_repeat, default_camera_id
 
@@ -142,6 +144,130 @@ SECTIONS: tuple[tuple[str, Callable[[Mapping[str, Any], str], str]], ...] = (
     ("probe", _probe),
     ("metrics", _metrics),
     ("files", _files),
+)
+
+
+# ---------------------------------------------------------------------------------------------- agent cards
+def agent_card_text(config: Mapping[str, Any], source: str) -> str:
+    """The ``README.md`` of a shared agent folder: hub metadata (with the evaluation as a model-index
+    result), then :data:`AGENT_SECTIONS` in order.
+
+    :param config: the agent's ``config.json`` (``sb3-vpcpm export`` writes one)
+    :param source: what its usage lines load, e.g. ``"models/agents/NAME"`` or ``"hub:ORG/NAME@main"``
+    """
+    body = "\n\n".join(text.strip() for _, render in AGENT_SECTIONS if (text := render(config, source)))
+    evaluation = config.get("evaluation") if isinstance(config.get("evaluation"), Mapping) else {}
+    results = None
+    if isinstance(evaluation.get("mean"), (int, float)) and task_name(config):
+        results = [EvalResult(task_type="reinforcement-learning", task_name="reinforcement-learning",
+                              dataset_type=f"dm_control/{task_name(config)}", dataset_name=task_name(config),
+                              metric_type="mean_reward",
+                              metric_value=f"{evaluation['mean']:.2f} +/- {evaluation.get('std', 0.0):.2f}")]
+    data = ModelCardData(library_name=LIBRARY_NAME, license="mit", pipeline_tag="reinforcement-learning",
+                         tags=[*BASE_TAGS[:-1], "deep-reinforcement-learning", str(config.get("algo")),
+                               *_task_tags(config)],
+                         model_name=agent_title(config) if results else None, eval_results=results)
+    return str(ModelCard(f"---\n{data.to_yaml()}\n---\n\n{body}\n"))
+
+
+def agent_title(config: Mapping[str, Any]) -> str:
+    """``RAD on cartpole-swingup, VPCPM encoder frozen``."""
+    encoder = config.get("encoder") if isinstance(config.get("encoder"), Mapping) else {}
+    return (f"{str(config.get('algo', 'agent')).upper().replace('DRQ', 'DrQ')} on {task_name(config) or 'pixels'}, "
+            f"{encoder.get('label') or 'scratch'} encoder {config.get('mode', '')}".strip())
+
+
+def _agent_summary(config: Mapping[str, Any], source: str) -> str:
+    settings = config.get("settings") if isinstance(config.get("settings"), Mapping) else {}
+    training = config.get("training") if isinstance(config.get("training"), Mapping) else {}
+    encoder = config.get("encoder") if isinstance(config.get("encoder"), Mapping) else {}
+    spec = pixel_spec(config)
+    rows = [("Task", task_name(config) or "unknown"),
+            ("Algorithm", f"{str(config.get('algo')).upper().replace('DRQ', 'DrQ')} (SAC from pixels), "
+                          f"batch {settings.get('batch_size')}, heads {settings.get('net_arch')}, "
+                          f"lr {settings.get('learning_rate')}"),
+            ("Encoder", f"{encoder.get('label') or 'scratch'}, {config.get('mode')}"
+                        + (f" (weights sha256 `{str(encoder['weights_sha256'])[:16]}...`)"
+                           if encoder.get("weights_sha256") else ""))]
+    if spec:
+        rows.append(("Pixels", ", ".join(f"{key} {spec[key]}" for key in
+                                         ("image_size", "frame_stack", "action_repeat", "camera_id", "render_profile")
+                                         if key in spec)))
+    steps = training.get("env_steps")
+    rows.append(("Training", f"{_thousands(steps)} environment steps, seed {training.get('seed')}"
+                 + (f", {training['wall_time_s'] / 60:.0f} min wall time" if isinstance(
+                     training.get("wall_time_s"), (int, float)) else "")
+                 + (f" on {training['device']}" if training.get("device") else "")))
+    rows.append(("License", "MIT"))
+    return (
+        f"# {agent_title(config)}\n\n"
+        "A Stable-Baselines3 agent trained from pixels on DeepMind Control with "
+        "[sb3-vpcpm](https://pypi.org/project/sb3-vpcpm/). Its files are safetensors and JSON: loading it "
+        "unpickles nothing.\n\n"
+        "| | |\n|---|---|\n" + "\n".join(f"| {label} | {str(value).replace('|', chr(92) + '|')} |"
+                                       for label, value in rows)
+    )
+
+
+def _agent_results(config: Mapping[str, Any], source: str) -> str:
+    evaluation = config.get("evaluation") if isinstance(config.get("evaluation"), Mapping) else {}
+    curve = config.get("curve") if isinstance(config.get("curve"), list) else []
+    parts = []
+    if isinstance(evaluation.get("mean"), (int, float)):
+        returns = ", ".join(f"{r:.1f}" for r in evaluation.get("returns", []))
+        parts.append(
+            f"**{evaluation['mean']:.1f} ± {evaluation.get('std', 0.0):.1f}** over {evaluation.get('episodes')} "
+            f"episodes: deterministic actions (the mean of the policy), one env seeded with "
+            f"{evaluation.get('env_seed')}, its episodes one after another (returns {returns}).")
+    if curve:
+        rows = [f"| {_thousands(row['env_steps'])} | {row['mean']:.1f} ± {row['std']:.1f} | {row.get('episodes')} |"
+                for row in curve]
+        parts.append("Evaluations during training (deterministic, an env seeded with the training seed + 10000):"
+                     "\n\n| environment steps | return | episodes |\n|---:|---:|---:|\n" + "\n".join(rows))
+    files = config.get("files") if isinstance(config.get("files"), Mapping) else {}
+    if agent_format.CURVES_NAME in files:
+        parts.append(f"![learning curve]({agent_format.CURVES_NAME})")
+    if agent_format.EPISODE_NAME in files:
+        parts.append(f"![one evaluation episode]({agent_format.EPISODE_NAME})")
+    return "## Results\n\n" + "\n\n".join(parts) if parts else ""
+
+
+def _agent_use(config: Mapping[str, Any], source: str) -> str:
+    sac = "RAD" if config.get("algo") == "rad" else "DrQ"
+    return (
+        "## Use it\n\n"
+        "```python\n"
+        "from sb3_vpcpm import load_agent, make_dmc_env\n\n"
+        f'model = load_agent("{source}")  # a ready {sac}, no pickle\n'
+        f"env = {env_call(config)}\n"
+        "obs, _ = env.reset(seed=0)\n"
+        "action, _ = model.predict(obs, deterministic=True)\n"
+        "```\n\n"
+        f"`sb3-vpcpm evaluate {source} --episodes 10 --video episode.gif` measures it again and writes a GIF. "
+        f"`load_agent(..., env=env)` continues training (the critics are included; the optimizer states and the "
+        "replay buffer are not)."
+        + (f"\n\nPin a commit for reproducible runs: `{source.rsplit('@', 1)[0]}@<commit sha>`; every file is "
+           f"checked against the sha256 in `{CONFIG_NAME}`, and once cached, `HF_HUB_OFFLINE=1` works."
+           if source.startswith(HUB_PREFIX) else "")
+    )
+
+
+def _agent_files(config: Mapping[str, Any], source: str) -> str:
+    files = config.get("files") if isinstance(config.get("files"), Mapping) else {}
+    what = {agent_format.POLICY_NAME: "the policy's state dict: actor, critics, target critics, encoder",
+            agent_format.CURVES_NAME: "the learning curve", agent_format.EPISODE_NAME: "one evaluation episode"}
+    rows = [f"- `{name}`: {what.get(name, 'a file')}, sha256 `{digest}`" for name, digest in sorted(files.items())]
+    return ("## Files\n\n" + "\n".join(rows) + f"\n- `{CONFIG_NAME}`: algorithm, effective settings, policy kwargs, "
+            "spaces, pixel spec, encoder, training and evaluation records; this card is rendered from it\n\n"
+            "## License\n\nMIT")
+
+
+#: The sections of an agent's card, in order.
+AGENT_SECTIONS: tuple[tuple[str, Callable[[Mapping[str, Any], str], str]], ...] = (
+    ("summary", _agent_summary),
+    ("results", _agent_results),
+    ("use", _agent_use),
+    ("files", _agent_files),
 )
 
 

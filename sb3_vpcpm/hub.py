@@ -1,14 +1,16 @@
-"""Encoder specs and the Hugging Face hub: ``hub:ORG/NAME@REVISION`` specs, push and download.
+"""Encoder and agent specs and the Hugging Face hub: ``hub:ORG/NAME@REVISION`` specs, push and download.
 
 An *encoder spec* is a local artifact folder or ``"hub:ORG/NAME@REVISION"``. :func:`resolve_encoder_path`
 turns either into a local folder, and :func:`load_encoder` / :func:`read_encoder_config` (``sb3_vpcpm.load_encoder``)
-accept either; the local format itself is :mod:`sb3_vpcpm.artifacts`. Downloads go into the standard Hugging
-Face cache (``HF_HOME`` / ``HF_HUB_CACHE``), through ``huggingface_hub`` only:
+accept either; the local format itself is :mod:`sb3_vpcpm.artifacts`. Agents (:mod:`sb3_vpcpm.agent_format`)
+go the same way: :func:`push_agent` publishes one and ``sb3_vpcpm.load_agent("hub:...")`` loads it. Downloads go
+into the standard Hugging Face cache (``HF_HOME`` / ``HF_HUB_CACHE``), through ``huggingface_hub`` only:
 
-- only ``encoder.safetensors``, ``config.json`` and ``README.md`` are ever fetched; a repo that holds only
-  pickled weights is refused before anything is downloaded;
-- ``encoder.safetensors`` is checked against the sha256 recorded in ``config.json``; a mismatch removes
-  the file from the cache and the encoder is not used;
+- only the files of the repo's kind are ever fetched (an encoder's ``encoder.safetensors``, ``config.json`` and
+  ``README.md``; an agent's :data:`~sb3_vpcpm.agent_format.SHARED_FILES`), each of a bounded size; a repo
+  that holds only pickled weights is refused before anything is downloaded;
+- the weights (and an agent's every file) are checked against the sha256 recorded in ``config.json``; a
+  mismatch removes the files from the cache and the artifact is not used;
 - a full 40-hex commit pins the artifact (a warm cache then needs no network at all); a branch or tag
   is resolved to a commit, which is logged;
 - ``HF_HUB_OFFLINE=1`` works from a warm cache, and says what to run when the cache is cold.
@@ -23,6 +25,7 @@ import os
 import re
 import shutil
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -35,7 +38,7 @@ from huggingface_hub.errors import (
 )
 from huggingface_hub.utils import HFValidationError, validate_repo_id
 
-from sb3_vpcpm import artifacts
+from sb3_vpcpm import agent_format, artifacts
 from sb3_vpcpm.artifacts import (
     CONFIG_NAME,
     HUB_PREFIX,
@@ -45,7 +48,7 @@ from sb3_vpcpm.artifacts import (
     WEIGHTS_NAME,
     validate_encoder_config,
 )
-from sb3_vpcpm.cards import LIBRARY_NAME, card_text, objective_name, task_name
+from sb3_vpcpm.cards import LIBRARY_NAME, agent_card_text, card_text, objective_name, task_name
 from sb3_vpcpm.encoder import PixelEncoder
 from sb3_vpcpm.fileio import atomic_write_text
 from sb3_vpcpm.fileio import swap_in as _swap_in
@@ -64,6 +67,33 @@ _REVISION_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._/-]*")
 #: small, the weights at most an encoder of MAX_PARAMETERS float32 values.
 MAX_DOWNLOAD_BYTES = {CONFIG_NAME: MAX_CONFIG_BYTES, MODEL_CARD_NAME: 1 << 20,
                       WEIGHTS_NAME: 4 * MAX_PARAMETERS + (1 << 20)}
+
+
+@dataclass(frozen=True)
+class ArtifactKind:
+    """What the hub code needs to know of one kind of artifact."""
+
+    name: str
+    #: the file that makes a repo this kind (its weights)
+    weights: str
+    #: every file ever downloaded
+    files: tuple[str, ...]
+    #: their largest sizes
+    max_bytes: dict[str, int]
+    #: how a user loads one (for messages)
+    loader: str
+
+
+ENCODER = ArtifactKind("encoder", WEIGHTS_NAME, ARTIFACT_FILES, MAX_DOWNLOAD_BYTES, "vpcpm_policy_kwargs(...)")
+AGENT = ArtifactKind("agent", agent_format.POLICY_NAME, agent_format.SHARED_FILES, agent_format.MAX_BYTES,
+                     "load_agent(...)")
+KINDS = {kind.name: kind for kind in (ENCODER, AGENT)}
+
+
+def _kind(name: str | None) -> ArtifactKind | None:
+    if name is not None and name not in KINDS:
+        raise ValueError(f"kind must be one of {sorted(KINDS)} or None, got {name!r}.")
+    return None if name is None else KINDS[name]
 
 
 def parse_hub_spec(spec: str | os.PathLike[str]) -> tuple[str, str | None]:
@@ -118,8 +148,8 @@ def local_encoder_path(spec: str | os.PathLike[str]) -> Path | None:
         repo_id, revision = parse_hub_spec(spec)
         if not is_pinned(revision):
             return None
-        cached = _cached_snapshot(repo_id, revision)
-        return cached if cached is not None and _verified_or_evicted(cached, spec) is None else None
+        cached = _cached_snapshot(repo_id, revision, ENCODER)
+        return cached if cached is not None and _verified_or_evicted(cached, spec, ENCODER) is None else None
     except (OSError, ValueError):
         return None
 
@@ -144,35 +174,37 @@ def pin_spec(spec: str, folder: str | os.PathLike[str]) -> str:
     return f"{HUB_PREFIX}{repo_id}@{Path(folder).name}"
 
 
-def resolve(spec: str | os.PathLike[str]) -> Path:
-    """Local folder of a hub encoder artifact, downloaded into the Hugging Face cache if needed.
+def resolve(spec: str | os.PathLike[str], kind: str | None = "encoder") -> Path:
+    """Local folder of a hub artifact, downloaded into the Hugging Face cache if needed.
 
     A pinned spec found complete and verified in the cache makes no network call; a branch or tag makes
     one metadata call (the repo's file list), then downloads what the cache lacks. With ``HF_HUB_OFFLINE=1``
     only the cache is used.
 
     :param spec: ``"hub:ORG/NAME@REVISION"``
-    :return: the snapshot folder in the cache (holds ``encoder.safetensors`` and ``config.json``)
-    :raises ValueError: malformed spec, unknown repo or revision, a repo that is not an encoder artifact
+    :param kind: ``"encoder"``, ``"agent"``, or None for whichever the repo holds (:func:`artifact_kind` tells)
+    :return: the snapshot folder in the cache (holds the weights and ``config.json``)
+    :raises ValueError: malformed spec, unknown repo or revision, a repo that is not an artifact of that kind
         or holds only pickled weights, a sha256 mismatch
     :raises FileNotFoundError: offline with a cold cache
     :raises ConnectionError: the hub (``HF_ENDPOINT``) cannot be reached or the download broke off
     """
     spec = os.fspath(spec)
     repo_id, revision = parse_hub_spec(spec)
+    wanted = _kind(kind)
     offline = bool(constants.HF_HUB_OFFLINE)
     if offline or is_pinned(revision):
-        cached = _cached_snapshot(repo_id, revision)
-        if cached is not None and _verified_or_evicted(cached, spec) is None:
+        cached, found = _cached_any(repo_id, revision, wanted, spec)
+        if cached is not None and _verified_or_evicted(cached, spec, found) is None:
             return cached
         if offline:
             raise _offline_error(spec, repo_id, revision, evicted=cached is not None)
     try:
-        commit = _check_repo_files(repo_id, revision, spec)
+        commit, found = _check_repo_files(repo_id, revision, spec, wanted)
     except ConnectionError:
         # Like huggingface_hub itself: an unreachable hub falls back to what the cache has for a branch.
-        cached = None if is_pinned(revision) else _cached_snapshot(repo_id, revision)
-        if cached is None or _verified_or_evicted(cached, spec) is not None:
+        cached, found = (None, None) if is_pinned(revision) else _cached_any(repo_id, revision, wanted, spec)
+        if cached is None or _verified_or_evicted(cached, spec, found) is not None:
             raise
         logger.warning("%s: the hub at %s is unreachable; using the cached commit %s.", spec, endpoint(), cached.name)
         return cached
@@ -181,10 +213,10 @@ def resolve(spec: str | os.PathLike[str]) -> Path:
     # config disagrees with its own weights fails both times.
     for _ in range(2):
         # Pinned to the commit checked above: the files land in snapshots/<commit>, whatever else the hub says.
-        folder = _download_snapshot(repo_id, commit, spec)
+        folder = _download_snapshot(repo_id, commit, spec, found)
         if folder.name != commit:
             raise ValueError(f"{spec}: the hub at {endpoint()} served commit {folder.name!r} for {commit}: refused.")
-        problem = _verified_or_evicted(folder, spec)
+        problem = _verified_or_evicted(folder, spec, found)
         if problem is None:
             if not is_pinned(revision):  # what huggingface_hub records for a branch, written from validated names
                 refs = folder.parent.parent / "refs" / (revision or constants.DEFAULT_REVISION)
@@ -198,6 +230,21 @@ def resolve(spec: str | os.PathLike[str]) -> Path:
     )
 
 
+def artifact_kind(spec: str | os.PathLike[str]) -> str:
+    """``"encoder"`` or ``"agent"``: what a hub spec (resolved as by :func:`resolve`) or a local folder holds."""
+    spec = os.fspath(spec)
+    folder = resolve(spec, kind=None) if spec.startswith(HUB_PREFIX) else Path(spec)
+    return _local_kind(folder)
+
+
+def _local_kind(folder: Path) -> str:
+    for kind in (AGENT, ENCODER):
+        if (folder / kind.weights).is_file():
+            return kind.name
+    raise FileNotFoundError(f"{folder} is neither an encoder artifact ({WEIGHTS_NAME}) nor an agent folder "
+                            f"({AGENT.weights}).")
+
+
 def download_encoder(spec: str | os.PathLike[str], out: str | os.PathLike[str], *, overwrite: bool = False) -> Path:
     """Download a hub encoder artifact and copy its files into a folder of your own.
 
@@ -206,7 +253,21 @@ def download_encoder(spec: str | os.PathLike[str], out: str | os.PathLike[str], 
     :param overwrite: replace an existing artifact folder at ``out``
     :return: the folder
     """
-    return _download_to(spec, out, overwrite=overwrite)[0]
+    return download(spec, out, overwrite=overwrite, kind="encoder")
+
+
+def download(spec: str | os.PathLike[str], out: str | os.PathLike[str], *, overwrite: bool = False,
+             kind: str | None = None) -> Path:
+    """Download a hub artifact (an encoder or an agent) and copy its files into a folder of your own; the copy
+    is verified like the cache.
+
+    :param spec: ``"hub:ORG/NAME@REVISION"``
+    :param out: destination folder; it must not exist or be empty, unless ``overwrite``
+    :param overwrite: replace an existing artifact folder at ``out``
+    :param kind: ``"encoder"``, ``"agent"`` or None (whichever the repo holds)
+    :return: the folder
+    """
+    return _download_to(spec, out, overwrite=overwrite, kind=kind)[0]
 
 
 def push_encoder(
@@ -251,6 +312,70 @@ def push_encoder(
         CommitOperationAdd(path_in_repo=MODEL_CARD_NAME, path_or_fileobj=card.encode()),
     ]
     message = commit_message or f"Upload sb3-vpcpm encoder ({objective_name(config)}, {task_name(config) or 'pixels'})"
+    sha = _commit(repo_id, operations, message, revision=revision, private=private, token=token, api=api)
+    logger.info("Pushed %s to %s: commit %s", folder, repo_id, sha)
+    return sha
+
+
+def push_agent(
+    path: str | os.PathLike[str],
+    repo_id: str,
+    *,
+    revision: str | None = None,
+    private: bool = False,
+    commit_message: str | None = None,
+    token: str | None = None,
+    api: HfApi | None = None,
+) -> str:
+    """Upload a shared agent folder (``sb3-vpcpm export`` writes one) to the hub with a generated model card.
+
+    Every file its ``config.json`` lists is checked against its sha256 first; a folder that holds more than a
+    shared agent does (optimizer states, a replay buffer: a training checkpoint) is refused. One commit uploads
+    the listed files, ``config.json`` and ``README.md``, the card rendered from ``config.json`` by
+    :func:`sb3_vpcpm.cards.agent_card_text` with the hub spec in its usage lines.
+
+    :param path: local agent folder
+    :param repo_id: ``ORG/NAME`` (created if missing)
+    :param revision: branch to commit to (created from ``main`` if missing); default ``main``
+    :param private: create the repo private (an existing repo keeps its visibility)
+    :param commit_message: default ``"Upload sb3-vpcpm agent (<algo>, <task>)"``
+    :param token: hub token with write access; default the saved login or ``HF_TOKEN``
+    :param api: the ``HfApi`` to use (default ``HfApi(token=token)``)
+    :return: the commit sha; load it pinned with ``load_agent("hub:<repo_id>@<sha>")``
+    """
+    if os.fspath(path).startswith(HUB_PREFIX):
+        raise ValueError(f"push_agent uploads a local agent folder, got the hub spec {os.fspath(path)!r}.")
+    parse_hub_spec(f"{HUB_PREFIX}{repo_id}")
+    if revision is not None and (is_pinned(revision) or not revision.strip()):
+        raise ValueError(f"revision must be a branch name to commit to, got {revision!r}.")
+    folder = Path(path)
+    config_bytes = agent_format.agent_file(folder, CONFIG_NAME).read_bytes()
+    config = agent_format.parse_agent_config(config_bytes, folder / CONFIG_NAME)
+    extra = sorted(set(config["files"]) - set(AGENT.files))
+    if extra:
+        raise ValueError(f"{folder} holds {', '.join(extra)} besides a shared agent's files (a training checkpoint?): "
+                         "write a shareable folder with `sb3-vpcpm export RUN --out DIR` and push that.")
+    if "pixel_spec" not in config:
+        raise ValueError(f"{folder / CONFIG_NAME} records no pixel_spec, so nobody could build its env: write the "
+                         "folder with `sb3-vpcpm export RUN --out DIR` and push that.")
+    contents = {name: agent_format.agent_file(folder, name).read_bytes() for name in sorted(config["files"])}
+    for name, data in contents.items():
+        if hashlib.sha256(data).hexdigest() != config["files"][name]:
+            raise ValueError(f"{folder / name} does not match the sha256 its {CONFIG_NAME} records: the folder is "
+                             "damaged or changed while it was being pushed.")
+    card = agent_card_text(config, f"{HUB_PREFIX}{repo_id}@{revision or constants.DEFAULT_REVISION}")
+    operations = [CommitOperationAdd(path_in_repo=name, path_or_fileobj=data) for name, data in contents.items()]
+    operations += [CommitOperationAdd(path_in_repo=CONFIG_NAME, path_or_fileobj=config_bytes),
+                   CommitOperationAdd(path_in_repo=MODEL_CARD_NAME, path_or_fileobj=card.encode())]
+    message = commit_message or f"Upload sb3-vpcpm agent ({config.get('algo')}, {config.get('task', 'pixels')})"
+    sha = _commit(repo_id, operations, message, revision=revision, private=private, token=token, api=api)
+    logger.info("Pushed %s to %s: commit %s", folder, repo_id, sha)
+    return sha
+
+
+def _commit(repo_id: str, operations: list[CommitOperationAdd], message: str, *, revision: str | None,
+            private: bool, token: str | None, api: HfApi | None) -> str:
+    """One commit of ``operations`` to ``repo_id`` (repo and branch created if missing); its sha."""
     api = api if api is not None else HfApi(token=token, library_name=LIBRARY_NAME, library_version=__version__)
     try:
         api.create_repo(repo_id, private=private, exist_ok=True)
@@ -270,7 +395,6 @@ def push_encoder(
             raise
         raise ConnectionError(f"Pushing to {repo_id} at {endpoint()} failed ({type(exc).__name__}: {exc}); "
                               "check your connection and HF_ENDPOINT.") from exc
-    logger.info("Pushed %s to %s: %s", folder, repo_id, getattr(commit, "commit_url", commit))
     return str(commit.oid)
 
 
@@ -290,15 +414,32 @@ def _is_http_error(exc: BaseException) -> bool:
     return any(cls.__module__.split(".")[0] in ("httpx", "httpx2") for cls in type(exc).__mro__)
 
 
-def _cached_snapshot(repo_id: str, revision: str | None) -> Path | None:
+def _cached_snapshot(repo_id: str, revision: str | None, kind: ArtifactKind) -> Path | None:
     try:
-        folder = Path(snapshot_download(repo_id, revision=revision, allow_patterns=list(ARTIFACT_FILES),
+        folder = Path(snapshot_download(repo_id, revision=revision, allow_patterns=list(kind.files),
                                         local_files_only=True))
     except LocalEntryNotFoundError:
         return None
-    if not (folder / WEIGHTS_NAME).is_file() or not (folder / CONFIG_NAME).is_file():
+    if not (folder / kind.weights).is_file() or not (folder / CONFIG_NAME).is_file():
         return None
     return folder
+
+
+def _cached_any(repo_id: str, revision: str | None, kind: ArtifactKind | None, spec: str
+                ) -> tuple[Path | None, ArtifactKind | None]:
+    """The cached snapshot of a spec and its kind (``kind``, or whichever the cache holds when None); a cached
+    artifact of the other kind is refused, naming what loads it."""
+    for found in (ENCODER, AGENT):
+        cached = _cached_snapshot(repo_id, revision, found)
+        if cached is not None:
+            if kind is not None and found is not kind:
+                raise _wrong_kind(spec, found, kind)
+            return cached, found
+    return None, kind
+
+
+def _wrong_kind(spec: str, found: ArtifactKind, wanted: ArtifactKind) -> ValueError:
+    return ValueError(f"{spec} is an sb3_vpcpm {found.name}, not an {wanted.name}: load it with {found.loader}.")
 
 
 def _offline_error(spec: str, repo_id: str, revision: str | None, *, evicted: bool) -> FileNotFoundError:
@@ -311,9 +452,11 @@ def _offline_error(spec: str, repo_id: str, revision: str | None, *, evicted: bo
     )
 
 
-def _check_repo_files(repo_id: str, revision: str | None, spec: str) -> str:
-    """Refuse, before any download, a repo that is not an encoder artifact, holds only pickled weights or
-    oversized files, or names its commit with anything but 40 hex digits; return that commit."""
+def _check_repo_files(repo_id: str, revision: str | None, spec: str, kind: ArtifactKind | None
+                      ) -> tuple[str, ArtifactKind]:
+    """Refuse, before any download, a repo that is not an artifact of ``kind`` (any kind when None), holds only
+    pickled weights or oversized files, or names its commit with anything but 40 hex digits; return that commit
+    and the repo's kind."""
     api = HfApi(library_name=LIBRARY_NAME, library_version=__version__)
     try:
         info = api.model_info(repo_id, revision=revision, files_metadata=True, timeout=constants.HF_HUB_ETAG_TIMEOUT)
@@ -321,29 +464,34 @@ def _check_repo_files(repo_id: str, revision: str | None, spec: str) -> str:
         raise _hub_error(exc, spec, repo_id, revision) from exc
     if not isinstance(info.sha, str) or not _COMMIT_RE.fullmatch(info.sha):
         raise ValueError(f"{spec}: the hub at {endpoint()} names the commit {info.sha!r}, not a 40-hex sha: refused.")
+    files = sorted(sibling.rfilename for sibling in info.siblings or [])
+    found = next((candidate for candidate in (AGENT, ENCODER) if candidate.weights in files), None)
+    if kind is not None and found is not None and found is not kind:
+        raise _wrong_kind(spec, found, kind)
+    expected = found or kind or ENCODER
+    pickled = [name for name in files if name.lower().endswith(PICKLE_SUFFIXES)]
+    if found is None and pickled:
+        raise ValueError(
+            f"{spec} is refused: the repo holds only pickled weights ({', '.join(pickled)}) and no "
+            f"{expected.weights}. sb3_vpcpm never downloads or loads pickle files, since unpickling can run arbitrary "
+            f"code. Ask the author to publish the {expected.name} as safetensors (`sb3-vpcpm push`), or pick "
+            "another repo."
+        )
+    missing = [name for name in (expected.weights, CONFIG_NAME) if name not in files]
+    if missing:
+        raise ValueError(
+            f"{spec} is not an sb3_vpcpm {expected.name} artifact: the repo lacks {', '.join(missing)} (it has: "
+            f"{', '.join(files) or 'no files'}). They are published with `sb3-vpcpm push`."
+        )
     for sibling in info.siblings or []:
-        limit = MAX_DOWNLOAD_BYTES.get(sibling.rfilename)
+        limit = expected.max_bytes.get(sibling.rfilename)
         if limit is not None and not isinstance(sibling.size, int):
             raise ValueError(f"{spec}: the hub at {endpoint()} gives no size for {sibling.rfilename}, so its download "
                              "cannot be bounded: refused.")
         if limit is not None and sibling.size > limit:
             raise ValueError(f"{spec}: {sibling.rfilename} is {sibling.size} bytes, more than the {limit} an "
-                             "encoder artifact's may have: refused before downloading it.")
-    files = sorted(sibling.rfilename for sibling in info.siblings or [])
-    pickled = [name for name in files if name.lower().endswith(PICKLE_SUFFIXES)]
-    if WEIGHTS_NAME not in files and pickled:
-        raise ValueError(
-            f"{spec} is refused: the repo holds only pickled weights ({', '.join(pickled)}) and no {WEIGHTS_NAME}. "
-            "sb3_vpcpm never downloads or loads pickle files, since unpickling can run arbitrary code. Ask the "
-            f"author to publish the encoder as safetensors (`sb3-vpcpm push`), or pick another repo."
-        )
-    missing = [name for name in (WEIGHTS_NAME, CONFIG_NAME) if name not in files]
-    if missing:
-        raise ValueError(
-            f"{spec} is not an sb3_vpcpm encoder artifact: the repo lacks {', '.join(missing)} (it has: "
-            f"{', '.join(files) or 'no files'}). Artifacts are published with `sb3-vpcpm push`."
-        )
-    return info.sha
+                             f"{expected.name}'s may have: refused before downloading it.")
+    return info.sha, expected
 
 
 def _hub_error(exc: BaseException, spec: str, repo_id: str, revision: str | None) -> BaseException:
@@ -365,9 +513,9 @@ def _hub_error(exc: BaseException, spec: str, repo_id: str, revision: str | None
     return exc
 
 
-def _download_snapshot(repo_id: str, revision: str | None, spec: str) -> Path:
+def _download_snapshot(repo_id: str, revision: str | None, spec: str, kind: ArtifactKind) -> Path:
     try:
-        return Path(snapshot_download(repo_id, revision=revision, allow_patterns=list(ARTIFACT_FILES),
+        return Path(snapshot_download(repo_id, revision=revision, allow_patterns=list(kind.files),
                                       library_name=LIBRARY_NAME, library_version=__version__))
     except Exception as exc:
         error = _hub_error(exc, spec, repo_id, revision)
@@ -376,11 +524,13 @@ def _download_snapshot(repo_id: str, revision: str | None, spec: str) -> Path:
         raise error from exc
 
 
-def _verified_or_evicted(folder: Path, spec: str) -> str | None:
+def _verified_or_evicted(folder: Path, spec: str, kind: ArtifactKind) -> str | None:
     """None if the snapshot's weights match its config; else remove them from the cache and say why.
 
-    A config that is valid JSON but not an encoder config raises: downloading again cannot fix it.
+    A config that is valid JSON but not a config of that kind raises: downloading again cannot fix it.
     """
+    if kind is AGENT:
+        return _agent_verified_or_evicted(folder, spec)
     config, problem = None, None
     try:
         # the same file checks as a local artifact (regular files, links into the repo's blobs, bounded sizes)
@@ -401,7 +551,27 @@ def _verified_or_evicted(folder: Path, spec: str) -> str | None:
         problem = (f"{spec}: {WEIGHTS_NAME} (commit {folder.name}) has sha256 {digest}, but {CONFIG_NAME} records "
                    f"{config['weights_sha256']}; the file was removed from the cache and is not used.")
     logger.warning(problem)
-    _evict(folder)
+    _evict(folder, ENCODER)
+    return problem
+
+
+def _agent_verified_or_evicted(folder: Path, spec: str) -> str | None:
+    try:
+        raw = agent_format.agent_file(folder, CONFIG_NAME).read_bytes()
+    except (OSError, ValueError) as exc:
+        problem = f"{spec} (commit {folder.name}): {exc}"
+    else:
+        config = agent_format.parse_agent_config(raw, f"{spec} {CONFIG_NAME} (commit {folder.name})")
+        extra = sorted(set(config["files"]) - set(AGENT.files))
+        if extra:
+            raise ValueError(f"{spec}: {CONFIG_NAME} (commit {folder.name}) lists {', '.join(extra)}, which a shared "
+                             "agent does not hold: ask its author to push an `sb3-vpcpm export` folder.")
+        problem = agent_format.agent_problem(folder, config)
+        if problem is None:
+            return None
+        problem = f"{spec} (commit {folder.name}): {problem} The files were removed from the cache."
+    logger.warning(problem)
+    _evict(folder, AGENT)
     return problem
 
 
@@ -413,10 +583,10 @@ def _sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
-def _evict(folder: Path) -> None:
-    """Remove a snapshot's weights and config (and the blobs they link to) so the next call downloads them."""
+def _evict(folder: Path, kind: ArtifactKind) -> None:
+    """Remove a snapshot's files (and the blobs they link to) so the next call downloads them."""
     blobs = (folder.parent.parent / "blobs").resolve()
-    for name in (WEIGHTS_NAME, CONFIG_NAME):
+    for name in kind.files:
         pointer = folder / name
         blob = pointer.resolve()
         if pointer.is_symlink() and blob.parent == blobs:
@@ -435,7 +605,8 @@ def _log_resolution(spec: str, repo_id: str, revision: str | None, commit: str) 
 # --- download to a folder -----------------------------------------------------------------------------------
 
 
-def _download_to(spec: str | os.PathLike[str], out: str | os.PathLike[str], *, overwrite: bool) -> tuple[Path, str]:
+def _download_to(spec: str | os.PathLike[str], out: str | os.PathLike[str], *, overwrite: bool,
+                 kind: str | None = "encoder") -> tuple[Path, str]:
     spec = os.fspath(spec)
     parse_hub_spec(spec)
     out = Path(out).expanduser().absolute()
@@ -446,15 +617,24 @@ def _download_to(spec: str | os.PathLike[str], out: str | os.PathLike[str], *, o
             raise FileExistsError(f"{out} exists and is not empty; pass overwrite=True (--overwrite) to replace it.")
         if any(out.iterdir()) and not (out / CONFIG_NAME).is_file():
             # Replacing means deleting the folder: never do that to something that is not an artifact.
-            raise FileExistsError(f"{out} is not an encoder artifact folder, so it is not replaced; choose another.")
-    snapshot = resolve(spec)
+            raise FileExistsError(f"{out} is not an artifact folder (an encoder or an agent), so it is not replaced; "
+                                  "choose another.")
+    snapshot = resolve(spec, kind=kind)
+    found = KINDS[_local_kind(snapshot)]
     out.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
     try:
-        for name in ARTIFACT_FILES:
+        for name in found.files:
             if (snapshot / name).is_file():
                 _copy_fsync(snapshot / name, staging / name)
-        artifacts.load_encoder(staging)  # the copy, not only the cache, must verify
+        # the copy, not only the cache, must verify
+        if found is ENCODER:
+            artifacts.load_encoder(staging)
+        else:
+            config = agent_format.parse_agent_config((staging / CONFIG_NAME).read_bytes(), staging / CONFIG_NAME)
+            problem = agent_format.agent_problem(staging, config)
+            if problem is not None:
+                raise ValueError(problem)
         _swap_in(staging, out)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)

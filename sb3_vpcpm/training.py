@@ -15,6 +15,8 @@ A run folder holds everything about one run, and nothing in it needs unpickling 
 - ``results.md`` and ``curves.png``: the run's table and learning curve
 
 :func:`train_agent` goes in steps: settings -> envs -> model (new or resumed) -> run -> finalize.
+:func:`export_run` turns a finished run into a shared agent folder (``sb3-vpcpm export``): the final agent's
+weights, its evaluation, learning curve, a GIF of one episode and a model card, ready for ``sb3-vpcpm push``.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ import json
 import logging
 import os
 import shutil
+import tempfile
 import time
 import warnings
 from dataclasses import dataclass
@@ -35,12 +38,14 @@ import torch as th
 from stable_baselines3.common.callbacks import CallbackList
 from stable_baselines3.common.vec_env import VecCheckNan, VecEnv
 
+from sb3_vpcpm import hub
+from sb3_vpcpm.agent_format import CONFIG_NAME, CURVES_NAME, EPISODE_NAME
 from sb3_vpcpm.agents import ALGO_CLASSES, agent_config, load_agent, read_agent_config, save_agent
 from sb3_vpcpm.algorithms import PixelSAC, TrainingDivergedError
-from sb3_vpcpm.callbacks import CheckpointCallback, PaperEvalCallback, ProgressCallback
+from sb3_vpcpm.artifacts import HUB_PREFIX
+from sb3_vpcpm.callbacks import CheckpointCallback, PaperEvalCallback, ProgressCallback, read_eval_csv
 from sb3_vpcpm.envs import PixelSpec, default_camera_id, make_dmc_vec_env, parse_task
 from sb3_vpcpm.fileio import atomic_write_bytes, atomic_write_text, recover_swapped, remove, write_leftovers
-from sb3_vpcpm.hub import read_encoder_config
 from sb3_vpcpm.precision import resolve_device
 from sb3_vpcpm.report import build_report
 from sb3_vpcpm.settings import ALGOS, AgentSettings, paper_settings
@@ -320,7 +325,9 @@ def _finalize(model: PixelSAC, out: Path, wall: float, eval_freq: int, env_steps
     """The final agent (a pickle-free folder of its weights; an SB3 zip too with ``sb3_zip``), the checkpoint
     kept only with ``keep_buffer``, the report, and ``run.json`` with the wall time and the folder's size."""
     _check_finite(model)
-    save_agent(model, out / AGENT_DIR, optimizers=False, replay_buffer=False)
+    meta = json.loads((out / RUN_FILE).read_text())
+    save_agent(model, out / AGENT_DIR, optimizers=False, replay_buffer=False,
+               metadata={"pixel_spec": meta["pixel_spec"]})
     if sb3_zip:
         atomic_write_bytes(out / SB3_ZIP, _sb3_zip(model))
     if keep_buffer:
@@ -331,7 +338,6 @@ def _finalize(model: PixelSAC, out: Path, wall: float, eval_freq: int, env_steps
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             build_report([out], out, at_steps=sorted({eval_freq * (env_steps // eval_freq), env_steps}))
-    meta = json.loads((out / RUN_FILE).read_text())
     meta["wall_time_s"] = meta.get("wall_time_s", 0.0) + wall
     meta["folder_bytes"] = folder_bytes(out, exclude=(RUN_FILE,))  # what the run left, run.json aside
     atomic_write_text(out / RUN_FILE, json.dumps(meta, indent=2))
@@ -421,7 +427,7 @@ def train_agent(
         th.set_num_threads(torch_threads)
     settings, extra_algo, extra_policy = _settings(domain, algo, dict(algo_overrides or {}),
                                                    dict(policy_overrides or {}))
-    config = read_encoder_config(encoder) if encoder is not None else None
+    config = hub.read_encoder_config(encoder) if encoder is not None else None
     if render_profile is None:
         render_profile = (config or {}).get("pixel_spec", {}).get("render_profile", "paper")
     record = _run_record(domain, task_name, algo, mode, encoder, config, label, seed, env_steps, settings,
@@ -479,26 +485,45 @@ def load_run(path: str | os.PathLike[str], device: str = "auto", *, trust_pickle
     return ALGO_CLASSES[meta["algo"]].load(path, device=device), meta
 
 
-def evaluate_run(path: str | os.PathLike[str], episodes: int = 10, seed: int = 12345, video: str | None = None,
-                 device: str = "auto", *, trust_pickle: bool = False) -> list[float]:
-    """Run ``episodes`` deterministic episodes of a trained agent; optionally write a video of the first one.
+def load_trained(target: str | os.PathLike[str], device: str = "auto", *, trust_pickle: bool = False
+                 ) -> tuple[PixelSAC, dict[str, Any]]:
+    """A trained agent and the pixels it sees, from a run folder (see :func:`load_run`), an agent folder or
+    ``"hub:ORG/NAME@REVISION"`` (a shared agent, downloaded and verified by :func:`sb3_vpcpm.hub.resolve`).
 
-    :param path: a run folder (or, with ``trust_pickle``, its ``model.zip``)
-    :return: the episode returns
+    :return: the model and its pixel spec (a dict of :class:`~sb3_vpcpm.envs.PixelSpec`'s fields)
     """
-    import numpy as np
+    name = os.fspath(target)
+    folder = Path(name)
+    if not name.startswith(HUB_PREFIX) and (is_run_folder(folder) or folder.suffix == ".zip"):
+        model, meta = load_run(folder, device=device, trust_pickle=trust_pickle)
+        return model, meta["pixel_spec"]
+    if not name.startswith(HUB_PREFIX) and not (folder / CONFIG_NAME).is_file():
+        raise FileNotFoundError(f"{name} is not a run folder, an agent folder or a hub:ORG/NAME@REV spec.")
+    folder = hub.resolve(name, kind="agent") if name.startswith(HUB_PREFIX) else folder
+    config = read_agent_config(folder)
+    if not isinstance(config.get("pixel_spec"), dict):
+        raise ValueError(f"{folder / CONFIG_NAME} records no pixel_spec, so its env cannot be built: evaluate the run "
+                         "folder it came from, or write a shared folder with `sb3-vpcpm export RUN`.")
+    return load_agent(folder, device=device, optimizers=False), config["pixel_spec"]
 
-    model, meta = load_run(path, device=device, trust_pickle=trust_pickle)
-    spec = meta["pixel_spec"]
-    env = make_dmc_vec_env(spec["domain"], spec["task"], n_envs=1, seed=seed,
-                           **{k: spec[k] for k in ("image_size", "frame_stack", "action_repeat", "camera_id",
-                                                   "render_profile")})
+
+def evaluate_agent(model: PixelSAC, pixel_spec: dict[str, Any], episodes: int = 10, seed: int = 12345,
+                   *, record: bool = False) -> tuple[list[float], np.ndarray | None]:
+    """Run ``episodes`` deterministic episodes, one after another, on one env built from ``pixel_spec`` and
+    seeded with ``seed``.
+
+    :param record: also return the first episode's frames (the newest frame of each observation)
+    :return: the episode returns, and the frames (T, H, W, 3) uint8 or None
+    """
+    env = make_dmc_vec_env(pixel_spec["domain"], pixel_spec["task"], n_envs=1, seed=seed,
+                           **{k: pixel_spec[k] for k in ("image_size", "frame_stack", "action_repeat", "camera_id",
+                                                         "render_profile")})
     returns, frames = [], []
     try:
         for episode in range(episodes):
             obs, done, total = env.reset(), False, 0.0
             while not done:
-                if video and episode == 0:
+                if record and episode == 0:
                     frames.append(obs[0, -3:].transpose(1, 2, 0))
                 action, _ = model.predict(obs, deterministic=True)
                 obs, reward, dones, _ = env.step(action)
@@ -507,9 +532,78 @@ def evaluate_run(path: str | os.PathLike[str], episodes: int = 10, seed: int = 1
             returns.append(total)
     finally:
         env.close()
+    return returns, (np.stack(frames) if record else None)
+
+
+def evaluate_run(path: str | os.PathLike[str], episodes: int = 10, seed: int = 12345, video: str | None = None,
+                 device: str = "auto", *, trust_pickle: bool = False) -> list[float]:
+    """Run ``episodes`` deterministic episodes of a trained agent; optionally write a video of the first one.
+
+    :param path: a run folder, an agent folder or ``"hub:ORG/NAME@REVISION"`` (see :func:`load_trained`); with
+        ``trust_pickle``, a run's ``model.zip``
+    :return: the episode returns
+    """
+    model, spec = load_trained(path, device=device, trust_pickle=trust_pickle)
+    returns, frames = evaluate_agent(model, spec, episodes, seed, record=bool(video))
     if video:
-        write_video(video, np.stack(frames), fps=max(1, 50 // int(spec["action_repeat"])))
+        write_video(video, frames, fps=video_fps(spec))
     return returns
+
+
+def video_fps(pixel_spec: dict[str, Any]) -> int:
+    """Frames per second that play an episode in real time (dm_control's 50 Hz control, one frame per
+    ``action_repeat`` steps)."""
+    return max(1, 50 // int(pixel_spec["action_repeat"]))
+
+
+def export_run(run: str | os.PathLike[str], out: str | os.PathLike[str], *, episodes: int = 10,
+               seed: int = 12345, gif: bool = True, overwrite: bool = False, device: str = "auto") -> Path:
+    """Write a finished run's agent as a shared agent folder: the policy's weights (actor and critics, no
+    optimizer states or replay buffer), ``config.json`` with the pixel spec, the encoder (label, spec, sha256),
+    the training record, a fresh evaluation and the learning curve, ``curves.png``, ``episode.gif`` (one
+    evaluation episode) and a model card rendered from the config (:func:`sb3_vpcpm.cards.agent_card_text`).
+
+    :param run: a finished run folder of :func:`train_agent`
+    :param out: the agent folder to write (atomically)
+    :param episodes: deterministic evaluation episodes, one after another on one env seeded with ``seed``
+    :param gif: also write ``episode.gif`` (the first evaluation episode)
+    :param overwrite: replace an agent folder at ``out``
+    :return: the folder
+    """
+    from sb3_vpcpm.cards import agent_card_text
+
+    run, out = Path(run), Path(out)
+    if out.exists() and any(out.iterdir()) and not overwrite:
+        raise FileExistsError(f"{out} exists and is not empty; pass overwrite=True (--overwrite) to replace it.")
+    model, meta = load_run(run, device=device)
+    spec = meta["pixel_spec"]
+    returns, frames = evaluate_agent(model, spec, episodes, seed, record=gif)
+    files = {}
+    curve = []
+    if (run / "eval.csv").is_file():
+        curve = [{"env_steps": row["env_steps"], "mean": row["mean"], "std": row["std"],
+                  "episodes": len(row["returns"])} for row in read_eval_csv(run / "eval.csv")]
+    if (run / "curves.png").is_file():
+        files[CURVES_NAME] = (run / "curves.png").read_bytes()
+    if gif:
+        with tempfile.TemporaryDirectory() as scratch:
+            files[EPISODE_NAME] = write_video(Path(scratch) / EPISODE_NAME, frames, fps=video_fps(spec)).read_bytes()
+    metadata = {
+        "pixel_spec": spec,
+        "task": meta["task"],
+        "mode": meta["mode"],
+        "label": meta.get("label"),
+        "encoder": {"label": meta.get("encoder_label"), "spec": meta.get("encoder"),
+                    "weights_sha256": meta.get("encoder_weights_sha256")},
+        "training": {"seed": meta.get("seed"), "env_steps": int(model.num_timesteps) * int(spec["action_repeat"]),
+                     "wall_time_s": meta.get("wall_time_s"), "eval_episodes": meta.get("eval_episodes"),
+                     "package_version": meta.get("package_version")},
+        "evaluation": {"episodes": episodes, "deterministic": True, "env_seed": seed, "returns": returns,
+                       "mean": float(np.mean(returns)), "std": float(np.std(returns))},
+        "curve": curve,
+    }
+    return save_agent(model, out, optimizers=False, metadata=metadata, files=files,
+                      card=lambda config: agent_card_text(config, os.fspath(out)))
 
 
 def write_video(path: str | os.PathLike[str], frames: Any, fps: int = 30) -> Path:

@@ -316,7 +316,7 @@ def test_download_encoder(published, tmp_path):
     assert files_of(download_encoder(f"hub:{REPO}@main", tmp_path / "empty")) == files_of(published.second)
     (tmp_path / "other").mkdir()
     (tmp_path / "other" / "mine.txt").write_text("keep me")
-    with pytest.raises(FileExistsError, match="not an encoder artifact"):
+    with pytest.raises(FileExistsError, match="not an artifact folder"):
         download_encoder(f"hub:{REPO}@main", tmp_path / "other", overwrite=True)
     assert (tmp_path / "other" / "mine.txt").read_text() == "keep me"
 

@@ -10,10 +10,11 @@ check-env     :func:`sb3_vpcpm.envs.check_env`
 collect       :func:`sb3_vpcpm.pretraining.collect_dataset`
 pretrain      :func:`sb3_vpcpm.pretraining.pretrain_encoder`
 probe         :func:`sb3_vpcpm.pretraining.probe_encoder` (+ ``write_probe_to_artifact``)
-push          :func:`sb3_vpcpm.hub.push_encoder`
-download      :func:`sb3_vpcpm.hub.download_encoder`
+push          :func:`sb3_vpcpm.hub.push_encoder` / :func:`sb3_vpcpm.hub.push_agent`
+download      :func:`sb3_vpcpm.hub.download` (an encoder or an agent)
 train         :func:`sb3_vpcpm.training.train_agent`
-evaluate      :func:`sb3_vpcpm.training.evaluate_run`
+evaluate      :func:`sb3_vpcpm.training.evaluate_run` (a run, an agent folder or a hub agent)
+export        :func:`sb3_vpcpm.training.export_run` (a finished run -> a shared agent folder)
 report        :func:`sb3_vpcpm.report.build_report`
 zoo           :func:`sb3_vpcpm.zoo.zoo_train` (rl-zoo3 with RAD and DrQ)
 sweep         :func:`sb3_vpcpm.sweep.run_sweep` (Ray; the ``sweep`` extra)

@@ -1,4 +1,4 @@
-"""Stage 2 commands: ``train``, ``evaluate``, ``report`` and ``zoo``."""
+"""Stage 2 commands: ``train``, ``evaluate``, ``export``, ``report`` and ``zoo``."""
 
 from __future__ import annotations
 
@@ -75,7 +75,7 @@ def train_command(task, algo, encoder, mode, env_steps, seed, out, resume, exten
 
 
 @click.command("evaluate")
-@click.argument("run", type=click.Path(exists=True))
+@click.argument("run")
 @click.option("--episodes", type=click.IntRange(min=1), default=10, show_default=True)
 @click.option("--seed", type=int, default=12345, show_default=True)
 @click.option("--video", type=click.Path(dir_okay=False), default=None, help="Write the first episode (.mp4/.gif).")
@@ -84,8 +84,8 @@ def train_command(task, algo, encoder, mode, env_steps, seed, out, resume, exten
               help="Allow RUN to be an SB3 model.zip: loading one unpickles it, which runs any code it holds.")
 @user_errors
 def evaluate_command(run, episodes, seed, video, device, trust_pickle) -> None:
-    """Evaluate a trained agent (a run folder; its pickle-free agent/ is loaded) with deterministic actions
-    (sb3_vpcpm.training.evaluate_run)."""
+    """Evaluate a trained agent with deterministic actions: RUN is a run folder (its pickle-free agent/ is
+    loaded), a shared agent folder or hub:ORG/NAME@REV (sb3_vpcpm.training.evaluate_run)."""
     import numpy as np
 
     from sb3_vpcpm.training import evaluate_run
@@ -95,6 +95,28 @@ def evaluate_command(run, episodes, seed, video, device, trust_pickle) -> None:
                f"(returns {[round(r, 1) for r in returns]})")
     if video:
         click.echo(f"wrote {video}")
+
+
+@click.command("export")
+@click.argument("run", type=click.Path(exists=True, file_okay=False))
+@click.option("--out", required=True, type=click.Path(file_okay=False), help="The shared agent folder to write.")
+@click.option("--episodes", type=click.IntRange(min=1), default=10, show_default=True,
+              help="Deterministic evaluation episodes recorded in its config and card.")
+@click.option("--seed", type=int, default=12345, show_default=True, help="Seed of the evaluation env.")
+@click.option("--gif/--no-gif", default=True, show_default=True, help="Write episode.gif (the first episode).")
+@click.option("--overwrite", is_flag=True, help="Replace an agent folder at --out.")
+@click.option("--device", default="auto", show_default=True)
+@user_errors
+def export_command(run, out, episodes, seed, gif, overwrite, device) -> None:
+    """Write a finished run's agent as a shared folder (weights, evaluation, learning curve, GIF, model card),
+    ready for `sb3-vpcpm push` (sb3_vpcpm.training.export_run)."""
+    import json
+
+    from sb3_vpcpm.training import export_run
+
+    folder = export_run(run, out, episodes=episodes, seed=seed, gif=gif, overwrite=overwrite, device=device)
+    evaluation = json.loads((folder / "config.json").read_text())["evaluation"]
+    click.echo(f"Wrote {folder}: {evaluation['mean']:.1f} ± {evaluation['std']:.1f} over {episodes} episodes.")
 
 
 @click.command("report")
@@ -124,4 +146,4 @@ def zoo_command(args: tuple[str, ...]) -> None:
     zoo_train(args)
 
 
-COMMANDS = (train_command, evaluate_command, report_command, zoo_command)
+COMMANDS = (train_command, evaluate_command, export_command, report_command, zoo_command)

@@ -15,14 +15,17 @@ from sb3_vpcpm.cli._common import user_errors
 @click.option("--message", "commit_message", default=None, help="Commit message.")
 @user_errors
 def push_command(path: str, repo_id: str, revision: str | None, private: bool, commit_message: str | None) -> None:
-    """Upload the encoder artifact at PATH to the Hugging Face hub, with a model card rendered from its
-    config.json (sb3_vpcpm.hub.push_encoder)."""
+    """Upload the encoder artifact or shared agent folder (`sb3-vpcpm export`) at PATH to the Hugging Face hub,
+    with a model card rendered from its config.json (sb3_vpcpm.hub.push_encoder / push_agent)."""
     from sb3_vpcpm.artifacts import HUB_PREFIX
-    from sb3_vpcpm.hub import endpoint, push_encoder
+    from sb3_vpcpm.hub import artifact_kind, endpoint, push_agent, push_encoder
 
-    sha = push_encoder(path, repo_id, revision=revision, private=private, commit_message=commit_message)
+    agent = artifact_kind(path) == "agent"
+    push = push_agent if agent else push_encoder
+    sha = push(path, repo_id, revision=revision, private=private, commit_message=commit_message)
     click.echo(f"Pushed {path} to {endpoint()}/{repo_id} (commit {sha}).")
-    click.echo(f"Use it pinned: vpcpm_policy_kwargs(\"{HUB_PREFIX}{repo_id}@{sha}\")")
+    call = "load_agent" if agent else "vpcpm_policy_kwargs"
+    click.echo(f"Use it pinned: {call}(\"{HUB_PREFIX}{repo_id}@{sha}\")")
 
 
 @click.command("download")
@@ -31,15 +34,15 @@ def push_command(path: str, repo_id: str, revision: str | None, private: bool, c
 @click.option("--overwrite", is_flag=True, help="Replace an existing artifact folder at --out.")
 @user_errors
 def download_command(spec: str, out: str, overwrite: bool) -> None:
-    """Download the encoder artifact SPEC (hub:ORG/NAME@REVISION) into the cache and copy it to --out
-    (sb3_vpcpm.hub.download_encoder)."""
+    """Download the encoder artifact or agent SPEC (hub:ORG/NAME@REVISION) into the cache and copy it to --out
+    (sb3_vpcpm.hub.download)."""
     from sb3_vpcpm.artifacts import HUB_PREFIX
-    from sb3_vpcpm.hub import download_encoder, is_pinned, parse_hub_spec, resolve
+    from sb3_vpcpm.hub import artifact_kind, download, is_pinned, parse_hub_spec, resolve
 
-    folder = download_encoder(spec, out, overwrite=overwrite)
+    folder = download(spec, out, overwrite=overwrite)
     repo_id, revision = parse_hub_spec(spec)
-    commit = resolve(spec).name  # the cache snapshot is named by its commit
-    click.echo(f"Downloaded {spec} (commit {commit}) to {folder}.")
+    commit = resolve(spec, kind=None).name  # the cache snapshot is named by its commit
+    click.echo(f"Downloaded the {artifact_kind(folder)} {spec} (commit {commit}) to {folder}.")
     if not is_pinned(revision):
         click.echo(f"Pin it for reproducible runs: {HUB_PREFIX}{repo_id}@{commit}")
 

@@ -1,0 +1,88 @@
+"""The agent folder's format: file names, the config's envelope and the checks of a folder someone else wrote.
+
+The one description of an agent folder (:mod:`sb3_vpcpm.agents` writes and loads them, :mod:`sb3_vpcpm.hub`
+downloads and pushes them). It needs no RL code, so the hub can verify an agent without importing the agents'
+algorithms. A folder's ``config.json`` lists every other file with its sha256 (``"files"``), except the model
+card, which is a rendering of ``config.json`` and can always be rebuilt.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import stat
+from pathlib import Path
+from typing import Any
+
+from sb3_vpcpm.serialization import parse_versioned_json, sha256_file
+
+AGENT_FORMAT = "sb3_vpcpm-agent"
+FORMAT_VERSION = 1
+CONFIG_NAME = "config.json"
+POLICY_NAME = "policy.safetensors"
+OPTIMIZERS_NAME = "optimizers.safetensors"
+BUFFER_NAME = "replay_buffer.safetensors"
+MODEL_CARD_NAME = "README.md"
+CURVES_NAME = "curves.png"
+EPISODE_NAME = "episode.gif"
+#: What a shared agent holds (``sb3-vpcpm export`` writes it, ``push`` uploads it): the only files ever downloaded.
+SHARED_FILES = (POLICY_NAME, CONFIG_NAME, MODEL_CARD_NAME, CURVES_NAME, EPISODE_NAME)
+#: Largest size of each shared file, checked before a download and before a read.
+MAX_BYTES = {CONFIG_NAME: 1 << 20, MODEL_CARD_NAME: 1 << 20, CURVES_NAME: 8 << 20, EPISODE_NAME: 32 << 20,
+             POLICY_NAME: 1 << 30}
+_SHA_RE = re.compile(r"[0-9a-f]{64}")
+
+
+def parse_agent_config(raw: bytes, source: str | os.PathLike[str]) -> dict[str, Any]:
+    """The ``config.json`` of an agent folder, its envelope checked: the format, its version and a ``"files"``
+    record naming the policy, each file with a sha256.
+
+    :param raw: the file's bytes
+    :param source: where they come from (for the messages)
+    """
+    config = parse_versioned_json(raw, Path(source), AGENT_FORMAT, FORMAT_VERSION,
+                                  "save the agent again with save_agent")
+    files = config.get("files")
+    if not isinstance(files, dict) or POLICY_NAME not in files:
+        raise ValueError(f"{source} lists no {POLICY_NAME} with its sha256.")
+    for name, digest in files.items():
+        if not isinstance(name, str) or "/" in name or name.startswith(".") or not isinstance(digest, str) or \
+                not _SHA_RE.fullmatch(digest):
+            raise ValueError(f"{source}: files must map plain file names to sha256 hex digests, got {name!r}: "
+                             f"{digest!r}.")
+    return config
+
+
+def agent_file(folder: Path, name: str) -> Path:
+    """``folder / name`` if it is a regular file within the size of :data:`MAX_BYTES` (links are followed only
+    when they stay in the folder or, for a hub cache snapshot, in its repo's blobs)."""
+    path = folder / name
+    try:
+        target = path.resolve(strict=True)
+        info = os.stat(target)
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path} is missing.") from None
+    roots = {folder.resolve(), (folder.parent.parent / "blobs").resolve()}
+    if target.parent not in roots:
+        raise ValueError(f"{path} is a link to {target}, outside the agent folder: refused.")
+    if not stat.S_ISREG(info.st_mode):
+        raise ValueError(f"{path} is not a regular file: refused.")
+    limit = MAX_BYTES.get(name)
+    if limit is not None and info.st_size > limit:
+        raise ValueError(f"{path} is {info.st_size} bytes, more than the {limit} an agent's {name} may have: refused.")
+    return path
+
+
+def agent_problem(folder: Path, config: dict[str, Any], names: tuple[str, ...] | None = None) -> str | None:
+    """None if every file ``config["files"]`` lists (those in ``names`` only, when given) is in ``folder`` with
+    its sha256; else what is wrong."""
+    for name, digest in sorted(config["files"].items()):
+        if names is not None and name not in names:
+            continue
+        try:
+            found = sha256_file(agent_file(folder, name))
+        except (OSError, ValueError) as exc:
+            return str(exc)
+        if found != digest:
+            return f"{folder / name} has sha256 {found}, but {CONFIG_NAME} records {digest}: the file is damaged."
+    return None

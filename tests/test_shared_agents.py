@@ -1,0 +1,175 @@
+"""Shared agents: a finished run exported as a pickle-free folder with its evaluation, curve, GIF and card; pushed
+to a loopback fake hub and loaded, evaluated and downloaded back from it, with the encoder's hub rules."""
+
+from __future__ import annotations
+
+import json
+import pickle
+import shutil
+
+import pytest
+import torch as th
+from click.testing import CliRunner
+from huggingface_hub import ModelCard, constants
+
+from sb3_vpcpm import hub as sb3_hub
+from sb3_vpcpm.agent_format import CURVES_NAME, EPISODE_NAME, POLICY_NAME
+from sb3_vpcpm.agents import load_agent, save_agent
+from sb3_vpcpm.cli import main
+from sb3_vpcpm.hub import load_encoder, push_agent, resolve
+from sb3_vpcpm.serialization import sha256_file
+from sb3_vpcpm.training import evaluate_run, export_run, train_agent
+
+try:
+    from test_hub import RecordingHfApi, hub
+except ImportError:  # tests/ imported as a package
+    from tests.test_hub import RecordingHfApi, hub  # noqa: F401
+
+REPO = "org/agent"
+TINY = dict(algo_overrides={"batch_size": 8, "buffer_size": 500, "learning_starts": 10, "image_size": 48,
+                            "crop_size": 40},
+            policy_overrides={"net_arch": [16], "features_extractor_kwargs": {"n_filters": 4, "n_layers": 2}})
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("run") / "run"
+    train_agent("cartpole-swingup", "rad", None, "finetune", env_steps=160, seed=3, out=out, eval_freq=80,
+                eval_episodes=1, render_profile="fast", progress_bar=False, **TINY)
+    return out
+
+
+@pytest.fixture(scope="module")
+def exported(run, tmp_path_factory):
+    return export_run(run, tmp_path_factory.mktemp("shared") / "agent", episodes=2, seed=7)
+
+
+def test_an_exported_agent_lists_every_file_and_records_its_protocol(run, exported):
+    config = json.loads((exported / "config.json").read_text())
+    assert set(config["files"]) == {POLICY_NAME, CURVES_NAME, EPISODE_NAME}
+    for name, digest in config["files"].items():
+        assert sha256_file(exported / name) == digest, name
+    assert sorted(p.name for p in exported.iterdir()) == sorted([*config["files"], "config.json", "README.md"])
+    assert (exported / EPISODE_NAME).read_bytes()[:6] == b"GIF89a"
+    assert config["pixel_spec"]["image_size"] == 48 and config["pixel_spec"]["render_profile"] == "fast"
+    assert config["training"]["seed"] == 3 and config["training"]["env_steps"] == 160
+    assert config["training"]["wall_time_s"] > 0
+    evaluation = config["evaluation"]
+    assert evaluation["episodes"] == 2 and evaluation["deterministic"] and evaluation["env_seed"] == 7
+    assert [row["env_steps"] for row in config["curve"]] == [0, 80, 160]
+    # the recorded evaluation is the protocol it names: the same seed gives the same returns again
+    assert evaluate_run(exported, episodes=2, seed=7) == pytest.approx(evaluation["returns"])
+
+
+def test_the_card_states_seed_steps_wall_time_and_protocol(exported):
+    card = ModelCard((exported / "README.md").read_text())
+    config = json.loads((exported / "config.json").read_text())
+    assert card.data.library_name == "sb3-vpcpm"
+    result = card.data.eval_results[0]
+    assert result.dataset_name == "cartpole-swingup" and result.metric_type == "mean_reward"
+    assert result.metric_value.startswith(f"{config['evaluation']['mean']:.2f}")
+    text = card.text
+    for fact in ("seed 3", "160 environment steps", "min wall time", "deterministic", "seeded with 7",
+                 f"![learning curve]({CURVES_NAME})", f"![one evaluation episode]({EPISODE_NAME})",
+                 f'load_agent("{exported}")', config["files"][POLICY_NAME]):
+        assert fact in text, fact
+
+
+def test_an_exported_agent_loads_without_unpickling(exported, monkeypatch):
+    def refuse(*args, **kwargs):
+        raise AssertionError("something was unpickled")
+
+    for name in ("load", "loads", "Unpickler"):
+        monkeypatch.setattr(pickle, name, refuse)
+    monkeypatch.setattr(th, "load", refuse)
+    model = load_agent(exported)
+    assert model.num_timesteps == 20 and type(model).__name__ == "RAD"
+
+
+def test_export_refuses_to_replace_a_folder_and_unfinished_runs(run, tmp_path):
+    (tmp_path / "taken").mkdir()
+    (tmp_path / "taken" / "notes.txt").write_text("mine")
+    with pytest.raises(FileExistsError, match="overwrite"):
+        export_run(run, tmp_path / "taken", episodes=1)
+    unfinished = tmp_path / "unfinished"
+    shutil.copytree(run, unfinished)
+    shutil.rmtree(unfinished / "agent")
+    with pytest.raises(FileNotFoundError, match="has not finished"):
+        export_run(unfinished, tmp_path / "out", episodes=1)
+
+
+def _push(hub, folder, monkeypatch, *args):
+    with monkeypatch.context() as patch:  # only the push goes through the recording HfApi
+        patch.setattr(sb3_hub, "HfApi", lambda **kwargs: RecordingHfApi(hub, **kwargs))
+        return CliRunner().invoke(main, ["push", str(folder), "--repo", REPO, *args])
+
+
+def test_push_then_load_evaluate_and_download_from_the_hub(hub, exported, tmp_path, monkeypatch):
+    result = _push(hub, exported, monkeypatch)
+    assert result.exit_code == 0, result.output
+    commit = hub.repos[REPO]["refs"]["main"]
+    spec = f"hub:{REPO}@{commit}"
+    assert f'load_agent("{spec}")' in result.output
+    card = (resolve(spec, kind="agent") / "README.md").read_text()
+    assert f'load_agent("hub:{REPO}@main")' in card, "the hub card loads from the hub"
+    local, remote = load_agent(exported), load_agent(spec)
+    assert all(th.equal(a, b) for a, b in zip(local.policy.state_dict().values(), remote.policy.state_dict().values()))
+    video = tmp_path / "episode.gif"
+    result = CliRunner().invoke(main, ["evaluate", spec, "--episodes", "1", "--seed", "7", "--video", str(video)])
+    assert result.exit_code == 0, result.output
+    assert video.read_bytes()[:6] == b"GIF89a"
+    evaluation = json.loads((exported / "config.json").read_text())["evaluation"]
+    assert f"{evaluation['returns'][0]:.1f}" in result.output
+    # offline from the warm cache, and copied into a folder of one's own
+    monkeypatch.setattr(constants, "HF_HUB_OFFLINE", True)
+    assert load_agent(spec).num_timesteps == local.num_timesteps
+    result = CliRunner().invoke(main, ["download", spec, "--out", str(tmp_path / "copy")])
+    assert result.exit_code == 0 and "agent" in result.output, result.output
+    assert json.loads((tmp_path / "copy" / "config.json").read_text())["files"] == \
+        json.loads((exported / "config.json").read_text())["files"]
+
+
+def test_agents_and_encoders_are_not_confused(hub, exported, monkeypatch):
+    assert _push(hub, exported, monkeypatch).exit_code == 0
+    commit = hub.repos[REPO]["refs"]["main"]
+    with pytest.raises(ValueError, match="is an sb3_vpcpm agent, not an encoder: load it with load_agent"):
+        load_encoder(f"hub:{REPO}@main")
+    resolve(f"hub:{REPO}@main", kind="agent")  # now in the cache
+    before = len(hub.requests)
+    with pytest.raises(ValueError, match="is an sb3_vpcpm agent, not an encoder"):
+        load_encoder(f"hub:{REPO}@{commit}")
+    assert len(hub.requests) == before, "a pinned spec is told apart in the cache, without a network call"
+
+
+def test_a_damaged_cached_file_is_evicted_and_downloaded_again(hub, exported, monkeypatch):
+    assert _push(hub, exported, monkeypatch).exit_code == 0
+    commit = hub.repos[REPO]["refs"]["main"]
+    folder = resolve(f"hub:{REPO}@{commit}", kind="agent")
+    gif = (folder / EPISODE_NAME).resolve()
+    gif.write_bytes(b"GIF89a tampered")
+    again = resolve(f"hub:{REPO}@{commit}", kind="agent")
+    config = json.loads((again / "config.json").read_text())
+    assert sha256_file(again / EPISODE_NAME) == config["files"][EPISODE_NAME]
+
+
+def test_checkpoints_and_pickle_only_repos_are_refused(hub, exported, tmp_path, monkeypatch):
+    model = load_agent(exported)
+    checkpoint = save_agent(model, tmp_path / "checkpoint", optimizers=True)
+    with pytest.raises(ValueError, match="sb3-vpcpm export"):
+        push_agent(checkpoint, REPO, api=RecordingHfApi(hub))
+    result = _push(hub, checkpoint, monkeypatch)
+    assert result.exit_code != 0 and "sb3-vpcpm export" in result.output
+    hub.add_commit("org/pickled", {"model.zip": b"PK\x03\x04", "config.json": b"{}"})
+    before = len(hub.requests)
+    with pytest.raises(ValueError, match="only pickled weights"):
+        load_agent("hub:org/pickled@main")
+    assert not [r for r in hub.requests[before:] if "/resolve/" in r.path], "nothing was downloaded"
+
+
+def test_agents_with_oversized_files_are_refused_before_downloading(hub, exported, monkeypatch):
+    assert _push(hub, exported, monkeypatch).exit_code == 0
+    hub.reported_size[POLICY_NAME] = 1 << 31
+    before = len(hub.requests)
+    with pytest.raises(ValueError, match="more than the"):
+        load_agent(f"hub:{REPO}@main")
+    assert not [r for r in hub.requests[before:] if "/resolve/" in r.path]
