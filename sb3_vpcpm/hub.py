@@ -295,11 +295,7 @@ def push_encoder(
     :param api: the ``HfApi`` to use (default ``HfApi(token=token)``)
     :return: the commit sha; load it pinned with ``"hub:<repo_id>@<sha>"``
     """
-    if os.fspath(path).startswith(HUB_PREFIX):
-        raise ValueError(f"push_encoder uploads a local artifact folder, got the hub spec {os.fspath(path)!r}.")
-    parse_hub_spec(f"{HUB_PREFIX}{repo_id}")
-    if revision is not None and (is_pinned(revision) or not revision.strip()):
-        raise ValueError(f"revision must be a branch name to commit to, got {revision!r}.")
+    _check_push(path, repo_id, revision, "push_encoder uploads a local artifact folder")
     folder = artifacts.artifact_folder(path)
     _, config = artifacts.load_encoder(folder)
     weights, config_bytes = (folder / WEIGHTS_NAME).read_bytes(), (folder / CONFIG_NAME).read_bytes()
@@ -343,11 +339,7 @@ def push_agent(
     :param api: the ``HfApi`` to use (default ``HfApi(token=token)``)
     :return: the commit sha; load it pinned with ``load_agent("hub:<repo_id>@<sha>")``
     """
-    if os.fspath(path).startswith(HUB_PREFIX):
-        raise ValueError(f"push_agent uploads a local agent folder, got the hub spec {os.fspath(path)!r}.")
-    parse_hub_spec(f"{HUB_PREFIX}{repo_id}")
-    if revision is not None and (is_pinned(revision) or not revision.strip()):
-        raise ValueError(f"revision must be a branch name to commit to, got {revision!r}.")
+    _check_push(path, repo_id, revision, "push_agent uploads a local agent folder")
     folder = Path(path)
     config_bytes = agent_format.agent_file(folder, CONFIG_NAME).read_bytes()
     config = agent_format.parse_agent_config(config_bytes, folder / CONFIG_NAME)
@@ -371,6 +363,14 @@ def push_agent(
     sha = _commit(repo_id, operations, message, revision=revision, private=private, token=token, api=api)
     logger.info("Pushed %s to %s: commit %s", folder, repo_id, sha)
     return sha
+
+
+def _check_push(path: str | os.PathLike[str], repo_id: str, revision: str | None, what: str) -> None:
+    if os.fspath(path).startswith(HUB_PREFIX):
+        raise ValueError(f"{what}, got the hub spec {os.fspath(path)!r}.")
+    parse_hub_spec(f"{HUB_PREFIX}{repo_id}")
+    if revision is not None and (is_pinned(revision) or not revision.strip()):
+        raise ValueError(f"revision must be a branch name to commit to, got {revision!r}.")
 
 
 def _commit(repo_id: str, operations: list[CommitOperationAdd], message: str, *, revision: str | None,
