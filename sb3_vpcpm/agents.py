@@ -28,6 +28,7 @@ import numpy as np
 import torch as th
 from safetensors.numpy import load as load_numpy
 from safetensors.numpy import save as save_numpy
+from stable_baselines3 import SAC
 from stable_baselines3.common.torch_layers import NatureCNN
 
 from sb3_vpcpm import hub
@@ -203,7 +204,7 @@ def read_agent_config(path: str | os.PathLike[str]) -> dict[str, Any]:
 
 
 def load_agent(path: str | os.PathLike[str], env: Any = None, *, device: str = "auto",
-               optimizers: bool = True, replay_buffer: bool = False) -> PixelSAC:
+               optimizers: bool = True, replay_buffer: bool = False, stock_sac: bool = False) -> PixelSAC | SAC:
     """Rebuild the ``RAD`` / ``DrQ`` of an agent folder, without unpickling anything.
 
     :param path: the agent folder, or ``"hub:ORG/NAME@REVISION"`` (downloaded into the Hugging Face cache and
@@ -212,6 +213,7 @@ def load_agent(path: str | os.PathLike[str], env: Any = None, *, device: str = "
     :param device: torch device
     :param optimizers: restore the optimizers' states when saved
     :param replay_buffer: restore the replay buffer (it must have been saved)
+    :param stock_sac: return SB3's own ``SAC("CnnPolicy")`` instead (see :func:`to_stock_sac`)
     :return: the model, ``num_timesteps`` and update counters as saved
     """
     folder = hub.resolve(path, kind="agent") if os.fspath(path).startswith(HUB_PREFIX) else Path(path)
@@ -263,4 +265,35 @@ def load_agent(path: str | os.PathLike[str], env: Any = None, *, device: str = "
     counters = config["counters"]
     model.num_timesteps, model._n_updates = int(counters["num_timesteps"]), int(counters["n_updates"])
     model._episode_num = int(counters["episode_num"])
-    return model
+    return to_stock_sac(model, env, device=device) if stock_sac else model
+
+
+def to_stock_sac(model: PixelSAC, env: Any = None, *, device: str = "auto") -> SAC:
+    """The same agent as SB3's own ``SAC("CnnPolicy")`` with the :class:`~sb3_vpcpm.torch_layers.VPCPMExtractor`
+    (the design card's path): the weights, the learned temperature and the counters carry over, so its
+    deterministic actions are the agent's. What stays RAD/DrQ's is left behind: the actor gets its own copy of
+    the encoder (SB3's ``share_features_extractor=False``), SB3 clamps the log-std to [-20, 2], the replay buffer
+    is SB3's and takes no augmentation, and the optimizers start afresh.
+
+    :param model: a ``RAD`` or ``DrQ``
+    :param env: env to continue training on; None for acting only
+    """
+    settings = model.settings
+    kwargs = model.policy_kwargs
+    policy_kwargs = {key: kwargs[key] for key in ("features_extractor_class", "features_extractor_kwargs", "net_arch",
+                                                   "optimizer_kwargs") if key in kwargs}
+    temperature = float(th.exp(model.log_ent_coef.detach()).item()) if model.log_ent_coef is not None else None
+    sac = SAC("CnnPolicy", env, learning_rate=settings.learning_rate, buffer_size=settings.buffer_size,
+              learning_starts=settings.learning_starts, batch_size=settings.batch_size, tau=settings.tau,
+              gamma=settings.gamma, ent_coef=settings.ent_coef if temperature is None else f"auto_{temperature}",
+              target_update_interval=settings.target_update_interval, target_entropy=model.target_entropy,
+              policy_kwargs=policy_kwargs, device=device, seed=model.seed, _init_setup_model=False)
+    if env is None:
+        sac.observation_space, sac.action_space, sac.n_envs = model.observation_space, model.action_space, 1
+    sac._setup_model()
+    source = model.policy.state_dict()
+    prefix = "actor.features_extractor."  # the RAD actor reads the critic's encoder; SB3's has its own copy
+    sac.policy.load_state_dict({key: source["critic.features_extractor." + key[len(prefix):]]
+                                if key.startswith(prefix) else source[key] for key in sac.policy.state_dict()})
+    sac.num_timesteps, sac._n_updates, sac._episode_num = model.num_timesteps, model._n_updates, model._episode_num
+    return sac

@@ -173,3 +173,25 @@ def test_agents_with_oversized_files_are_refused_before_downloading(hub, exporte
     with pytest.raises(ValueError, match="more than the"):
         load_agent(f"hub:{REPO}@main")
     assert not [r for r in hub.requests[before:] if "/resolve/" in r.path]
+
+
+def test_a_stock_sac_from_a_shared_agent_acts_like_it_and_trains(exported):
+    from stable_baselines3 import SAC
+
+    from sb3_vpcpm.envs import make_dmc_vec_env
+
+    rad = load_agent(exported)
+    sac = load_agent(exported, stock_sac=True)
+    assert type(sac) is SAC and sac.num_timesteps == rad.num_timesteps
+    assert float(sac.log_ent_coef.detach().exp()) == pytest.approx(float(rad.log_ent_coef.detach().exp()), rel=1e-5)
+    env = make_dmc_vec_env("cartpole", "swingup", image_size=48, render_profile="fast", seed=0)
+    obs = env.reset()
+    for _ in range(5):
+        expected, _ = rad.predict(obs, deterministic=True)
+        action, _ = sac.predict(obs, deterministic=True)
+        assert action == pytest.approx(expected, abs=1e-5)
+        obs, *_ = env.step(action)
+    trained = load_agent(exported, env, stock_sac=True)
+    trained.learn(40, reset_num_timesteps=False)
+    assert trained._n_updates > rad._n_updates
+    env.close()
