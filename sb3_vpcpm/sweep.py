@@ -14,6 +14,9 @@ A spec (YAML or TOML) is a grid over the four stages, ``collect -> pretrain -> p
       grid: {algo: [rad, drq], encoder: [scratch, pretrained], mode: [finetune], seed: [0, 1]}
       args: {env_steps: 20000, eval_freq: 5000}
 
+With ``encoders: models/{task}`` (a folder or ``hub:ORG/NAME@REV`` template), the pretrained arms train on
+those ready encoders and the sweep has no collect, pretrain or probe jobs (the off-the-shelf agents' spec).
+
 Each job is the package's own job (``collect_dataset``, ``pretrain_encoder``, ``probe_encoder``,
 ``train_agent``) writing to ``ROOT/<run-id>``: ``data/<task>``, ``encoders/<task>-<objective>``,
 ``probes/<task>-<objective>.json``, ``runs/<task>-<algo>-<encoder>-<mode>-s<seed>``. A train job on a
@@ -44,7 +47,7 @@ STAGES = ("collect", "pretrain", "probe", "train")
 #: Job arguments that name another job's output (relative to the sweep's root): a job waits for each of them.
 UPSTREAM_ARGS = ("data", "encoder")
 #: Keys of a spec.
-SPEC_KEYS = {"name", "root", "tasks", "objectives", "transfer", *STAGES}
+SPEC_KEYS = {"name", "root", "tasks", "objectives", "transfer", "encoders", *STAGES}
 STAGE_KEYS = {"resources", "args", "grid"}
 TRAIN_GRID = {"algo": ["rad"], "encoder": ["pretrained"], "mode": ["finetune"], "seed": [0]}
 RESOURCE_KEYS = {"num_cpus", "num_gpus"}
@@ -111,6 +114,14 @@ def check_spec(spec: Any, source: str = "spec") -> dict[str, Any]:
     transfer = spec.get("transfer") or {}
     if not isinstance(transfer, dict) or not all(isinstance(v, list) for v in transfer.values()):
         raise ValueError(f"{source}: 'transfer' maps a pretraining task to the tasks its encoder trains on.")
+    encoders = spec.get("encoders")
+    if encoders is not None:
+        if not isinstance(encoders, str) or "{task}" not in encoders:
+            raise ValueError(f"{source}: 'encoders' is a folder or hub spec template with {{task}}, e.g. "
+                             f"'models/{{task}}', got {encoders!r}.")
+        if len(spec.get("objectives") or ["vpcpm"]) != 1 or any(spec.get(stage) for stage in STAGES[:3]):
+            raise ValueError(f"{source}: with 'encoders' (ready encoders) a spec has one objective (the encoders' "
+                             "label) and no collect, pretrain or probe sections.")
     return spec
 
 
@@ -148,7 +159,7 @@ def plan(spec: dict[str, Any]) -> list[Job]:
 
     def job(stage: str, run_id: str, args: dict[str, Any]) -> Job:
         # A job waits for every job whose output it reads (a probe for its encoder and its dataset).
-        needs = tuple(args[key] for key in UPSTREAM_ARGS if args.get(key) is not None)
+        needs = tuple(args[key] for key in UPSTREAM_ARGS if args.get(key) in planned)
         merged = {**(sections[stage].get("args") or {}), **args}
         if stage == "train" and "render_profile" in collect_args:
             # every arm renders like the pretraining data (a scratch run would otherwise render train's default)
@@ -164,8 +175,9 @@ def plan(spec: dict[str, Any]) -> list[Job]:
         return made
 
     pretrained = any(e == "pretrained" for grid in grids for e in grid["encoder"])
+    ready = spec.get("encoders")
     for task in spec["tasks"]:
-        if pretrained:
+        if pretrained and not ready:
             data = job("collect", f"data/{task}", {"task": task})
             for objective in objectives:
                 encoder = job("pretrain", f"encoders/{task}-{objective}", {"objective": objective, "data": data.run_id})
@@ -176,7 +188,8 @@ def plan(spec: dict[str, Any]) -> list[Job]:
             for algo, init, mode, seed in combos:
                 for objective in (objectives if init == "pretrained" else ["scratch"]):
                     name = objective if init == "pretrained" else "scratch"
-                    source = f"encoders/{task}-{objective}" if init == "pretrained" else None
+                    source = (None if init != "pretrained" else f"encoders/{task}-{objective}" if not ready
+                              else _ready_encoder(ready, task))
                     transferred = target != task and source is not None
                     label = ("random (control)" if source is None and mode == "frozen" else name) + (
                         f" (from {task})" if transferred else "")
@@ -185,6 +198,13 @@ def plan(spec: dict[str, Any]) -> list[Job]:
                         {"task": target, "algo": algo, "encoder": source, "mode": mode, "seed": seed,
                          "label": f"{algo.upper()} {mode} {label}"})
     return jobs
+
+
+def _ready_encoder(template: str, task: str) -> str:
+    """A ready encoder of the spec's ``encoders`` template: a hub spec as it is, a folder made absolute (a run id
+    is relative to ROOT; a ready encoder is not)."""
+    name = template.format(task=task)
+    return name if name.startswith("hub:") else str(Path(name).absolute())
 
 
 # ---------------------------------------------------------------------------------------------- one job
@@ -246,8 +266,8 @@ def run_job(job: Job, root: str, threads: int, device: str, *upstream: Any) -> d
     else:
         from sb3_vpcpm.training import CHECKPOINT_DIR, is_run_folder, train_agent
 
-        if args.get("encoder") is not None:
-            args["encoder"] = str(root_path / args["encoder"])
+        if args.get("encoder") is not None and not args["encoder"].startswith("hub:"):
+            args["encoder"] = str(root_path / args["encoder"])  # a run id; a ready encoder's path is absolute
         resume = (out / CHECKPOINT_DIR / "config.json").is_file()
         # A run killed before its first checkpoint starts again (only what the run wrote is deleted).
         overwrite = not resume and is_run_folder(out)

@@ -93,7 +93,7 @@ def test_the_shipped_specs_plan(path):
         assert all(ids.index(need) < ids.index(job.run_id) for need in job.needs), job.run_id
         # and a job waits for every output it reads: a probe whose encoder is already there (so its pretrain
         # job is skipped) once started while its dataset was still being collected
-        reads = {job.args[key] for key in ("data", "encoder") if job.args.get(key) is not None}
+        reads = {job.args[key] for key in ("data", "encoder") if job.args.get(key) in ids}
         assert reads == set(job.needs), job.run_id
 
 
@@ -158,3 +158,22 @@ def test_every_stage_marks_itself_running_before_its_work(tmp_path, monkeypatch)
     with pytest.raises(RuntimeError, match="stop here"):
         run_job(job, str(tmp_path), 1, "cpu")
     assert seen == [str(os.getpid())]
+
+
+def test_ready_encoders_need_no_pretraining(tmp_path):
+    spec = load_spec(SPECS / "agents.yaml")
+    jobs = plan(spec)
+    assert {job.stage for job in jobs} == {"train"} and not any(job.needs for job in jobs)
+    train = {job.run_id: job for job in jobs}
+    assert len(train) == 6 * 3 + 6  # three seeds on the shipped encoder, one frozen random control, per task
+    shipped = train["runs/cartpole-swingup-rad-vpcpm-frozen-s0"].args
+    assert Path(shipped["encoder"]) == (Path.cwd() / "models" / "cartpole-swingup")
+    assert shipped["label"] == "RAD frozen vpcpm" and shipped["env_steps"] == 100_000
+    assert train["runs/cartpole-swingup-rad-scratch-frozen-s0"].args["label"] == "RAD frozen random (control)"
+    hub_spec = check_spec({**spec, "encoders": "hub:org/vpcpm-{task}@main"})
+    assert plan(hub_spec)[0].args["encoder"] == "hub:org/vpcpm-finger-spin@main"
+    for bad in ("models/cartpole-swingup", 3):
+        with pytest.raises(ValueError, match="'encoders' is a folder or hub spec template"):
+            check_spec({**spec, "encoders": bad})
+    with pytest.raises(ValueError, match="no collect, pretrain or probe"):
+        check_spec({**spec, "collect": {"args": {"image_size": 84}}})
