@@ -46,10 +46,10 @@ def parse_agent_config(raw: bytes, source: str | os.PathLike[str]) -> dict[str, 
     if not isinstance(files, dict) or POLICY_NAME not in files:
         raise ValueError(f"{source} lists no {POLICY_NAME} with its sha256.")
     for name, digest in files.items():
-        if not isinstance(name, str) or "/" in name or name.startswith(".") or not isinstance(digest, str) or \
-                not _SHA_RE.fullmatch(digest):
-            raise ValueError(f"{source}: files must map plain file names to sha256 hex digests, got {name!r}: "
-                             f"{digest!r}.")
+        if not isinstance(name, str) or "/" in name or "\\" in name or name.startswith(".") or \
+                name in (CONFIG_NAME, MODEL_CARD_NAME) or not isinstance(digest, str) or not _SHA_RE.fullmatch(digest):
+            raise ValueError(f"{source}: files must map plain file names (not {CONFIG_NAME} or {MODEL_CARD_NAME}) to "
+                             f"sha256 hex digests, got {name!r}: {digest!r}.")
     return config
 
 
@@ -62,7 +62,9 @@ def agent_file(folder: Path, name: str) -> Path:
         info = os.stat(target)
     except FileNotFoundError:
         raise FileNotFoundError(f"{path} is missing.") from None
-    roots = {folder.resolve(), (folder.parent.parent / "blobs").resolve()}
+    roots = {folder.resolve()}
+    if folder.parent.name == "snapshots" and folder.parent.parent.name.startswith("models--"):
+        roots.add((folder.parent.parent / "blobs").resolve())  # a Hugging Face cache snapshot links into its blobs
     if target.parent not in roots:
         raise ValueError(f"{path} is a link to {target}, outside the agent folder: refused.")
     if not stat.S_ISREG(info.st_mode):

@@ -17,9 +17,12 @@ so a crafted config cannot make the loader import anything else.
 
 from __future__ import annotations
 
+import itertools
 import json
+import math
 import os
 import shutil
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -40,10 +43,12 @@ from sb3_vpcpm.agent_format import (
     MODEL_CARD_NAME,
     OPTIMIZERS_NAME,
     POLICY_NAME,
+    agent_file,
     parse_agent_config,
 )
 from sb3_vpcpm.algorithms import RAD, DrQ, PixelSAC
-from sb3_vpcpm.artifacts import HUB_PREFIX
+from sb3_vpcpm.artifacts import ARCHITECTURE_BOUNDS, HUB_PREFIX, expected_state
+from sb3_vpcpm.buffers import PixelReplayBuffer
 from sb3_vpcpm.fileio import fsync_tree, fsync_write, staging_dir, swap_in
 from sb3_vpcpm.serialization import (
     box_from_json,
@@ -197,10 +202,43 @@ def read_agent_config(path: str | os.PathLike[str]) -> dict[str, Any]:
     config_path = Path(path) / CONFIG_NAME
     if not config_path.is_file():
         raise FileNotFoundError(f"{config_path} is missing: {path} is not an agent folder (save_agent writes one).")
-    config = parse_agent_config(config_path.read_bytes(), config_path)
+    config = parse_agent_config(agent_file(Path(path), CONFIG_NAME).read_bytes(), config_path)
     if config.get("algo") not in ALGO_CLASSES:
         raise ValueError(f"{config_path}: algo must be one of {sorted(ALGO_CLASSES)}, got {config.get('algo')!r}.")
+    unknown = sorted(set(config.get("extras") or {}) - set(_EXTRAS))
+    if not isinstance(config.get("extras"), dict) or unknown:
+        raise ValueError(f"{config_path}: extras may have {list(_EXTRAS)} only, got "
+                         f"{unknown or config.get('extras')!r}.")
     return config
+
+
+def _parameter_floor(config: dict[str, Any], observation_space: Any, action_space: Any, source: Path) -> int:
+    """A lower bound of the parameters the config describes, computed without building anything (the encoder on
+    the meta device, the heads' weight matrices by arithmetic); bounds are refused in one line."""
+    policy = config["policy_kwargs"]
+    shape = tuple(observation_space.shape)
+    (low_c, high_c), (low_s, high_s) = ARCHITECTURE_BOUNDS["observation_shape"]
+    if len(shape) != 3 or not (low_c <= shape[0] <= high_c and low_s <= shape[1] <= high_s and
+                               low_s <= shape[2] <= high_s):
+        raise ValueError(f"{source}: observation_space shape {shape} is outside [{low_c}, {high_c}] x [{low_s}, "
+                         f"{high_s}]^2: refused.")
+    arch = policy.get("net_arch", [256, 256])
+    n_critics = policy.get("n_critics", 2)
+    if not (isinstance(arch, list) and len(arch) <= 16 and all(isinstance(w, int) and 1 <= w <= 8192 for w in arch)
+            and isinstance(n_critics, int) and 1 <= n_critics <= 16):
+        raise ValueError(f"{source}: net_arch must be at most 16 widths in [1, 8192] and n_critics in [1, 16], got "
+                         f"{arch!r} and {n_critics!r}.")
+    extractor = policy.get("features_extractor_kwargs") or {}
+    features = extractor.get("features_dim") or 50
+    encoder = 0
+    if (policy.get("features_extractor_class") or {}).get("class", "VPCPMExtractor") == "VPCPMExtractor":
+        size = extractor.get("image_size") or shape[1]
+        architecture = {"observation_shape": (shape[0], size, size), "features_dim": features,
+                        "n_filters": extractor.get("n_filters") or 32, "n_layers": extractor.get("n_layers") or 4}
+        encoder = sum(math.prod(s) for s in expected_state(architecture, str(source)).values())
+    widths = [features, *arch]
+    mlp = sum(a * b for a, b in itertools.pairwise(widths))
+    return 2 * encoder + mlp + n_critics * 2 * mlp  # critic and target encoders; the actor; critics and targets
 
 
 def load_agent(path: str | os.PathLike[str], env: Any = None, *, device: str = "auto",
@@ -216,11 +254,19 @@ def load_agent(path: str | os.PathLike[str], env: Any = None, *, device: str = "
     :param stock_sac: return SB3's own ``SAC("CnnPolicy")`` instead (see :func:`to_stock_sac`)
     :return: the model, ``num_timesteps`` and update counters as saved
     """
+    if stock_sac and replay_buffer:
+        raise ValueError("stock_sac=True starts SB3's own replay buffer; load the agent's with stock_sac=False.")
     folder = hub.resolve(path, kind="agent") if os.fspath(path).startswith(HUB_PREFIX) else Path(path)
     config = read_agent_config(folder)
     sha = config["files"]
     observation_space = box_from_json(config["observation_space"], "observation_space")
     action_space = box_from_json(config["action_space"], "action_space")
+    policy_path = agent_file(folder, POLICY_NAME)
+    stored = sum(math.prod(shape) for shape in _header_shapes(policy_path))
+    floor = _parameter_floor(config, observation_space, action_space, folder / CONFIG_NAME)
+    if floor > stored:
+        raise ValueError(f"{folder / CONFIG_NAME} describes a network of at least {floor:,} parameters, but "
+                         f"{POLICY_NAME} holds {stored:,}: refused before building it.")
     settings = AgentSettings.from_dict(config["settings"])
     extras = _from_json(config["extras"])
     kwargs = dict(settings.algo_kwargs(), **{k: v for k, v in extras.items() if k not in ("seed",)})
@@ -237,11 +283,12 @@ def load_agent(path: str | os.PathLike[str], env: Any = None, *, device: str = "
                          f"agent's ({observation_space}, {action_space}).")
     model.settings = settings
     model._setup_model()
-    model.policy.load_state_dict(tensors_from_file(folder / POLICY_NAME, "sb3_vpcpm.agent.policy",
-                                                   sha[POLICY_NAME]), strict=True)
+    model.policy.load_state_dict(tensors_from_file(policy_path, "sb3_vpcpm.agent.policy", sha[POLICY_NAME]),
+                                 strict=True)
     tensors: dict[str, th.Tensor] = {}
     if optimizers and OPTIMIZERS_NAME in sha:
-        tensors = tensors_from_file(folder / OPTIMIZERS_NAME, "sb3_vpcpm.agent.optimizers", sha[OPTIMIZERS_NAME])
+        tensors = tensors_from_file(agent_file(folder, OPTIMIZERS_NAME), "sb3_vpcpm.agent.optimizers",
+                                    sha[OPTIMIZERS_NAME])
         for name, optimizer in (("actor", model.actor.optimizer), ("critic", model.critic.optimizer),
                                 ("ent_coef", model.ent_coef_optimizer)):
             if optimizer is not None and name in config["optimizers"]:
@@ -255,7 +302,7 @@ def load_agent(path: str | os.PathLike[str], env: Any = None, *, device: str = "
     if replay_buffer:
         if BUFFER_NAME not in sha:
             raise FileNotFoundError(f"{folder} holds no {BUFFER_NAME} to resume training from.")
-        buffer_path = folder / BUFFER_NAME
+        buffer_path = agent_file(folder, BUFFER_NAME)
         if sha256_file(buffer_path) != sha[BUFFER_NAME]:
             raise ValueError(f"{buffer_path} does not match the sha256 its config records: the file is damaged.")
         arrays = load_numpy(buffer_path.read_bytes())
@@ -265,35 +312,77 @@ def load_agent(path: str | os.PathLike[str], env: Any = None, *, device: str = "
     counters = config["counters"]
     model.num_timesteps, model._n_updates = int(counters["num_timesteps"]), int(counters["n_updates"])
     model._episode_num = int(counters["episode_num"])
+    if env is not None and not replay_buffer:
+        # no transitions came back: collect learning_starts fresh ones before the first update, as a new run does
+        model.learning_starts = model.num_timesteps + settings.learning_starts
     return to_stock_sac(model, env, device=device) if stock_sac else model
 
 
+def _header_shapes(path: Path) -> list[tuple[int, ...]]:
+    """The tensor shapes of a safetensors file, from its header only (at most 1 MiB read)."""
+    with open(path, "rb") as file:
+        prefix = file.read(8)
+        size = int.from_bytes(prefix, "little") if len(prefix) == 8 else -1
+        if not 0 < size <= 1 << 20:
+            raise ValueError(f"{path} is not a safetensors file (header size {size}).")
+        try:
+            header = json.loads(file.read(size))
+        except ValueError as exc:
+            raise ValueError(f"{path} has an unreadable safetensors header ({exc}).") from None
+    return [tuple(entry["shape"]) for key, entry in header.items() if key != "__metadata__"
+            and isinstance(entry, dict) and isinstance(entry.get("shape"), list)]
+
+
 def to_stock_sac(model: PixelSAC, env: Any = None, *, device: str = "auto") -> SAC:
-    """The same agent as SB3's own ``SAC("CnnPolicy")`` with the :class:`~sb3_vpcpm.torch_layers.VPCPMExtractor`
-    (the design card's path): the weights, the learned temperature and the counters carry over, so its
-    deterministic actions are the agent's. What stays RAD/DrQ's is left behind: the actor gets its own copy of
-    the encoder (SB3's ``share_features_extractor=False``), SB3 clamps the log-std to [-20, 2], the replay buffer
-    is SB3's and takes no augmentation, and the optimizers start afresh.
+    """The same agent as SB3's own ``SAC("CnnPolicy")`` with its features extractor (the design card's path).
+
+    Carried over: every weight (the actor gets its own copy of the critic's encoder, SB3's
+    ``share_features_extractor=False``), the number of critics, the optimizer class, the encoder precision, the
+    learned temperature and its optimizer's settings, the target entropy, the counters; so its deterministic
+    actions are the agent's. What is RAD/DrQ's own is not: SB3 clamps the log-std to [-20, 2] where RAD rescales a
+    tanh to its ``log_std_bounds`` (another stochastic policy from the same weights), updates the actor every
+    step and soft-updates the whole critic with ``tau``, trains on SB3-style unaugmented batches from a
+    :class:`~sb3_vpcpm.buffers.PixelReplayBuffer`, and starts its optimizers afresh.
 
     :param model: a ``RAD`` or ``DrQ``
-    :param env: env to continue training on; None for acting only
+    :param env: env to continue training on; None for acting only (then the replay buffer holds one transition)
     """
     settings = model.settings
-    kwargs = model.policy_kwargs
+    kwargs = dict(model.policy_kwargs)
+    extractor = model.policy.critic.features_extractor
+    kwargs.setdefault("features_extractor_class", type(extractor))
     policy_kwargs = {key: kwargs[key] for key in ("features_extractor_class", "features_extractor_kwargs", "net_arch",
-                                                   "optimizer_kwargs") if key in kwargs}
+                                                   "optimizer_class", "optimizer_kwargs", "n_critics") if key in kwargs}
+    if isinstance(extractor, VPCPMExtractor):
+        policy_kwargs["features_extractor_kwargs"] = {**(policy_kwargs.get("features_extractor_kwargs") or {}),
+                                                      "precision": model.encoder_precision}
+    if env is not None and kwargs.get("log_std_bounds") is not None:
+        warnings.warn("The stock SAC clamps the log-std to [-20, 2] instead of the agent's tanh rescaling to "
+                      f"{tuple(kwargs['log_std_bounds'])}: the same weights give another exploration noise.",
+                      stacklevel=2)
     temperature = float(th.exp(model.log_ent_coef.detach()).item()) if model.log_ent_coef is not None else None
-    sac = SAC("CnnPolicy", env, learning_rate=settings.learning_rate, buffer_size=settings.buffer_size,
-              learning_starts=settings.learning_starts, batch_size=settings.batch_size, tau=settings.tau,
+    sac = SAC("CnnPolicy", env, learning_rate=settings.learning_rate,
+              buffer_size=settings.buffer_size if env is not None else settings.frame_stack + 1,
+              replay_buffer_class=PixelReplayBuffer,
+              learning_starts=model.learning_starts, batch_size=settings.batch_size, tau=settings.tau,
               gamma=settings.gamma, ent_coef=settings.ent_coef if temperature is None else f"auto_{temperature}",
               target_update_interval=settings.target_update_interval, target_entropy=model.target_entropy,
               policy_kwargs=policy_kwargs, device=device, seed=model.seed, _init_setup_model=False)
     if env is None:
         sac.observation_space, sac.action_space, sac.n_envs = model.observation_space, model.action_space, 1
     sac._setup_model()
+    if sac.ent_coef_optimizer is not None:  # the agent's temperature optimizer settings (SB3: lr, (0.9, 0.999))
+        sac.ent_coef_optimizer = th.optim.Adam([sac.log_ent_coef], lr=settings.ent_coef_lr,
+                                               betas=tuple(settings.ent_coef_betas))
     source = model.policy.state_dict()
     prefix = "actor.features_extractor."  # the RAD actor reads the critic's encoder; SB3's has its own copy
-    sac.policy.load_state_dict({key: source["critic.features_extractor." + key[len(prefix):]]
-                                if key.startswith(prefix) else source[key] for key in sac.policy.state_dict()})
+    mapping = {key: "critic.features_extractor." + key[len(prefix):] if key.startswith(prefix) else key
+               for key in sac.policy.state_dict()}
+    unused = sorted(set(source) - set(mapping.values()))
+    missing = sorted(name for name in mapping.values() if name not in source)
+    if unused or missing:
+        raise ValueError(f"The agent's weights do not map onto SB3's SAC policy (unused {unused[:3]}, missing "
+                         f"{missing[:3]}).")
+    sac.policy.load_state_dict({key: source[name] for key, name in mapping.items()})
     sac.num_timesteps, sac._n_updates, sac._episode_num = model.num_timesteps, model._n_updates, model._episode_num
     return sac

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import pickle
 import shutil
+from pathlib import Path
 
 import pytest
 import torch as th
@@ -175,6 +176,19 @@ def test_agents_with_oversized_files_are_refused_before_downloading(hub, exporte
     assert not [r for r in hub.requests[before:] if "/resolve/" in r.path]
 
 
+def _same_mean_actions(agent, sac, image_size=48):
+    from sb3_vpcpm.envs import make_dmc_vec_env
+
+    env = make_dmc_vec_env("cartpole", "swingup", image_size=image_size, render_profile="fast", seed=0)
+    obs = env.reset()
+    for _ in range(5):
+        expected, _ = agent.predict(obs, deterministic=True)
+        action, _ = sac.predict(obs, deterministic=True)
+        assert action == pytest.approx(expected, abs=1e-5)
+        obs, *_ = env.step(action)
+    env.close()
+
+
 def test_a_stock_sac_from_a_shared_agent_acts_like_it_and_trains(exported):
     from stable_baselines3 import SAC
 
@@ -184,14 +198,81 @@ def test_a_stock_sac_from_a_shared_agent_acts_like_it_and_trains(exported):
     sac = load_agent(exported, stock_sac=True)
     assert type(sac) is SAC and sac.num_timesteps == rad.num_timesteps
     assert float(sac.log_ent_coef.detach().exp()) == pytest.approx(float(rad.log_ent_coef.detach().exp()), rel=1e-5)
+    group = sac.ent_coef_optimizer.param_groups[0]
+    assert group["lr"] == rad.settings.ent_coef_lr and group["betas"] == tuple(rad.settings.ent_coef_betas)
+    assert sac.replay_buffer.buffer_size <= 4, "acting only: no replay buffer of the run's size"
+    _same_mean_actions(rad, sac)
     env = make_dmc_vec_env("cartpole", "swingup", image_size=48, render_profile="fast", seed=0)
-    obs = env.reset()
-    for _ in range(5):
-        expected, _ = rad.predict(obs, deterministic=True)
-        action, _ = sac.predict(obs, deterministic=True)
-        assert action == pytest.approx(expected, abs=1e-5)
-        obs, *_ = env.step(action)
-    trained = load_agent(exported, env, stock_sac=True)
+    with pytest.warns(UserWarning, match="clamps the log-std"):
+        trained = load_agent(exported, env, stock_sac=True)
+    assert trained.learning_starts == rad.num_timesteps + rad.settings.learning_starts, "no update on an empty buffer"
     trained.learn(40, reset_num_timesteps=False)
     assert trained._n_updates > rad._n_updates
+    with pytest.raises(ValueError, match="stock_sac=True starts SB3's own replay buffer"):
+        load_agent(exported, env, stock_sac=True, replay_buffer=True)
     env.close()
+
+
+@pytest.mark.parametrize("algo", ["rad", "drq"])
+def test_a_stock_sac_from_agents_built_as_the_docs_show(algo, tmp_path):
+    # RAD("CnnPolicy", env) leaves features_extractor_class out of policy_kwargs: SB3's CnnPolicy would build
+    # NatureCNN from it
+    from sb3_vpcpm import RAD, DrQ, make_dmc_env
+    from sb3_vpcpm.artifacts import save_encoder
+    from sb3_vpcpm.encoder import PixelEncoder
+    from sb3_vpcpm.torch_layers import vpcpm_policy_kwargs
+
+    size = 48 if algo == "rad" else 40
+    spec = dict(domain="cartpole", task="swingup", image_size=size, frame_stack=3, action_repeat=8, camera_id=0,
+                render_profile="fast")
+    encoder = save_encoder(PixelEncoder((9, 40, 40), features_dim=8, n_filters=4, n_layers=2), tmp_path / "enc",
+                           {"pixel_spec": spec, "training": {"augmentation": {
+                               "name": "random_crop" if algo == "rad" else "random_shift", "size": 40}}})
+    env = make_dmc_env("cartpole", "swingup", image_size=size, render_profile="fast")
+    for kwargs in ({"net_arch": [16], "features_extractor_kwargs": {"n_filters": 4, "n_layers": 2}},
+                   vpcpm_policy_kwargs(encoder, freeze=True, net_arch=[16])):
+        cls, extra = (RAD, {"crop_size": 40}) if algo == "rad" else (DrQ, {})
+        model = cls("CnnPolicy", env, buffer_size=300, policy_kwargs=kwargs, seed=0, **extra)
+        folder = save_agent(model, tmp_path / f"agent-{len(kwargs)}", optimizers=False)
+        _same_mean_actions(load_agent(folder), load_agent(folder, stock_sac=True), size)
+
+
+def _write_config(folder, edit):
+    config = json.loads((folder / "config.json").read_text())
+    edit(config)
+    (folder / "config.json").write_text(json.dumps(config))
+
+
+@pytest.mark.parametrize(("edit", "message"), [
+    (lambda c: c["extras"].update(tensorboard_log="/tmp/x"), "extras may have"),
+    (lambda c: c["policy_kwargs"].update(net_arch=[8192] * 12), "describes a network of at least"),
+    (lambda c: c["policy_kwargs"]["features_extractor_kwargs"].update(n_filters=512, features_dim=4096),
+     "608,491,008 parameters, more than the 50,000,000"),
+    (lambda c: c["policy_kwargs"]["features_extractor_kwargs"].update(n_filters=64, features_dim=1024),
+     "describes a network of at least"),
+    (lambda c: c["observation_space"].update(shape=[9, 4096, 4096]), "outside"),
+    (lambda c: c["files"].update({"../escape": "0" * 64}), "plain file names"),
+    (lambda c: c["files"].update({"README.md": "0" * 64}), "plain file names"),
+])
+def test_hostile_agent_configs_are_refused_before_building(exported, tmp_path, edit, message):
+    folder = Path(shutil.copytree(exported, tmp_path / "hostile"))
+    _write_config(folder, edit)
+    with pytest.raises(ValueError, match=message):
+        load_agent(folder)
+
+
+def test_agent_files_that_leave_the_folder_are_refused(exported, tmp_path):
+    folder = Path(shutil.copytree(exported, tmp_path / "linked"))
+    (folder / POLICY_NAME).unlink()
+    (folder / POLICY_NAME).symlink_to("/dev/zero")
+    with pytest.raises(ValueError, match="outside the agent folder"):
+        load_agent(folder)
+    blobs = tmp_path / "blobs"  # a hub cache's links into ../../blobs are allowed only in a cache snapshot
+    blobs.mkdir()
+    shutil.copy(exported / POLICY_NAME, blobs / "policy")
+    nested = tmp_path / "x" / "agent"
+    shutil.copytree(exported, nested)
+    (nested / POLICY_NAME).unlink()
+    (nested / POLICY_NAME).symlink_to(blobs / "policy")
+    with pytest.raises(ValueError, match="outside the agent folder"):
+        load_agent(tmp_path / "x" / "agent")
