@@ -556,16 +556,25 @@ def _verified_or_evicted(folder: Path, spec: str, kind: ArtifactKind) -> str | N
 
 
 def _agent_verified_or_evicted(folder: Path, spec: str) -> str | None:
+    """As :func:`_verified_or_evicted`, for an agent: every listed file matches its sha256, and the snapshot holds
+    no shared file its config does not list (nothing unverified is ever used or copied)."""
+    source = f"{spec} {CONFIG_NAME} (commit {folder.name})"
     try:
         raw = agent_format.agent_file(folder, CONFIG_NAME).read_bytes()
-    except (OSError, ValueError) as exc:
-        problem = f"{spec} (commit {folder.name}): {exc}"
+        json.loads(raw)
+    except (OSError, ValueError, RecursionError) as exc:  # unreadable or not JSON: a damaged download, fetch again
+        problem = f"{source}: {str(exc)[:300]}"
     else:
-        config = agent_format.parse_agent_config(raw, f"{spec} {CONFIG_NAME} (commit {folder.name})")
+        config = agent_format.parse_agent_config(raw, source)
         extra = sorted(set(config["files"]) - set(AGENT.files))
+        unlisted = sorted(name for name in AGENT.files if name not in (CONFIG_NAME, MODEL_CARD_NAME)
+                          and name not in config["files"] and (folder / name).exists())
         if extra:
-            raise ValueError(f"{spec}: {CONFIG_NAME} (commit {folder.name}) lists {', '.join(extra)}, which a shared "
-                             "agent does not hold: ask its author to push an `sb3-vpcpm export` folder.")
+            raise ValueError(f"{source} lists {', '.join(extra)}, which a shared agent does not hold: refused; ask "
+                             "its author to push an `sb3-vpcpm export` folder.")
+        if unlisted:
+            raise ValueError(f"{source} does not list {', '.join(unlisted)}, which the repo holds, so they cannot be "
+                             "verified: refused; ask its author to push an `sb3-vpcpm export` folder.")
         problem = agent_format.agent_problem(folder, config)
         if problem is None:
             return None

@@ -276,3 +276,36 @@ def test_agent_files_that_leave_the_folder_are_refused(exported, tmp_path):
     (nested / POLICY_NAME).symlink_to(blobs / "policy")
     with pytest.raises(ValueError, match="outside the agent folder"):
         load_agent(tmp_path / "x" / "agent")
+
+
+def test_a_corrupt_cached_config_is_evicted_and_downloaded_again(hub, exported, monkeypatch):
+    assert _push(hub, exported, monkeypatch).exit_code == 0
+    commit = hub.repos[REPO]["refs"]["main"]
+    folder = resolve(f"hub:{REPO}@{commit}", kind="agent")
+    (folder / "config.json").resolve().write_bytes(b"{not json")
+    assert load_agent(f"hub:{REPO}@{commit}").num_timesteps == 20
+
+
+def test_shared_files_the_config_does_not_list_are_refused(hub, exported, tmp_path, monkeypatch):
+    files = {name: (exported / name).read_bytes() for name in ("policy.safetensors", "README.md", CURVES_NAME)}
+    config = json.loads((exported / "config.json").read_text())
+    config["files"] = {POLICY_NAME: config["files"][POLICY_NAME]}  # the curve is there, unlisted
+    files["config.json"] = json.dumps(config).encode()
+    hub.add_commit(REPO, files)
+    with pytest.raises(ValueError, match="does not list curves.png, which the repo holds"):
+        load_agent(f"hub:{REPO}@main")
+    result = CliRunner().invoke(main, ["download", f"hub:{REPO}@main", "--out", str(tmp_path / "copy")])
+    assert result.exit_code != 0 and not (tmp_path / "copy").exists()
+
+
+def test_push_accepts_a_file_of_the_folder_and_refuses_specs_and_incomplete_agents(hub, exported, tmp_path,
+                                                                                  monkeypatch):
+    result = _push(hub, exported / "config.json", monkeypatch)
+    assert result.exit_code == 0 and "load_agent" in result.output, result.output
+    requests = len(hub.requests)
+    result = _push(hub, "hub:org/agent@main", monkeypatch)
+    assert result.exit_code != 0 and len(hub.requests) == requests, "a spec is refused without any request"
+    folder = Path(shutil.copytree(exported, tmp_path / "no-spec"))
+    _write_config(folder, lambda c: c.pop("pixel_spec"))
+    with pytest.raises(ValueError, match="records no pixel_spec"):
+        push_agent(folder, REPO, api=RecordingHfApi(hub))

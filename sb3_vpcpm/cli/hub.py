@@ -8,7 +8,7 @@ from sb3_vpcpm.cli._common import user_errors
 
 
 @click.command("push")
-@click.argument("path", type=click.Path(exists=True, file_okay=False))
+@click.argument("path", type=click.Path(exists=True))
 @click.option("--repo", "repo_id", required=True, help="Hub repo ORG/NAME (created if missing).")
 @click.option("--revision", default=None, help="Branch to commit to (created if missing).  [default: main]")
 @click.option("--private", is_flag=True, help="Create the repo private.")
@@ -17,12 +17,16 @@ from sb3_vpcpm.cli._common import user_errors
 def push_command(path: str, repo_id: str, revision: str | None, private: bool, commit_message: str | None) -> None:
     """Upload the encoder artifact or shared agent folder (`sb3-vpcpm export`) at PATH to the Hugging Face hub,
     with a model card rendered from its config.json (sb3_vpcpm.hub.push_encoder / push_agent)."""
+    from pathlib import Path
+
     from sb3_vpcpm.artifacts import HUB_PREFIX
     from sb3_vpcpm.hub import artifact_kind, endpoint, push_agent, push_encoder
 
-    agent = artifact_kind(path) == "agent"
+    folder = Path(path).expanduser()
+    folder = folder if folder.is_dir() else folder.parent  # an artifact's file names its folder
+    agent = artifact_kind(folder) == "agent"
     push = push_agent if agent else push_encoder
-    sha = push(path, repo_id, revision=revision, private=private, commit_message=commit_message)
+    sha = push(folder, repo_id, revision=revision, private=private, commit_message=commit_message)
     click.echo(f"Pushed {path} to {endpoint()}/{repo_id} (commit {sha}).")
     call = "load_agent" if agent else "vpcpm_policy_kwargs"
     click.echo(f"Use it pinned: {call}(\"{HUB_PREFIX}{repo_id}@{sha}\")")
@@ -39,9 +43,9 @@ def download_command(spec: str, out: str, overwrite: bool) -> None:
     from sb3_vpcpm.artifacts import HUB_PREFIX
     from sb3_vpcpm.hub import artifact_kind, download, is_pinned, parse_hub_spec, resolve
 
-    folder = download(spec, out, overwrite=overwrite)
     repo_id, revision = parse_hub_spec(spec)
-    commit = resolve(spec, kind=None).name  # the cache snapshot is named by its commit
+    commit = resolve(spec, kind=None).name  # one resolution: the cache snapshot is named by its commit
+    folder = download(f"{HUB_PREFIX}{repo_id}@{commit}", out, overwrite=overwrite)  # pinned, from the cache
     click.echo(f"Downloaded the {artifact_kind(folder)} {spec} (commit {commit}) to {folder}.")
     if not is_pinned(revision):
         click.echo(f"Pin it for reproducible runs: {HUB_PREFIX}{repo_id}@{commit}")
