@@ -195,9 +195,8 @@ def _agent_summary(config: Mapping[str, Any], source: str) -> str:
                                          if key in spec)))
     steps = training.get("env_steps")
     rows.append(("Training", f"{_thousands(steps)} environment steps, seed {training.get('seed')}"
-                 + (f", {training['wall_time_s'] / 60:.0f} min wall time" if isinstance(
-                     training.get("wall_time_s"), (int, float)) else "")
-                 + (f" on {training['device']}" if training.get("device") else "")))
+                 + (f", {duration(training['wall_time_s'])} wall time" if isinstance(
+                     training.get("wall_time_s"), (int, float)) else "")))
     rows.append(("License", "MIT"))
     return (
         f"# {agent_title(config)}\n\n"
@@ -215,14 +214,23 @@ def _agent_results(config: Mapping[str, Any], source: str) -> str:
     parts = []
     if isinstance(evaluation.get("mean"), (int, float)):
         returns = ", ".join(f"{r:.1f}" for r in evaluation.get("returns", []))
+        versions = evaluation.get("versions") if isinstance(evaluation.get("versions"), Mapping) else {}
+        where = ", ".join(part for part in (
+            evaluation.get("device") and f"on {evaluation['device']}",
+            evaluation.get("encoder_precision") and f"encoder in {evaluation['encoder_precision']}",
+            evaluation.get("mujoco_gl") and f"MUJOCO_GL={evaluation['mujoco_gl']}",
+            ", ".join(f"{k} {v}" for k, v in versions.items() if v)) if part)
         parts.append(
             f"**{evaluation['mean']:.1f} ± {evaluation.get('std', 0.0):.1f}** over {evaluation.get('episodes')} "
             f"episodes: deterministic actions (the mean of the policy), one env seeded with "
-            f"{evaluation.get('env_seed')}, its episodes one after another (returns {returns}).")
+            f"{evaluation.get('env_seed')}, its episodes one after another (returns {returns})"
+            + (f"; {where}." if where else "."))
     if curve:
         rows = [f"| {_thousands(row['env_steps'])} | {row['mean']:.1f} ± {row['std']:.1f} | {row.get('episodes')} |"
                 for row in curve]
-        parts.append("Evaluations during training (deterministic, an env seeded with the training seed + 10000):"
+        training = config.get("training") if isinstance(config.get("training"), Mapping) else {}
+        parts.append("Evaluations during training (deterministic, on an env seeded with "
+                     f"{training.get('eval_env_seed')}):"
                      "\n\n| environment steps | return | episodes |\n|---:|---:|---:|\n" + "\n".join(rows))
     files = config.get("files") if isinstance(config.get("files"), Mapping) else {}
     if agent_format.CURVES_NAME in files:
@@ -413,6 +421,13 @@ def _facts(config: Mapping[str, Any]) -> list[tuple[str, str]]:
 def _task_tags(config: Mapping[str, Any]) -> list[str]:
     spec = pixel_spec(config)
     return [tag for tag in (spec.get("domain"), task_name(config)) if tag]
+
+
+def duration(seconds: float) -> str:
+    """``45 s``, ``12 min`` or ``2.5 h``."""
+    if seconds < 60:
+        return f"{seconds:.0f} s"
+    return f"{seconds / 60:.0f} min" if seconds < 5400 else f"{seconds / 3600:.1f} h"
 
 
 def _thousands(n: Any) -> str:

@@ -67,7 +67,9 @@ RESUMED_KEYS = ("task", "algo", "mode", "encoder_weights_sha256", "seed", "pixel
                 "cache_features", "eval_freq", "eval_episodes")
 #: Largest values that are accepted (beyond them a run cannot be meant: one-line errors before any allocation).
 MAX_ENV_STEPS = 10**9
-MAX_SEED = 2**32 - 10_001  # numpy seeds are < 2**32, and the eval env uses seed + 10_000
+#: The evaluation env of a run is seeded with the run's seed plus this.
+EVAL_SEED_OFFSET = 10_000
+MAX_SEED = 2**32 - EVAL_SEED_OFFSET - 1  # numpy seeds are < 2**32
 
 
 def save_checkpoint(model: PixelSAC, folder: str | os.PathLike[str]) -> None:
@@ -226,7 +228,7 @@ def _make_envs(domain: str, task: str, settings: AgentSettings, render_profile: 
     env_kwargs = dict(settings.env_kwargs(), render_profile=render_profile)
     env = make_dmc_vec_env(domain, task, n_envs=1, seed=seed, **env_kwargs)
     try:
-        eval_env = make_dmc_vec_env(domain, task, n_envs=1, seed=seed + 10_000, **env_kwargs)
+        eval_env = make_dmc_vec_env(domain, task, n_envs=1, seed=seed + EVAL_SEED_OFFSET, **env_kwargs)
     except BaseException:
         env.close()
         raise
@@ -387,7 +389,7 @@ def train_agent(
         scratch, the paper's baseline) or ``"frozen"`` (fixed; with ``encoder=None``, a frozen random encoder:
         a control, labelled so)
     :param env_steps: environment steps (action repeat counted), 100k / 500k in the paper
-    :param seed: seed of the agent and of the training env (the eval env uses ``seed + 10_000``)
+    :param seed: seed of the agent and of the training env (the eval env uses ``seed + EVAL_SEED_OFFSET``, 10000)
     :param out: run folder
     :param resume: continue the run in ``out`` from its checkpoint; every recorded setting must be the same
     :param overwrite: replace the run in ``out`` (only a run folder, and only what the run wrote, is deleted)
@@ -550,6 +552,30 @@ def evaluate_run(path: str | os.PathLike[str], episodes: int = 10, seed: int = 1
     return returns
 
 
+def _portable_references(value: Any, source: str | None) -> Any:
+    """``policy_kwargs`` (JSON) with every encoder reference's local folder replaced by ``source``."""
+    if isinstance(value, list):
+        return [_portable_references(v, source) for v in value]
+    if isinstance(value, dict):
+        if set(value) == {"encoder_reference"} and not str(value["encoder_reference"]["source"]).startswith(HUB_PREFIX):
+            return {"encoder_reference": {**value["encoder_reference"], "source": str(source)}}
+        return {k: _portable_references(v, source) for k, v in value.items()}
+    return value
+
+
+def _versions() -> dict[str, str | None]:
+    """Versions of what an evaluation's returns depend on."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    found = {}
+    for name in ("sb3-vpcpm", "torch", "stable-baselines3", "mujoco", "dm-control", "gymnasium", "shimmy"):
+        try:
+            found[name] = version(name)
+        except PackageNotFoundError:
+            found[name] = None
+    return found
+
+
 def video_fps(pixel_spec: dict[str, Any]) -> int:
     """Frames per second that play an episode in real time (dm_control's 50 Hz control, one frame per
     ``action_repeat`` steps)."""
@@ -588,18 +614,25 @@ def export_run(run: str | os.PathLike[str], out: str | os.PathLike[str], *, epis
     if gif:
         with tempfile.TemporaryDirectory() as scratch:
             files[EPISODE_NAME] = write_video(Path(scratch) / EPISODE_NAME, frames, fps=video_fps(spec)).read_bytes()
+    encoder = meta.get("encoder")
+    portable = encoder if encoder is None or str(encoder).startswith(HUB_PREFIX) else meta.get("encoder_label")
     metadata = {
         "pixel_spec": spec,
         "task": meta["task"],
         "mode": meta["mode"],
         "label": meta.get("label"),
-        "encoder": {"label": meta.get("encoder_label"), "spec": meta.get("encoder"),
+        # a local folder of the trainer's machine means nothing elsewhere: its label, and the weights' sha256
+        "encoder": {"label": meta.get("encoder_label"), "spec": portable,
                     "weights_sha256": meta.get("encoder_weights_sha256")},
+        "policy_kwargs": _portable_references(agent_config(model)["policy_kwargs"], portable),
         "training": {"seed": meta.get("seed"), "env_steps": int(model.num_timesteps) * int(spec["action_repeat"]),
                      "wall_time_s": meta.get("wall_time_s"), "eval_episodes": meta.get("eval_episodes"),
+                     "eval_env_seed": None if meta.get("seed") is None else int(meta["seed"]) + EVAL_SEED_OFFSET,
                      "package_version": meta.get("package_version")},
         "evaluation": {"episodes": episodes, "deterministic": True, "env_seed": seed, "returns": returns,
-                       "mean": float(np.mean(returns)), "std": float(np.std(returns))},
+                       "mean": float(np.mean(returns)), "std": float(np.std(returns)),
+                       "device": str(model.device), "encoder_precision": "bf16" if model._bf16 else "fp32",
+                       "mujoco_gl": os.environ.get("MUJOCO_GL"), "versions": _versions()},
         "curve": curve,
     }
     return save_agent(model, out, optimizers=False, metadata=metadata, files=files,

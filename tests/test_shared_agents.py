@@ -70,7 +70,10 @@ def test_the_card_states_seed_steps_wall_time_and_protocol(exported):
     assert result.dataset_name == "cartpole-swingup" and result.metric_type == "mean_reward"
     assert result.metric_value.startswith(f"{config['evaluation']['mean']:.2f}")
     text = card.text
-    for fact in ("seed 3", "160 environment steps", "min wall time", "deterministic", "seeded with 7",
+    wall = config["training"]["wall_time_s"]
+    assert f"{wall:.0f} s wall time" in text if wall < 60 else "min wall time" in text
+    for fact in ("seed 3", "160 environment steps", "deterministic", "seeded with 7", "seeded with 10003",
+                 f"encoder in {config['evaluation']['encoder_precision']}", "torch ",
                  f"![learning curve]({CURVES_NAME})", f"![one evaluation episode]({EPISODE_NAME})",
                  f'load_agent("{exported}")', config["files"][POLICY_NAME]):
         assert fact in text, fact
@@ -292,7 +295,7 @@ def test_shared_files_the_config_does_not_list_are_refused(hub, exported, tmp_pa
     config["files"] = {POLICY_NAME: config["files"][POLICY_NAME]}  # the curve is there, unlisted
     files["config.json"] = json.dumps(config).encode()
     hub.add_commit(REPO, files)
-    with pytest.raises(ValueError, match="does not list curves.png, which the repo holds"):
+    with pytest.raises(ValueError, match=r"does not list curves\.png, which the repo holds"):
         load_agent(f"hub:{REPO}@main")
     result = CliRunner().invoke(main, ["download", f"hub:{REPO}@main", "--out", str(tmp_path / "copy")])
     assert result.exit_code != 0 and not (tmp_path / "copy").exists()
@@ -309,3 +312,15 @@ def test_push_accepts_a_file_of_the_folder_and_refuses_specs_and_incomplete_agen
     _write_config(folder, lambda c: c.pop("pixel_spec"))
     with pytest.raises(ValueError, match="records no pixel_spec"):
         push_agent(folder, REPO, api=RecordingHfApi(hub))
+
+
+def test_exported_configs_carry_no_local_paths():
+    from sb3_vpcpm.training import _portable_references
+
+    kwargs = {"net_arch": [16], "features_extractor_kwargs": {
+        "encoder": {"encoder_reference": {"source": "/home/me/models/cartpole-swingup", "sha256": "a" * 64}}}}
+    portable = _portable_references(kwargs, "cartpole-swingup")
+    assert portable["features_extractor_kwargs"]["encoder"] == {
+        "encoder_reference": {"source": "cartpole-swingup", "sha256": "a" * 64}}
+    hub_kwargs = {"encoder": {"encoder_reference": {"source": "hub:org/enc@" + "b" * 40, "sha256": "a" * 64}}}
+    assert _portable_references(hub_kwargs, "x") == hub_kwargs, "a pinned hub spec is portable as it is"
