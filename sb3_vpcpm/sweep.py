@@ -119,9 +119,16 @@ def check_spec(spec: Any, source: str = "spec") -> dict[str, Any]:
         if not isinstance(encoders, str) or "{task}" not in encoders:
             raise ValueError(f"{source}: 'encoders' is a folder or hub spec template with {{task}}, e.g. "
                              f"'models/{{task}}', got {encoders!r}.")
+        try:
+            encoders.format(task="x")
+        except (KeyError, IndexError, ValueError):
+            raise ValueError(f"{source}: 'encoders' may hold {{task}} and no other braces, got {encoders!r}.") from None
         if len(spec.get("objectives") or ["vpcpm"]) != 1 or any(spec.get(stage) for stage in STAGES[:3]):
-            raise ValueError(f"{source}: with 'encoders' (ready encoders) a spec has one objective (the encoders' "
-                             "label) and no collect, pretrain or probe sections.")
+            raise ValueError(f"{source}: with 'encoders' (ready encoders) a spec has one objective (the label its "
+                             "runs get) and no collect, pretrain or probe sections.")
+        if "render_profile" not in ((spec.get("train") or {}).get("args") or {}):
+            raise ValueError(f"{source}: with 'encoders', set train.args.render_profile (the encoders' profile), so "
+                             "that the scratch arms render the same pixels as the pretrained ones.")
     return spec
 
 
@@ -201,8 +208,9 @@ def plan(spec: dict[str, Any]) -> list[Job]:
 
 
 def _ready_encoder(template: str, task: str) -> str:
-    """A ready encoder of the spec's ``encoders`` template: a hub spec as it is, a folder made absolute (a run id
-    is relative to ROOT; a ready encoder is not)."""
+    """A ready encoder of the spec's ``encoders`` template: a hub spec as it is, a folder made absolute against the
+    directory the sweep starts in (a run id is relative to ROOT; a ready encoder is not; on a cluster the folder
+    must exist on every node, or use a hub spec)."""
     name = template.format(task=task)
     return name if name.startswith("hub:") else str(Path(name).absolute())
 

@@ -177,3 +177,8 @@ def test_ready_encoders_need_no_pretraining(tmp_path):
             check_spec({**spec, "encoders": bad})
     with pytest.raises(ValueError, match="no collect, pretrain or probe"):
         check_spec({**spec, "collect": {"args": {"image_size": 84}}})
+    with pytest.raises(ValueError, match="no other braces"):
+        check_spec({**spec, "encoders": "models/{task}-{seed}"})
+    no_profile = {**spec, "train": {**spec["train"], "args": {"env_steps": 100}}}
+    with pytest.raises(ValueError, match=r"set train\.args\.render_profile"):
+        check_spec(no_profile)
