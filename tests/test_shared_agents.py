@@ -21,10 +21,10 @@ from sb3_vpcpm.hub import load_encoder, push_agent, resolve
 from sb3_vpcpm.serialization import sha256_file
 from sb3_vpcpm.training import evaluate_run, export_run, train_agent
 
-try:
-    from test_hub import RecordingHfApi, hub
+try:  # hub: the loopback fake hub fixture
+    from test_hub import RecordingHfApi, hub, make_artifact
 except ImportError:  # tests/ imported as a package
-    from tests.test_hub import RecordingHfApi, hub  # noqa: F401
+    from tests.test_hub import RecordingHfApi, hub, make_artifact  # noqa: F401
 
 REPO = "org/agent"
 TINY = dict(algo_overrides={"batch_size": 8, "buffer_size": 500, "learning_starts": 10, "image_size": 48,
@@ -133,7 +133,7 @@ def test_push_then_load_evaluate_and_download_from_the_hub(hub, exported, tmp_pa
         json.loads((exported / "config.json").read_text())["files"]
 
 
-def test_agents_and_encoders_are_not_confused(hub, exported, monkeypatch):
+def test_agents_and_encoders_are_not_confused(hub, exported, tmp_path, monkeypatch):
     assert _push(hub, exported, monkeypatch).exit_code == 0
     commit = hub.repos[REPO]["refs"]["main"]
     with pytest.raises(ValueError, match="is an sb3_vpcpm agent, not an encoder: load it with load_agent"):
@@ -143,6 +143,15 @@ def test_agents_and_encoders_are_not_confused(hub, exported, monkeypatch):
     with pytest.raises(ValueError, match="is an sb3_vpcpm agent, not an encoder"):
         load_encoder(f"hub:{REPO}@{commit}")
     assert len(hub.requests) == before, "a pinned spec is told apart in the cache, without a network call"
+    assert sb3_hub.artifact_kind(f"hub:{REPO}@{commit}") == "agent" and sb3_hub.artifact_kind(exported) == "agent"
+    encoder = make_artifact(tmp_path / "encoder")
+    hub.add_commit("org/enc", {p.name: p.read_bytes() for p in encoder.iterdir()})
+    with pytest.raises(ValueError, match="is an sb3_vpcpm encoder, not an agent: load it with vpcpm_policy_kwargs"):
+        load_agent("hub:org/enc@main")
+    assert sb3_hub.artifact_kind("hub:org/enc@main") == "encoder"
+    monkeypatch.setattr(constants, "HF_HUB_OFFLINE", True)  # offline, from the cache: still told apart
+    with pytest.raises(ValueError, match="is an sb3_vpcpm encoder, not an agent"):
+        load_agent("hub:org/enc@main")
 
 
 def test_a_damaged_cached_file_is_evicted_and_downloaded_again(hub, exported, monkeypatch):
