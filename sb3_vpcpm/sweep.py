@@ -14,7 +14,8 @@ A spec (YAML or TOML) is a grid over the four stages, ``collect -> pretrain -> p
       grid: {algo: [rad, drq], encoder: [scratch, pretrained], mode: [finetune], seed: [0, 1]}
       args: {env_steps: 20000, eval_freq: 5000}
 
-With ``encoders: models/{task}`` (a folder or ``hub:ORG/NAME@REV`` template), the pretrained arms train on
+A spec without a ``train`` section builds encoders only (collect -> pretrain -> probe for every task and
+objective). With ``encoders: models/{task}`` (a folder or ``hub:ORG/NAME@REV`` template), the pretrained arms train on
 those ready encoders and the sweep has no collect, pretrain or probe jobs (the off-the-shelf agents' spec).
 
 Each job is the package's own job (``collect_dataset``, ``pretrain_encoder``, ``probe_encoder``,
@@ -140,7 +141,7 @@ def narrow(spec: dict[str, Any], tasks: list[str] | None = None, seeds: list[int
         if unknown:
             raise ValueError(f"--task {unknown} is not in the spec's tasks {spec['tasks']}.")
         spec["tasks"] = [task for task in spec["tasks"] if task in tasks]
-    if seeds:
+    if seeds and "train" in spec:
         train = dict(spec.get("train") or {})
         train["grid"] = [{**grid, "seed": list(seeds)} for grid in _grids(spec)]
         spec["train"] = train
@@ -148,7 +149,10 @@ def narrow(spec: dict[str, Any], tasks: list[str] | None = None, seeds: list[int
 
 
 def _grids(spec: dict[str, Any]) -> list[dict[str, Any]]:
-    """The train grids of a spec, each completed with :data:`TRAIN_GRID`'s defaults (a list is their union)."""
+    """The train grids of a spec, each completed with :data:`TRAIN_GRID`'s defaults (a list is their union); none
+    for a spec without a ``train`` section (it builds encoders only)."""
+    if "train" not in spec:
+        return []
     grid = (spec.get("train") or {}).get("grid") or {}
     return [{**TRAIN_GRID, **g} if isinstance(g, dict) else g for g in (grid if isinstance(grid, list) else [grid])]
 
@@ -181,7 +185,8 @@ def plan(spec: dict[str, Any]) -> list[Job]:
         jobs.append(made)
         return made
 
-    pretrained = any(e == "pretrained" for grid in grids for e in grid["encoder"])
+    # encoders are built for pretrained arms, or as the whole sweep when there is no train section
+    pretrained = not grids or any(e == "pretrained" for grid in grids for e in grid["encoder"])
     ready = spec.get("encoders")
     for task in spec["tasks"]:
         if pretrained and not ready:

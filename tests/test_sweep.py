@@ -15,7 +15,7 @@ import pytest
 ray = pytest.importorskip("ray")
 
 from sb3_vpcpm.callbacks import read_eval_csv  # noqa: E402
-from sb3_vpcpm.sweep import check_spec, load_spec, pid_file, plan, run_job, run_sweep  # noqa: E402
+from sb3_vpcpm.sweep import check_spec, load_spec, narrow, pid_file, plan, run_job, run_sweep  # noqa: E402
 
 SPECS = Path(__file__).resolve().parents[1] / "sweeps"
 TRAIN_ARGS = {"env_steps": 160, "eval_freq": 10_000, "eval_episodes": 1, "render_profile": "fast",
@@ -182,3 +182,13 @@ def test_ready_encoders_need_no_pretraining(tmp_path):
     no_profile = {**spec, "train": {**spec["train"], "args": {"env_steps": 100}}}
     with pytest.raises(ValueError, match=r"set train\.args\.render_profile"):
         check_spec(no_profile)
+
+
+def test_a_spec_without_train_builds_and_probes_encoders_only():
+    jobs = plan(load_spec(SPECS / "encoders-cpu.yaml"))
+    assert {job.stage for job in jobs} == {"collect", "pretrain", "probe"}
+    pretrain = [job for job in jobs if job.stage == "pretrain"]
+    assert len(pretrain) == 6 and {job.args["iterations"] for job in pretrain} == {5000}
+    assert all(job.needs == (job.args["data"],) for job in pretrain)
+    narrowed = plan(narrow(load_spec(SPECS / "encoders-cpu.yaml"), ["cartpole-swingup"], [0, 1]))
+    assert [job.stage for job in narrowed] == ["collect", "pretrain", "probe"]
