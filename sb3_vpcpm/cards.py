@@ -171,10 +171,11 @@ def agent_card_text(config: Mapping[str, Any], source: str) -> str:
 
 
 def agent_title(config: Mapping[str, Any]) -> str:
-    """``RAD on cartpole-swingup, VPCPM encoder frozen``."""
+    """``RAD on cartpole-swingup, vpcpm encoder, frozen``."""
     encoder = config.get("encoder") if isinstance(config.get("encoder"), Mapping) else {}
+    mode = {"finetune": "fine-tuned"}.get(config.get("mode"), config.get("mode"))
     return (f"{str(config.get('algo', 'agent')).upper().replace('DRQ', 'DrQ')} on {task_name(config) or 'pixels'}, "
-            f"{encoder.get('label') or 'scratch'} encoder {config.get('mode', '')}".strip())
+            f"{encoder.get('label') or 'scratch'} encoder" + (f", {mode}" if mode else ""))
 
 
 def _agent_summary(config: Mapping[str, Any], source: str) -> str:
@@ -186,7 +187,8 @@ def _agent_summary(config: Mapping[str, Any], source: str) -> str:
             ("Algorithm", f"{str(config.get('algo')).upper().replace('DRQ', 'DrQ')} (SAC from pixels), "
                           f"batch {settings.get('batch_size')}, heads {settings.get('net_arch')}, "
                           f"lr {settings.get('learning_rate')}"),
-            ("Encoder", f"{encoder.get('label') or 'scratch'}, {config.get('mode')}"
+            ("Encoder", f"{encoder.get('label') or 'scratch'}, "
+                        f"{ {'finetune': 'fine-tuned'}.get(config.get('mode'), config.get('mode'))}"
                         + (f" (weights sha256 `{str(encoder['weights_sha256'])[:16]}...`)"
                            if encoder.get("weights_sha256") else ""))]
     if spec:
