@@ -229,13 +229,25 @@ def _parameter_floor(config: dict[str, Any], observation_space: Any, action_spac
         raise ValueError(f"{source}: net_arch must be at most 16 widths in [1, 8192] and n_critics in [1, 16], got "
                          f"{arch!r} and {n_critics!r}.")
     extractor = policy.get("features_extractor_kwargs") or {}
-    features = extractor.get("features_dim") or 50
+
+    def given(name: str) -> int:  # what the config leaves to the encoder artifact counts as the smallest allowed
+        value = extractor.get(name)
+        return value if isinstance(value, int) and not isinstance(value, bool) else ARCHITECTURE_BOUNDS[name][0]
+
+    features = given("features_dim")
     encoder = 0
     if (policy.get("features_extractor_class") or {}).get("class", "VPCPMExtractor") == "VPCPMExtractor":
-        size = extractor.get("image_size") or shape[1]
+        size = extractor.get("image_size") if isinstance(extractor.get("image_size"), int) else shape[1]
         architecture = {"observation_shape": (shape[0], size, size), "features_dim": features,
-                        "n_filters": extractor.get("n_filters") or 32, "n_layers": extractor.get("n_layers") or 4}
-        encoder = sum(math.prod(s) for s in expected_state(architecture, str(source)).values())
+                        "n_filters": given("n_filters"), "n_layers": given("n_layers")}
+        complete = all(isinstance(extractor.get(k), int) for k in ("features_dim", "n_filters", "n_layers"))
+        try:
+            encoder = sum(math.prod(s) for s in expected_state(architecture, str(source)).values())
+        except ValueError:
+            if complete:
+                raise
+            # the rest comes from the encoder artifact (itself bounded) or the defaults: no floor to add
+            encoder = 0
     widths = [features, *arch]
     mlp = sum(a * b for a, b in itertools.pairwise(widths))
     return 2 * encoder + mlp + n_critics * 2 * mlp  # critic and target encoders; the actor; critics and targets

@@ -333,3 +333,21 @@ def test_exported_configs_carry_no_local_paths():
         "encoder_reference": {"source": "cartpole-swingup", "sha256": "a" * 64}}
     hub_kwargs = {"encoder": {"encoder_reference": {"source": "hub:org/enc@" + "b" * 40, "sha256": "a" * 64}}}
     assert _portable_references(hub_kwargs, "x") == hub_kwargs, "a pinned hub spec is portable as it is"
+
+
+def test_an_agent_whose_kwargs_leave_the_architecture_to_its_encoder_loads(tmp_path):
+    # RAD("CnnPolicy", env, policy_kwargs={"features_extractor_kwargs": {"encoder": PATH}}) takes the encoder's
+    # 4 filters and 2 layers from the artifact: the size check must not assume the paper's 32 x 4
+    from sb3_vpcpm import RAD, make_dmc_env
+    from sb3_vpcpm.artifacts import save_encoder
+    from sb3_vpcpm.encoder import PixelEncoder
+
+    spec = dict(domain="cartpole", task="swingup", image_size=48, frame_stack=3, action_repeat=8, camera_id=0,
+                render_profile="fast")
+    encoder = save_encoder(PixelEncoder((9, 40, 40), features_dim=8, n_filters=4, n_layers=2), tmp_path / "enc",
+                           {"pixel_spec": spec, "training": {"augmentation": {"name": "random_crop", "size": 40}}})
+    env = make_dmc_env("cartpole", "swingup", image_size=48, render_profile="fast")
+    model = RAD("CnnPolicy", env, crop_size=40, buffer_size=300, seed=0,
+                policy_kwargs={"net_arch": [16], "features_extractor_kwargs": {"encoder": str(encoder)}})
+    folder = save_agent(model, tmp_path / "agent", optimizers=False)
+    _same_mean_actions(model, load_agent(folder))
