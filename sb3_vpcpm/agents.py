@@ -47,7 +47,7 @@ from sb3_vpcpm.agent_format import (
     parse_agent_config,
 )
 from sb3_vpcpm.algorithms import RAD, DrQ, PixelSAC
-from sb3_vpcpm.artifacts import ARCHITECTURE_BOUNDS, HUB_PREFIX, expected_state
+from sb3_vpcpm.artifacts import ARCHITECTURE_BOUNDS, HUB_PREFIX, expected_state, weights_header
 from sb3_vpcpm.buffers import PixelReplayBuffer
 from sb3_vpcpm.fileio import fsync_tree, fsync_write, staging_dir, swap_in
 from sb3_vpcpm.serialization import (
@@ -274,7 +274,8 @@ def load_agent(path: str | os.PathLike[str], env: Any = None, *, device: str = "
     observation_space = box_from_json(config["observation_space"], "observation_space")
     action_space = box_from_json(config["action_space"], "action_space")
     policy_path = agent_file(folder, POLICY_NAME)
-    stored = sum(math.prod(shape) for shape in _header_shapes(policy_path))
+    stored = sum(math.prod(entry["shape"]) for key, entry in weights_header(policy_path).items()
+                 if key != "__metadata__" and isinstance(entry, dict) and isinstance(entry.get("shape"), list))
     floor = _parameter_floor(config, observation_space, action_space, folder / CONFIG_NAME)
     if floor > stored:
         raise ValueError(f"{folder / CONFIG_NAME} describes a network of at least {floor:,} parameters, but "
@@ -329,20 +330,6 @@ def load_agent(path: str | os.PathLike[str], env: Any = None, *, device: str = "
         model.learning_starts = model.num_timesteps + settings.learning_starts
     return to_stock_sac(model, env, device=device) if stock_sac else model
 
-
-def _header_shapes(path: Path) -> list[tuple[int, ...]]:
-    """The tensor shapes of a safetensors file, from its header only (at most 1 MiB read)."""
-    with open(path, "rb") as file:
-        prefix = file.read(8)
-        size = int.from_bytes(prefix, "little") if len(prefix) == 8 else -1
-        if not 0 < size <= 1 << 20:
-            raise ValueError(f"{path} is not a safetensors file (header size {size}).")
-        try:
-            header = json.loads(file.read(size))
-        except ValueError as exc:
-            raise ValueError(f"{path} has an unreadable safetensors header ({exc}).") from None
-    return [tuple(entry["shape"]) for key, entry in header.items() if key != "__metadata__"
-            and isinstance(entry, dict) and isinstance(entry.get("shape"), list)]
 
 
 def to_stock_sac(model: PixelSAC, env: Any = None, *, device: str = "auto") -> SAC:

@@ -293,8 +293,9 @@ def expected_state(architecture: Mapping[str, Any], source: str) -> dict[str, tu
     return shapes
 
 
-def _weights_header(weights_path: Path) -> dict[str, Any]:
-    """The safetensors header (JSON) of the weights, read without the tensors (bounded in size)."""
+def weights_header(weights_path: Path) -> dict[str, Any]:
+    """The safetensors header (JSON) of a weights file, read without the tensors (bounded in size); shared with
+    the agent folders (:mod:`sb3_vpcpm.agents`)."""
     with open(weights_path, "rb") as file:
         prefix = file.read(8)
         size = int.from_bytes(prefix, "little") if len(prefix) == 8 else -1
@@ -309,8 +310,8 @@ def _weights_header(weights_path: Path) -> dict[str, Any]:
         if prefix[:4] == b"PK\x03\x04" or prefix[:1] == b"\x80":
             hint = " It looks like a pickle / torch.save file, which sb3_vpcpm never loads."
         raise ValueError(f"{weights_path} is not a valid safetensors file (no readable header of at most "
-                         f"{MAX_HEADER_BYTES} bytes).{hint} Re-create the artifact with save_encoder or re-download "
-                         "it.")
+                         f"{MAX_HEADER_BYTES} bytes).{hint} Re-create the file (save_encoder, save_agent) or "
+                         "re-download it.")
     return header
 
 
@@ -370,7 +371,7 @@ def load_encoder(path: str | os.PathLike[str]) -> tuple[PixelEncoder, dict[str, 
     config = read_encoder_config(folder)
     weights_path = artifact_file(folder, WEIGHTS_NAME)
     expected = expected_state(config["architecture"], f"{folder / CONFIG_NAME}")
-    header = _weights_header(weights_path)
+    header = weights_header(weights_path)
     problems = _header_problems(header, expected, _DTYPES[config["weights_dtype"]])
     if problems:
         raise ValueError(
