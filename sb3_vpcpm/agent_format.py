@@ -30,6 +30,9 @@ SHARED_FILES = (POLICY_NAME, CONFIG_NAME, MODEL_CARD_NAME, CURVES_NAME, EPISODE_
 #: Largest size of each shared file, checked before a download and before a read.
 MAX_BYTES = {CONFIG_NAME: 1 << 20, MODEL_CARD_NAME: 1 << 20, CURVES_NAME: 8 << 20, EPISODE_NAME: 32 << 20,
              POLICY_NAME: 1 << 30}
+#: How ``policy.safetensors`` may store the floating-point weights (``config.json``'s ``"weights_dtype"``, float32
+#: when absent); they are loaded as float32 either way.
+WEIGHTS_DTYPES = ("float32", "float16")
 _SHA_RE = re.compile(r"[0-9a-f]{64}")
 
 
@@ -50,6 +53,9 @@ def parse_agent_config(raw: bytes, source: str | os.PathLike[str]) -> dict[str, 
                 name in (CONFIG_NAME, MODEL_CARD_NAME) or not isinstance(digest, str) or not _SHA_RE.fullmatch(digest):
             raise ValueError(f"{source}: files must map plain file names (not {CONFIG_NAME} or {MODEL_CARD_NAME}) to "
                              f"sha256 hex digests, got {name!r}: {digest!r}.")
+    if config.get("weights_dtype", "float32") not in WEIGHTS_DTYPES:
+        raise ValueError(f"{source}: weights_dtype must be one of {list(WEIGHTS_DTYPES)}, got "
+                         f"{config.get('weights_dtype')!r}.")
     return config
 
 

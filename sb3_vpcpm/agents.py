@@ -6,7 +6,8 @@ without unpickling::
 
     config.json                 format, algorithm, the effective settings, policy kwargs (JSON), spaces, counters,
                                 optimizer records, package version, sha256 of every file
-    policy.safetensors          the policy's state dict (actor, critic and target critic, encoder included)
+    policy.safetensors          the policy's state dict (actor, critic and target critic, encoder included), its
+                                floating-point weights in float32 or, to halve the size, float16 (``weights_dtype``)
     optimizers.safetensors      Adam moments of the actor, critic and temperature (for continued training)
     replay_buffer.safetensors   the filled part of the replay buffer (checkpoints that resume training)
 
@@ -43,6 +44,7 @@ from sb3_vpcpm.agent_format import (
     MODEL_CARD_NAME,
     OPTIMIZERS_NAME,
     POLICY_NAME,
+    WEIGHTS_DTYPES,
     agent_file,
     parse_agent_config,
 )
@@ -150,9 +152,30 @@ def agent_config(model: PixelSAC) -> dict[str, Any]:
     }
 
 
+def _check_weights_dtype(weights_dtype: str) -> th.dtype:
+    if weights_dtype not in WEIGHTS_DTYPES:
+        raise ValueError(f"weights_dtype must be one of {list(WEIGHTS_DTYPES)}, got {weights_dtype!r}.")
+    return getattr(th, weights_dtype)
+
+
+def _cast_state(state: dict[str, th.Tensor], dtype: th.dtype) -> dict[str, th.Tensor]:
+    return {k: v.to(dtype) if v.is_floating_point() else v for k, v in state.items()}
+
+
+def round_weights(model: PixelSAC, weights_dtype: str) -> PixelSAC:
+    """Round the policy's floating-point weights to ``weights_dtype`` in place (they stay float32 tensors): the
+    model then acts as the agent folder :func:`save_agent` writes with that ``weights_dtype`` loads, so its
+    evaluation is the shipped weights' (:func:`sb3_vpcpm.training.export_run` measures both)."""
+    dtype = _check_weights_dtype(weights_dtype)
+    if dtype != th.float32:
+        model.policy.load_state_dict(_cast_state(model.policy.state_dict(), dtype))
+    return model
+
+
 def save_agent(model: PixelSAC, path: str | os.PathLike[str], *, optimizers: bool = True,
                replay_buffer: bool = False, metadata: dict[str, Any] | None = None,
-               files: dict[str, bytes] | None = None, card: Callable[[dict[str, Any]], str] | None = None) -> Path:
+               files: dict[str, bytes] | None = None, card: Callable[[dict[str, Any]], str] | None = None,
+               weights_dtype: str = "float32") -> Path:
     """Write ``model`` as an agent folder (see the module docstring): built next to ``path``, fsynced, swapped
     in, so a crash leaves the previous folder intact.
 
@@ -164,17 +187,22 @@ def save_agent(model: PixelSAC, path: str | os.PathLike[str], *, optimizers: boo
     :param files: more files to write in the folder (name -> bytes; e.g. a learning curve), listed with their
         sha256 like the weights
     :param card: renders the folder's ``README.md`` from its final ``config.json``
+    :param weights_dtype: how ``policy.safetensors`` stores the floating-point weights: ``"float32"``, or
+        ``"float16"`` for half the size (loaded as float32; round the model first with :func:`round_weights` to
+        measure what that changes)
     :return: the folder
     """
+    dtype = _check_weights_dtype(weights_dtype)
     path = Path(path)
     if path.exists() and not (path / CONFIG_NAME).is_file() and any(path.iterdir()):
         raise FileExistsError(f"{path} exists and is not an agent folder, so it is not replaced; choose another path.")
-    config = {**agent_config(model), **(metadata or {})}
+    config = {**agent_config(model), "weights_dtype": weights_dtype, **(metadata or {})}
     reserved = {CONFIG_NAME, MODEL_CARD_NAME, POLICY_NAME, OPTIMIZERS_NAME, BUFFER_NAME} & set(files or {})
     if reserved or any("/" in name or name.startswith(".") for name in files or {}):
         raise ValueError(f"files may not name {sorted(reserved) or 'paths or hidden files'}: save_agent writes "
                          "those itself; pass plain file names.")
-    contents = {POLICY_NAME: tensors_to_bytes(model.policy.state_dict(), "sb3_vpcpm.agent.policy"), **(files or {})}
+    contents = {POLICY_NAME: tensors_to_bytes(_cast_state(model.policy.state_dict(), dtype), "sb3_vpcpm.agent.policy"),
+                **(files or {})}
     if optimizers:
         tensors, config["optimizers"] = _tensors(model)
         contents[OPTIMIZERS_NAME] = tensors_to_bytes(tensors, "sb3_vpcpm.agent.optimizers")
@@ -296,8 +324,13 @@ def load_agent(path: str | os.PathLike[str], env: Any = None, *, device: str = "
                          f"agent's ({observation_space}, {action_space}).")
     model.settings = settings
     model._setup_model()
-    model.policy.load_state_dict(tensors_from_file(policy_path, "sb3_vpcpm.agent.policy", sha[POLICY_NAME]),
-                                 strict=True)
+    weights = tensors_from_file(policy_path, "sb3_vpcpm.agent.policy", sha[POLICY_NAME])
+    dtype = getattr(th, config.get("weights_dtype", "float32"))
+    mislabelled = sorted(k for k, v in weights.items() if v.is_floating_point() and v.dtype != dtype)
+    if mislabelled:
+        raise ValueError(f"{policy_path}: {mislabelled[0]} is {weights[mislabelled[0]].dtype}, but {CONFIG_NAME} "
+                         f"records weights_dtype {config.get('weights_dtype', 'float32')}: the folder is inconsistent.")
+    model.policy.load_state_dict(weights, strict=True)  # float16 weights are copied into the float32 tensors
     tensors: dict[str, th.Tensor] = {}
     if optimizers and OPTIMIZERS_NAME in sha:
         tensors = tensors_from_file(agent_file(folder, OPTIMIZERS_NAME), "sb3_vpcpm.agent.optimizers",

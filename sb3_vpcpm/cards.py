@@ -227,6 +227,11 @@ def _agent_results(config: Mapping[str, Any], source: str) -> str:
             f"episodes: deterministic actions (the mean of the policy), one env seeded with "
             f"{evaluation.get('env_seed')}, its episodes one after another (returns {returns})"
             + (f"; {where}." if where else "."))
+        reference = config.get("evaluation_float32")
+        if isinstance(reference, Mapping) and isinstance(reference.get("mean"), (int, float)):
+            parts.append(f"The weights ship in {config.get('weights_dtype')} (loaded as float32); the same episodes "
+                         f"with the weights as trained, in float32: {reference['mean']:.1f} ± "
+                         f"{reference.get('std', 0.0):.1f}.")
     if curve:
         rows = [f"| {_thousands(row['env_steps'])} | {row['mean']:.1f} ± {row['std']:.1f} | {row.get('episodes')} |"
                 for row in curve]
@@ -264,7 +269,8 @@ def _agent_use(config: Mapping[str, Any], source: str) -> str:
 
 def _agent_files(config: Mapping[str, Any], source: str) -> str:
     files = config.get("files") if isinstance(config.get("files"), Mapping) else {}
-    what = {agent_format.POLICY_NAME: "the policy's state dict: actor, critics, target critics, encoder",
+    what = {agent_format.POLICY_NAME: "the policy's state dict: actor, critics, target critics, encoder, in "
+                                      f"{config.get('weights_dtype', 'float32')}",
             agent_format.CURVES_NAME: "the learning curve", agent_format.EPISODE_NAME: "one evaluation episode"}
     rows = [f"- `{name}`: {what.get(name, 'a file')}, sha256 `{digest}`" for name, digest in sorted(files.items())]
     return ("## Files\n\n" + "\n".join(rows) + f"\n- `{CONFIG_NAME}`: algorithm, effective settings, policy kwargs, "

@@ -39,8 +39,8 @@ from stable_baselines3.common.callbacks import CallbackList
 from stable_baselines3.common.vec_env import VecCheckNan, VecEnv
 
 from sb3_vpcpm import hub
-from sb3_vpcpm.agent_format import CONFIG_NAME, CURVES_NAME, EPISODE_NAME
-from sb3_vpcpm.agents import ALGO_CLASSES, agent_config, load_agent, read_agent_config, save_agent
+from sb3_vpcpm.agent_format import CONFIG_NAME, CURVES_NAME, EPISODE_NAME, WEIGHTS_DTYPES
+from sb3_vpcpm.agents import ALGO_CLASSES, agent_config, load_agent, read_agent_config, round_weights, save_agent
 from sb3_vpcpm.algorithms import PixelSAC, TrainingDivergedError
 from sb3_vpcpm.artifacts import HUB_PREFIX
 from sb3_vpcpm.callbacks import CheckpointCallback, PaperEvalCallback, ProgressCallback, read_eval_csv
@@ -583,7 +583,8 @@ def video_fps(pixel_spec: dict[str, Any]) -> int:
 
 
 def export_run(run: str | os.PathLike[str], out: str | os.PathLike[str], *, episodes: int = 10,
-               seed: int = 12345, gif: bool = True, overwrite: bool = False, device: str = "auto") -> Path:
+               seed: int = 12345, gif: bool = True, overwrite: bool = False, device: str = "auto",
+               weights_dtype: str = "float32") -> Path:
     """Write a finished run's agent as a shared agent folder: the policy's weights (actor and critics, no
     optimizer states or replay buffer), ``config.json`` with the pixel spec, the encoder (label, spec, sha256),
     the training record, a fresh evaluation and the learning curve, ``curves.png``, ``episode.gif`` (one
@@ -594,6 +595,9 @@ def export_run(run: str | os.PathLike[str], out: str | os.PathLike[str], *, epis
     :param episodes: deterministic evaluation episodes, one after another on one env seeded with ``seed``
     :param gif: also write ``episode.gif`` (the first evaluation episode)
     :param overwrite: replace an agent folder at ``out``
+    :param weights_dtype: ``"float32"``, or ``"float16"`` for half the size: the agent is then evaluated twice on
+        the same env seed, as trained and with the float16 weights it ships (``config.json``'s ``evaluation``,
+        what a user loads, and ``evaluation_float32``)
     :return: the folder
     """
     from sb3_vpcpm.cards import agent_card_text
@@ -601,8 +605,15 @@ def export_run(run: str | os.PathLike[str], out: str | os.PathLike[str], *, epis
     run, out = Path(run), Path(out)
     if out.exists() and any(out.iterdir()) and not overwrite:
         raise FileExistsError(f"{out} exists and is not empty; pass overwrite=True (--overwrite) to replace it.")
+    if weights_dtype not in WEIGHTS_DTYPES:  # before the evaluations, not after
+        raise ValueError(f"weights_dtype must be one of {list(WEIGHTS_DTYPES)}, got {weights_dtype!r}.")
     model, meta = load_run(run, device=device)
     spec = meta["pixel_spec"]
+    reference = None
+    if weights_dtype != "float32":
+        as_trained, _ = evaluate_agent(model, spec, episodes, seed)
+        reference = {"returns": as_trained, "mean": float(np.mean(as_trained)), "std": float(np.std(as_trained))}
+        round_weights(model, weights_dtype)
     returns, frames = evaluate_agent(model, spec, episodes, seed, record=gif)
     files = {}
     curve = []
@@ -635,7 +646,9 @@ def export_run(run: str | os.PathLike[str], out: str | os.PathLike[str], *, epis
                        "mujoco_gl": os.environ.get("MUJOCO_GL"), "versions": _versions()},
         "curve": curve,
     }
-    return save_agent(model, out, optimizers=False, metadata=metadata, files=files,
+    if reference is not None:
+        metadata["evaluation_float32"] = reference
+    return save_agent(model, out, optimizers=False, metadata=metadata, files=files, weights_dtype=weights_dtype,
                       card=lambda config: agent_card_text(config, os.fspath(out)))
 
 

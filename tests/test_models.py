@@ -43,11 +43,17 @@ MODELS_DIR = Path(os.environ.get(MODELS_ENV_VAR, REPO_ROOT / "models"))
 MAX_MODELS_BYTES = 100_000_000
 
 
+#: The folder of models/ that holds agents, not encoders (tests/test_shipped_agents.py checks them).
+AGENTS_SUBDIR = "agents"
+
+
 def model_folders(root: Path) -> list[Path]:
-    """Artifact folders under ``root`` (hidden folders, e.g. save_encoder's staging ones, are not artifacts)."""
+    """Artifact folders under ``root`` (hidden folders, e.g. save_encoder's staging ones, are not artifacts, and
+    the agents' folder holds agents)."""
     if not root.is_dir():
         return []
-    return sorted(path for path in root.iterdir() if path.is_dir() and not path.name.startswith("."))
+    return sorted(path for path in root.iterdir()
+                  if path.is_dir() and not path.name.startswith(".") and path.name != AGENTS_SUBDIR)
 
 
 def model_params(root: Path, explicit: bool) -> list[Any]:

@@ -188,7 +188,7 @@ def test_agents_with_oversized_files_are_refused_before_downloading(hub, exporte
     assert not [r for r in hub.requests[before:] if "/resolve/" in r.path]
 
 
-def _same_mean_actions(agent, sac, image_size=48):
+def _same_mean_actions(agent, sac, image_size=48, tolerance=1e-5):
     from sb3_vpcpm.envs import make_dmc_vec_env
 
     env = make_dmc_vec_env("cartpole", "swingup", image_size=image_size, render_profile="fast", seed=0)
@@ -196,7 +196,7 @@ def _same_mean_actions(agent, sac, image_size=48):
     for _ in range(5):
         expected, _ = agent.predict(obs, deterministic=True)
         action, _ = sac.predict(obs, deterministic=True)
-        assert action == pytest.approx(expected, abs=1e-5)
+        assert action == pytest.approx(expected, abs=tolerance)
         obs, *_ = env.step(action)
     env.close()
 
@@ -247,6 +247,40 @@ def test_a_stock_sac_from_agents_built_as_the_docs_show(algo, tmp_path):
         model = cls("CnnPolicy", env, buffer_size=300, policy_kwargs=kwargs, seed=0, **extra)
         folder = save_agent(model, tmp_path / f"agent-{len(kwargs)}", optimizers=False)
         _same_mean_actions(load_agent(folder), load_agent(folder, stock_sac=True), size)
+
+
+def test_a_float16_export_halves_the_weights_and_acts_like_the_float32_agent(run, exported, tmp_path):
+    result = CliRunner().invoke(main, ["export", str(run), "--out", str(tmp_path / "half"), "--episodes", "2",
+                                       "--seed", "7", "--no-gif", "--weights-dtype", "float16"])
+    assert result.exit_code == 0, result.output
+    assert "with float16 weights" in result.output and "as trained" in result.output
+    half = tmp_path / "half"
+    config = json.loads((half / "config.json").read_text())
+    assert config["weights_dtype"] == "float16"
+    assert json.loads((exported / "config.json").read_text())["weights_dtype"] == "float32"
+    assert (half / POLICY_NAME).stat().st_size < 0.55 * (exported / POLICY_NAME).stat().st_size
+    # the float32 evaluation is the exported agent's own (same episodes, same env seed)
+    assert config["evaluation_float32"]["returns"] == pytest.approx(
+        json.loads((exported / "config.json").read_text())["evaluation"]["returns"])
+    assert len(config["evaluation"]["returns"]) == 2
+    card = (half / "README.md").read_text()
+    assert "ship in float16" in card and "in float16" in card
+    agent, reference = load_agent(half), load_agent(exported)
+    weights, original = agent.policy.state_dict(), reference.policy.state_dict()
+    assert all(t.dtype == th.float32 for t in weights.values() if t.is_floating_point())
+    assert not all(th.equal(weights[k], original[k]) for k in weights), "the weights were rounded"
+    assert all(th.equal(weights[k], original[k].half().float()) for k in weights if weights[k].is_floating_point())
+    _same_mean_actions(reference, agent, tolerance=1e-2)
+    folder = Path(shutil.copytree(half, tmp_path / "mislabelled"))
+    _write_config(folder, lambda c: c.update(weights_dtype="float32"))
+    with pytest.raises(ValueError, match="records weights_dtype float32"):
+        load_agent(folder)
+    _write_config(folder, lambda c: c.update(weights_dtype="float64"))
+    with pytest.raises(ValueError, match="weights_dtype must be one of"):
+        load_agent(folder)
+    with pytest.raises(ValueError, match="weights_dtype must be one of"):
+        export_run(run, tmp_path / "bad", weights_dtype="bfloat16")
+    assert not (tmp_path / "bad").exists()
 
 
 def _write_config(folder, edit):

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from sb3_vpcpm.cli._common import encoder_spec, parse_task_option, user_errors
+from sb3_vpcpm.cli._common import LazyChoice, encoder_spec, parse_task_option, user_errors
 
 
 @click.command("train")
@@ -97,6 +97,12 @@ def evaluate_command(run, episodes, seed, video, device, trust_pickle) -> None:
         click.echo(f"wrote {video}")
 
 
+def _weights_dtypes() -> tuple[str, ...]:
+    from sb3_vpcpm.agent_format import WEIGHTS_DTYPES
+
+    return WEIGHTS_DTYPES
+
+
 @click.command("export")
 @click.argument("run", type=click.Path(exists=True, file_okay=False))
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="The shared agent folder to write.")
@@ -106,17 +112,24 @@ def evaluate_command(run, episodes, seed, video, device, trust_pickle) -> None:
 @click.option("--gif/--no-gif", default=True, show_default=True, help="Write episode.gif (the first episode).")
 @click.option("--overwrite", is_flag=True, help="Replace an agent folder at --out.")
 @click.option("--device", default="auto", show_default=True)
+@click.option("--weights-dtype", type=LazyChoice(_weights_dtypes), default="float32", show_default=True,
+              help="How the weights are stored; float16 halves the folder, and the agent is then evaluated both as "
+                   "trained and as shipped.")
 @user_errors
-def export_command(run, out, episodes, seed, gif, overwrite, device) -> None:
+def export_command(run, out, episodes, seed, gif, overwrite, device, weights_dtype) -> None:
     """Write a finished run's agent as a shared folder (weights, evaluation, learning curve, GIF, model card),
     ready for `sb3-vpcpm push` (sb3_vpcpm.training.export_run)."""
     import json
 
     from sb3_vpcpm.training import export_run
 
-    folder = export_run(run, out, episodes=episodes, seed=seed, gif=gif, overwrite=overwrite, device=device)
-    evaluation = json.loads((folder / "config.json").read_text())["evaluation"]
-    click.echo(f"Wrote {folder}: {evaluation['mean']:.1f} ± {evaluation['std']:.1f} over {episodes} episodes.")
+    folder = export_run(run, out, episodes=episodes, seed=seed, gif=gif, overwrite=overwrite, device=device,
+                        weights_dtype=weights_dtype)
+    config = json.loads((folder / "config.json").read_text())
+    evaluation, reference = config["evaluation"], config.get("evaluation_float32")
+    click.echo(f"Wrote {folder}: {evaluation['mean']:.1f} ± {evaluation['std']:.1f} over {episodes} episodes"
+               + (f" with {weights_dtype} weights ({reference['mean']:.1f} ± {reference['std']:.1f} as trained)."
+                  if reference else "."))
 
 
 @click.command("report")

@@ -1,0 +1,182 @@
+"""The agents shipped in ``models/agents/``: every folder loads without unpickling anything, matches the sha256 of
+every file its config lists, acts in the env its pixel spec names, and its card states the seed, the steps, the
+wall time and the evaluation protocol.
+
+The ``test_shipped_*`` tests are parametrized over the folders in ``$SB3_VPCPM_MODELS_DIR/agents`` (default
+``<repo>/models/agents``); with none they skip with a reason. The same checks run on an agent exported here, and
+fail on broken copies of it for the reason expected.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import pickle
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import torch as th
+
+from sb3_vpcpm.agent_format import CONFIG_NAME, MODEL_CARD_NAME, POLICY_NAME, agent_problem, parse_agent_config
+from sb3_vpcpm.agents import load_agent
+from sb3_vpcpm.envs import make_dmc_env
+from sb3_vpcpm.training import export_run, train_agent
+
+try:
+    from test_models import AGENTS_SUBDIR, MODELS_DIR, MODELS_ENV_VAR
+except ImportError:  # tests/ imported as a package
+    from tests.test_models import AGENTS_SUBDIR, MODELS_DIR, MODELS_ENV_VAR
+
+AGENTS_DIR = MODELS_DIR / AGENTS_SUBDIR
+
+
+def agent_params(root: Path) -> list[Any]:
+    folders = sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".")) if root.is_dir() else []
+    if folders:
+        return [pytest.param(folder, id=folder.name) for folder in folders]
+    reason = (f"no agent in {root} yet: train one (sweeps/agents.yaml) and write it with "
+              f"`sb3-vpcpm export RUN --out {root}/<task>-<algo>-<encoder>-<mode>` (or point {MODELS_ENV_VAR} at a "
+              "folder holding agents/)")
+    return [pytest.param(None, id="no-agents", marks=pytest.mark.skip(reason=reason))]
+
+
+# --------------------------------------------------------------------------------------- the checks
+def check_files(folder: Path) -> dict[str, Any]:
+    """The config parses and every file it lists is there with its sha256; nothing else is in the folder."""
+    config = parse_agent_config((folder / CONFIG_NAME).read_bytes(), folder / CONFIG_NAME)
+    problem = agent_problem(folder, config)
+    assert problem is None, problem
+    present = {p.name for p in folder.iterdir()}
+    assert present == {*config["files"], CONFIG_NAME, MODEL_CARD_NAME}, f"{folder}: unlisted files or no card"
+    return config
+
+
+def check_loads_without_pickle(folder: Path, monkeypatch: pytest.MonkeyPatch) -> Any:
+    def refuse(*args: Any, **kwargs: Any) -> None:
+        raise AssertionError("something was unpickled")
+
+    with monkeypatch.context() as patch:
+        for name in ("load", "loads", "Unpickler"):
+            patch.setattr(pickle, name, refuse)
+        patch.setattr(th, "load", refuse)
+        return load_agent(folder, device="cpu")
+
+
+def check_acts(folder: Path, config: dict[str, Any], model: Any) -> None:
+    """The agent's name says its task, algorithm and mode; it acts in the env its pixel spec builds."""
+    spec, name = config["pixel_spec"], f"{config['pixel_spec']['domain']}-{config['pixel_spec']['task']}"
+    assert folder.name.startswith(f"{name}-{config['algo']}-") and folder.name.endswith(f"-{config['mode']}"), (
+        f"{folder.name} is not named <task>-<algo>-<encoder>-<mode> ({name}, {config['algo']}, {config['mode']})")
+    env = make_dmc_env(spec["domain"], spec["task"], image_size=spec["image_size"],
+                       frame_stack=spec["frame_stack"], action_repeat=spec["action_repeat"],
+                       camera_id=spec["camera_id"], render_profile=spec["render_profile"])
+    try:
+        assert env.observation_space == model.observation_space, f"{folder}: not the env its pixel_spec names"
+        obs, _ = env.reset(seed=0)
+        for _ in range(3):
+            action, _ = model.predict(obs, deterministic=True)
+            assert env.action_space.contains(action.astype(env.action_space.dtype))
+            obs, *_ = env.step(action)
+    finally:
+        env.close()
+
+
+def check_card(folder: Path, config: dict[str, Any]) -> None:
+    """The card states the seed, the steps, the wall time and the evaluation protocol; a float16 agent's
+    evaluation stays within noise of the float32 one (difference of means within three standard errors)."""
+    card = (folder / MODEL_CARD_NAME).read_text()
+    training, evaluation = config["training"], config["evaluation"]
+    assert f"seed {training['seed']}" in card
+    steps = training["env_steps"]
+    assert any(f"{n} environment steps" in card for n in (f"{steps:,}", f"{steps // 1000}k")), "the steps"
+    assert "wall time" in card and isinstance(training["wall_time_s"], (int, float))
+    assert f"over {evaluation['episodes']} episodes" in card and "deterministic" in card
+    assert f"seeded with {evaluation['env_seed']}" in card
+    assert len(evaluation["returns"]) == evaluation["episodes"]
+    assert evaluation["mean"] == pytest.approx(float(np.mean(evaluation["returns"])))
+    reference = config.get("evaluation_float32")
+    if config.get("weights_dtype", "float32") != "float32":
+        assert reference is not None, f"{folder}: {config['weights_dtype']} weights without the float32 evaluation"
+        n = evaluation["episodes"]
+        noise = 3 * math.sqrt((evaluation["std"] ** 2 + reference["std"] ** 2) / n) + 1e-6 * abs(reference["mean"])
+        assert abs(evaluation["mean"] - reference["mean"]) <= noise, (
+            f"{folder}: {evaluation['mean']:.1f} with {config['weights_dtype']} weights against "
+            f"{reference['mean']:.1f} as trained, more than the noise ({noise:.1f})")
+
+
+def check_agent_folder(folder: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    config = check_files(folder)
+    model = check_loads_without_pickle(folder, monkeypatch)
+    check_acts(folder, config, model)
+    check_card(folder, config)
+
+
+# --------------------------------------------------------------------------------------- shipped agents
+@pytest.mark.parametrize("folder", agent_params(AGENTS_DIR))
+def test_shipped_agent(folder, monkeypatch):
+    check_agent_folder(folder, monkeypatch)
+
+
+@pytest.mark.parametrize("folder", agent_params(AGENTS_DIR))
+def test_shipped_agent_is_listed_in_the_index(folder):
+    index = folder.parent.parent / "README.md"
+    rows = [line for line in index.read_text().splitlines() if line.startswith(f"| [`agents/{folder.name}`]")]
+    assert len(rows) == 1, f"{index} does not list agents/{folder.name} once"
+    config = json.loads((folder / CONFIG_NAME).read_text())
+    assert f"{config['evaluation']['mean']:.1f}" in rows[0], f"{index}: the row of {folder.name} has not its return"
+
+
+# --------------------------------------------------------------------------------------- the checks, checked
+@pytest.fixture(scope="module")
+def agent(tmp_path_factory):
+    run = tmp_path_factory.mktemp("run") / "run"
+    train_agent("cartpole-swingup", "rad", None, "frozen", env_steps=96, seed=1, out=run, eval_freq=48,
+                eval_episodes=1, render_profile="fast", progress_bar=False,
+                algo_overrides={"batch_size": 8, "buffer_size": 300, "learning_starts": 8, "image_size": 48,
+                                "crop_size": 40},
+                policy_overrides={"net_arch": [16], "features_extractor_kwargs": {"n_filters": 4, "n_layers": 2}})
+    return export_run(run, tmp_path_factory.mktemp("agents") / "cartpole-swingup-rad-random-frozen", episodes=2,
+                      gif=False, weights_dtype="float16")
+
+
+def test_the_checks_pass_on_an_exported_agent(agent, monkeypatch):
+    check_agent_folder(agent, monkeypatch)
+
+
+def _edit(key: str, value: Any):
+    def edit(folder: Path) -> None:
+        config = json.loads((folder / CONFIG_NAME).read_text())
+        config[key] = value(config) if callable(value) else value
+        (folder / CONFIG_NAME).write_text(json.dumps(config))
+    return edit
+
+
+def _far(config: dict[str, Any]) -> float:  # well beyond three standard errors of either evaluation
+    return 10 * (config["evaluation"]["std"] + config["evaluation_float32"]["std"]) + 50.0
+
+
+BROKEN = {
+    "damaged weights": (lambda f: (f / POLICY_NAME).write_bytes((f / POLICY_NAME).read_bytes()[:-4] + b"\0" * 4),
+                        "damaged"),
+    "stray file": (lambda f: (f / "model.zip").write_bytes(b"PK"), "unlisted files"),
+    "no card": (lambda f: (f / MODEL_CARD_NAME).unlink(), "unlisted files or no card"),
+    "misnamed": (lambda f: f.rename(f.with_name("walker-walk-rad-random-frozen")), "is not named"),
+    "float16 off by more than noise": (_edit("evaluation", lambda c: {
+        **c["evaluation"], "mean": c["evaluation"]["mean"] + _far(c),
+        "returns": [r + _far(c) for r in c["evaluation"]["returns"]]}), "more than the noise"),
+    "float16 without the float32 evaluation": (_edit("evaluation_float32", None), "without the float32 evaluation"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BROKEN))
+def test_the_checks_fail_on_a_broken_agent(agent, tmp_path, monkeypatch, case):
+    breakage, message = BROKEN[case]
+    folder = Path(shutil.copytree(agent, tmp_path / agent.name))
+    breakage(folder)
+    if not folder.exists():
+        folder = tmp_path / "walker-walk-rad-random-frozen"
+    with pytest.raises((AssertionError, ValueError), match=message):
+        check_agent_folder(folder, monkeypatch)
