@@ -11,10 +11,11 @@ from __future__ import annotations
 import os
 import re
 import stat
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from sb3_vpcpm.serialization import parse_versioned_json, sha256_file
+from sb3_vpcpm.serialization import parse_versioned_json, sha256_file, weights_torch_dtype
 
 AGENT_FORMAT = "sb3_vpcpm-agent"
 FORMAT_VERSION = 1
@@ -30,9 +31,6 @@ SHARED_FILES = (POLICY_NAME, CONFIG_NAME, MODEL_CARD_NAME, CURVES_NAME, EPISODE_
 #: Largest size of each shared file, checked before a download and before a read.
 MAX_BYTES = {CONFIG_NAME: 1 << 20, MODEL_CARD_NAME: 1 << 20, CURVES_NAME: 8 << 20, EPISODE_NAME: 32 << 20,
              POLICY_NAME: 1 << 30}
-#: How ``policy.safetensors`` may store the floating-point weights (``config.json``'s ``"weights_dtype"``, float32
-#: when absent); they are loaded as float32 either way.
-WEIGHTS_DTYPES = ("float32", "float16")
 _SHA_RE = re.compile(r"[0-9a-f]{64}")
 
 
@@ -53,10 +51,14 @@ def parse_agent_config(raw: bytes, source: str | os.PathLike[str]) -> dict[str, 
                 name in (CONFIG_NAME, MODEL_CARD_NAME) or not isinstance(digest, str) or not _SHA_RE.fullmatch(digest):
             raise ValueError(f"{source}: files must map plain file names (not {CONFIG_NAME} or {MODEL_CARD_NAME}) to "
                              f"sha256 hex digests, got {name!r}: {digest!r}.")
-    if config.get("weights_dtype", "float32") not in WEIGHTS_DTYPES:
-        raise ValueError(f"{source}: weights_dtype must be one of {list(WEIGHTS_DTYPES)}, got "
-                         f"{config.get('weights_dtype')!r}.")
+    weights_torch_dtype(agent_weights_dtype(config), str(source))
     return config
+
+
+def agent_weights_dtype(config: Mapping[str, Any]) -> str:
+    """How an agent's ``policy.safetensors`` stores its floating-point weights (one of
+    :data:`sb3_vpcpm.serialization.WEIGHTS_DTYPES`; folders written before the key existed are float32)."""
+    return config.get("weights_dtype", "float32")
 
 
 def agent_file(folder: Path, name: str) -> Path:

@@ -44,15 +44,16 @@ from sb3_vpcpm.agent_format import (
     MODEL_CARD_NAME,
     OPTIMIZERS_NAME,
     POLICY_NAME,
-    WEIGHTS_DTYPES,
     agent_file,
+    agent_weights_dtype,
     parse_agent_config,
 )
 from sb3_vpcpm.algorithms import RAD, DrQ, PixelSAC
 from sb3_vpcpm.artifacts import ARCHITECTURE_BOUNDS, HUB_PREFIX, expected_state, weights_header
-from sb3_vpcpm.buffers import PixelReplayBuffer
+from sb3_vpcpm.buffers import FeatureCacheReplayBuffer, PixelReplayBuffer
 from sb3_vpcpm.fileio import fsync_tree, fsync_write, staging_dir, swap_in
 from sb3_vpcpm.serialization import (
+    SAFETENSORS_CODES,
     box_from_json,
     box_to_json,
     load_optimizer_state,
@@ -60,6 +61,7 @@ from sb3_vpcpm.serialization import (
     sha256_file,
     tensors_from_file,
     tensors_to_bytes,
+    weights_torch_dtype,
 )
 from sb3_vpcpm.settings import AgentSettings
 from sb3_vpcpm.torch_layers import EncoderReference, VPCPMExtractor
@@ -152,23 +154,32 @@ def agent_config(model: PixelSAC) -> dict[str, Any]:
     }
 
 
-def _check_weights_dtype(weights_dtype: str) -> th.dtype:
-    if weights_dtype not in WEIGHTS_DTYPES:
-        raise ValueError(f"weights_dtype must be one of {list(WEIGHTS_DTYPES)}, got {weights_dtype!r}.")
-    return getattr(th, weights_dtype)
+#: Keys of ``config.json`` that :func:`save_agent` writes itself (``metadata`` may not set them).
+_OWN_KEYS = ("format", "format_version", "weights_dtype", "files", "optimizers")
 
 
 def _cast_state(state: dict[str, th.Tensor], dtype: th.dtype) -> dict[str, th.Tensor]:
-    return {k: v.to(dtype) if v.is_floating_point() else v for k, v in state.items()}
+    cast = {k: v.detach().to(dtype) if v.is_floating_point() else v for k, v in state.items()}
+    overflow = next((k for k, v in cast.items() if v.is_floating_point() and not bool(th.isfinite(v).all())), None)
+    if overflow is not None:
+        raise ValueError(f"{overflow} is not finite in {str(dtype).removeprefix('torch.')}: save the agent with "
+                         "weights_dtype='float32'.")
+    return cast
 
 
 def round_weights(model: PixelSAC, weights_dtype: str) -> PixelSAC:
     """Round the policy's floating-point weights to ``weights_dtype`` in place (they stay float32 tensors): the
     model then acts as the agent folder :func:`save_agent` writes with that ``weights_dtype`` loads, so its
-    evaluation is the shipped weights' (:func:`sb3_vpcpm.training.export_run` measures both)."""
-    dtype = _check_weights_dtype(weights_dtype)
-    if dtype != th.float32:
-        model.policy.load_state_dict(_cast_state(model.policy.state_dict(), dtype))
+    evaluation is the shipped weights' (:func:`sb3_vpcpm.training.export_run` measures both). For acting: a
+    model whose replay buffer already caches features of the unrounded encoder is refused."""
+    dtype = weights_torch_dtype(weights_dtype)
+    if dtype == th.float32:
+        return model
+    buffer = getattr(model, "replay_buffer", None)
+    if isinstance(buffer, FeatureCacheReplayBuffer) and buffer.size() > 0:
+        raise ValueError(f"The replay buffer caches {buffer.size()} transitions' features of the encoder as it is: "
+                         "round the weights of an agent loaded for acting (load_agent without an env) instead.")
+    model.policy.load_state_dict(_cast_state(model.policy.state_dict(), dtype))
     return model
 
 
@@ -192,11 +203,17 @@ def save_agent(model: PixelSAC, path: str | os.PathLike[str], *, optimizers: boo
         measure what that changes)
     :return: the folder
     """
-    dtype = _check_weights_dtype(weights_dtype)
+    dtype = weights_torch_dtype(weights_dtype)
+    if dtype != th.float32 and (optimizers or replay_buffer):
+        raise ValueError(f"weights_dtype={weights_dtype!r} is for shared agents (sb3-vpcpm export); a folder that "
+                         "resumes training keeps float32: pass optimizers=False and replay_buffer=False.")
+    owned = sorted(set(metadata or {}) & set(_OWN_KEYS))
+    if owned:
+        raise ValueError(f"metadata may not set {owned}: save_agent writes them itself.")
     path = Path(path)
     if path.exists() and not (path / CONFIG_NAME).is_file() and any(path.iterdir()):
         raise FileExistsError(f"{path} exists and is not an agent folder, so it is not replaced; choose another path.")
-    config = {**agent_config(model), "weights_dtype": weights_dtype, **(metadata or {})}
+    config = {**agent_config(model), **(metadata or {}), "weights_dtype": weights_dtype}
     reserved = {CONFIG_NAME, MODEL_CARD_NAME, POLICY_NAME, OPTIMIZERS_NAME, BUFFER_NAME} & set(files or {})
     if reserved or any("/" in name or name.startswith(".") for name in files or {}):
         raise ValueError(f"files may not name {sorted(reserved) or 'paths or hidden files'}: save_agent writes "
@@ -281,6 +298,16 @@ def _parameter_floor(config: dict[str, Any], observation_space: Any, action_spac
     return 2 * encoder + mlp + n_critics * 2 * mlp  # critic and target encoders; the actor; critics and targets
 
 
+def _check_stored_dtype(header: dict[str, Any], name: str, path: Path) -> None:
+    """Every floating-point tensor of a policy file's header is stored as its config's ``weights_dtype`` says."""
+    expected = SAFETENSORS_CODES[weights_torch_dtype(name)]
+    floating = set(SAFETENSORS_CODES.values())
+    wrong = sorted(key for key, entry in header.items() if entry.get("dtype") in floating - {expected})
+    if wrong:
+        raise ValueError(f"{path}: {wrong[0]} is stored as {header[wrong[0]]['dtype']}, but {CONFIG_NAME} records "
+                         f"weights_dtype {name}: the folder was edited or mixed up; download or export it again.")
+
+
 def load_agent(path: str | os.PathLike[str], env: Any = None, *, device: str = "auto",
                optimizers: bool = True, replay_buffer: bool = False, stock_sac: bool = False) -> PixelSAC | SAC:
     """Rebuild the ``RAD`` / ``DrQ`` of an agent folder, without unpickling anything.
@@ -302,8 +329,10 @@ def load_agent(path: str | os.PathLike[str], env: Any = None, *, device: str = "
     observation_space = box_from_json(config["observation_space"], "observation_space")
     action_space = box_from_json(config["action_space"], "action_space")
     policy_path = agent_file(folder, POLICY_NAME)
-    stored = sum(math.prod(entry["shape"]) for key, entry in weights_header(policy_path).items()
-                 if key != "__metadata__" and isinstance(entry, dict) and isinstance(entry.get("shape"), list))
+    header = {key: entry for key, entry in weights_header(policy_path).items()
+              if key != "__metadata__" and isinstance(entry, dict)}
+    _check_stored_dtype(header, agent_weights_dtype(config), policy_path)
+    stored = sum(math.prod(entry["shape"]) for entry in header.values() if isinstance(entry.get("shape"), list))
     floor = _parameter_floor(config, observation_space, action_space, folder / CONFIG_NAME)
     if floor > stored:
         raise ValueError(f"{folder / CONFIG_NAME} describes a network of at least {floor:,} parameters, but "
@@ -325,11 +354,6 @@ def load_agent(path: str | os.PathLike[str], env: Any = None, *, device: str = "
     model.settings = settings
     model._setup_model()
     weights = tensors_from_file(policy_path, "sb3_vpcpm.agent.policy", sha[POLICY_NAME])
-    dtype = getattr(th, config.get("weights_dtype", "float32"))
-    mislabelled = sorted(k for k, v in weights.items() if v.is_floating_point() and v.dtype != dtype)
-    if mislabelled:
-        raise ValueError(f"{policy_path}: {mislabelled[0]} is {weights[mislabelled[0]].dtype}, but {CONFIG_NAME} "
-                         f"records weights_dtype {config.get('weights_dtype', 'float32')}: the folder is inconsistent.")
     model.policy.load_state_dict(weights, strict=True)  # float16 weights are copied into the float32 tensors
     tensors: dict[str, th.Tensor] = {}
     if optimizers and OPTIMIZERS_NAME in sha:

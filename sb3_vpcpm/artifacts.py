@@ -38,6 +38,7 @@ from sb3_vpcpm.encoder import PixelEncoder
 from sb3_vpcpm.fileio import fsync_dir as _fsync_dir
 from sb3_vpcpm.fileio import fsync_write as _fsync_write
 from sb3_vpcpm.fileio import swap_in as _swap_in
+from sb3_vpcpm.serialization import SAFETENSORS_CODES, WEIGHTS_DTYPES, weights_torch_dtype
 from sb3_vpcpm.version import __version__
 
 WEIGHTS_NAME = "encoder.safetensors"
@@ -48,7 +49,7 @@ ARTIFACT_FORMAT = "sb3_vpcpm-encoder"
 WEIGHTS_FORMAT = "sb3_vpcpm.encoder"
 FORMAT_VERSION = 1
 HUB_PREFIX = "hub:"
-_DTYPES = {"float32": th.float32, "float16": th.float16}
+_DTYPES = WEIGHTS_DTYPES
 #: What a config.json may hold (they are read from strangers: bounds come before any allocation).
 ARCHITECTURE_BOUNDS = {"observation_shape": ((1, 48), (8, 1024)), "features_dim": (1, 4096), "n_filters": (1, 512),
                        "n_layers": (1, 16)}
@@ -271,10 +272,7 @@ def validate_encoder_config(config: Any, source: str = "encoder config") -> None
             f"{source}: image_size {config['image_size']} does not match "
             f"architecture.observation_shape {shape}."
         )
-    if config["weights_dtype"] not in _DTYPES:
-        raise ValueError(
-            f"{source}: weights_dtype must be one of {sorted(_DTYPES)}, got {config['weights_dtype']!r}."
-        )
+    weights_torch_dtype(config["weights_dtype"], str(source))
 
 
 def expected_state(architecture: Mapping[str, Any], source: str) -> dict[str, tuple[int, ...]]:
@@ -336,8 +334,7 @@ def _parse_weights(weights_path: Path, data: bytes) -> dict[str, th.Tensor]:
     return tensors
 
 
-#: safetensors' dtype codes, by torch dtype.
-_CODES = {th.float64: "F64", th.float32: "F32", th.float16: "F16", th.bfloat16: "BF16"}
+_CODES = SAFETENSORS_CODES
 
 
 def _header_problems(header: Mapping[str, Any], expected: Mapping[str, tuple[int, ...]], dtype: th.dtype

@@ -229,7 +229,8 @@ def _agent_results(config: Mapping[str, Any], source: str) -> str:
             + (f"; {where}." if where else "."))
         reference = config.get("evaluation_float32")
         if isinstance(reference, Mapping) and isinstance(reference.get("mean"), (int, float)):
-            parts.append(f"The weights ship in {config.get('weights_dtype')} (loaded as float32); the same episodes "
+            parts.append(f"The weights ship in {agent_format.agent_weights_dtype(config)} (loaded as float32); the "
+                         "same episodes "
                          f"with the weights as trained, in float32: {reference['mean']:.1f} ± "
                          f"{reference.get('std', 0.0):.1f}.")
     if curve:
@@ -270,7 +271,7 @@ def _agent_use(config: Mapping[str, Any], source: str) -> str:
 def _agent_files(config: Mapping[str, Any], source: str) -> str:
     files = config.get("files") if isinstance(config.get("files"), Mapping) else {}
     what = {agent_format.POLICY_NAME: "the policy's state dict: actor, critics, target critics, encoder, in "
-                                      f"{config.get('weights_dtype', 'float32')}",
+                                      f"{agent_format.agent_weights_dtype(config)}",
             agent_format.CURVES_NAME: "the learning curve", agent_format.EPISODE_NAME: "one evaluation episode"}
     rows = [f"- `{name}`: {what.get(name, 'a file')}, sha256 `{digest}`" for name, digest in sorted(files.items())]
     return ("## Files\n\n" + "\n".join(rows) + f"\n- `{CONFIG_NAME}`: algorithm, effective settings, policy kwargs, "

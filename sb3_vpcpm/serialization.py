@@ -21,6 +21,20 @@ from safetensors.torch import save as save_safetensors
 
 #: The dtypes a saved Box space may have.
 _SPACE_DTYPES = ("uint8", "float32", "float64", "int64")
+#: How the safetensors files of encoders and agents may store floating-point weights (their ``config.json``'s
+#: ``"weights_dtype"``): float16 halves a file, and loading casts back to float32 either way.
+WEIGHTS_DTYPES: dict[str, th.dtype] = {"float32": th.float32, "float16": th.float16}
+#: safetensors' header codes, by torch dtype.
+SAFETENSORS_CODES = {th.float64: "F64", th.float32: "F32", th.float16: "F16", th.bfloat16: "BF16"}
+
+
+def weights_torch_dtype(name: Any, source: str = "weights_dtype") -> th.dtype:
+    """The torch dtype of a ``weights_dtype`` name (:data:`WEIGHTS_DTYPES`), or a ``ValueError`` naming
+    ``source`` and the choices."""
+    if not isinstance(name, str) or name not in WEIGHTS_DTYPES:
+        raise ValueError(f"{source}: weights_dtype must be one of {list(WEIGHTS_DTYPES)}, got {name!r} (a file "
+                         "written by a newer sb3-vpcpm? Upgrade it, or save the weights again in one of those).")
+    return WEIGHTS_DTYPES[name]
 
 
 def optimizer_state(optimizer: th.optim.Optimizer, prefix: str) -> tuple[dict[str, th.Tensor], dict[str, Any]]:

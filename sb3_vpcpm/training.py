@@ -39,7 +39,7 @@ from stable_baselines3.common.callbacks import CallbackList
 from stable_baselines3.common.vec_env import VecCheckNan, VecEnv
 
 from sb3_vpcpm import hub
-from sb3_vpcpm.agent_format import CONFIG_NAME, CURVES_NAME, EPISODE_NAME, WEIGHTS_DTYPES
+from sb3_vpcpm.agent_format import CONFIG_NAME, CURVES_NAME, EPISODE_NAME
 from sb3_vpcpm.agents import ALGO_CLASSES, agent_config, load_agent, read_agent_config, round_weights, save_agent
 from sb3_vpcpm.algorithms import PixelSAC, TrainingDivergedError
 from sb3_vpcpm.artifacts import HUB_PREFIX
@@ -48,6 +48,7 @@ from sb3_vpcpm.envs import PixelSpec, default_camera_id, make_dmc_vec_env, parse
 from sb3_vpcpm.fileio import atomic_write_bytes, atomic_write_text, recover_swapped, remove, write_leftovers
 from sb3_vpcpm.precision import resolve_device
 from sb3_vpcpm.report import build_report
+from sb3_vpcpm.serialization import weights_torch_dtype
 from sb3_vpcpm.settings import ALGOS, AgentSettings, paper_settings
 from sb3_vpcpm.torch_layers import vpcpm_policy_kwargs
 from sb3_vpcpm.version import __version__
@@ -582,6 +583,10 @@ def video_fps(pixel_spec: dict[str, Any]) -> int:
     return max(1, 50 // int(pixel_spec["action_repeat"]))
 
 
+def _returns_record(returns: list[float]) -> dict[str, Any]:
+    return {"returns": returns, "mean": float(np.mean(returns)), "std": float(np.std(returns))}
+
+
 def export_run(run: str | os.PathLike[str], out: str | os.PathLike[str], *, episodes: int = 10,
                seed: int = 12345, gif: bool = True, overwrite: bool = False, device: str = "auto",
                weights_dtype: str = "float32") -> Path:
@@ -605,14 +610,12 @@ def export_run(run: str | os.PathLike[str], out: str | os.PathLike[str], *, epis
     run, out = Path(run), Path(out)
     if out.exists() and any(out.iterdir()) and not overwrite:
         raise FileExistsError(f"{out} exists and is not empty; pass overwrite=True (--overwrite) to replace it.")
-    if weights_dtype not in WEIGHTS_DTYPES:  # before the evaluations, not after
-        raise ValueError(f"weights_dtype must be one of {list(WEIGHTS_DTYPES)}, got {weights_dtype!r}.")
+    weights_torch_dtype(weights_dtype)  # refused before the evaluations, not after
     model, meta = load_run(run, device=device)
     spec = meta["pixel_spec"]
     reference = None
     if weights_dtype != "float32":
-        as_trained, _ = evaluate_agent(model, spec, episodes, seed)
-        reference = {"returns": as_trained, "mean": float(np.mean(as_trained)), "std": float(np.std(as_trained))}
+        reference = _returns_record(evaluate_agent(model, spec, episodes, seed)[0])
         round_weights(model, weights_dtype)
     returns, frames = evaluate_agent(model, spec, episodes, seed, record=gif)
     files = {}
@@ -640,8 +643,7 @@ def export_run(run: str | os.PathLike[str], out: str | os.PathLike[str], *, epis
                      "wall_time_s": meta.get("wall_time_s"), "eval_episodes": meta.get("eval_episodes"),
                      "eval_env_seed": None if meta.get("seed") is None else int(meta["seed"]) + EVAL_SEED_OFFSET,
                      "package_version": meta.get("package_version")},
-        "evaluation": {"episodes": episodes, "deterministic": True, "env_seed": seed, "returns": returns,
-                       "mean": float(np.mean(returns)), "std": float(np.std(returns)),
+        "evaluation": {"episodes": episodes, "deterministic": True, "env_seed": seed, **_returns_record(returns),
                        "device": str(model.device), "encoder_precision": "bf16" if model._bf16 else "fp32",
                        "mujoco_gl": os.environ.get("MUJOCO_GL"), "versions": _versions()},
         "curve": curve,

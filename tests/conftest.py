@@ -28,3 +28,20 @@ def random_dataset(path, *, image_size=48, episodes=2, length=8, seed=0):
     arrays = [{"frames": rng.integers(0, 256, (length + 1, 3, image_size, image_size), dtype=np.uint8),
                "actions": rng.uniform(-1, 1, (length, 1)).astype(np.float32)} for _ in range(episodes)]
     return write_dataset(path, arrays, spec)
+
+
+@pytest.fixture
+def no_unpickling(monkeypatch):
+    """Make every way this stack unpickles (pickle, cloudpickle as SB3 uses it, torch.load) fail the test."""
+    import pickle
+
+    import cloudpickle
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("something was unpickled")
+
+    for module, names in ((pickle, ("load", "loads", "Unpickler")), (cloudpickle, ("load", "loads"))):
+        for name in names:
+            monkeypatch.setattr(module, name, refuse)
+    monkeypatch.setattr(th, "load", refuse)
+    yield

@@ -4,7 +4,6 @@ to a loopback fake hub and loaded, evaluated and downloaded back from it, with t
 from __future__ import annotations
 
 import json
-import pickle
 import shutil
 from pathlib import Path
 
@@ -79,13 +78,7 @@ def test_the_card_states_seed_steps_wall_time_and_protocol(exported):
         assert fact in text, fact
 
 
-def test_an_exported_agent_loads_without_unpickling(exported, monkeypatch):
-    def refuse(*args, **kwargs):
-        raise AssertionError("something was unpickled")
-
-    for name in ("load", "loads", "Unpickler"):
-        monkeypatch.setattr(pickle, name, refuse)
-    monkeypatch.setattr(th, "load", refuse)
+def test_an_exported_agent_loads_without_unpickling(exported, no_unpickling):
     model = load_agent(exported)
     assert model.num_timesteps == 20 and type(model).__name__ == "RAD"
 
@@ -264,23 +257,40 @@ def test_a_float16_export_halves_the_weights_and_acts_like_the_float32_agent(run
         json.loads((exported / "config.json").read_text())["evaluation"]["returns"])
     assert len(config["evaluation"]["returns"]) == 2
     card = (half / "README.md").read_text()
-    assert "ship in float16" in card and "in float16" in card
+    assert "ship in float16" in card and "encoder, in float16" in card
+    assert f"in float32: {config['evaluation_float32']['mean']:.1f} ±" in card
     agent, reference = load_agent(half), load_agent(exported)
     weights, original = agent.policy.state_dict(), reference.policy.state_dict()
     assert all(t.dtype == th.float32 for t in weights.values() if t.is_floating_point())
     assert not all(th.equal(weights[k], original[k]) for k in weights), "the weights were rounded"
     assert all(th.equal(weights[k], original[k].half().float()) for k in weights if weights[k].is_floating_point())
     _same_mean_actions(reference, agent, tolerance=1e-2)
-    folder = Path(shutil.copytree(half, tmp_path / "mislabelled"))
-    _write_config(folder, lambda c: c.update(weights_dtype="float32"))
-    with pytest.raises(ValueError, match="records weights_dtype float32"):
-        load_agent(folder)
-    _write_config(folder, lambda c: c.update(weights_dtype="float64"))
-    with pytest.raises(ValueError, match="weights_dtype must be one of"):
-        load_agent(folder)
+    for name, dtype, message in (("mislabelled", "float32", "records weights_dtype float32"),
+                                 ("unknown", "float64", "weights_dtype must be one of"),
+                                 ("older", None, "records weights_dtype float32")):  # no key: float32
+        folder = Path(shutil.copytree(half, tmp_path / name))
+        _write_config(folder, lambda c, d=dtype: c.update(weights_dtype=d) if d else c.pop("weights_dtype"))
+        with pytest.raises(ValueError, match=message):
+            load_agent(folder)
+
+
+def test_weights_dtypes_are_checked_before_any_work(run, exported, tmp_path, monkeypatch):
+    older = Path(shutil.copytree(exported, tmp_path / "older"))  # written before weights_dtype existed
+    _write_config(older, lambda c: c.pop("weights_dtype"))
+    assert load_agent(older).num_timesteps == 20
+    monkeypatch.setattr("sb3_vpcpm.training.evaluate_agent", lambda *a, **k: pytest.fail("evaluated first"))
     with pytest.raises(ValueError, match="weights_dtype must be one of"):
         export_run(run, tmp_path / "bad", weights_dtype="bfloat16")
     assert not (tmp_path / "bad").exists()
+    model = load_agent(exported)
+    with pytest.raises(ValueError, match="a folder that resumes training keeps float32"):
+        save_agent(model, tmp_path / "checkpoint", weights_dtype="float16")
+    with pytest.raises(ValueError, match=r"metadata may not set \['weights_dtype'\]"):
+        save_agent(model, tmp_path / "relabelled", optimizers=False, metadata={"weights_dtype": "float32"})
+    with th.no_grad():
+        model.actor.mu.weight[0, 0] = 1e6  # beyond float16's range
+    with pytest.raises(ValueError, match=r"actor\.mu\.weight is not finite in float16"):
+        save_agent(model, tmp_path / "overflow", optimizers=False, weights_dtype="float16")
 
 
 def _write_config(folder, edit):

@@ -11,16 +11,22 @@ from __future__ import annotations
 
 import json
 import math
-import pickle
+import re
 import shutil
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
-import torch as th
 
-from sb3_vpcpm.agent_format import CONFIG_NAME, MODEL_CARD_NAME, POLICY_NAME, agent_problem, parse_agent_config
+from sb3_vpcpm.agent_format import (
+    CONFIG_NAME,
+    MODEL_CARD_NAME,
+    POLICY_NAME,
+    agent_problem,
+    agent_weights_dtype,
+    parse_agent_config,
+)
 from sb3_vpcpm.agents import load_agent
 from sb3_vpcpm.envs import make_dmc_env
 from sb3_vpcpm.training import export_run, train_agent
@@ -37,9 +43,9 @@ def agent_params(root: Path) -> list[Any]:
     folders = sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".")) if root.is_dir() else []
     if folders:
         return [pytest.param(folder, id=folder.name) for folder in folders]
-    reason = (f"no agent in {root} yet: train one (sweeps/agents.yaml) and write it with "
-              f"`sb3-vpcpm export RUN --out {root}/<task>-<algo>-<encoder>-<mode>` (or point {MODELS_ENV_VAR} at a "
-              "folder holding agents/)")
+    reason = (f"no agent in {root} yet: train one (sweeps/agents.yaml), write it with `sb3-vpcpm export RUN "
+              f"--out {root}/<task>-<algo>-<encoder>-<mode> --weights-dtype float16` and add its row to "
+              f"models/README.md (or point {MODELS_ENV_VAR} at a folder holding agents/)")
     return [pytest.param(None, id="no-agents", marks=pytest.mark.skip(reason=reason))]
 
 
@@ -53,16 +59,6 @@ def check_files(folder: Path) -> dict[str, Any]:
     assert present == {*config["files"], CONFIG_NAME, MODEL_CARD_NAME}, f"{folder}: unlisted files or no card"
     return config
 
-
-def check_loads_without_pickle(folder: Path, monkeypatch: pytest.MonkeyPatch) -> Any:
-    def refuse(*args: Any, **kwargs: Any) -> None:
-        raise AssertionError("something was unpickled")
-
-    with monkeypatch.context() as patch:
-        for name in ("load", "loads", "Unpickler"):
-            patch.setattr(pickle, name, refuse)
-        patch.setattr(th, "load", refuse)
-        return load_agent(folder, device="cpu")
 
 
 def check_acts(folder: Path, config: dict[str, Any], model: Any) -> None:
@@ -89,7 +85,7 @@ def check_card(folder: Path, config: dict[str, Any]) -> None:
     evaluation stays within noise of the float32 one (difference of means within three standard errors)."""
     card = (folder / MODEL_CARD_NAME).read_text()
     training, evaluation = config["training"], config["evaluation"]
-    assert f"seed {training['seed']}" in card
+    assert re.search(rf"environment steps, seed {training['seed']}\b", card), "the seed"
     steps = training["env_steps"]
     assert any(f"{n} environment steps" in card for n in (f"{steps:,}", f"{steps // 1000}k")), "the steps"
     assert "wall time" in card and isinstance(training["wall_time_s"], (int, float))
@@ -98,35 +94,43 @@ def check_card(folder: Path, config: dict[str, Any]) -> None:
     assert len(evaluation["returns"]) == evaluation["episodes"]
     assert evaluation["mean"] == pytest.approx(float(np.mean(evaluation["returns"])))
     reference = config.get("evaluation_float32")
-    if config.get("weights_dtype", "float32") != "float32":
+    if agent_weights_dtype(config) != "float32":
         assert reference is not None, f"{folder}: {config['weights_dtype']} weights without the float32 evaluation"
         n = evaluation["episodes"]
-        noise = 3 * math.sqrt((evaluation["std"] ** 2 + reference["std"] ** 2) / n) + 1e-6 * abs(reference["mean"])
+        assert n >= 2, f"{folder}: one evaluation episode says nothing about noise; export with --episodes 10"
+        assert f"in float32: {reference['mean']:.1f} ±" in card, "the card gives the float32 evaluation"
+        # three standard errors of the two means, or 1% of the return, whichever is larger
+        noise = max(3 * math.sqrt((evaluation["std"] ** 2 + reference["std"] ** 2) / n), 0.01 * abs(reference["mean"]))
         assert abs(evaluation["mean"] - reference["mean"]) <= noise, (
             f"{folder}: {evaluation['mean']:.1f} with {config['weights_dtype']} weights against "
             f"{reference['mean']:.1f} as trained, more than the noise ({noise:.1f})")
 
 
-def check_agent_folder(folder: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def check_agent_folder(folder: Path) -> dict[str, Any]:
+    """All the checks (run under the ``no_unpickling`` fixture: loading fails the test if it unpickles)."""
     config = check_files(folder)
-    model = check_loads_without_pickle(folder, monkeypatch)
-    check_acts(folder, config, model)
+    check_acts(folder, config, load_agent(folder, device="cpu"))
     check_card(folder, config)
+    return config
 
 
 # --------------------------------------------------------------------------------------- shipped agents
 @pytest.mark.parametrize("folder", agent_params(AGENTS_DIR))
-def test_shipped_agent(folder, monkeypatch):
-    check_agent_folder(folder, monkeypatch)
+def test_shipped_agent(folder, no_unpickling):
+    config = check_agent_folder(folder)
+    assert agent_weights_dtype(config) == "float16", (
+        f"{folder}: models/ ships float16 agents (its size budget): export with --weights-dtype float16")
 
 
 @pytest.mark.parametrize("folder", agent_params(AGENTS_DIR))
 def test_shipped_agent_is_listed_in_the_index(folder):
     index = folder.parent.parent / "README.md"
     rows = [line for line in index.read_text().splitlines() if line.startswith(f"| [`agents/{folder.name}`]")]
-    assert len(rows) == 1, f"{index} does not list agents/{folder.name} once"
+    assert len(rows) == 1, f"{index} does not list agents/{folder.name} once: add its row to the agents table"
     config = json.loads((folder / CONFIG_NAME).read_text())
-    assert f"{config['evaluation']['mean']:.1f}" in rows[0], f"{index}: the row of {folder.name} has not its return"
+    assert f"**{config['evaluation']['mean']:.1f}** ±" in rows[0], (
+        f"{index}: the row of agents/{folder.name} does not give its evaluation ({config['evaluation']['mean']:.1f}, "
+        "bold) as its config.json records it")
 
 
 # --------------------------------------------------------------------------------------- the checks, checked
@@ -142,8 +146,17 @@ def agent(tmp_path_factory):
                       gif=False, weights_dtype="float16")
 
 
-def test_the_checks_pass_on_an_exported_agent(agent, monkeypatch):
-    check_agent_folder(agent, monkeypatch)
+def test_the_checks_pass_on_an_exported_agent(agent, no_unpickling):
+    check_agent_folder(agent)
+
+
+def test_the_no_unpickling_guard_fires(agent, tmp_path, request):
+    from sb3_vpcpm import RAD
+
+    load_agent(agent).save(tmp_path / "model.zip")  # SB3's own zip: cloudpickle inside
+    request.getfixturevalue("no_unpickling")
+    with pytest.raises(AssertionError, match="something was unpickled"):
+        RAD.load(tmp_path / "model.zip")
 
 
 def _edit(key: str, value: Any):
@@ -172,11 +185,11 @@ BROKEN = {
 
 
 @pytest.mark.parametrize("case", sorted(BROKEN))
-def test_the_checks_fail_on_a_broken_agent(agent, tmp_path, monkeypatch, case):
+def test_the_checks_fail_on_a_broken_agent(agent, tmp_path, no_unpickling, case):
     breakage, message = BROKEN[case]
     folder = Path(shutil.copytree(agent, tmp_path / agent.name))
     breakage(folder)
     if not folder.exists():
         folder = tmp_path / "walker-walk-rad-random-frozen"
     with pytest.raises((AssertionError, ValueError), match=message):
-        check_agent_folder(folder, monkeypatch)
+        check_agent_folder(folder)

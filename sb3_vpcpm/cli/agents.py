@@ -98,9 +98,9 @@ def evaluate_command(run, episodes, seed, video, device, trust_pickle) -> None:
 
 
 def _weights_dtypes() -> tuple[str, ...]:
-    from sb3_vpcpm.agent_format import WEIGHTS_DTYPES
+    from sb3_vpcpm.serialization import WEIGHTS_DTYPES
 
-    return WEIGHTS_DTYPES
+    return tuple(WEIGHTS_DTYPES)
 
 
 @click.command("export")
