@@ -2,7 +2,7 @@
 # The pretraining recipe study (docs/results.md, "Pretraining recipe"): vpcpm on one dataset at batch 128, 256 and
 # 512 for the same number of samples (ITERATIONS x 128; default 2500, the shipped encoders' budget), seed 0, one
 # torch thread per run, two runs at a time; each encoder is probed, and the table gives probe R^2, wall time and
-# R^2 per CPU-hour. Finished arms are skipped; an interrupted one resumes.
+# R^2 per CPU-hour. Finished arms are skipped; an interrupted one resumes. JOBS=1 runs the arms one after another.
 #   DATA=data/cartpole-swingup scripts/recipe_study.sh
 set -euo pipefail
 export MUJOCO_GL=${MUJOCO_GL:-egl} OMP_NUM_THREADS=1
@@ -22,8 +22,7 @@ arm() {  # batch size -> runs/recipe/vpcpm-b<B>: pretrain (timed), then the prob
   sb3-vpcpm probe --encoder "$enc" --data "$data" --json "$enc.probe.json"
 }
 
-arm 128 & arm 256 & wait
-arm 512
+if [ "${JOBS:-2}" = 1 ]; then arm 128; arm 256; arm 512; else arm 128 & arm 256 & wait; arm 512; fi
 python - "$out" <<'PY'
 import json, pathlib, sys
 out = pathlib.Path(sys.argv[1])
