@@ -16,9 +16,13 @@ $(BIN)/.installed: pyproject.toml
 	$(BIN)/pip install --quiet -e ".[test,sweep]"
 	touch $@
 
-# RAD on the shipped cartpole-swingup VPCPM encoder, frozen (features cached), 20k environment steps at a
-# CPU scale (batch 128, hidden 256), evaluated every 5k steps; ends with demo_out/run/results.md + curves.png.
+# First a shipped agent (models/agents/, trained at the paper's RL scale) plays 3 episodes: its return and
+# demo_out/agent.gif in seconds. Then RAD on the shipped cartpole-swingup VPCPM encoder, frozen (features cached),
+# 20k environment steps at a CPU scale (batch 128, hidden 256), evaluated every 5k steps, with progress on a
+# terminal or in a log file; ends with demo_out/run/results.md + curves.png.
+DEMO_AGENT ?= models/agents/cartpole-swingup-rad-vpcpm-frozen
 demo: $(BIN)/.installed
+	$(BIN)/sb3-vpcpm evaluate $(DEMO_AGENT) --episodes 3 --video demo_out/agent.gif
 	$(BIN)/sb3-vpcpm train --task cartpole-swingup --algo rad --encoder models/cartpole-swingup --mode frozen \
 		--env-steps 20000 --eval-freq 5000 --eval-episodes 5 --batch-size 128 --hidden 256 --seed 0 \
 		--out demo_out/run --overwrite

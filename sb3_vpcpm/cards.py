@@ -171,11 +171,19 @@ def agent_card_text(config: Mapping[str, Any], source: str) -> str:
 
 
 def agent_title(config: Mapping[str, Any]) -> str:
-    """``RAD on cartpole-swingup, vpcpm encoder, frozen``."""
+    """``RAD on cartpole-swingup, vpcpm encoder, frozen`` (the encoder's objective where recorded, else its
+    label)."""
     encoder = config.get("encoder") if isinstance(config.get("encoder"), Mapping) else {}
     mode = {"finetune": "fine-tuned"}.get(config.get("mode"), config.get("mode"))
     return (f"{str(config.get('algo', 'agent')).upper().replace('DRQ', 'DrQ')} on {task_name(config) or 'pixels'}, "
-            f"{encoder.get('label') or 'scratch'} encoder" + (f", {mode}" if mode else ""))
+            f"{encoder.get('objective') or encoder.get('label') or 'scratch'} encoder" + (f", {mode}" if mode else ""))
+
+
+def _encoder_name(encoder: Mapping[str, Any]) -> str:
+    """``vpcpm (cartpole-swingup)``: the objective where the config records it, and the encoder's label."""
+    label = encoder.get("label") or "scratch"
+    objective = encoder.get("objective")
+    return f"{objective} ({label})" if isinstance(objective, str) and objective != label else str(label)
 
 
 def _agent_summary(config: Mapping[str, Any], source: str) -> str:
@@ -187,7 +195,7 @@ def _agent_summary(config: Mapping[str, Any], source: str) -> str:
             ("Algorithm", f"{str(config.get('algo')).upper().replace('DRQ', 'DrQ')} (SAC from pixels), "
                           f"batch {settings.get('batch_size')}, heads {settings.get('net_arch')}, "
                           f"lr {settings.get('learning_rate')}"),
-            ("Encoder", f"{encoder.get('label') or 'scratch'}, "
+            ("Encoder", f"{_encoder_name(encoder)}, "
                         f"{ {'finetune': 'fine-tuned'}.get(config.get('mode'), config.get('mode'))}"
                         + (f" (weights sha256 `{str(encoder['weights_sha256'])[:16]}...`)"
                            if encoder.get("weights_sha256") else ""))]
@@ -442,7 +450,7 @@ def duration(seconds: float) -> str:
 def _thousands(n: Any) -> str:
     if not isinstance(n, int):
         return str(n)
-    return f"{n // 1000}k" if n % 1000 == 0 else f"{n:,}"
+    return f"{n // 1000}k" if n % 1000 == 0 and n else f"{n:,}"
 
 
 def _fmt(value: Any) -> str:

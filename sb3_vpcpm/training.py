@@ -42,7 +42,7 @@ from sb3_vpcpm import hub
 from sb3_vpcpm.agent_format import CONFIG_NAME, CURVES_NAME, EPISODE_NAME
 from sb3_vpcpm.agents import ALGO_CLASSES, agent_config, load_agent, read_agent_config, round_weights, save_agent
 from sb3_vpcpm.algorithms import PixelSAC, TrainingDivergedError
-from sb3_vpcpm.artifacts import HUB_PREFIX
+from sb3_vpcpm.artifacts import HUB_PREFIX, read_encoder_config
 from sb3_vpcpm.callbacks import CheckpointCallback, PaperEvalCallback, ProgressCallback, read_eval_csv
 from sb3_vpcpm.envs import PixelSpec, default_camera_id, make_dmc_vec_env, parse_task
 from sb3_vpcpm.fileio import atomic_write_bytes, atomic_write_text, recover_swapped, remove, write_leftovers
@@ -583,6 +583,16 @@ def video_fps(pixel_spec: dict[str, Any]) -> int:
     return max(1, 50 // int(pixel_spec["action_repeat"]))
 
 
+def _encoder_objective(spec: str | None) -> str | None:
+    """The pretraining objective of the encoder a run used (``"vpcpm"``...), read from its artifact where this
+    machine has it (no download), else None."""
+    folder = None if spec is None else hub.local_encoder_path(spec)
+    if folder is None:
+        return None
+    objective = read_encoder_config(folder).get("objective")
+    return objective.get("name") if isinstance(objective, dict) else None
+
+
 def _returns_record(returns: list[float]) -> dict[str, Any]:
     return {"returns": returns, "mean": float(np.mean(returns)), "std": float(np.std(returns))}
 
@@ -636,7 +646,7 @@ def export_run(run: str | os.PathLike[str], out: str | os.PathLike[str], *, epis
         "mode": meta["mode"],
         "label": meta.get("label"),
         # a local folder of the trainer's machine means nothing elsewhere: its label, and the weights' sha256
-        "encoder": {"label": meta.get("encoder_label"), "spec": portable,
+        "encoder": {"label": meta.get("encoder_label"), "spec": portable, "objective": _encoder_objective(encoder),
                     "weights_sha256": meta.get("encoder_weights_sha256")},
         "policy_kwargs": _portable_references(agent_config(model)["policy_kwargs"], portable),
         "training": {"seed": meta.get("seed"), "env_steps": int(model.num_timesteps) * int(spec["action_repeat"]),

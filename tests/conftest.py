@@ -40,8 +40,13 @@ def no_unpickling(monkeypatch):
     def refuse(*args, **kwargs):
         raise AssertionError("something was unpickled")
 
-    for module, names in ((pickle, ("load", "loads", "Unpickler")), (cloudpickle, ("load", "loads"))):
+    class RefusedUnpickler(pickle.Unpickler):  # still a class: modules imported meanwhile may subclass it
+        def __init__(self, *args, **kwargs):
+            refuse()
+
+    for module, names in ((pickle, ("load", "loads")), (cloudpickle, ("load", "loads"))):
         for name in names:
             monkeypatch.setattr(module, name, refuse)
+    monkeypatch.setattr(pickle, "Unpickler", RefusedUnpickler)
     monkeypatch.setattr(th, "load", refuse)
     yield
