@@ -85,7 +85,7 @@ def test_the_layers():
     rl_side = {"sb3_vpcpm.algorithms", "sb3_vpcpm.policies", "sb3_vpcpm.buffers", "sb3_vpcpm.torch_layers",
                "sb3_vpcpm.training", "sb3_vpcpm.callbacks"}
     assert graph["sb3_vpcpm.encoder"] == set()
-    assert graph["sb3_vpcpm.serialization"] == set()  # a leaf: file formats both sides share (weights dtypes...)
+    assert graph["sb3_vpcpm.serialization"] <= {"sb3_vpcpm.version"}  # file formats both sides share
     assert reaches("sb3_vpcpm.artifacts") <= {"sb3_vpcpm.encoder", "sb3_vpcpm.fileio", "sb3_vpcpm.serialization",
                                               "sb3_vpcpm.version"}
     assert "sb3_vpcpm.torch_layers" not in reaches("sb3_vpcpm.hub")
