@@ -24,6 +24,7 @@ from sb3_vpcpm.pretraining.trainer import (
     VPCPMPretrainer,
     _crop,
     _view,
+    default_checkpoint_every,
 )
 
 TINY = dict(batch_size=8, image_size=40, n_filters=8, progress=False, log_interval=1)
@@ -234,6 +235,16 @@ def test_crops_match_crop_at_and_are_independent_per_view(cartpole):
 
 
 # ---------------------------------------------------------------------------------------------- resume
+def test_a_short_run_checkpoints_without_being_asked(cartpole, tmp_path):
+    # a 625-iteration run at the former default (every 1000) never checkpointed, so a stop lost all of it
+    assert [default_checkpoint_every(n) for n in (1, 30, 625, 10_000, 250_000)] == [1, 3, 62, 1000, 1000]
+    trainer = VPCPMPretrainer(cartpole, "vpcpm", iterations=20, log_dir=tmp_path, **TINY)
+    saved, save = [], trainer.save_checkpoint
+    trainer.save_checkpoint = lambda: (saved.append(trainer.iteration), save())[1]
+    trainer.train()
+    assert saved == list(range(2, 21, 2))
+
+
 @pytest.mark.parametrize("name", ["vpcpm", "vae"])
 def test_resume_gives_identical_weights(name, cartpole, tmp_path):
     kwargs = dict(TINY, precision="fp32", seed=3)

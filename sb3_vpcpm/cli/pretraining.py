@@ -93,7 +93,8 @@ def collect_command(task: str, transitions: int | None, out: str, image_size: in
 @click.option("--device", default=None, help="auto, cpu, cuda, cuda:1, ...  [default: auto]")
 @click.option("--precision", type=click.Choice(["auto", "fp32", "bf16"]), default=None, help="[default: auto]")
 @click.option("--seed", type=int, default=None, help="[default: 0]")
-@click.option("--checkpoint-every", type=click.IntRange(min=0), default=None, help="[default: 1000 iterations]")
+@click.option("--checkpoint-every", type=click.IntRange(min=0), default=None,
+              help="[default: a tenth of --iterations, at most 1000]")
 @click.option("--log-dir", type=click.Path(file_okay=False), default=None,
               help="Metrics, TensorBoard and checkpoints  [default: OUT.train next to OUT]")
 @click.option("--log-interval", type=click.IntRange(min=1), default=None, help="[default: 10 iterations]")

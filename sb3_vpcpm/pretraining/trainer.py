@@ -70,6 +70,12 @@ _RESUME_KEYS = ("objective", "hyperparameters", "datasets", "batch_size", "lr", 
                 "seed", "precision", "channels_last")
 
 
+def default_checkpoint_every(iterations: int) -> int:
+    """Iterations between checkpoints when none is asked for: a tenth of the run, at most 1000 (a run stopped
+    part way loses at most a tenth of its work, however short)."""
+    return max(1, min(1000, int(iterations) // 10))
+
+
 class NonFiniteLossError(FloatingPointError):
     """A loss, a parameter or an optimizer state became NaN or infinite; the message names the iteration, what
     went wrong and the last checkpoint."""
@@ -121,7 +127,8 @@ class VPCPMPretrainer:
     :param channels_last: NHWC memory format for convolutions (faster with oneDNN and cuDNN); True when None
     :param seed: seed of the initialisation and of the data stream
     :param log_dir: folder for metrics, TensorBoard scalars and checkpoints; nothing is written when None
-    :param checkpoint_every: iterations between checkpoints (0: only at the end)
+    :param checkpoint_every: iterations between checkpoints (0: only at the end; None:
+        :func:`default_checkpoint_every`, so a short run checkpoints too)
     :param log_interval: iterations averaged into one logged row
     :param objective_kwargs: keyword arguments of the objective (e.g. ``{"target": "online_detached"}``)
     :param prefetch: batches prepared ahead by the background thread (0: prepare in the loop)
@@ -150,7 +157,7 @@ class VPCPMPretrainer:
         channels_last: bool | None = None,
         seed: int = 0,
         log_dir: str | os.PathLike | None = None,
-        checkpoint_every: int = 1000,
+        checkpoint_every: int | None = None,
         log_interval: int = 10,
         objective_kwargs: dict[str, Any] | None = None,
         prefetch: int = 2,
@@ -185,7 +192,7 @@ class VPCPMPretrainer:
         if batch_size < len(self.datasets):
             raise ValueError(f"batch_size={batch_size} is smaller than the number of datasets "
                              f"({len(self.datasets)}): every class needs samples in each batch.")
-        if checkpoint_every < 0 or prefetch < 0:
+        if (checkpoint_every is not None and checkpoint_every < 0) or prefetch < 0:
             raise ValueError("checkpoint_every and prefetch must be >= 0")
         for ds in self.datasets:
             if ds.image_size < image_size:
@@ -208,7 +215,8 @@ class VPCPMPretrainer:
         self.precision = resolve_precision(precision, self.device)
         self.channels_last = True if channels_last is None else bool(channels_last)
         self.log_dir = Path(log_dir) if log_dir is not None else None
-        self.checkpoint_every = int(checkpoint_every)
+        self.checkpoint_every = (default_checkpoint_every(self.iterations) if checkpoint_every is None
+                                 else int(checkpoint_every))
         self.log_interval = int(log_interval)
         self.prefetch = int(prefetch)
         self.progress = progress
