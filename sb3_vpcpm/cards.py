@@ -238,8 +238,7 @@ def _agent_results(config: Mapping[str, Any], source: str) -> str:
         reference = config.get("evaluation_float32")
         if isinstance(reference, Mapping) and isinstance(reference.get("mean"), (int, float)):
             parts.append(f"The weights ship in {agent_format.agent_weights_dtype(config)} (loaded as float32); the "
-                         "same episodes "
-                         f"with the weights as trained, in float32: {reference['mean']:.1f} ± "
+                         f"same episodes with the weights as trained, in float32: {reference['mean']:.1f} ± "
                          f"{reference.get('std', 0.0):.1f}.")
     if curve:
         rows = [f"| {_thousands(row['env_steps'])} | {row['mean']:.1f} ± {row['std']:.1f} | {row.get('episodes')} |"
