@@ -20,17 +20,26 @@ from sb3_vpcpm.cards import card_text, index_row
 from sb3_vpcpm.envs import PAPER_TASKS
 from sb3_vpcpm.fileio import atomic_write_text
 
+#: The folder of models/ that holds the shipped agents (their table in models/README.md is not this script's).
+AGENTS_DIR = "agents"
+
+
+def encoder_rows(lines: list[str]) -> list[int]:
+    """The indices of the encoders' rows in the index (the shipped agents' rows, ``agents/NAME``, are not)."""
+    return [i for i, line in enumerate(lines) if line.startswith("| [`") and not line.startswith(f"| [`{AGENTS_DIR}/")]
+
 
 def update_index(index: Path, folder: Path, config: dict) -> None:
     lines = index.read_text().splitlines()
     row = index_row(folder.name, config)
-    rows = [i for i, line in enumerate(lines) if line.startswith("| [`")]
+    rows = encoder_rows(lines)
     mine = [i for i in rows if lines[i].startswith(f"| [`{folder.name}`]")]
     if mine:
         lines[mine[0]] = row
     else:
-        lines.insert(rows[-1] + 1 if rows else len(lines), row)
-    shipped = {line.split("`")[1] for line in lines if line.startswith("| [`")}
+        first_table = next((i + 1 for i, line in enumerate(lines) if line.startswith("|---")), len(lines))
+        lines.insert(rows[-1] + 1 if rows else first_table, row)  # the encoders' table comes first
+    shipped = {lines[i].split("`")[1] for i in encoder_rows(lines)}
     missing = [f"{d}-{t}" for d, t in PAPER_TASKS if f"{d}-{t}" not in shipped]  # RAD-style ones (crop)
     note = f"Not shipped yet: {', '.join(missing)}; `scripts/build_models.sh TASK` builds each.\n" if missing else ""
     text = re.sub(r"Not shipped yet:.*?builds each\.\n", note, "\n".join(lines) + "\n", flags=re.S)

@@ -185,10 +185,16 @@ def test_ready_encoders_need_no_pretraining(tmp_path):
 
 
 def test_a_spec_without_train_builds_and_probes_encoders_only():
-    jobs = plan(load_spec(SPECS / "encoders-cpu.yaml"))
-    assert {job.stage for job in jobs} == {"collect", "pretrain", "probe"}
-    pretrain = [job for job in jobs if job.stage == "pretrain"]
-    assert len(pretrain) == 6 and {job.args["iterations"] for job in pretrain} == {5000}
-    assert all(job.needs == (job.args["data"],) for job in pretrain)
-    narrowed = plan(narrow(load_spec(SPECS / "encoders-cpu.yaml"), ["cartpole-swingup"], [0, 1]))
+    iterations = {}  # the rebuilds: twice the shipped 2500 iterations, four times for two tasks
+    for name in ("encoders-cpu", "encoders-cpu-4x"):
+        jobs = plan(load_spec(SPECS / f"{name}.yaml"))
+        assert {job.stage for job in jobs} == {"collect", "pretrain", "probe"}
+        pretrain = [job for job in jobs if job.stage == "pretrain"]
+        assert all(job.needs == (job.args["data"],) for job in pretrain)
+        for job in pretrain:
+            assert job.run_id.removeprefix("encoders/").removesuffix("-vpcpm") not in iterations, job.run_id
+            iterations[job.run_id.removeprefix("encoders/").removesuffix("-vpcpm")] = job.args["iterations"]
+    assert iterations == {"finger-spin": 5000, "reacher-easy": 5000, "cheetah-run": 5000, "walker-walk": 5000,
+                          "cartpole-swingup": 10000, "ball_in_cup-catch": 10000}
+    narrowed = plan(narrow(load_spec(SPECS / "encoders-cpu-4x.yaml"), ["cartpole-swingup"], [0, 1]))
     assert [job.stage for job in narrowed] == ["collect", "pretrain", "probe"]
