@@ -1,7 +1,7 @@
 # Rebuild two shipped encoders at four times their compute: the shipped recipe (25k fast-profile transitions at
 # 100 px, vpcpm at batch 128) for 10000 iterations instead of 2500, then the probe; the other four tasks are in
-# encoders-cpu.yaml (twice). A run checkpoints every 1000 iterations and resumes when the sweep starts again;
-# iterations are not part of a run's identity, so a shorter run of the same recipe continues into this one.
+# encoders-cpu.yaml (twice). A run checkpoints every 500 iterations (about 20 min here) and resumes when the sweep
+# starts again; iterations are not part of a run's identity, so a shorter run of the same recipe continues into this one.
 #   sb3-vpcpm sweep sweeps/encoders-cpu-4x.yaml
 #   python scripts/promote_encoders.py runs/sweeps/encoders-cpu-4x/encoders/*
 name: encoders-cpu-4x
@@ -9,5 +9,5 @@ root: runs/sweeps/encoders-cpu-4x
 tasks: [cartpole-swingup, ball_in_cup-catch]
 objectives: [vpcpm]
 collect: {resources: {num_cpus: 1}, args: {image_size: 100, render_profile: fast}}
-pretrain: {resources: {num_cpus: 1}, args: {iterations: 10000, batch_size: 128}}
+pretrain: {resources: {num_cpus: 1}, args: {iterations: 10000, batch_size: 128, checkpoint_every: 500}}
 probe: {resources: {num_cpus: 1}}
