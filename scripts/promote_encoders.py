@@ -1,17 +1,22 @@
 """Ship rebuilt encoders that beat the shipped ones on the probe, and keep the before/after table in models/README.md.
 
-    python scripts/promote_encoders.py runs/sweeps/encoders-cpu/encoders/* [--models models] [--dry-run]
+    python scripts/promote_encoders.py runs/sweeps/encoders-cpu runs/sweeps/encoders-cpu-4x [--models models]
 
-Each argument is an encoder artifact with a probe in its ``config.json`` (what ``sb3-vpcpm sweep`` writes under
-``ROOT/encoders``, or ``sb3-vpcpm probe --write-card``). Its shipped counterpart is ``models/<domain>-<task>``
-(``-drq`` for shift-augmented ones, :func:`sb3_vpcpm.cards.shipped_name`). The two probes must come from the same
-dataset (the same fingerprint: the sweep collects the shipped recipe's data again, bit for bit); otherwise the
-script stops and says which command probes the shipped encoder on the candidate's data. A candidate whose mean
-probe R^2 is higher replaces the shipped folder (copied into a staging folder next to it, then swapped in, so an
-interruption leaves the old one whole), gets its card rendered for ``models/`` and its row in the index
-(``scripts/model_card.py``). Either way its row in the "Rebuilds" table of ``models/README.md`` records both
-encoders, so the table is the before/after record; running the script again on a candidate already shipped
-changes nothing.
+Each argument is a sweep root (its ``encoders/<task>-<objective>`` artifacts, probed in ``probes/<same>.json``,
+as ``sb3-vpcpm sweep`` writes them) or one encoder artifact with a probe in its ``config.json`` (``sb3-vpcpm probe
+--write-card``). Its shipped counterpart is ``models/<domain>-<task>`` (``-drq`` for shift-augmented ones,
+:func:`sb3_vpcpm.cards.shipped_name`). The two probes must be comparable: the same dataset (fingerprint; the
+sweep collects the shipped recipe's data again, bit for bit), the same held-out episodes and the same probe
+settings; otherwise nothing is shipped and the script says which command probes the candidate on the shipped
+encoder's data. Every candidate is checked (weights against their sha256, probe against the weights) before
+any is shipped.
+
+A candidate whose mean probe R^2 is higher replaces the shipped folder: built in a staging folder next to it
+with the probe in its config and its card rendered for ``models/``, then swapped in (an interruption leaves the
+old folder whole), and its row in the index updated (``scripts/model_card.py``). Either way the comparison is a
+row of the "Rebuilds" table in ``models/README.md`` (one per shipped folder and candidate), written as soon as
+it is decided, so the table is the before/after record. Running the script again on a candidate that is
+already shipped changes nothing.
 """
 
 from __future__ import annotations
@@ -21,86 +26,125 @@ import json
 import re
 import shutil
 import sys
-import uuid
 from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from model_card import update_index  # scripts/ is on sys.path when this file runs as a script
 
-from sb3_vpcpm.artifacts import CONFIG_NAME, MODEL_CARD_NAME
+from sb3_vpcpm.artifacts import CONFIG_NAME, MODEL_CARD_NAME, load_encoder
 from sb3_vpcpm.cards import card_text, shipped_name
-from sb3_vpcpm.fileio import atomic_write_text, swap_in
+from sb3_vpcpm.fileio import atomic_write_text, fsync_tree, staging_dir, swap_in
+from sb3_vpcpm.pretraining.probe import ProbeResult, write_probe_to_artifact
 
 HEADING = "## Rebuilds"
 TABLE_HEADER = (
-    "| folder | before: iterations x batch, wall time | probe R^2 before | after: iterations x batch, wall time | "
-    "probe R^2 after | random encoder | result |\n|---|---|---|---|---|---|---|"
+    "| folder | rebuild | before: iterations x batch, wall time | after | probe R^2 before | probe R^2 after | "
+    "random encoder | result |\n|---|---|---|---|---|---|---|---|"
 )
 INTRO = (
     "Encoders rebuilt with more compute (`sweeps/encoders-cpu.yaml`, `sweeps/encoders-cpu-4x.yaml`) against the "
-    "ones shipped before, probed on the same dataset (same fingerprint); `scripts/promote_encoders.py` ships a "
-    "rebuild only where its mean probe R^2 is higher and writes this table."
+    "ones shipped before, probed on the same dataset (same fingerprint, same held-out episodes); "
+    "`scripts/promote_encoders.py` ships a rebuild only where its mean probe R^2 is higher and writes this table."
 )
+#: What two probes must share for their R^2 to compare (the precision of the encoder pass may differ: bf16 and
+#: fp32 features give R^2 within 1e-4 of each other, and the table says which each used).
+COMPARABLE = ("dataset_fingerprint", "test_episodes", "holdout_fraction", "seed", "image_size", "alpha_selection")
 
 
-def probe_of(config: Mapping[str, Any], folder: Path) -> Mapping[str, Any]:
-    probe = config.get("probe")
-    if not isinstance(probe, Mapping) or not isinstance(probe.get("r2_mean"), (int, float)):
+@dataclass
+class Candidate:
+    folder: Path
+    config: dict[str, Any]
+    probe: dict[str, Any]
+    probe_recorded: bool  # whether config.json already holds the probe (else it came from the sweep's probes/)
+
+
+def candidates(path: Path) -> list[Candidate]:
+    """The encoders a sweep root holds (``encoders/*`` with a ``config.json``; their ``.train`` log folders are
+    not encoders), or the one artifact ``path`` is."""
+    if (path / "encoders").is_dir() and not (path / CONFIG_NAME).is_file():
+        folders = sorted(p for p in (path / "encoders").iterdir() if (p / CONFIG_NAME).is_file())
+        if not folders:
+            raise SystemExit(f"{path}/encoders holds no finished encoder yet: run the sweep to the end first.")
+        return [candidate(folder, path / "probes" / f"{folder.name}.json") for folder in folders]
+    if not (path / CONFIG_NAME).is_file():
+        raise SystemExit(f"{path} is neither an encoder artifact (no {CONFIG_NAME}) nor a sweep root (no encoders/).")
+    return [candidate(path, None)]
+
+
+def candidate(folder: Path, probe_file: Path | None) -> Candidate:
+    _, config = load_encoder(folder)  # the weights match their sha256
+    recorded = config.get("probe")
+    if isinstance(recorded, Mapping) and recorded.get("r2_mean") is not None:
+        probe, from_config = dict(recorded), True
+    elif probe_file is not None and probe_file.is_file():
+        probe, from_config = json.loads(probe_file.read_text()), False
+    else:
         raise SystemExit(f"{folder} has no probe result: run `sb3-vpcpm probe --encoder {folder} --data DATA "
-                         "--write-card` first.")
-    return probe
+                         "--write-card` (or let the sweep finish its probe job) first.")
+    if probe.get("encoder_sha256") not in (None, config["weights_sha256"]):
+        raise SystemExit(f"{probe_file or folder} is the probe of another encoder (weights sha256 "
+                         f"{probe['encoder_sha256'][:16]}, not {config['weights_sha256'][:16]}): probe {folder} again.")
+    return Candidate(folder, config, probe, from_config)
 
 
-def scale(config: Mapping[str, Any]) -> str:
+def shipped_probe(target: Path) -> tuple[dict[str, Any], dict[str, Any]]:
+    _, config = load_encoder(target)
+    probe = config.get("probe")
+    if not isinstance(probe, Mapping) or probe.get("r2_mean") is None:
+        raise SystemExit(f"{target} has no probe result: run `sb3-vpcpm probe --encoder {target} --data DATA "
+                         f"--write-card` and `python scripts/model_card.py {target}` first.")
+    return config, dict(probe)
+
+
+def check_comparable(new: Candidate, target: Path, old_probe: Mapping[str, Any]) -> None:
+    if not new.probe.get("dataset_fingerprint") or not old_probe.get("dataset_fingerprint"):
+        raise SystemExit(f"The probe of {new.folder} or of {target} does not record its dataset's fingerprint, so "
+                         "they do not compare; probe both again with this version of sb3-vpcpm.")
+    differ = [key for key in COMPARABLE if new.probe.get(key) != old_probe.get(key)]
+    if differ:
+        raise SystemExit(
+            f"The probes of {new.folder} and {target} differ in {', '.join(differ)}, so their R^2 do not compare. "
+            f"Probe the candidate the way the shipped encoder was: `sb3-vpcpm probe --encoder {new.folder} --data "
+            f"{old_probe.get('dataset_path', 'DATA')} --write-card` (its dataset: "
+            f"{str(old_probe.get('dataset_fingerprint'))[:16]}), then run this again.")
+
+
+def scale(config: Mapping[str, Any], probe: Mapping[str, Any]) -> str:
     wall = (config.get("training") or {}).get("wall_time_s")
     cost = f", {wall / 60:.0f} min" if isinstance(wall, (int, float)) else ""
-    return f"{config['iterations']} x {config['training']['batch_size']}{cost} ({config.get('precision')})"
+    return (f"{config['iterations']} x {config['training']['batch_size']}{cost} ({config.get('precision')}; "
+            f"probed in {probe.get('precision')})")
 
 
-def table_row(name: str, before: Mapping[str, Any], after: Mapping[str, Any], result: str) -> str:
-    old, new = before["probe"], after["probe"]
-    return (f"| `{name}` | {scale(before)} | {old['r2_mean']:.3f} | {scale(after)} | {new['r2_mean']:.3f} | "
-            f"{new['random_r2_mean']:.3f} | {result} |")
+def table_row(name: str, source: str, before: tuple[Mapping, Mapping], after: Candidate, result: str) -> str:
+    (old_config, old), new = before, after.probe
+    return (f"| `{name}` | `{source}` | {scale(old_config, old)} | {scale(after.config, new)} | {old['r2_mean']:.3f} | "
+            f"{new['r2_mean']:.3f} | {old['random_r2_mean']:.3f} / {new['random_r2_mean']:.3f} | {result} |")
 
 
-def promote(candidate: Path, models: Path, *, dry_run: bool = False) -> tuple[str, str | None]:
-    """Compare ``candidate`` with its shipped counterpart; ship it if its probe is better.
-
-    :return: the folder name in ``models`` and the row for the "Rebuilds" table (None where the candidate is
-        already the shipped encoder, so the row written when it was shipped stays)
-    """
-    new = json.loads((candidate / CONFIG_NAME).read_text())
-    new_probe = probe_of(new, candidate)
-    name = shipped_name(new)
-    target = models / name
-    if not (target / CONFIG_NAME).is_file():
-        raise SystemExit(f"{candidate} would be {target}, which is not shipped: scripts/build_models.sh adds a new "
-                         "task; this script replaces shipped encoders by better ones.")
-    old = json.loads((target / CONFIG_NAME).read_text())
-    old_probe = probe_of(old, target)
-    if new.get("weights_sha256") == old.get("weights_sha256"):
-        return name, None
-    if new_probe.get("dataset_fingerprint") != old_probe.get("dataset_fingerprint"):
-        raise SystemExit(
-            f"{candidate} and {target} were probed on different datasets ({new_probe.get('dataset_fingerprint')} "
-            f"and {old_probe.get('dataset_fingerprint')}), so their R^2 do not compare. Probe both on one dataset: "
-            f"`sb3-vpcpm probe --encoder {target} --data {new_probe.get('dataset_path', 'DATA')} --write-card` "
-            "(or the candidate on the shipped encoder's data), then run this again.")
-    better = new_probe["r2_mean"] > old_probe["r2_mean"]
-    result = ("**shipped**" if better else "kept the shipped one") + (" (dry run)" if dry_run else "")
-    if better and not dry_run:
-        staging = models / f".{name}.promote-{uuid.uuid4().hex[:8]}"
-        shutil.copytree(candidate, staging)
-        atomic_write_text(staging / MODEL_CARD_NAME, card_text(new, f"models/{name}"))
+def ship(new: Candidate, target: Path) -> None:
+    """Replace ``target`` by the candidate (probe recorded in its config, card rendered for models/)."""
+    staging = staging_dir(target)
+    try:
+        shutil.rmtree(staging)
+        shutil.copytree(new.folder, staging)
+        if not new.probe_recorded:
+            write_probe_to_artifact(staging, ProbeResult.from_dict(new.probe))
+        _, config = load_encoder(staging)
+        atomic_write_text(staging / MODEL_CARD_NAME, card_text(config, f"models/{target.name}"))
+        fsync_tree(staging)
         swap_in(staging, target)
-        update_index(models / "README.md", target, new)
-    return name, table_row(name, old, new, result)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    update_index(target.parent / "README.md", target, config)
 
 
-def update_rebuilds(index: Path, rows: dict[str, str]) -> None:
-    """Replace or add the rows of ``rows`` (by folder) in the "Rebuilds" section of ``index``, adding the
-    section before "## Load one" where there is none yet."""
+def update_rebuilds(index: Path, key: tuple[str, str], row: str) -> None:
+    """Replace or add the row of ``key`` (shipped folder, rebuild) in the "Rebuilds" section of ``index``, adding
+    the section before "## Load one" where there is none yet."""
     text = index.read_text()
     if HEADING not in text:
         section = f"{HEADING}\n\n{INTRO}\n\n{TABLE_HEADER}\n\n"
@@ -112,28 +156,44 @@ def update_rebuilds(index: Path, rows: dict[str, str]) -> None:
     end = header + 1
     while end < len(lines) and lines[end].startswith("| `"):
         end += 1
-    table = {re.match(r"\| `([^`]+)`", line).group(1): line for line in lines[header + 1:end]}
-    table.update(rows)
-    lines[header + 1:end] = [table[key] for key in sorted(table)]
+    table = {tuple(re.findall(r"`([^`]+)`", line)[:2]): line for line in lines[header + 1:end]}
+    table[key] = row
+    lines[header + 1:end] = [table[k] for k in sorted(table)]
     atomic_write_text(index, "\n".join(lines) + "\n")
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("candidates", type=Path, nargs="+", help="rebuilt encoder artifacts (with a probe)")
+    parser.add_argument("paths", type=Path, nargs="+", help="sweep roots or rebuilt encoder artifacts")
     parser.add_argument("--models", type=Path, default=Path("models"), help="the shipped encoders (default: models)")
-    parser.add_argument("--dry-run", action="store_true", help="write the table only; ship nothing")
+    parser.add_argument("--dry-run", action="store_true",
+                        help="ship nothing and write nothing; print the rows the table would get")
     args = parser.parse_args(argv)
-    rows = {}
-    for candidate in args.candidates:
-        name, row = promote(candidate, args.models, dry_run=args.dry_run)
-        if row is None:
-            print(f"{candidate}: already shipped as {args.models / name}")
+    found = [c for path in args.paths for c in candidates(path)]
+    plan = []
+    for new in found:  # every check before anything is shipped
+        target = args.models / shipped_name(new.config)
+        if not (target / CONFIG_NAME).is_file():
+            raise SystemExit(f"{new.folder} would be {target}, which is not shipped: scripts/build_models.sh adds a "
+                             "new task; this script replaces shipped encoders by better ones.")
+        old_config, old_probe = shipped_probe(target)
+        if new.config["weights_sha256"] != old_config["weights_sha256"]:
+            check_comparable(new, target, old_probe)
+        plan.append((new, target))
+    for new, target in plan:
+        old_config, old_probe = shipped_probe(target)  # again: an earlier candidate may have replaced it
+        if new.config["weights_sha256"] == old_config["weights_sha256"]:
+            print(f"{new.folder}: already shipped as {target}")
             continue
-        rows[name] = row
+        better = new.probe["r2_mean"] > old_probe["r2_mean"]
+        result = "**shipped**" if better else "kept the shipped one"
+        row = table_row(target.name, str(new.folder), (old_config, old_probe), new, result)
         print(row)
-    if rows:
-        update_rebuilds(args.models / "README.md", rows)
+        if args.dry_run:
+            continue
+        if better:
+            ship(new, target)
+        update_rebuilds(args.models / "README.md", (target.name, str(new.folder)), row)
 
 
 if __name__ == "__main__":

@@ -2,7 +2,7 @@
 # 100 px, vpcpm at batch 128) for 5000 iterations instead of 2500, then the probe. No train section: encoders
 # only. cartpole-swingup and ball_in_cup-catch get four times the compute in encoders-cpu-4x.yaml. The sweep
 # collects the shipped encoders' data again (same seed, same fingerprint), so the probes compare; then
-#   python scripts/promote_encoders.py runs/sweeps/encoders-cpu/encoders/*
+#   python scripts/promote_encoders.py runs/sweeps/encoders-cpu
 # ships each rebuild whose probe beats the shipped encoder's and writes the before/after table in models/README.md.
 #   sb3-vpcpm sweep sweeps/encoders-cpu.yaml
 name: encoders-cpu

@@ -60,21 +60,35 @@ def data(tmp_path_factory):
     return path
 
 
-def encoder(folder: Path, data: Path, *, iterations: int, seed: int, r2_mean: float | None = None) -> Path:
-    """Pretrain and probe a tiny encoder; ``r2_mean`` then overrides the measured mean (to pick the branch)."""
+def encoder(folder: Path, data: Path, *, iterations: int, seed: int, r2_mean: float | None = None,
+            probe_file: Path | None = None) -> Path:
+    """Pretrain and probe a tiny encoder; ``r2_mean`` then overrides the measured mean (to pick the branch). With
+    ``probe_file`` the probe goes there, as the sweep's probe job writes it, instead of into the artifact."""
     pretrain_encoder(data, folder, iterations=iterations, seed=seed, checkpoint_every=0, **TINY)
-    write_probe_to_artifact(folder, probe_encoder(folder, data, device="cpu", precision="fp32"), data)
+    result = probe_encoder(folder, data, device="cpu", precision="fp32")
     if r2_mean is not None:
-        config = json.loads((folder / CONFIG_NAME).read_text())
-        config["probe"]["r2_mean"] = r2_mean
-        (folder / CONFIG_NAME).write_text(json.dumps(config))
+        result.r2_mean = r2_mean
+    if probe_file is None:
+        write_probe_to_artifact(folder, result, data)
+    else:
+        probe_file.parent.mkdir(parents=True, exist_ok=True)
+        probe_file.write_text(json.dumps(result.to_dict()))
     return folder
+
+
+def sweep_root(root: Path, data: Path, *, r2_mean: float, seed: int = 1) -> Path:
+    """What ``sb3-vpcpm sweep`` leaves: encoders/<id> (next to its .train log folder) and probes/<id>.json."""
+    encoder(root / "encoders" / "cartpole-swingup-vpcpm", data, iterations=4, seed=seed, r2_mean=r2_mean,
+            probe_file=root / "probes" / "cartpole-swingup-vpcpm.json")
+    assert (root / "encoders" / "cartpole-swingup-vpcpm.train").is_dir()
+    return root
 
 
 @pytest.fixture
 def shipped(tmp_path, data, promote_script):
     models = tmp_path / "models"
     folder = encoder(models / "cartpole-swingup", data, iterations=2, seed=0, r2_mean=0.3)
+    shutil.rmtree(models / "cartpole-swingup.train")
     (models / "README.md").write_text(INDEX)
     promote_script.update_index(models / "README.md", folder, json.loads((folder / CONFIG_NAME).read_text()))
     return models
@@ -82,6 +96,16 @@ def shipped(tmp_path, data, promote_script):
 
 def sha(folder: Path) -> str:
     return json.loads((folder / CONFIG_NAME).read_text())["weights_sha256"]
+
+
+def snapshot(models: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(models)): p.read_bytes() for p in sorted(models.rglob("*")) if p.is_file()}
+
+
+def rebuild_rows(models: Path) -> list[list[str]]:
+    lines = (models / "README.md").read_text().splitlines()
+    return [[cell.strip() for cell in line.strip("|").split("|")] for line in lines
+            if line.startswith("| `cartpole-swingup` |")]
 
 
 def test_update_index_keeps_encoder_rows_out_of_the_agents_table(shipped):
@@ -92,51 +116,69 @@ def test_update_index_keeps_encoder_rows_out_of_the_agents_table(shipped):
     assert "Not shipped yet:" in lines[row + 2] and "cartpole-swingup," not in lines[row + 2]
 
 
-def test_a_better_rebuild_is_shipped_and_tabled(shipped, data, tmp_path, promote_script):
+def test_a_better_rebuild_from_a_sweep_is_shipped_and_tabled(shipped, data, tmp_path, promote_script):
     old_sha = sha(shipped / "cartpole-swingup")
-    candidate = encoder(tmp_path / "rebuild" / "cartpole-swingup-vpcpm", data, iterations=4, seed=1, r2_mean=0.5)
-    promote_script.main([str(candidate), "--models", str(shipped)])
+    root = sweep_root(tmp_path / "sweep", data, r2_mean=0.5)
+    candidate = root / "encoders" / "cartpole-swingup-vpcpm"
+    promote_script.main([str(root), "--models", str(shipped)])
 
     target = shipped / "cartpole-swingup"
     assert sha(target) == sha(candidate) != old_sha
     _, config = load_encoder(target)  # the weights match their sha256
+    assert config["probe"]["r2_mean"] == 0.5  # the sweep's probe, recorded in the shipped config
     assert (target / MODEL_CARD_NAME).read_text() == card_text(config, "models/cartpole-swingup")
     check_model_folder(target)
     assert not [p for p in shipped.iterdir() if p.name.startswith(".")]  # no staging folder left
     index = (shipped / "README.md").read_text()
     assert "**0.500**" in next(line for line in index.splitlines() if line.startswith("| [`cartpole-swingup`]"))
-    (row,) = [line for line in index.splitlines() if line.startswith("| `cartpole-swingup` |")]
-    cells = [cell.strip() for cell in row.strip("|").split("|")]
-    assert cells[1].startswith("2 x 8") and cells[2] == "0.300"
-    assert cells[3].startswith("4 x 8") and cells[4] == "0.500" and cells[6] == "**shipped**"
+    (cells,) = rebuild_rows(shipped)
+    assert cells[1] == f"`{candidate}`" and cells[2].startswith("2 x 8") and cells[3].startswith("4 x 8")
+    assert cells[4:6] == ["0.300", "0.500"] and cells[7] == "**shipped**"
     assert index.index("## Rebuilds") < index.index("## Load one")
 
     # Again: the candidate is now the shipped encoder, so nothing changes (the row still shows the old one).
-    promote_script.main([str(candidate), "--models", str(shipped)])
+    promote_script.main([str(root), "--models", str(shipped)])
     assert (shipped / "README.md").read_text() == index
 
 
-def test_a_worse_rebuild_is_tabled_not_shipped(shipped, data, tmp_path):
-    before = {p.name: p.read_bytes() for p in (shipped / "cartpole-swingup").iterdir()}
-    candidate = encoder(tmp_path / "worse", data, iterations=3, seed=2, r2_mean=0.1)
-    run = subprocess.run([sys.executable, str(SCRIPTS / "promote_encoders.py"), str(candidate), "--models",
-                          str(shipped)], capture_output=True, text=True, check=True)
+def test_a_worse_rebuild_is_tabled_not_shipped_and_keeps_earlier_rows(shipped, data, tmp_path):
+    better = encoder(tmp_path / "better", data, iterations=3, seed=2, r2_mean=0.4)
+    worse = encoder(tmp_path / "worse", data, iterations=3, seed=3, r2_mean=0.35)
+    run = subprocess.run([sys.executable, str(SCRIPTS / "promote_encoders.py"), str(better), str(worse),
+                          "--models", str(shipped)], capture_output=True, text=True, check=True)
     assert "kept the shipped one" in run.stdout
-    assert {p.name: p.read_bytes() for p in (shipped / "cartpole-swingup").iterdir()} == before
-    (row,) = [line for line in (shipped / "README.md").read_text().splitlines()
-              if line.startswith("| `cartpole-swingup` |")]
-    assert "| 0.300 |" in row and "| 0.100 |" in row
+    # the second candidate is compared with the first, which replaced the shipped one
+    assert sha(shipped / "cartpole-swingup") == sha(better)
+    rows = {cells[1]: cells for cells in rebuild_rows(shipped)}
+    assert rows[f"`{better}`"][4:6] == ["0.300", "0.400"] and rows[f"`{better}`"][7] == "**shipped**"
+    assert rows[f"`{worse}`"][4:6] == ["0.400", "0.350"] and rows[f"`{worse}`"][7] == "kept the shipped one"
 
 
-def test_probes_of_other_datasets_do_not_compare(shipped, data, tmp_path, promote_script):
+def test_nothing_is_shipped_unless_every_candidate_checks_out(shipped, data, tmp_path, promote_script):
+    good = encoder(tmp_path / "good", data, iterations=2, seed=4, r2_mean=0.9)
     other = tmp_path / "other-data"
-    collect_dataset("cartpole", "swingup", other, transitions=130, image_size=48,
-                    render_profile="fast", seed=1, progress=False)
-    candidate = encoder(tmp_path / "elsewhere", other, iterations=2, seed=3, r2_mean=0.9)
-    index = (shipped / "README.md").read_text()
-    with pytest.raises(SystemExit, match=r"different datasets.*sb3-vpcpm probe --encoder .*cartpole-swingup"):
-        promote_script.main([str(candidate), "--models", str(shipped)])
-    assert (shipped / "README.md").read_text() == index and sha(shipped / "cartpole-swingup") != sha(candidate)
+    collect_dataset("cartpole", "swingup", other, transitions=130, image_size=48, render_profile="fast", seed=1,
+                    progress=False)
+    elsewhere = encoder(tmp_path / "elsewhere", other, iterations=2, seed=3, r2_mean=0.9)
+    before = snapshot(shipped)
+    with pytest.raises(SystemExit, match=r"differ in dataset_fingerprint.*sb3-vpcpm probe --encoder .*elsewhere"):
+        promote_script.main([str(good), str(elsewhere), "--models", str(shipped)])
+    damaged = encoder(tmp_path / "damaged", data, iterations=2, seed=5, r2_mean=0.9)
+    weights = damaged / "encoder.safetensors"
+    weights.write_bytes(weights.read_bytes()[:-1] + bytes([weights.read_bytes()[-1] ^ 0xFF]))
+    with pytest.raises(ValueError, match="sha256"):
+        promote_script.main([str(good), str(damaged), "--models", str(shipped)])
+    (tmp_path / "running-sweep" / "encoders" / "cartpole-swingup-vpcpm.train").mkdir(parents=True)
+    with pytest.raises(SystemExit, match="no finished encoder"):
+        promote_script.main([str(good), str(tmp_path / "running-sweep"), "--models", str(shipped)])
+    assert snapshot(shipped) == before
+
+
+def test_dry_run_writes_nothing(shipped, data, tmp_path, promote_script, capsys):
+    candidate = encoder(tmp_path / "c", data, iterations=2, seed=6, r2_mean=0.8)
+    before = snapshot(shipped)
+    promote_script.main([str(candidate), "--models", str(shipped), "--dry-run"])
+    assert "**shipped**" in capsys.readouterr().out and snapshot(shipped) == before
 
 
 def test_only_shipped_tasks_are_replaced(shipped, data, tmp_path, promote_script):
