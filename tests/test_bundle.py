@@ -68,9 +68,12 @@ def test_the_bundle_fits_in_48_mib(bundle):
 
 
 def test_paper_scale_runs_end_to_end_from_the_bundle(bundle, tmp_path):
+    # The budget leaves room for more pretraining after the timed first stretch however loaded the machine is
+    # (120 s did not once the collection ran beside two long jobs); at tiny scale the run stops at the dataset's
+    # 1100 transitions long before it.
     out = tmp_path / "out"
     env = {**os.environ, "BUNDLE": str(bundle), "OUT": str(out), "SITE": str(tmp_path / "site"), "SCALE": "tiny",
-           "DEVICE": "cpu", "TASKS": "cartpole-swingup", "BUDGET_S": "120", "WORKERS": "2", "PYTHON": sys.executable,
+           "DEVICE": "cpu", "TASKS": "cartpole-swingup", "BUDGET_S": "400", "WORKERS": "2", "PYTHON": sys.executable,
            "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "PYTHONPATH": ""}
     result = subprocess.run(["bash", str(SCRIPTS / "paper_scale.sh")], env=env, capture_output=True, text=True,
                             timeout=900)
