@@ -10,6 +10,7 @@ temporary models dir passes the good folder and fails the broken one.
 from __future__ import annotations
 
 import hashlib
+import importlib.util
 import json
 import os
 import subprocess
@@ -43,8 +44,17 @@ MODELS_DIR = Path(os.environ.get(MODELS_ENV_VAR, REPO_ROOT / "models"))
 MAX_MODELS_BYTES = 100_000_000
 
 
-#: The folder of models/ that holds agents, not encoders (tests/test_shipped_agents.py checks them).
-AGENTS_SUBDIR = "agents"
+
+def _agents_subdir() -> str:
+    """The folder of models/ that holds agents, not encoders (tests/test_shipped_agents.py checks them), as
+    scripts/model_card.py, which writes the index, names it."""
+    spec = importlib.util.spec_from_file_location("model_card", REPO_ROOT / "scripts" / "model_card.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.AGENTS_DIR
+
+
+AGENTS_SUBDIR = _agents_subdir()
 
 
 def model_folders(root: Path) -> list[Path]:
