@@ -6,10 +6,12 @@ Each argument is a sweep root (its ``encoders/<task>-<objective>`` artifacts, pr
 as ``sb3-vpcpm sweep`` writes them) or one encoder artifact with a probe in its ``config.json`` (``sb3-vpcpm probe
 --write-card``). Its shipped counterpart is ``models/<domain>-<task>`` (``-drq`` for shift-augmented ones,
 :func:`sb3_vpcpm.cards.shipped_name`). The two probes must be comparable: the same dataset (fingerprint; the
-sweep collects the shipped recipe's data again, bit for bit), the same held-out episodes and the same probe
-settings; otherwise nothing is shipped and the script says which command probes the candidate on the shipped
-encoder's data. Every candidate is checked (weights against their sha256, probe against the weights) before
-any is shipped.
+sweep collects the shipped recipe's data again with the same seed), the same held-out episodes and the same
+probe settings. Where they are not (the data a seed gives can differ between CPUs: contacts in MuJoCo and
+llvmpipe's rendering are not bit-identical across instruction sets), nothing is shipped and the script says how
+to compare: probe the candidate on the shipped encoder's data, or pass ``--reprobe`` to probe the shipped encoder
+on the candidate's data with the candidate's probe settings (its row then says "re-probed"). Every candidate is
+checked (weights against their sha256, probe against the weights, re-probes done) before any is shipped.
 
 A candidate whose mean probe R^2 is higher replaces the shipped folder: built in a staging folder next to it
 with the probe in its config and its card rendered for ``models/``, then swapped in (an interruption leaves the
@@ -36,7 +38,7 @@ from model_card import update_index  # scripts/ is on sys.path when this file ru
 from sb3_vpcpm.artifacts import CONFIG_NAME, MODEL_CARD_NAME, load_encoder
 from sb3_vpcpm.cards import card_text, shipped_name
 from sb3_vpcpm.fileio import atomic_write_text, fsync_tree, staging_dir, swap_in
-from sb3_vpcpm.pretraining.probe import ProbeResult, write_probe_to_artifact
+from sb3_vpcpm.pretraining import DatasetError, ProbeResult, dataset_fingerprint, probe_encoder, write_probe_to_artifact
 
 HEADING = "## Rebuilds"
 TABLE_HEADER = (
@@ -45,7 +47,8 @@ TABLE_HEADER = (
 )
 INTRO = (
     "Encoders rebuilt with more compute (`sweeps/encoders-cpu.yaml`, `sweeps/encoders-cpu-4x.yaml`) against the "
-    "ones shipped before, probed on the same dataset (same fingerprint, same held-out episodes); "
+    "ones shipped before, probed on the same dataset (same fingerprint, same held-out episodes; \"re-probed\": the "
+    "shipped encoder probed again on the rebuild's data, where this machine's collection of the same seed differs); "
     "`scripts/promote_encoders.py` ships a rebuild only where its mean probe R^2 is higher and writes this table."
 )
 #: What two probes must share for their R^2 to compare (the precision of the encoder pass may differ: bf16 and
@@ -99,17 +102,69 @@ def shipped_probe(target: Path) -> tuple[dict[str, Any], dict[str, Any]]:
     return config, dict(probe)
 
 
+def differences(new: Candidate, old_probe: Mapping[str, Any]) -> list[str]:
+    """The :data:`COMPARABLE` keys in which the candidate's probe and the shipped one differ."""
+    return [key for key in COMPARABLE if new.probe.get(key) != old_probe.get(key)]
+
+
 def check_comparable(new: Candidate, target: Path, old_probe: Mapping[str, Any]) -> None:
     if not new.probe.get("dataset_fingerprint") or not old_probe.get("dataset_fingerprint"):
         raise SystemExit(f"The probe of {new.folder} or of {target} does not record its dataset's fingerprint, so "
                          "they do not compare; probe both again with this version of sb3-vpcpm.")
-    differ = [key for key in COMPARABLE if new.probe.get(key) != old_probe.get(key)]
+    differ = differences(new, old_probe)
     if differ:
         raise SystemExit(
             f"The probes of {new.folder} and {target} differ in {', '.join(differ)}, so their R^2 do not compare. "
             f"Probe the candidate the way the shipped encoder was: `sb3-vpcpm probe --encoder {new.folder} --data "
             f"{old_probe.get('dataset_path', 'DATA')} --write-card` (its dataset: "
-            f"{str(old_probe.get('dataset_fingerprint'))[:16]}), then run this again.")
+            f"{str(old_probe.get('dataset_fingerprint'))[:16]}), then run this again; or pass --reprobe to probe "
+            f"{target} on the candidate's data instead.")
+
+
+def candidate_data(new: Candidate) -> Path:
+    """The dataset the candidate was probed on: its probe's ``dataset_path``, or the data it was trained on, or (in
+    a sweep root) ``data/<task>``, whichever holds the fingerprint its probe records."""
+    fingerprint = new.probe.get("dataset_fingerprint")
+    places = [new.probe.get("dataset_path"), (new.config.get("dataset") or {}).get("path"),
+              new.folder.parent.parent / "data" / str(new.probe.get("dataset_task"))]
+    for place in dict.fromkeys(Path(p) for p in places if p):
+        try:
+            if dataset_fingerprint(place) == fingerprint:
+                return place
+        except DatasetError:
+            continue
+    raise SystemExit(f"--reprobe needs the dataset {new.folder} was probed on (fingerprint {str(fingerprint)[:16]}), "
+                     f"which is in none of {', '.join(str(p) for p in places if p)}: collect it again there.")
+
+
+def reprobe(new: Candidate, target: Path) -> dict[str, Any]:
+    """Probe the shipped encoder ``target`` on the candidate's dataset with the candidate's probe settings."""
+    settings = new.probe
+    ridge_alpha = None if settings.get("alpha_selection") == "cv" else settings.get("alpha")
+    data = candidate_data(new)
+    print(f"probing {target} on {data} (the data of {new.folder}) ...", flush=True)
+    result = probe_encoder(target, data, holdout_fraction=settings["holdout_fraction"], ridge_alpha=ridge_alpha,
+                           seed=settings["seed"], precision=settings.get("precision", "auto"))
+    probe = result.to_dict()
+    differ = differences(new, probe)
+    if differ:  # the same settings on the same data split the same episodes; anything else is a bug to report
+        raise SystemExit(f"{target} probed on {data} still differs from {new.folder}'s probe in {', '.join(differ)}.")
+    return probe
+
+
+def before(new: Candidate, target: Path, allow_reprobe: bool,
+           reprobed: dict[tuple[str, str], dict[str, Any]]) -> tuple[dict[str, Any], dict[str, Any], bool]:
+    """The shipped encoder's config and the probe to compare the candidate with, and whether it was re-probed
+    (cached in ``reprobed`` by the shipped weights and the candidate's data)."""
+    old_config, old_probe = shipped_probe(target)
+    if new.config["weights_sha256"] == old_config["weights_sha256"] or not differences(new, old_probe):
+        return old_config, old_probe, False
+    if not allow_reprobe:
+        check_comparable(new, target, old_probe)
+    key = (old_config["weights_sha256"], str(new.probe.get("dataset_fingerprint")))
+    if key not in reprobed:
+        reprobed[key] = reprobe(new, target)
+    return old_config, reprobed[key], True
 
 
 def scale(config: Mapping[str, Any], probe: Mapping[str, Any]) -> str:
@@ -119,10 +174,11 @@ def scale(config: Mapping[str, Any], probe: Mapping[str, Any]) -> str:
             f"probed in {probe.get('precision')})")
 
 
-def table_row(name: str, source: str, before: tuple[Mapping, Mapping], after: Candidate, result: str) -> str:
-    (old_config, old), new = before, after.probe
-    return (f"| `{name}` | `{source}` | {scale(old_config, old)} | {scale(after.config, new)} | {old['r2_mean']:.3f} | "
-            f"{new['r2_mean']:.3f} | {old['random_r2_mean']:.3f} / {new['random_r2_mean']:.3f} | {result} |")
+def table_row(name: str, source: str, shipped: tuple[Mapping, Mapping, bool], after: Candidate, result: str) -> str:
+    (old_config, old, reprobed), new = shipped, after.probe
+    mark = " (re-probed)" if reprobed else ""
+    return (f"| `{name}` | `{source}` | {scale(old_config, old)} | {scale(after.config, new)} | {old['r2_mean']:.3f}"
+            f"{mark} | {new['r2_mean']:.3f} | {old['random_r2_mean']:.3f} / {new['random_r2_mean']:.3f} | {result} |")
 
 
 def ship(new: Candidate, target: Path) -> None:
@@ -168,26 +224,29 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--models", type=Path, default=Path("models"), help="the shipped encoders (default: models)")
     parser.add_argument("--dry-run", action="store_true",
                         help="ship nothing and write nothing; print the rows the table would get")
+    parser.add_argument("--reprobe", action="store_true",
+                        help="where a candidate was probed on other data than the shipped encoder, probe the shipped "
+                             "encoder on the candidate's data (minutes per task) instead of stopping")
     args = parser.parse_args(argv)
     found = [c for path in args.paths for c in candidates(path)]
-    plan = []
-    for new in found:  # every check before anything is shipped
+    reprobed: dict[tuple[str, str], dict[str, Any]] = {}
+    targets = []
+    for new in found:  # every check (and every re-probe) before anything is shipped
         target = args.models / shipped_name(new.config)
         if not (target / CONFIG_NAME).is_file():
             raise SystemExit(f"{new.folder} would be {target}, which is not shipped: scripts/build_models.sh adds a "
                              "new task; this script replaces shipped encoders by better ones.")
-        old_config, old_probe = shipped_probe(target)
-        if new.config["weights_sha256"] != old_config["weights_sha256"]:
-            check_comparable(new, target, old_probe)
-        plan.append((new, target))
-    for new, target in plan:
-        old_config, old_probe = shipped_probe(target)  # again: an earlier candidate may have replaced it
+        before(new, target, args.reprobe, reprobed)
+        targets.append(target)
+    for new, target in zip(found, targets):
+        # again: an earlier candidate may have replaced the shipped encoder (then compared with that one)
+        old_config, old_probe, was_reprobed = before(new, target, args.reprobe, reprobed)
         if new.config["weights_sha256"] == old_config["weights_sha256"]:
             print(f"{new.folder}: already shipped as {target}")
             continue
         better = new.probe["r2_mean"] > old_probe["r2_mean"]
         result = "**shipped**" if better else "kept the shipped one"
-        row = table_row(target.name, str(new.folder), (old_config, old_probe), new, result)
+        row = table_row(target.name, str(new.folder), (old_config, old_probe, was_reprobed), new, result)
         print(row)
         if args.dry_run:
             continue

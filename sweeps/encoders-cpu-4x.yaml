@@ -4,7 +4,7 @@
 # starts again; iterations are not part of a run's identity, so a run of the same recipe left in this root's
 # encoders/<task>-vpcpm.train (a shorter one, or a copy of one) continues into this one.
 #   sb3-vpcpm sweep sweeps/encoders-cpu-4x.yaml
-#   python scripts/promote_encoders.py runs/sweeps/encoders-cpu-4x
+#   python scripts/promote_encoders.py runs/sweeps/encoders-cpu-4x --reprobe   (see encoders-cpu.yaml)
 name: encoders-cpu-4x
 root: runs/sweeps/encoders-cpu-4x
 tasks: [cartpole-swingup, ball_in_cup-catch]

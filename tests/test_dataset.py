@@ -22,7 +22,14 @@ from hypothesis import strategies as st
 
 from sb3_vpcpm.cli.pretraining import collect_command
 from sb3_vpcpm.envs import make_dmc_env
-from sb3_vpcpm.pretraining import DatasetError, collect_dataset, load_dataset, load_datasets, write_dataset
+from sb3_vpcpm.pretraining import (
+    DatasetError,
+    collect_dataset,
+    dataset_fingerprint,
+    load_dataset,
+    load_datasets,
+    write_dataset,
+)
 from sb3_vpcpm.pretraining.collect import default_transitions
 from sb3_vpcpm.pretraining.dataset import MANIFEST_NAME, encode_episode, episode_filename
 
@@ -207,6 +214,7 @@ def test_loaded_reference_matches_files(reference):
     assert dataset.frames.shape == (TRANSITIONS + 3, 3, 32, 32) and dataset.frames.flags.c_contiguous
     assert (dataset.frame_stack, dataset.image_size, dataset.action_dim, dataset.state_dim) == (3, 32, 1, 5)
     assert dataset.fingerprint == hashlib.sha256((reference / MANIFEST_NAME).read_bytes()).hexdigest()
+    assert dataset_fingerprint(reference) == dataset_fingerprint(reference / MANIFEST_NAME) == dataset.fingerprint
     with np.load(reference / episode_filename(2), allow_pickle=False) as npz:
         np.testing.assert_array_equal(dataset.frames[-51:], npz["frames"])
         np.testing.assert_array_equal(dataset.actions[-50:], npz["actions"])

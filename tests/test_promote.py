@@ -186,3 +186,39 @@ def test_only_shipped_tasks_are_replaced(shipped, data, tmp_path, promote_script
     shutil.rmtree(shipped / "cartpole-swingup")
     with pytest.raises(SystemExit, match=r"build_models\.sh"):
         promote_script.main([str(candidate), "--models", str(shipped)])
+
+
+def test_reprobe_compares_a_rebuild_on_other_data_on_its_data(shipped, data, tmp_path, promote_script):
+    """The same seed can collect other data on another CPU; --reprobe then probes the shipped encoder on the
+    candidate's data (found from the sweep's layout: its probe JSON names no path) with the candidate's settings."""
+    root = tmp_path / "sweep"
+    other = root / "data" / "cartpole-swingup"
+    collect_dataset("cartpole", "swingup", other, transitions=130, image_size=48, render_profile="fast", seed=1,
+                    progress=False)
+    encoder(root / "encoders" / "cartpole-swingup-vpcpm", other, iterations=3, seed=3, r2_mean=0.9,
+            probe_file=root / "probes" / "cartpole-swingup-vpcpm.json")
+    assert "dataset_path" not in json.loads((root / "probes" / "cartpole-swingup-vpcpm.json").read_text())
+    before = snapshot(shipped)
+    with pytest.raises(SystemExit, match=r"differ in dataset_fingerprint.*--reprobe"):
+        promote_script.main([str(root), "--models", str(shipped)])
+    assert snapshot(shipped) == before
+
+    expected = probe_encoder(shipped / "cartpole-swingup", other, device="cpu", precision="fp32")
+    assert expected.test_episodes == json.loads((root / "probes" / "cartpole-swingup-vpcpm.json").read_text())[
+        "test_episodes"]
+    promote_script.main([str(root), "--models", str(shipped), "--reprobe"])
+    (cells,) = rebuild_rows(shipped)
+    assert cells[4] == f"{expected.r2_mean:.3f} (re-probed)" and cells[5] == "0.900" and cells[7] == "**shipped**"
+    assert sha(shipped / "cartpole-swingup") == sha(root / "encoders" / "cartpole-swingup-vpcpm")
+
+
+def test_reprobe_needs_the_candidates_data(shipped, data, tmp_path, promote_script):
+    other = tmp_path / "other-data"
+    collect_dataset("cartpole", "swingup", other, transitions=130, image_size=48, render_profile="fast", seed=1,
+                    progress=False)
+    candidate = encoder(tmp_path / "elsewhere", other, iterations=2, seed=3, r2_mean=0.9)
+    shutil.rmtree(other)
+    before = snapshot(shipped)
+    with pytest.raises(SystemExit, match=r"--reprobe needs the dataset .*elsewhere.*collect it again"):
+        promote_script.main([str(candidate), "--models", str(shipped), "--reprobe"])
+    assert snapshot(shipped) == before

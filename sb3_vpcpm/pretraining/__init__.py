@@ -8,6 +8,7 @@ from sb3_vpcpm.pretraining.collect import collect_dataset, default_transitions
 from sb3_vpcpm.pretraining.dataset import (
     DatasetError,
     TransitionDataset,
+    dataset_fingerprint,
     load_dataset,
     load_datasets,
     write_dataset,
@@ -26,6 +27,7 @@ __all__ = [
     "TransitionDataset",
     "VPCPMPretrainer",
     "collect_dataset",
+    "dataset_fingerprint",
     "default_transitions",
     "get_objective_class",
     "load_dataset",

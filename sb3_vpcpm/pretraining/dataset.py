@@ -237,6 +237,19 @@ def read_manifest(path: str | os.PathLike) -> tuple[dict[str, Any], bytes]:
     return manifest, raw
 
 
+def dataset_fingerprint(path: str | os.PathLike) -> str:
+    """The fingerprint of a dataset folder (:attr:`TransitionDataset.fingerprint`) without loading its episodes.
+
+    :param path: the dataset folder (or its ``manifest.json``)
+    :raises DatasetError: no readable manifest
+    """
+    return _fingerprint(read_manifest(path)[1])
+
+
+def _fingerprint(manifest_bytes: bytes) -> str:
+    return hashlib.sha256(manifest_bytes).hexdigest()
+
+
 def load_dataset(path: str | os.PathLike, *, verify: bool = True) -> TransitionDataset:
     """Load a dataset folder into memory.
 
@@ -288,7 +301,7 @@ def load_dataset(path: str | os.PathLike, *, verify: bool = True) -> TransitionD
         frame_offset += length + 1
         transition_offset += length
     return TransitionDataset(frames, actions, states, lengths, rewards=rewards, manifest=manifest,
-                             fingerprint=hashlib.sha256(raw).hexdigest(), path=folder)
+                             fingerprint=_fingerprint(raw), path=folder)
 
 
 def _entry_length(folder: Path, entry: Any) -> int:
