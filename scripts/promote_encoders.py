@@ -7,8 +7,8 @@ as ``sb3-vpcpm sweep`` writes them) or one encoder artifact with a probe in its 
 --write-card``). Its shipped counterpart is ``models/<domain>-<task>`` (``-drq`` for shift-augmented ones,
 :func:`sb3_vpcpm.cards.shipped_name`). The two probes must be comparable: the same dataset (fingerprint; the
 sweep collects the shipped recipe's data again with the same seed), the same held-out episodes and the same
-probe settings. Where they are not (the data a seed gives can differ between CPUs: contacts in MuJoCo and
-llvmpipe's rendering are not bit-identical across instruction sets), nothing is shipped and the script says how
+probe settings. Where they are not (the data a seed gives can differ between CPUs: ball_in_cup-catch's did,
+cartpole-swingup's did not), nothing is shipped and the script says how
 to compare: probe the candidate on the shipped encoder's data, or pass ``--reprobe`` to probe the shipped encoder
 on the candidate's data with the candidate's probe settings (its row then says "re-probed"). Every candidate is
 checked (weights against their sha256, probe against the weights, re-probes done) before any is shipped.

@@ -2,7 +2,7 @@
 # 100 px, vpcpm at batch 128) for 5000 iterations instead of 2500, then the probe. No train section: encoders
 # only. cartpole-swingup and ball_in_cup-catch get four times the compute in encoders-cpu-4x.yaml. The sweep
 # collects the shipped encoders' data again with the same seed (on another CPU the frames can differ, and with
-# them the fingerprint: contacts and rendering are not bit-identical across instruction sets); then
+# them the fingerprint: ball_in_cup-catch's did, cartpole-swingup's did not); then
 #   python scripts/promote_encoders.py runs/sweeps/encoders-cpu --reprobe
 # ships each rebuild whose probe beats the shipped encoder's (probed again on the rebuild's data where the two
 # datasets differ) and writes the before/after table in models/README.md.
