@@ -1,6 +1,7 @@
 """Ship rebuilt encoders that beat the shipped ones on the probe, and keep the before/after table in models/README.md.
 
     python scripts/promote_encoders.py runs/sweeps/encoders-cpu runs/sweeps/encoders-cpu-4x [--models models]
+        [--reprobe] [--dry-run]
 
 Each argument is a sweep root (its ``encoders/<task>-<objective>`` artifacts, probed in ``probes/<same>.json``,
 as ``sb3-vpcpm sweep`` writes them) or one encoder artifact with a probe in its ``config.json`` (``sb3-vpcpm probe
@@ -11,7 +12,8 @@ probe settings. Where they are not (the data a seed gives can differ between CPU
 cartpole-swingup's did not), nothing is shipped and the script says how
 to compare: probe the candidate on the shipped encoder's data, or pass ``--reprobe`` to probe the shipped encoder
 on the candidate's data with the candidate's probe settings (its row then says "re-probed"). Every candidate is
-checked (weights against their sha256, probe against the weights, re-probes done) before any is shipped.
+checked (weights against their sha256, probe against the weights, re-probes done) and every comparison decided
+before any is shipped; a candidate that wins is what later candidates for the same folder are compared with.
 
 A candidate whose mean probe R^2 is higher replaces the shipped folder: built in a staging folder next to it
 with the probe in its config and its card rendered for ``models/``, then swapped in (an interruption leaves the
@@ -53,7 +55,8 @@ INTRO = (
 )
 #: What two probes must share for their R^2 to compare (the precision of the encoder pass may differ: bf16 and
 #: fp32 features give R^2 within 1e-4 of each other, and the table says which each used).
-COMPARABLE = ("dataset_fingerprint", "test_episodes", "holdout_fraction", "seed", "image_size", "alpha_selection")
+COMPARABLE = ("dataset_fingerprint", "test_episodes", "holdout_fraction", "seed", "image_size", "alpha_selection",
+              "n_train_frames", "n_test_frames")
 
 
 @dataclass
@@ -93,78 +96,79 @@ def candidate(folder: Path, probe_file: Path | None) -> Candidate:
     return Candidate(folder, config, probe, from_config)
 
 
-def shipped_probe(target: Path) -> tuple[dict[str, Any], dict[str, Any]]:
+def shipped(target: Path) -> Candidate:
+    """The shipped encoder ``target`` with its recorded probe, as the first incumbent of its folder."""
     _, config = load_encoder(target)
     probe = config.get("probe")
     if not isinstance(probe, Mapping) or probe.get("r2_mean") is None:
         raise SystemExit(f"{target} has no probe result: run `sb3-vpcpm probe --encoder {target} --data DATA "
                          f"--write-card` and `python scripts/model_card.py {target}` first.")
-    return config, dict(probe)
+    return Candidate(target, config, dict(probe), True)
 
 
-def differences(new: Candidate, old_probe: Mapping[str, Any]) -> list[str]:
-    """The :data:`COMPARABLE` keys in which the candidate's probe and the shipped one differ."""
-    return [key for key in COMPARABLE if new.probe.get(key) != old_probe.get(key)]
-
-
-def check_comparable(new: Candidate, target: Path, old_probe: Mapping[str, Any]) -> None:
-    if not new.probe.get("dataset_fingerprint") or not old_probe.get("dataset_fingerprint"):
-        raise SystemExit(f"The probe of {new.folder} or of {target} does not record its dataset's fingerprint, so "
-                         "they do not compare; probe both again with this version of sb3-vpcpm.")
-    differ = differences(new, old_probe)
-    if differ:
-        raise SystemExit(
-            f"The probes of {new.folder} and {target} differ in {', '.join(differ)}, so their R^2 do not compare. "
-            f"Probe the candidate the way the shipped encoder was: `sb3-vpcpm probe --encoder {new.folder} --data "
-            f"{old_probe.get('dataset_path', 'DATA')} --write-card` (its dataset: "
-            f"{str(old_probe.get('dataset_fingerprint'))[:16]}), then run this again; or pass --reprobe to probe "
-            f"{target} on the candidate's data instead.")
+def differences(probe: Mapping[str, Any], other: Mapping[str, Any]) -> list[str]:
+    """The :data:`COMPARABLE` keys in which two probes differ."""
+    return [key for key in COMPARABLE if probe.get(key) != other.get(key)]
 
 
 def candidate_data(new: Candidate) -> Path:
     """The dataset the candidate was probed on: its probe's ``dataset_path``, or the data it was trained on, or (in
     a sweep root) ``data/<task>``, whichever holds the fingerprint its probe records."""
-    fingerprint = new.probe.get("dataset_fingerprint")
+    fingerprint = new.probe["dataset_fingerprint"]
     places = [new.probe.get("dataset_path"), (new.config.get("dataset") or {}).get("path"),
               new.folder.parent.parent / "data" / str(new.probe.get("dataset_task"))]
-    for place in dict.fromkeys(Path(p) for p in places if p):
+    places = list(dict.fromkeys(Path(p) for p in places if isinstance(p, (str, Path))))
+    for place in places:
         try:
             if dataset_fingerprint(place) == fingerprint:
                 return place
         except DatasetError:
             continue
-    raise SystemExit(f"--reprobe needs the dataset {new.folder} was probed on (fingerprint {str(fingerprint)[:16]}), "
-                     f"which is in none of {', '.join(str(p) for p in places if p)}: collect it again there.")
+    raise SystemExit(f"--reprobe needs the dataset {new.folder} was probed on (fingerprint {fingerprint[:16]}), "
+                     f"which is in none of {', '.join(map(str, places))}: collect it again there.")
 
 
-def reprobe(new: Candidate, target: Path) -> dict[str, Any]:
-    """Probe the shipped encoder ``target`` on the candidate's dataset with the candidate's probe settings."""
+def reprobe(new: Candidate, incumbent: Candidate) -> dict[str, Any]:
+    """Probe the incumbent encoder on the candidate's dataset with the candidate's probe settings (the precision of
+    the encoder pass is this machine's, as it may differ between comparable probes)."""
     settings = new.probe
     ridge_alpha = None if settings.get("alpha_selection") == "cv" else settings.get("alpha")
     data = candidate_data(new)
-    print(f"probing {target} on {data} (the data of {new.folder}) ...", flush=True)
-    result = probe_encoder(target, data, holdout_fraction=settings["holdout_fraction"], ridge_alpha=ridge_alpha,
-                           seed=settings["seed"], precision=settings.get("precision", "auto"))
-    probe = result.to_dict()
-    differ = differences(new, probe)
-    if differ:  # the same settings on the same data split the same episodes; anything else is a bug to report
-        raise SystemExit(f"{target} probed on {data} still differs from {new.folder}'s probe in {', '.join(differ)}.")
+    print(f"probing {incumbent.folder} on {data} (the data of {new.folder}) ...", flush=True)
+    probe = probe_encoder(incumbent.folder, data, holdout_fraction=settings["holdout_fraction"],
+                          ridge_alpha=ridge_alpha, seed=settings["seed"]).to_dict()
+    differ = differences(new.probe, probe)
+    if differ:
+        why = ("the encoders take other inputs, so they are not rebuilds of one another" if "image_size" in differ
+               else "was the candidate probed on part of the frames (--max-frames)? Probe it on all of them")
+        raise SystemExit(f"{incumbent.folder} probed on {data} still differs from {new.folder}'s probe in "
+                         f"{', '.join(differ)}: {why}.")
     return probe
 
 
-def before(new: Candidate, target: Path, allow_reprobe: bool,
-           reprobed: dict[tuple[str, str], dict[str, Any]]) -> tuple[dict[str, Any], dict[str, Any], bool]:
-    """The shipped encoder's config and the probe to compare the candidate with, and whether it was re-probed
-    (cached in ``reprobed`` by the shipped weights and the candidate's data)."""
-    old_config, old_probe = shipped_probe(target)
-    if new.config["weights_sha256"] == old_config["weights_sha256"] or not differences(new, old_probe):
-        return old_config, old_probe, False
+def comparison(new: Candidate, incumbent: Candidate, allow_reprobe: bool,
+               reprobed: dict[str, list[dict[str, Any]]]) -> tuple[dict[str, Any], bool]:
+    """The incumbent's probe to compare the candidate with, and whether it was re-probed for it (``reprobed``
+    keeps the re-probes by the incumbent's weights, so candidates probed alike share one)."""
+    if not new.probe.get("dataset_fingerprint") or not incumbent.probe.get("dataset_fingerprint"):
+        raise SystemExit(f"The probe of {new.folder} or of {incumbent.folder} does not record its dataset's "
+                         "fingerprint, so they do not compare; probe both again with this version of sb3-vpcpm.")
+    differ = differences(new.probe, incumbent.probe)
+    if not differ:
+        return incumbent.probe, False
     if not allow_reprobe:
-        check_comparable(new, target, old_probe)
-    key = (old_config["weights_sha256"], str(new.probe.get("dataset_fingerprint")))
-    if key not in reprobed:
-        reprobed[key] = reprobe(new, target)
-    return old_config, reprobed[key], True
+        raise SystemExit(
+            f"The probes of {new.folder} and {incumbent.folder} differ in {', '.join(differ)}, so their R^2 do not "
+            f"compare. Probe the candidate the way the shipped encoder was: `sb3-vpcpm probe --encoder {new.folder} "
+            f"--data {incumbent.probe.get('dataset_path', 'DATA')} --write-card` (its dataset: "
+            f"{str(incumbent.probe.get('dataset_fingerprint'))[:16]}), then run this again; or pass --reprobe to "
+            f"probe {incumbent.folder} on the candidate's data instead.")
+    done = reprobed.setdefault(incumbent.config["weights_sha256"], [])
+    probe = next((p for p in done if not differences(new.probe, p)), None)
+    if probe is None:
+        probe = reprobe(new, incumbent)
+        done.append(probe)
+    return probe, True
 
 
 def scale(config: Mapping[str, Any], probe: Mapping[str, Any]) -> str:
@@ -174,10 +178,11 @@ def scale(config: Mapping[str, Any], probe: Mapping[str, Any]) -> str:
             f"probed in {probe.get('precision')})")
 
 
-def table_row(name: str, source: str, shipped: tuple[Mapping, Mapping, bool], after: Candidate, result: str) -> str:
-    (old_config, old, reprobed), new = shipped, after.probe
-    mark = " (re-probed)" if reprobed else ""
-    return (f"| `{name}` | `{source}` | {scale(old_config, old)} | {scale(after.config, new)} | {old['r2_mean']:.3f}"
+def table_row(name: str, incumbent: Candidate, old: Mapping[str, Any], reprobed: bool, after: Candidate,
+              result: str) -> str:
+    new, mark = after.probe, " (re-probed)" if reprobed else ""
+    return (f"| `{name}` | `{after.folder}` | {scale(incumbent.config, old)} | {scale(after.config, new)} | "
+            f"{old['r2_mean']:.3f}"
             f"{mark} | {new['r2_mean']:.3f} | {old['random_r2_mean']:.3f} / {new['random_r2_mean']:.3f} | {result} |")
 
 
@@ -229,24 +234,32 @@ def main(argv: list[str] | None = None) -> None:
                              "encoder on the candidate's data (minutes per task) instead of stopping")
     args = parser.parse_args(argv)
     found = [c for path in args.paths for c in candidates(path)]
-    reprobed: dict[tuple[str, str], dict[str, Any]] = {}
-    targets = []
-    for new in found:  # every check (and every re-probe) before anything is shipped
+    # Every check, re-probe and decision first, in order: a candidate that wins becomes the one later candidates
+    # for its folder are compared with. Then the plan is carried out (or, with --dry-run, printed).
+    incumbents: dict[Path, Candidate] = {}
+    reprobed: dict[str, list[dict[str, Any]]] = {}
+    plan: list[tuple[Candidate, Path, str | None, bool]] = []
+    for new in found:
         target = args.models / shipped_name(new.config)
-        if not (target / CONFIG_NAME).is_file():
-            raise SystemExit(f"{new.folder} would be {target}, which is not shipped: scripts/build_models.sh adds a "
-                             "new task; this script replaces shipped encoders by better ones.")
-        before(new, target, args.reprobe, reprobed)
-        targets.append(target)
-    for new, target in zip(found, targets):
-        # again: an earlier candidate may have replaced the shipped encoder (then compared with that one)
-        old_config, old_probe, was_reprobed = before(new, target, args.reprobe, reprobed)
-        if new.config["weights_sha256"] == old_config["weights_sha256"]:
-            print(f"{new.folder}: already shipped as {target}")
+        if target not in incumbents:
+            if not (target / CONFIG_NAME).is_file():
+                raise SystemExit(f"{new.folder} would be {target}, which is not shipped: scripts/build_models.sh "
+                                 "adds a new task; this script replaces shipped encoders by better ones.")
+            incumbents[target] = shipped(target)
+        incumbent = incumbents[target]
+        if new.config["weights_sha256"] == incumbent.config["weights_sha256"]:
+            plan.append((new, target, None, False))
             continue
+        old_probe, was_reprobed = comparison(new, incumbent, args.reprobe, reprobed)
         better = new.probe["r2_mean"] > old_probe["r2_mean"]
         result = "**shipped**" if better else "kept the shipped one"
-        row = table_row(target.name, str(new.folder), (old_config, old_probe, was_reprobed), new, result)
+        plan.append((new, target, table_row(target.name, incumbent, old_probe, was_reprobed, new, result), better))
+        if better:
+            incumbents[target] = new
+    for new, target, row, better in plan:
+        if row is None:
+            print(f"{new.folder}: already shipped as {target}")
+            continue
         print(row)
         if args.dry_run:
             continue

@@ -215,6 +215,8 @@ def test_loaded_reference_matches_files(reference):
     assert (dataset.frame_stack, dataset.image_size, dataset.action_dim, dataset.state_dim) == (3, 32, 1, 5)
     assert dataset.fingerprint == hashlib.sha256((reference / MANIFEST_NAME).read_bytes()).hexdigest()
     assert dataset_fingerprint(reference) == dataset_fingerprint(reference / MANIFEST_NAME) == dataset.fingerprint
+    with pytest.raises(DatasetError, match="not a dataset"):
+        dataset_fingerprint(reference / "episode_000000.npz")
     with np.load(reference / episode_filename(2), allow_pickle=False) as npz:
         np.testing.assert_array_equal(dataset.frames[-51:], npz["frames"])
         np.testing.assert_array_equal(dataset.actions[-50:], npz["actions"])

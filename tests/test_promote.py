@@ -188,34 +188,65 @@ def test_only_shipped_tasks_are_replaced(shipped, data, tmp_path, promote_script
         promote_script.main([str(candidate), "--models", str(shipped)])
 
 
-def test_reprobe_compares_a_rebuild_on_other_data_on_its_data(shipped, data, tmp_path, promote_script):
-    """The same seed can collect other data on another CPU; --reprobe then probes the shipped encoder on the
-    candidate's data (found from the sweep's layout: its probe JSON names no path) with the candidate's settings."""
-    root = tmp_path / "sweep"
-    other = root / "data" / "cartpole-swingup"
-    collect_dataset("cartpole", "swingup", other, transitions=130, image_size=48, render_profile="fast", seed=1,
+def other_data(path: Path, seed: int) -> Path:
+    """Cartpole data of another collection seed: what the same seed collected on another CPU looks like."""
+    collect_dataset("cartpole", "swingup", path, transitions=130, image_size=48, render_profile="fast", seed=seed,
                     progress=False)
-    encoder(root / "encoders" / "cartpole-swingup-vpcpm", other, iterations=3, seed=3, r2_mean=0.9,
+    return path
+
+
+def test_reprobe_compares_a_rebuild_on_other_data_on_its_data(shipped, data, tmp_path, promote_script):
+    """--reprobe probes the shipped encoder on the candidate's data with the candidate's settings; the data is
+    found from the sweep's layout (the probe JSON names no path, and the path the candidate was trained on is
+    gone, as a sweep's relative one is when run from elsewhere)."""
+    root = tmp_path / "sweep"
+    other = other_data(root / "data" / "cartpole-swingup", seed=1)
+    elsewhere = tmp_path / "moved" / "cartpole-swingup"
+    shutil.copytree(other, elsewhere)
+    encoder(root / "encoders" / "cartpole-swingup-vpcpm", elsewhere, iterations=3, seed=3, r2_mean=0.9,
             probe_file=root / "probes" / "cartpole-swingup-vpcpm.json")
+    shutil.rmtree(elsewhere)
     assert "dataset_path" not in json.loads((root / "probes" / "cartpole-swingup-vpcpm.json").read_text())
     before = snapshot(shipped)
     with pytest.raises(SystemExit, match=r"differ in dataset_fingerprint.*--reprobe"):
         promote_script.main([str(root), "--models", str(shipped)])
+    promote_script.main([str(root), "--models", str(shipped), "--reprobe", "--dry-run"])
     assert snapshot(shipped) == before
 
-    expected = probe_encoder(shipped / "cartpole-swingup", other, device="cpu", precision="fp32")
-    assert expected.test_episodes == json.loads((root / "probes" / "cartpole-swingup-vpcpm.json").read_text())[
-        "test_episodes"]
+    expected = probe_encoder(shipped / "cartpole-swingup", other)
     promote_script.main([str(root), "--models", str(shipped), "--reprobe"])
     (cells,) = rebuild_rows(shipped)
     assert cells[4] == f"{expected.r2_mean:.3f} (re-probed)" and cells[5] == "0.900" and cells[7] == "**shipped**"
     assert sha(shipped / "cartpole-swingup") == sha(root / "encoders" / "cartpole-swingup-vpcpm")
 
 
+def test_reprobes_are_shared_and_a_winner_is_reprobed_before_anything_ships(shipped, data, tmp_path,
+                                                                            promote_script, monkeypatch):
+    other, third = other_data(tmp_path / "d1", seed=1), other_data(tmp_path / "d2", seed=2)
+    losers = [encoder(tmp_path / f"loser{i}", other, iterations=2, seed=10 + i, r2_mean=-5.0) for i in range(2)]
+    first = encoder(tmp_path / "first", other, iterations=2, seed=12, r2_mean=0.9)
+    second = encoder(tmp_path / "second", third, iterations=2, seed=13, r2_mean=0.95)
+    calls = []
+
+    def counting_probe(encoder, data, **kwargs):
+        calls.append((Path(encoder).name, Path(data).name))
+        assert snapshot(shipped) == before  # every re-probe comes before anything is shipped
+        return probe_encoder(encoder, data, **kwargs)
+
+    before = snapshot(shipped)
+    monkeypatch.setattr(promote_script, "probe_encoder", counting_probe)
+    promote_script.main([*map(str, [*losers, first, second]), "--models", str(shipped), "--reprobe"])
+    # the losers share one re-probe of the shipped encoder; the second is compared with the first, re-probed
+    assert calls == [("cartpole-swingup", "d1"), ("first", "d2")]
+    rows = {cells[1]: cells for cells in rebuild_rows(shipped)}
+    assert [rows[f"`{c}`"][7] for c in losers] == ["kept the shipped one"] * 2
+    assert rows[f"`{first}`"][7] == rows[f"`{second}`"][7] == "**shipped**"
+    assert rows[f"`{second}`"][4] == f"{probe_encoder(first, third).r2_mean:.3f} (re-probed)"
+    assert sha(shipped / "cartpole-swingup") == sha(second)
+
+
 def test_reprobe_needs_the_candidates_data(shipped, data, tmp_path, promote_script):
-    other = tmp_path / "other-data"
-    collect_dataset("cartpole", "swingup", other, transitions=130, image_size=48, render_profile="fast", seed=1,
-                    progress=False)
+    other = other_data(tmp_path / "other-data", seed=1)
     candidate = encoder(tmp_path / "elsewhere", other, iterations=2, seed=3, r2_mean=0.9)
     shutil.rmtree(other)
     before = snapshot(shipped)

@@ -60,18 +60,16 @@ def collect_command(task: str, transitions: int | None, out: str, image_size: in
                     render_profile: str | None, seed: int | None, workers: int | None, resume: bool,
                     action_repeat: int | None, frame_stack: int | None) -> None:
     """Collect reward-free transitions with a uniform random policy (sb3_vpcpm.pretraining.collect_dataset)."""
-    import hashlib
-
     from sb3_vpcpm.pretraining.collect import collect_dataset
-    from sb3_vpcpm.pretraining.dataset import read_manifest
+    from sb3_vpcpm.pretraining.dataset import dataset_fingerprint, read_manifest
 
     domain, task_name = parse_task_option(task)
     folder = collect_dataset(domain, task_name, out, resume=resume, **_given(
         transitions=transitions, image_size=image_size, render_profile=render_profile, seed=seed, workers=workers,
         frame_stack=frame_stack, action_repeat=action_repeat))
-    manifest, raw = read_manifest(folder)
+    manifest, _ = read_manifest(folder)
     click.echo(f"{folder}: {manifest['transitions']} transitions in {len(manifest['episodes'])} episodes, "
-               f"fingerprint {hashlib.sha256(raw).hexdigest()[:16]}")
+               f"fingerprint {dataset_fingerprint(folder)[:16]}")
 
 
 @click.command("pretrain")

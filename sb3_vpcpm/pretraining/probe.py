@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import hashlib
 import json
 import math
 import os
@@ -44,8 +43,8 @@ from sb3_vpcpm.precision import resolve_device as _resolve_device
 from sb3_vpcpm.pretraining.dataset import (
     DatasetError,
     TransitionDataset,
+    dataset_fingerprint,
     load_dataset,
-    read_manifest,
 )
 from sb3_vpcpm.version import __version__
 
@@ -451,8 +450,7 @@ def _dataset_identity(data: TransitionDataset | str | os.PathLike[str]) -> tuple
     """Fingerprint and folder of a dataset, reading only the manifest of one on disk."""
     if isinstance(data, TransitionDataset):
         return data.fingerprint, None if data.path is None else str(data.path)
-    _, raw = read_manifest(data)
-    return hashlib.sha256(raw).hexdigest(), str(Path(data).resolve())
+    return dataset_fingerprint(data), str(Path(data).resolve())
 
 
 def _as_encoder(encoder: PixelEncoder | str | os.PathLike[str]) -> tuple[PixelEncoder, dict[str, Any]]:
