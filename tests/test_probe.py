@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -31,6 +32,7 @@ from sb3_vpcpm.pretraining.probe import (
     split_episodes,
     write_probe_to_artifact,
 )
+from sb3_vpcpm.pretraining.trainer import CHECKPOINT_NAME, VPCPMPretrainer, load_checkpoint_encoder
 
 RENDER, CROP, STACK = 24, 14, 2
 SPEC = dict(domain="cartpole", task="swingup", image_size=RENDER, frame_stack=STACK, action_repeat=8, camera_id=0,
@@ -333,3 +335,38 @@ def test_cli_on_real_cartpole(tmp_path):
     refused = CliRunner().invoke(probe_command, ["--encoder", str(paper), "--data", str(data)])
     assert refused.exit_code != 0 and "render_profile='paper'" in refused.output
     assert "probe" not in json.loads((paper / CONFIG_NAME).read_text())
+
+
+def test_a_run_is_probed_part_way_from_its_checkpoint(tmp_path):
+    """`probe --encoder LOG_DIR` probes a run's latest checkpoint (its online encoder) while the run goes on: the
+    same R^2 as the artifact the run writes at that iteration."""
+    data = collect_dataset("cartpole", "swingup", tmp_path / "cartpole", transitions=130, image_size=48,
+                           render_profile="fast", progress=False)
+    log_dir = tmp_path / "enc.train"
+    trainer = VPCPMPretrainer(data, "vpcpm", iterations=2, log_dir=log_dir, checkpoint_every=2, batch_size=8,
+                              image_size=40, n_filters=8, progress=False, precision="fp32")
+    trainer.train()
+    artifact = trainer.save(tmp_path / "enc")
+    encoder, record = load_checkpoint_encoder(log_dir / CHECKPOINT_NAME)
+    assert record["iteration"] == 2 and not encoder.training
+    expected = load_encoder(artifact)[0].state_dict()
+    assert all(th.equal(v, expected[k]) for k, v in encoder.state_dict().items())
+
+    args = ["--data", str(data), "--device", "cpu", "--precision", "fp32", "--no-random"]
+    from_log = CliRunner().invoke(probe_command, ["--encoder", str(log_dir), *args, "--json", f"{log_dir}.json"])
+    from_artifact = CliRunner().invoke(probe_command, ["--encoder", str(artifact), *args, "--json", f"{artifact}.json"])
+    assert from_log.exit_code == 0 and from_artifact.exit_code == 0, from_log.output + from_artifact.output
+    assert f"the online encoder of {log_dir} at iteration 2" in from_log.output
+    on_log, on_artifact = (json.loads(Path(f"{p}.json").read_text()) for p in (log_dir, artifact))
+    assert on_log["r2"] == on_artifact["r2"] and on_log["test_episodes"] == on_artifact["test_episodes"]
+
+    refused = CliRunner().invoke(probe_command, ["--encoder", str(log_dir), *args, "--write-card"])
+    assert refused.exit_code == 2 and "not a checkpoint" in refused.output
+    tensors = next(log_dir.glob("checkpoint-*.safetensors"))
+    raw = bytearray(tensors.read_bytes())
+    raw[-1] ^= 0xFF
+    tensors.write_bytes(bytes(raw))
+    with pytest.raises(ValueError, match="does not match the sha256"):
+        load_checkpoint_encoder(log_dir)
+    with pytest.raises(FileNotFoundError, match="No checkpoint"):
+        load_checkpoint_encoder(tmp_path)

@@ -124,7 +124,9 @@ def pretrain_command(data: tuple[str, ...], objective: str, out: str, iterations
 
 
 @click.command("probe")
-@click.option("--encoder", required=True, help="Encoder artifact folder or hub:ORG/NAME@REV spec.")
+@click.option("--encoder", required=True,
+              help="Encoder artifact folder, hub:ORG/NAME@REV spec, or a pretraining run's log dir (its latest "
+                   "checkpoint: a run probed part way).")
 @click.option("--data", required=True, type=click.Path(file_okay=False), help="Dataset folder (`sb3-vpcpm collect`).")
 @click.option("--holdout", type=click.FloatRange(0, 1, min_open=True, max_open=True), default=None,
               help="Share of the episodes held out for R^2  [default: 0.2]")
@@ -148,15 +150,21 @@ def probe_command(encoder: str, data: str, holdout: float | None, alpha: float |
     from sb3_vpcpm.artifacts import HUB_PREFIX
     from sb3_vpcpm.fileio import atomic_write_text
     from sb3_vpcpm.pretraining.dataset import load_dataset
-    from sb3_vpcpm.pretraining.probe import probe_encoder, write_probe_to_artifact
+    from sb3_vpcpm.pretraining.probe import is_checkpoint, probe_encoder, write_probe_to_artifact
+    from sb3_vpcpm.pretraining.trainer import read_checkpoint
 
     if write_card and encoder.startswith(HUB_PREFIX):
         raise click.UsageError("--write-card needs a local artifact folder; download the hub artifact first.")
+    if write_card and is_checkpoint(encoder):
+        raise click.UsageError("--write-card needs an encoder artifact, not a checkpoint: write it with --json, "
+                               "or probe the artifact the finished run writes.")
     dataset = load_dataset(data)
     result = probe_encoder(encoder, dataset, random_baseline=not no_random, **_given(
         holdout_fraction=holdout, ridge_alpha=alpha, batch_size=batch_size, device=device, precision=precision,
         seed=seed, max_frames=max_frames))
     click.echo(result.to_markdown())
+    if is_checkpoint(encoder):
+        click.echo(f"(the online encoder of {encoder} at iteration {read_checkpoint(encoder)[1]['iteration']})")
     click.echo(f"{result.wall_time_s:.1f} s on {result.device} ({result.precision})")
     if json_out is not None:
         Path(json_out).parent.mkdir(parents=True, exist_ok=True)

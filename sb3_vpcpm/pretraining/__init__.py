@@ -16,7 +16,7 @@ from sb3_vpcpm.pretraining.dataset import (
 )
 from sb3_vpcpm.pretraining.objectives import OBJECTIVES, Objective, get_objective_class
 from sb3_vpcpm.pretraining.probe import ProbeResult, probe_encoder, write_probe_to_artifact
-from sb3_vpcpm.pretraining.trainer import NonFiniteLossError, VPCPMPretrainer, pretrain_encoder
+from sb3_vpcpm.pretraining.trainer import NonFiniteLossError, VPCPMPretrainer, load_checkpoint_encoder, pretrain_encoder
 
 __all__ = [
     "OBJECTIVES",
@@ -30,6 +30,7 @@ __all__ = [
     "dataset_fingerprint",
     "default_transitions",
     "get_objective_class",
+    "load_checkpoint_encoder",
     "load_dataset",
     "load_datasets",
     "pretrain_encoder",

@@ -46,6 +46,7 @@ from sb3_vpcpm.pretraining.dataset import (
     dataset_fingerprint,
     load_dataset,
 )
+from sb3_vpcpm.pretraining.trainer import CHECKPOINT_NAME, load_checkpoint_encoder
 from sb3_vpcpm.version import __version__
 
 #: Candidate ridge penalties for the cross-validated choice (on standardised features).
@@ -151,8 +152,10 @@ def probe_encoder(
 ) -> ProbeResult:
     """Probe a frozen encoder with ridge regressions from its features to the true state.
 
-    :param encoder: an encoder artifact (folder or ``hub:`` spec, see :func:`sb3_vpcpm.artifacts.load_encoder`)
-        or a :class:`PixelEncoder` (then only its input shape is checked against the data)
+    :param encoder: an encoder artifact (folder or ``hub:`` spec, see :func:`sb3_vpcpm.artifacts.load_encoder`),
+        a pretraining run's log dir or ``checkpoint.json`` (its online encoder, to probe a run part way:
+        :func:`sb3_vpcpm.pretraining.trainer.load_checkpoint_encoder`), or a :class:`PixelEncoder` (then, as for a
+        checkpoint, only its input shape is checked against the data)
     :param data: a dataset folder (``sb3-vpcpm collect``) or a loaded :class:`TransitionDataset`
     :param holdout_fraction: share of the episodes held out for measuring R^2 (at least one episode)
     :param ridge_alpha: ridge penalty; None picks it from :data:`RIDGE_ALPHAS` by grouped K-fold
@@ -456,7 +459,19 @@ def _dataset_identity(data: TransitionDataset | str | os.PathLike[str]) -> tuple
 def _as_encoder(encoder: PixelEncoder | str | os.PathLike[str]) -> tuple[PixelEncoder, dict[str, Any]]:
     if isinstance(encoder, PixelEncoder):
         return encoder, {"architecture": encoder.architecture()}
+    if is_checkpoint(encoder):
+        module, record = load_checkpoint_encoder(encoder)
+        return module, {"architecture": module.architecture(), "iteration": record["iteration"]}
     return hub.load_encoder(encoder)
+
+
+def is_checkpoint(encoder: str | os.PathLike[str]) -> bool:
+    """Whether ``encoder`` names a pretraining checkpoint (a run's log dir, or its ``checkpoint.json``) rather
+    than an encoder artifact."""
+    path = Path(encoder)
+    if path.name == CHECKPOINT_NAME:
+        return path.is_file()
+    return (path / CHECKPOINT_NAME).is_file() and not (path / CONFIG_NAME).is_file()
 
 
 def _thin(indices: np.ndarray, limit: int | None) -> np.ndarray:

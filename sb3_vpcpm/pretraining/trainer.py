@@ -498,22 +498,12 @@ class VPCPMPretrainer:
         :param checkpoint: a ``checkpoint.json`` or the folder holding it; ``log_dir`` when None
         :return: the iteration training continues from
         """
-        path = Path(checkpoint) if checkpoint is not None else self.log_dir
-        if path is None:
+        if checkpoint is None and self.log_dir is None:
             raise ValueError("Nothing to resume from: pass checkpoint=... or construct the trainer with log_dir.")
-        if path.is_dir() or path.name != CHECKPOINT_NAME:
-            path = path / CHECKPOINT_NAME
-        if not path.is_file():
-            raise FileNotFoundError(f"No checkpoint at {path}; start without resume (drop --resume).")
-        record = json.loads(path.read_text())
-        if record.get("format") != CHECKPOINT_FORMAT or record.get("format_version") != CHECKPOINT_VERSION:
-            raise ValueError(f"{path} is not a {CHECKPOINT_FORMAT} v{CHECKPOINT_VERSION} checkpoint.")
+        path, record = read_checkpoint(checkpoint if checkpoint is not None else self.log_dir,
+                                       "start without resume (drop --resume)")
         self._check_resumable(record["config"], path)
-        data = (path.parent / record["tensors"]).read_bytes()
-        if hashlib.sha256(data).hexdigest() != record["tensors_sha256"]:
-            raise ValueError(f"{path.parent / record['tensors']} does not match the sha256 in {path}: the "
-                             "checkpoint is damaged; restart the run without --resume.")
-        tensors = load_safetensors(data)
+        tensors = _checkpoint_tensors(path, record, "restart the run without --resume")
         model = {k.removeprefix("model/"): v for k, v in tensors.items() if k.startswith("model/")}
         self.objective.load_state_dict(model, strict=True)
         for step, opt in self.optimizers.items():
@@ -603,6 +593,52 @@ class VPCPMPretrainer:
         encoder = copy.deepcopy(self.encoder).to("cpu", memory_format=th.contiguous_format)
         return save_encoder(encoder, out, self.artifact_config(), overwrite=overwrite,
                             model_card=lambda config: card_text(config, os.fspath(out)))
+
+
+def read_checkpoint(checkpoint: str | os.PathLike, remedy: str = "pass a pretraining run's log dir"
+                    ) -> tuple[Path, dict[str, Any]]:
+    """The path and record (``checkpoint.json``) of a pretraining checkpoint.
+
+    :param checkpoint: a run's log dir or its ``checkpoint.json``
+    :param remedy: what the message of a missing checkpoint tells the user to do
+    :raises FileNotFoundError: no checkpoint there
+    :raises ValueError: not a checkpoint of this format
+    """
+    path = Path(checkpoint)
+    if path.is_dir() or path.name != CHECKPOINT_NAME:
+        path = path / CHECKPOINT_NAME
+    if not path.is_file():
+        raise FileNotFoundError(f"No checkpoint at {path}; {remedy}.")
+    record = json.loads(path.read_text())
+    if record.get("format") != CHECKPOINT_FORMAT or record.get("format_version") != CHECKPOINT_VERSION:
+        raise ValueError(f"{path} is not a {CHECKPOINT_FORMAT} v{CHECKPOINT_VERSION} checkpoint.")
+    return path, record
+
+
+def _checkpoint_tensors(path: Path, record: dict[str, Any], remedy: str) -> dict[str, th.Tensor]:
+    data = (path.parent / record["tensors"]).read_bytes()
+    if hashlib.sha256(data).hexdigest() != record["tensors_sha256"]:
+        raise ValueError(f"{path.parent / record['tensors']} does not match the sha256 in {path}: the checkpoint is "
+                         f"damaged; {remedy}.")
+    return load_safetensors(data)
+
+
+def load_checkpoint_encoder(checkpoint: str | os.PathLike) -> tuple[PixelEncoder, dict[str, Any]]:
+    """The online encoder of a pretraining checkpoint, to probe a run part way (``sb3-vpcpm probe --encoder
+    LOG_DIR``) without stopping it.
+
+    :param checkpoint: a run's log dir or its ``checkpoint.json``
+    :return: the encoder (on the CPU, in eval mode) and the checkpoint's record (``iteration``, ``config``, ...)
+    :raises FileNotFoundError: no checkpoint there
+    :raises ValueError: not a checkpoint of this format, or tensors that do not match their sha256
+    """
+    path, record = read_checkpoint(checkpoint)
+    tensors = _checkpoint_tensors(path, record, "probe an earlier checkpoint or the finished artifact")
+    encoder = PixelEncoder(**record["config"]["architecture"])
+    prefix = "model/encoder."
+    encoder.load_state_dict({k.removeprefix(prefix): v for k, v in tensors.items() if k.startswith(prefix)},
+                            strict=True)
+    return encoder.eval(), record
 
 
 # ---------------------------------------------------------------------------------------------- helpers
