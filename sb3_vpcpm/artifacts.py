@@ -129,6 +129,21 @@ def _artifact_config(
     return merged
 
 
+def encoder_weights(encoder: PixelEncoder, dtype: th.dtype = th.float32) -> bytes:
+    """The bytes of ``encoder.safetensors`` for ``encoder``: what :func:`save_encoder` writes, and what its
+    config's ``weights_sha256`` is the sha256 of.
+
+    :param encoder: the encoder
+    :param dtype: ``th.float32`` or ``th.float16``
+    """
+    if dtype not in _DTYPES.values():
+        raise ValueError(f"dtype must be th.float32 or th.float16, got {dtype}")
+    tensors = {
+        name: tensor.detach().to("cpu", dtype).contiguous() for name, tensor in encoder.state_dict().items()
+    }
+    return save_safetensors(tensors, metadata={"format": WEIGHTS_FORMAT})
+
+
 def save_encoder(
     encoder: PixelEncoder,
     path: str | os.PathLike[str],
@@ -155,14 +170,9 @@ def save_encoder(
     :param overwrite: replace an existing artifact at ``path``; if False it raises ``FileExistsError``
     :return: the artifact folder
     """
-    if dtype not in _DTYPES.values():
-        raise ValueError(f"dtype must be th.float32 or th.float16, got {dtype}")
     path = Path(path).expanduser().absolute()
     _check_overwritable(path, overwrite)
-    tensors = {
-        name: tensor.detach().to("cpu", dtype).contiguous() for name, tensor in encoder.state_dict().items()
-    }
-    weights = save_safetensors(tensors, metadata={"format": WEIGHTS_FORMAT})
+    weights = encoder_weights(encoder, dtype)
     full_config = _artifact_config(encoder, config, weights, dtype)
     try:
         config_text = json.dumps(full_config, indent=2, sort_keys=True, allow_nan=False) + "\n"

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import math
 
@@ -11,7 +12,7 @@ import pytest
 import torch as th
 from click.testing import CliRunner
 
-from sb3_vpcpm.artifacts import load_encoder
+from sb3_vpcpm.artifacts import encoder_weights, load_encoder
 from sb3_vpcpm.augmentations import crop_at
 from sb3_vpcpm.cli.pretraining import pretrain_command
 from sb3_vpcpm.pretraining.collect import collect_dataset
@@ -25,6 +26,7 @@ from sb3_vpcpm.pretraining.trainer import (
     _crop,
     _view,
     default_checkpoint_every,
+    load_checkpoint_encoder,
 )
 
 TINY = dict(batch_size=8, image_size=40, n_filters=8, progress=False, log_interval=1)
@@ -85,6 +87,10 @@ def test_every_objective_trains_and_saves_a_loadable_artifact(name, cartpole, re
         assert th.equal(value, trainer.encoder.state_dict()[key].cpu())
     rows = metrics_rows(tmp_path / "log")
     assert [int(r["iteration"]) for r in rows] == [1, 2, 3]
+    # the run's last checkpoint holds the same online encoder, for probing a run part way
+    from_checkpoint, record = load_checkpoint_encoder(tmp_path / "log")
+    assert record["iteration"] == 3 and record["pixel_spec"] == config["pixel_spec"]
+    assert hashlib.sha256(encoder_weights(from_checkpoint)).hexdigest() == config["weights_sha256"]
 
 
 def test_vpcpm_logits_are_batch_by_batch_and_row_shifted(cartpole):

@@ -5,7 +5,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -339,7 +338,7 @@ def test_cli_on_real_cartpole(tmp_path):
 
 def test_a_run_is_probed_part_way_from_its_checkpoint(tmp_path):
     """`probe --encoder LOG_DIR` probes a run's latest checkpoint (its online encoder) while the run goes on: the
-    same R^2 as the artifact the run writes at that iteration."""
+    same R^2 and weights sha256 as the artifact the run writes at that iteration, and the same data checks."""
     data = collect_dataset("cartpole", "swingup", tmp_path / "cartpole", transitions=130, image_size=48,
                            render_profile="fast", progress=False)
     log_dir = tmp_path / "enc.train"
@@ -353,20 +352,28 @@ def test_a_run_is_probed_part_way_from_its_checkpoint(tmp_path):
     assert all(th.equal(v, expected[k]) for k, v in encoder.state_dict().items())
 
     args = ["--data", str(data), "--device", "cpu", "--precision", "fp32", "--no-random"]
-    from_log = CliRunner().invoke(probe_command, ["--encoder", str(log_dir), *args, "--json", f"{log_dir}.json"])
-    from_artifact = CliRunner().invoke(probe_command, ["--encoder", str(artifact), *args, "--json", f"{artifact}.json"])
-    assert from_log.exit_code == 0 and from_artifact.exit_code == 0, from_log.output + from_artifact.output
-    assert f"the online encoder of {log_dir} at iteration 2" in from_log.output
-    on_log, on_artifact = (json.loads(Path(f"{p}.json").read_text()) for p in (log_dir, artifact))
-    assert on_log["r2"] == on_artifact["r2"] and on_log["test_episodes"] == on_artifact["test_episodes"]
+    runs = {name: CliRunner().invoke(probe_command, ["--encoder", str(path), *args, "--json", f"{tmp_path / name}"])
+            for name, path in (("log", log_dir), ("json", log_dir / CHECKPOINT_NAME), ("artifact", artifact))}
+    assert all(run.exit_code == 0 for run in runs.values()), [run.output for run in runs.values()]
+    assert f"the online encoder of {log_dir} at iteration 2" in runs["log"].output
+    on = {name: json.loads((tmp_path / name).read_text()) for name in runs}
+    assert on["log"]["checkpoint_iteration"] == on["json"]["checkpoint_iteration"] == 2
+    assert on["artifact"]["checkpoint_iteration"] is None
+    for key in ("r2", "test_episodes", "encoder_sha256"):
+        assert on["log"][key] == on["json"][key] == on["artifact"][key]
 
+    paper = colour_dataset(tmp_path / "paper", image_size=48, frame_stack=3, render_profile="paper")
+    with pytest.raises(ValueError, match="render_profile='paper'"):
+        probe_encoder(log_dir, paper, random_baseline=False)
     refused = CliRunner().invoke(probe_command, ["--encoder", str(log_dir), *args, "--write-card"])
     assert refused.exit_code == 2 and "not a checkpoint" in refused.output
     tensors = next(log_dir.glob("checkpoint-*.safetensors"))
     raw = bytearray(tensors.read_bytes())
     raw[-1] ^= 0xFF
     tensors.write_bytes(bytes(raw))
-    with pytest.raises(ValueError, match="does not match the sha256"):
+    with pytest.raises(ValueError, match=r"does not match the sha256.*probe the copy"):
         load_checkpoint_encoder(log_dir)
+    for name in (CHECKPOINT_NAME, tensors.name):
+        (log_dir / name).unlink()  # a run before its first checkpoint: only its log files
     with pytest.raises(FileNotFoundError, match="No checkpoint"):
-        load_checkpoint_encoder(tmp_path)
+        probe_encoder(log_dir, data)

@@ -151,7 +151,6 @@ def probe_command(encoder: str, data: str, holdout: float | None, alpha: float |
     from sb3_vpcpm.fileio import atomic_write_text
     from sb3_vpcpm.pretraining.dataset import load_dataset
     from sb3_vpcpm.pretraining.probe import is_checkpoint, probe_encoder, write_probe_to_artifact
-    from sb3_vpcpm.pretraining.trainer import read_checkpoint
 
     if write_card and encoder.startswith(HUB_PREFIX):
         raise click.UsageError("--write-card needs a local artifact folder; download the hub artifact first.")
@@ -163,8 +162,8 @@ def probe_command(encoder: str, data: str, holdout: float | None, alpha: float |
         holdout_fraction=holdout, ridge_alpha=alpha, batch_size=batch_size, device=device, precision=precision,
         seed=seed, max_frames=max_frames))
     click.echo(result.to_markdown())
-    if is_checkpoint(encoder):
-        click.echo(f"(the online encoder of {encoder} at iteration {read_checkpoint(encoder)[1]['iteration']})")
+    if result.checkpoint_iteration is not None:
+        click.echo(f"(the online encoder of {encoder} at iteration {result.checkpoint_iteration})")
     click.echo(f"{result.wall_time_s:.1f} s on {result.device} ({result.precision})")
     if json_out is not None:
         Path(json_out).parent.mkdir(parents=True, exist_ok=True)

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import hashlib
 import json
 import math
 import os
@@ -32,7 +33,14 @@ import numpy as np
 import torch as th
 
 from sb3_vpcpm import hub
-from sb3_vpcpm.artifacts import CONFIG_NAME, HUB_PREFIX, MODEL_CARD_NAME, artifact_folder, load_encoder
+from sb3_vpcpm.artifacts import (
+    CONFIG_NAME,
+    HUB_PREFIX,
+    MODEL_CARD_NAME,
+    artifact_folder,
+    encoder_weights,
+    load_encoder,
+)
 from sb3_vpcpm.augmentations import center_crop
 from sb3_vpcpm.cards import card_text, probe_table
 from sb3_vpcpm.encoder import PixelEncoder
@@ -46,7 +54,7 @@ from sb3_vpcpm.pretraining.dataset import (
     dataset_fingerprint,
     load_dataset,
 )
-from sb3_vpcpm.pretraining.trainer import CHECKPOINT_NAME, load_checkpoint_encoder
+from sb3_vpcpm.pretraining.trainer import CHECKPOINT_NAME, LOG_MARKER, load_checkpoint_encoder
 from sb3_vpcpm.version import __version__
 
 #: Candidate ridge penalties for the cross-validated choice (on standardised features).
@@ -77,6 +85,7 @@ class ProbeResult:
     :param test_episodes: held-out dataset episodes R^2 is measured on
     :param n_train_frames: frames of the training episodes that were used
     :param n_test_frames: frames of the held-out episodes that were used
+    :param checkpoint_iteration: the iteration of the pretraining checkpoint probed (None for an artifact)
     """
 
     r2: list[float]
@@ -103,6 +112,7 @@ class ProbeResult:
     device: str = "cpu"
     precision: str = "fp32"
     wall_time_s: float = 0.0
+    checkpoint_iteration: int | None = None
 
     @property
     def n_train_episodes(self) -> int:
@@ -230,6 +240,7 @@ def probe_encoder(
         device=str(torch_device),
         precision=precision,
         wall_time_s=round(time.perf_counter() - start, 3),
+        checkpoint_iteration=config.get("checkpoint_iteration"),
     )
 
 
@@ -461,17 +472,22 @@ def _as_encoder(encoder: PixelEncoder | str | os.PathLike[str]) -> tuple[PixelEn
         return encoder, {"architecture": encoder.architecture()}
     if is_checkpoint(encoder):
         module, record = load_checkpoint_encoder(encoder)
-        return module, {"architecture": module.architecture(), "iteration": record["iteration"]}
+        config = {"architecture": module.architecture(), "checkpoint_iteration": int(record["iteration"]),
+                  "weights_sha256": hashlib.sha256(encoder_weights(module)).hexdigest()}
+        if "pixel_spec" in record:
+            config["pixel_spec"] = record["pixel_spec"]
+        return module, config
     return hub.load_encoder(encoder)
 
 
 def is_checkpoint(encoder: str | os.PathLike[str]) -> bool:
     """Whether ``encoder`` names a pretraining checkpoint (a run's log dir, or its ``checkpoint.json``) rather
-    than an encoder artifact."""
-    path = Path(encoder)
+    than an encoder artifact; a log dir before its first checkpoint counts (so the message says so)."""
+    path = Path(encoder).expanduser()
     if path.name == CHECKPOINT_NAME:
         return path.is_file()
-    return (path / CHECKPOINT_NAME).is_file() and not (path / CONFIG_NAME).is_file()
+    return path.is_dir() and not (path / CONFIG_NAME).is_file() and any(
+        (path / name).is_file() for name in (CHECKPOINT_NAME, LOG_MARKER))
 
 
 def _thin(indices: np.ndarray, limit: int | None) -> np.ndarray:

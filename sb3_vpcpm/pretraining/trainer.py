@@ -50,6 +50,7 @@ from sb3_vpcpm.pretraining.dataset import (
     TransitionDataset,
     load_dataset,
     load_datasets,
+    read_manifest,
 )
 from sb3_vpcpm.pretraining.objectives import Objective, get_objective_class
 from sb3_vpcpm.progress import progress_bar
@@ -481,6 +482,7 @@ class VPCPMPretrainer:
             "tensors": tensors_name,
             "tensors_sha256": hashlib.sha256(data).hexdigest(),
             "config": self.run_config(),
+            "pixel_spec": self.datasets[0].pixel_spec,  # what the encoder takes (for probing it part way)
             "optimizers": optimizers,
             "sampler": {"seed": self.seed, "scheme": "numpy SeedSequence(seed, spawn_key=(iteration,))"},
             "stats": self.stats,
@@ -604,7 +606,7 @@ def read_checkpoint(checkpoint: str | os.PathLike, remedy: str = "pass a pretrai
     :raises FileNotFoundError: no checkpoint there
     :raises ValueError: not a checkpoint of this format
     """
-    path = Path(checkpoint)
+    path = Path(checkpoint).expanduser()
     if path.is_dir() or path.name != CHECKPOINT_NAME:
         path = path / CHECKPOINT_NAME
     if not path.is_file():
@@ -628,16 +630,29 @@ def load_checkpoint_encoder(checkpoint: str | os.PathLike) -> tuple[PixelEncoder
     LOG_DIR``) without stopping it.
 
     :param checkpoint: a run's log dir or its ``checkpoint.json``
-    :return: the encoder (on the CPU, in eval mode) and the checkpoint's record (``iteration``, ``config``, ...)
+    :return: the encoder (on the CPU, in eval mode) and the checkpoint's record (``iteration``, ``config``,
+        ``pixel_spec``: for a checkpoint written before that was recorded, the first dataset's, when its manifest
+        is still where the run read it)
     :raises FileNotFoundError: no checkpoint there
     :raises ValueError: not a checkpoint of this format, or tensors that do not match their sha256
     """
+    remedy = "copy the log dir aside and probe the copy, or probe again after the run's next checkpoint"
     path, record = read_checkpoint(checkpoint)
-    tensors = _checkpoint_tensors(path, record, "probe an earlier checkpoint or the finished artifact")
+    try:
+        tensors = _checkpoint_tensors(path, record, remedy)
+    except FileNotFoundError:  # the run replaced the checkpoint between the two reads: read the new one
+        path, record = read_checkpoint(checkpoint)
+        tensors = _checkpoint_tensors(path, record, remedy)
     encoder = PixelEncoder(**record["config"]["architecture"])
     prefix = "model/encoder."
     encoder.load_state_dict({k.removeprefix(prefix): v for k, v in tensors.items() if k.startswith(prefix)},
                             strict=True)
+    if "pixel_spec" not in record:
+        datasets = record["config"].get("datasets") or [{}]
+        try:
+            record["pixel_spec"] = read_manifest(datasets[0]["path"])[0]["pixel_spec"]
+        except (KeyError, TypeError, DatasetError):
+            pass
     return encoder.eval(), record
 
 
