@@ -164,8 +164,8 @@ def probe_encoder(
 
     :param encoder: an encoder artifact (folder or ``hub:`` spec, see :func:`sb3_vpcpm.artifacts.load_encoder`),
         a pretraining run's log dir or ``checkpoint.json`` (its online encoder, to probe a run part way:
-        :func:`sb3_vpcpm.pretraining.trainer.load_checkpoint_encoder`), or a :class:`PixelEncoder` (then, as for a
-        checkpoint, only its input shape is checked against the data)
+        :func:`sb3_vpcpm.pretraining.trainer.load_checkpoint_encoder`), or a :class:`PixelEncoder` (then only its
+        input shape is checked against the data)
     :param data: a dataset folder (``sb3-vpcpm collect``) or a loaded :class:`TransitionDataset`
     :param holdout_fraction: share of the episodes held out for measuring R^2 (at least one episode)
     :param ridge_alpha: ridge penalty; None picks it from :data:`RIDGE_ALPHAS` by grouped K-fold
