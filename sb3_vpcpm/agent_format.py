@@ -32,6 +32,10 @@ SHARED_FILES = (POLICY_NAME, CONFIG_NAME, MODEL_CARD_NAME, CURVES_NAME, EPISODE_
 MAX_BYTES = {CONFIG_NAME: 1 << 20, MODEL_CARD_NAME: 1 << 20, CURVES_NAME: 8 << 20, EPISODE_NAME: 32 << 20,
              POLICY_NAME: 1 << 30}
 _SHA_RE = re.compile(r"[0-9a-f]{64}")
+#: How ``policy.safetensors`` holds the encoder (``config.json``'s ``"encoder_weights"``): ``"stored"`` (in the
+#: file), or ``"referenced"``: a frozen encoder left out, read at load time from the artifact its encoder reference
+#: names (a pinned hub spec, or a folder relative to the agent folder) and checked against its sha256.
+ENCODER_WEIGHTS = ("stored", "referenced")
 
 
 def parse_agent_config(raw: bytes, source: str | os.PathLike[str]) -> dict[str, Any]:
@@ -52,6 +56,9 @@ def parse_agent_config(raw: bytes, source: str | os.PathLike[str]) -> dict[str, 
             raise ValueError(f"{source}: files must map plain file names (not {CONFIG_NAME} or {MODEL_CARD_NAME}) to "
                              f"sha256 hex digests, got {name!r}: {digest!r}.")
     weights_torch_dtype(agent_weights_dtype(config), str(source))
+    if agent_encoder_weights(config) not in ENCODER_WEIGHTS or not isinstance(agent_has_critics(config), bool):
+        raise ValueError(f"{source}: encoder_weights must be one of {list(ENCODER_WEIGHTS)} and critics true or "
+                         f"false, got {config.get('encoder_weights')!r} and {config.get('critics')!r}.")
     return config
 
 
@@ -59,6 +66,28 @@ def agent_weights_dtype(config: Mapping[str, Any]) -> str:
     """How an agent's ``policy.safetensors`` stores its floating-point weights (one of
     :data:`sb3_vpcpm.serialization.WEIGHTS_DTYPES`; folders written before the key existed are float32)."""
     return config.get("weights_dtype", "float32")
+
+
+def agent_encoder_weights(config: Mapping[str, Any]) -> str:
+    """Whether an agent's ``policy.safetensors`` holds its encoder (``"stored"``) or leaves a frozen one to the
+    artifact it references (``"referenced"``, see :data:`ENCODER_WEIGHTS`); folders written before the key existed
+    store it."""
+    return config.get("encoder_weights", "stored")
+
+
+def agent_has_critics(config: Mapping[str, Any]) -> bool:
+    """Whether an agent's ``policy.safetensors`` holds the critics and target critics (needed to continue
+    training) or the actor only, for acting (``critics: false``); folders written before the key existed hold them."""
+    return config.get("critics", True)
+
+
+def agent_encoder_reference(config: Mapping[str, Any]) -> Mapping[str, Any]:
+    """The ``{"source", "sha256"}`` of the encoder artifact an agent's policy kwargs reference (empty where they
+    reference none)."""
+    found: Any = config.get("policy_kwargs")
+    for key in ("features_extractor_kwargs", "encoder", "encoder_reference"):
+        found = found.get(key) if isinstance(found, Mapping) else None
+    return found if isinstance(found, Mapping) else {}
 
 
 def agent_file(folder: Path, name: str) -> Path:

@@ -7,7 +7,10 @@ without unpickling::
     config.json                 format, algorithm, the effective settings, policy kwargs (JSON), spaces, counters,
                                 optimizer records, package version, sha256 of every file
     policy.safetensors          the policy's state dict (actor, critic and target critic, encoder included), its
-                                floating-point weights in float32 or, to halve the size, float16 (``weights_dtype``)
+                                floating-point weights in float32 or, to halve the size, float16 (``weights_dtype``);
+                                a shared agent may leave out the critics (``critics: false``: it acts, it does not
+                                train) and a frozen pretrained encoder (``encoder_weights: "referenced"``: read from
+                                the artifact its encoder reference names, checked against its sha256)
     optimizers.safetensors      Adam moments of the actor, critic and temperature (for continued training)
     replay_buffer.safetensors   the filled part of the replay buffer (checkpoints that resume training)
 
@@ -18,6 +21,7 @@ so a crafted config cannot make the loader import anything else.
 
 from __future__ import annotations
 
+import hashlib
 import itertools
 import json
 import math
@@ -40,16 +44,20 @@ from sb3_vpcpm.agent_format import (
     AGENT_FORMAT,
     BUFFER_NAME,
     CONFIG_NAME,
+    ENCODER_WEIGHTS,
     FORMAT_VERSION,
     MODEL_CARD_NAME,
     OPTIMIZERS_NAME,
     POLICY_NAME,
+    agent_encoder_weights,
     agent_file,
+    agent_has_critics,
     agent_weights_dtype,
     parse_agent_config,
 )
 from sb3_vpcpm.algorithms import RAD, DrQ, PixelSAC
-from sb3_vpcpm.artifacts import ARCHITECTURE_BOUNDS, HUB_PREFIX, expected_state, weights_header
+from sb3_vpcpm.artifacts import ARCHITECTURE_BOUNDS, HUB_PREFIX, expected_state, read_encoder_config, weights_header
+from sb3_vpcpm.artifacts import encoder_weights as artifact_weights
 from sb3_vpcpm.buffers import FeatureCacheReplayBuffer, PixelReplayBuffer
 from sb3_vpcpm.fileio import fsync_tree, fsync_write, staging_dir, swap_in
 from sb3_vpcpm.serialization import (
@@ -155,7 +163,48 @@ def agent_config(model: PixelSAC) -> dict[str, Any]:
 
 
 #: Keys of ``config.json`` that :func:`save_agent` writes itself (``metadata`` may not set them).
-_OWN_KEYS = ("format", "format_version", "weights_dtype", "files", "optimizers")
+_OWN_KEYS = ("format", "format_version", "weights_dtype", "files", "optimizers", "critics", "encoder_weights")
+
+
+def is_stored(key: str, critics: bool = True, encoder_weights: str = "stored") -> bool:
+    """Whether an agent folder's ``policy.safetensors`` holds the policy state dict's ``key``: the one rule that
+    saving, rounding and loading follow. Without critics the folder keeps the actor and the critic's encoder (the
+    RAD actor reads it); a referenced encoder leaves out every extractor's encoder weights."""
+    if encoder_weights == "referenced" and ".features_extractor.encoder." in key:
+        return False
+    if not critics and (key.startswith("critic_target.") or
+                        (key.startswith("critic.") and not key.startswith("critic.features_extractor."))):
+        return False
+    return True
+
+
+def _check_contents(critics: bool, encoder_weights: str) -> None:
+    if encoder_weights not in ENCODER_WEIGHTS:
+        raise ValueError(f"encoder_weights must be one of {list(ENCODER_WEIGHTS)}, got {encoder_weights!r}.")
+    if not isinstance(critics, bool):
+        raise TypeError(f"critics must be True or False, got {critics!r}.")
+
+
+def referenced_encoder(model: PixelSAC) -> EncoderReference:
+    """The encoder artifact an agent folder of ``model`` may reference instead of storing its encoder: the
+    critic's and target critic's extractors must be frozen, built from one artifact, and hold its weights
+    unchanged (the sha256 of their ``encoder.safetensors`` bytes is the artifact's); raises ``ValueError``
+    otherwise."""
+    found = None
+    for extractor in (model.policy.critic.features_extractor, model.policy.critic_target.features_extractor):
+        reference = getattr(extractor, "encoder_reference", None)
+        if not isinstance(extractor, VPCPMExtractor) or not extractor.freeze or \
+                not isinstance(reference, EncoderReference):
+            raise ValueError("encoder_weights='referenced' leaves out a frozen pretrained encoder, but this agent's "
+                             "encoder is trained or not built from an artifact: save it with encoder_weights='stored'.")
+        digest = hashlib.sha256(artifact_weights(extractor.encoder)).hexdigest()
+        if digest != reference.sha256 or (found is not None and reference != found):
+            raise ValueError(f"The agent's frozen encoder is not the artifact {reference.source} it references "
+                             f"(weights sha256 {digest}, the artifact's {reference.sha256}): save it with "
+                             "encoder_weights='stored'.")
+        found = reference
+    assert found is not None
+    return found
 
 
 def _cast_state(state: dict[str, th.Tensor], dtype: th.dtype) -> dict[str, th.Tensor]:
@@ -169,11 +218,15 @@ def _cast_state(state: dict[str, th.Tensor], dtype: th.dtype) -> dict[str, th.Te
     return cast
 
 
-def round_weights(model: PixelSAC, weights_dtype: str) -> PixelSAC:
+def round_weights(model: PixelSAC, weights_dtype: str, *, critics: bool = True,
+                  encoder_weights: str = "stored") -> PixelSAC:
     """Round the policy's floating-point weights to ``weights_dtype`` in place (they stay float32 tensors): the
-    model then acts as the agent folder :func:`save_agent` writes with that ``weights_dtype`` loads, so its
-    evaluation is the shipped weights' (:func:`sb3_vpcpm.training.export_run` measures both). For acting: a
-    model whose replay buffer already caches features of the unrounded encoder is refused."""
+    model then acts as the agent folder :func:`save_agent` writes with that ``weights_dtype`` (and the same
+    ``critics`` and ``encoder_weights``) loads, so its evaluation is the shipped weights'
+    (:func:`sb3_vpcpm.training.export_run` measures both). Only what the folder stores is rounded: a referenced
+    encoder loads from its artifact as it is. For acting: a model whose replay buffer already caches features of
+    the unrounded encoder is refused."""
+    _check_contents(critics, encoder_weights)
     dtype = weights_torch_dtype(weights_dtype)
     if dtype == th.float32:
         return model
@@ -181,14 +234,15 @@ def round_weights(model: PixelSAC, weights_dtype: str) -> PixelSAC:
     if isinstance(buffer, FeatureCacheReplayBuffer) and buffer.size() > 0:
         raise ValueError(f"The replay buffer caches {buffer.size()} transitions' features of the encoder as it is: "
                          "round the weights of an agent loaded for acting (load_agent without an env) instead.")
-    model.policy.load_state_dict(_cast_state(model.policy.state_dict(), dtype))
+    stored = {k: v for k, v in model.policy.state_dict().items() if is_stored(k, critics, encoder_weights)}
+    model.policy.load_state_dict(_cast_state(stored, dtype), strict=False)
     return model
 
 
 def save_agent(model: PixelSAC, path: str | os.PathLike[str], *, optimizers: bool = True,
                replay_buffer: bool = False, metadata: dict[str, Any] | None = None,
                files: dict[str, bytes] | None = None, card: Callable[[dict[str, Any]], str] | None = None,
-               weights_dtype: str = "float32") -> Path:
+               weights_dtype: str = "float32", critics: bool = True, encoder_weights: str = "stored") -> Path:
     """Write ``model`` as an agent folder (see the module docstring): built next to ``path``, fsynced, swapped
     in, so a crash leaves the previous folder intact.
 
@@ -203,25 +257,37 @@ def save_agent(model: PixelSAC, path: str | os.PathLike[str], *, optimizers: boo
     :param weights_dtype: how ``policy.safetensors`` stores the floating-point weights: ``"float32"``, or
         ``"float16"`` for half the size (loaded as float32; round the model first with :func:`round_weights` to
         measure what that changes)
+    :param critics: also save the critics and target critics; False writes an agent for acting only (smaller; it
+        cannot continue training)
+    :param encoder_weights: ``"stored"``, or ``"referenced"`` to leave out a frozen pretrained encoder: the folder
+        then loads it from the artifact its encoder reference names, checked against the sha256 the agent was
+        trained with (see :func:`referenced_encoder`)
     :return: the folder
     """
+    _check_contents(critics, encoder_weights)
     dtype = weights_torch_dtype(weights_dtype)
     if dtype != th.float32 and (optimizers or replay_buffer):
         raise ValueError(f"weights_dtype={weights_dtype!r} is for shared agents (sb3-vpcpm export); a folder that "
                          "resumes training keeps float32: pass optimizers=False and replay_buffer=False.")
+    if not critics and (optimizers or replay_buffer):
+        raise ValueError("critics=False writes an agent for acting only, which cannot resume training: pass "
+                         "optimizers=False and replay_buffer=False.")
+    if encoder_weights == "referenced":
+        referenced_encoder(model)
     owned = sorted(set(metadata or {}) & set(_OWN_KEYS))
     if owned:
         raise ValueError(f"metadata may not set {owned}: save_agent writes them itself.")
     path = Path(path)
     if path.exists() and not (path / CONFIG_NAME).is_file() and any(path.iterdir()):
         raise FileExistsError(f"{path} exists and is not an agent folder, so it is not replaced; choose another path.")
-    config = {**agent_config(model), **(metadata or {}), "weights_dtype": weights_dtype}
+    config = {**agent_config(model), **(metadata or {}), "weights_dtype": weights_dtype, "critics": critics,
+              "encoder_weights": encoder_weights}
     reserved = {CONFIG_NAME, MODEL_CARD_NAME, POLICY_NAME, OPTIMIZERS_NAME, BUFFER_NAME} & set(files or {})
     if reserved or any("/" in name or name.startswith(".") for name in files or {}):
         raise ValueError(f"files may not name {sorted(reserved) or 'paths or hidden files'}: save_agent writes "
                          "those itself; pass plain file names.")
-    contents = {POLICY_NAME: tensors_to_bytes(_cast_state(model.policy.state_dict(), dtype), "sb3_vpcpm.agent.policy"),
-                **(files or {})}
+    state = {k: v for k, v in model.policy.state_dict().items() if is_stored(k, critics, encoder_weights)}
+    contents = {POLICY_NAME: tensors_to_bytes(_cast_state(state, dtype), "sb3_vpcpm.agent.policy"), **(files or {})}
     if optimizers:
         tensors, config["optimizers"] = _tensors(model)
         contents[OPTIMIZERS_NAME] = tensors_to_bytes(tensors, "sb3_vpcpm.agent.optimizers")
@@ -259,7 +325,8 @@ def read_agent_config(path: str | os.PathLike[str]) -> dict[str, Any]:
     return config
 
 
-def _parameter_floor(config: dict[str, Any], observation_space: Any, action_space: Any, source: Path) -> int:
+def _parameter_floor(config: dict[str, Any], observation_space: Any, action_space: Any, source: Path,
+                     critics: bool = True, encoder_weights: str = "stored") -> int:
     """A lower bound of the parameters the config describes, computed without building anything (the encoder on
     the meta device, the heads' weight matrices by arithmetic); bounds are refused in one line."""
     policy = config["policy_kwargs"]
@@ -297,7 +364,9 @@ def _parameter_floor(config: dict[str, Any], observation_space: Any, action_spac
             encoder = 0
     widths = [features, *arch]
     mlp = sum(a * b for a, b in itertools.pairwise(widths))
-    return 2 * encoder + mlp + n_critics * 2 * mlp  # critic and target encoders; the actor; critics and targets
+    # critic and target encoders (the critic's alone without critics, none referenced); the actor; critics, targets
+    encoders = 0 if encoder_weights == "referenced" else 2 if critics else 1
+    return encoders * encoder + mlp + (n_critics * 2 * mlp if critics else 0)
 
 
 def _check_stored_dtype(header: dict[str, Any], name: str, path: Path) -> None:
@@ -308,6 +377,35 @@ def _check_stored_dtype(header: dict[str, Any], name: str, path: Path) -> None:
     if wrong:
         raise ValueError(f"{path}: {wrong[0]} is stored as {header[wrong[0]]['dtype']}, but {CONFIG_NAME} records "
                          f"weights_dtype {name}: the folder was edited or mixed up; download or export it again.")
+
+
+def _local_encoder(policy_kwargs: dict[str, Any], folder: Path) -> dict[str, Any]:
+    """``policy_kwargs`` of a folder that references its encoder, the reference pointing at the artifact on this
+    machine (a pinned hub spec is downloaded into the cache, a relative folder is relative to the agent folder),
+    after checking that the artifact's weights are the ones the agent was trained with."""
+    extractor_kwargs = dict(policy_kwargs.get("features_extractor_kwargs") or {})
+    reference = extractor_kwargs.get("encoder")
+    if not isinstance(reference, EncoderReference):
+        raise ValueError(f"{folder / CONFIG_NAME} leaves its encoder to an artifact but names none: export the agent "
+                         "again.")
+    source = reference.source
+    if source.startswith(HUB_PREFIX):
+        artifact = hub.resolve_encoder_path(source)
+    else:
+        artifact = Path(source) if Path(source).is_absolute() else folder / source
+        if not artifact.is_dir():
+            raise FileNotFoundError(f"{folder} leaves its frozen encoder to the artifact {source!r} (relative to the "
+                                    f"agent folder), which is not at {artifact}: put that encoder artifact there, or "
+                                    "load an agent folder that stores its encoder.")
+        artifact = artifact.resolve()
+    found = read_encoder_config(artifact)["weights_sha256"]
+    if found != reference.sha256:
+        raise ValueError(f"The encoder artifact {artifact} that {folder} references has weights sha256 {found}, not "
+                         f"the {reference.sha256} the agent was trained with: restore that artifact, or load an agent "
+                         "folder that stores its encoder.")
+    local = source if source.startswith(HUB_PREFIX) else str(artifact)
+    extractor_kwargs["encoder"] = EncoderReference(local, reference.sha256, from_saved_model=True)
+    return {**policy_kwargs, "features_extractor_kwargs": extractor_kwargs}
 
 
 def load_agent(path: str | os.PathLike[str], env: Any = None, *, device: str = "auto",
@@ -327,6 +425,11 @@ def load_agent(path: str | os.PathLike[str], env: Any = None, *, device: str = "
         raise ValueError("stock_sac=True starts SB3's own replay buffer; load the agent's with stock_sac=False.")
     folder = hub.resolve(path, kind="agent") if os.fspath(path).startswith(HUB_PREFIX) else Path(path)
     config = read_agent_config(folder)
+    critics, encoder_storage = agent_has_critics(config), agent_encoder_weights(config)
+    if not critics and (env is not None or replay_buffer):
+        raise ValueError(f"{folder} holds the actor only (an agent for acting: exported with --actor-only), so it "
+                         "cannot continue training: load it without env to act, or continue from an agent folder "
+                         "with critics (the run's own, or `sb3-vpcpm export RUN --out DIR` without --actor-only).")
     sha = config["files"]
     observation_space = box_from_json(config["observation_space"], "observation_space")
     action_space = box_from_json(config["action_space"], "action_space")
@@ -335,7 +438,7 @@ def load_agent(path: str | os.PathLike[str], env: Any = None, *, device: str = "
               if key != "__metadata__" and isinstance(entry, dict)}
     _check_stored_dtype(header, agent_weights_dtype(config), policy_path)
     stored = sum(math.prod(entry["shape"]) for entry in header.values() if isinstance(entry.get("shape"), list))
-    floor = _parameter_floor(config, observation_space, action_space, folder / CONFIG_NAME)
+    floor = _parameter_floor(config, observation_space, action_space, folder / CONFIG_NAME, critics, encoder_storage)
     if floor > stored:
         raise ValueError(f"{folder / CONFIG_NAME} describes a network of at least {floor:,} parameters, but "
                          f"{POLICY_NAME} holds {stored:,}: refused before building it.")
@@ -346,8 +449,11 @@ def load_agent(path: str | os.PathLike[str], env: Any = None, *, device: str = "
         kwargs["train_freq"] = tuple(kwargs["train_freq"])
     kwargs["n_cached_views"] = config.get("n_cached_views") or 4
     cls = ALGO_CLASSES[config["algo"]]
+    policy_kwargs = _from_json(config["policy_kwargs"])
+    if encoder_storage == "referenced":
+        policy_kwargs = _local_encoder(policy_kwargs, folder)
     model = cls("RADSACPolicy", env, device=device, seed=extras.get("seed"), _init_setup_model=False,
-                policy_kwargs=_from_json(config["policy_kwargs"]), **kwargs)
+                policy_kwargs=policy_kwargs, **kwargs)
     if env is None:
         model.observation_space, model.action_space, model.n_envs = observation_space, action_space, 1
     elif model.observation_space != observation_space or model.action_space != action_space:
@@ -356,7 +462,19 @@ def load_agent(path: str | os.PathLike[str], env: Any = None, *, device: str = "
     model.settings = settings
     model._setup_model()
     weights = tensors_from_file(policy_path, "sb3_vpcpm.agent.policy", sha[POLICY_NAME])
-    model.policy.load_state_dict(weights, strict=True)  # float16 weights are copied into the float32 tensors
+    if critics and encoder_storage == "stored":
+        model.policy.load_state_dict(weights, strict=True)  # float16 weights are copied into the float32 tensors
+    else:
+        expected = {key for key in model.policy.state_dict() if is_stored(key, critics, encoder_storage)}
+        missing, unexpected = sorted(expected - set(weights)), sorted(set(weights) - expected)
+        if missing or unexpected:
+            raise ValueError(f"{policy_path} does not hold what its {CONFIG_NAME} describes (missing {missing[:3]}, "
+                             f"unexpected {unexpected[:3]}): download or export the agent again.")
+        model.policy.load_state_dict(weights, strict=False)
+        if encoder_storage == "referenced" and any(
+                getattr(m, "_awaiting_weights", False) for m in model.policy.modules()):
+            raise ValueError(f"The encoder artifact that {folder} references could not be read: load an agent "
+                             "folder that stores its encoder.")
     tensors: dict[str, th.Tensor] = {}
     if optimizers and OPTIMIZERS_NAME in sha:
         tensors = tensors_from_file(agent_file(folder, OPTIMIZERS_NAME), "sb3_vpcpm.agent.optimizers",
@@ -381,6 +499,7 @@ def load_agent(path: str | os.PathLike[str], env: Any = None, *, device: str = "
         model.replay_buffer.load_state_arrays({k: np.asarray(v) for k, v in arrays.items()})
         if model.cache_features:
             model._attach_cache()
+    model.acting_only = not critics
     counters = config["counters"]
     model.num_timesteps, model._n_updates = int(counters["num_timesteps"]), int(counters["n_updates"])
     model._episode_num = int(counters["episode_num"])

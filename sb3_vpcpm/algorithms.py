@@ -337,6 +337,17 @@ class PixelSAC(SAC):
                         f"({self.num_timesteps} agent steps). {DIVERGED_HINT}")
         return value
 
+    #: True for an agent loaded from a folder without critics (``load_agent`` of an ``--actor-only`` export): its
+    #: critics are not the trained ones, so it acts but does not learn.
+    acting_only: bool = False
+
+    def _setup_learn(self, *args: Any, **kwargs: Any) -> Any:
+        if self.acting_only:
+            raise ValueError("This agent was loaded from a folder without critics (exported with --actor-only): it "
+                             "acts but cannot learn. Continue training from an agent folder with critics (the run's "
+                             "own, or `sb3-vpcpm export RUN --out DIR` without --actor-only).")
+        return super()._setup_learn(*args, **kwargs)
+
     def _sample_action(self, learning_starts: int, action_noise: Any = None, n_envs: int = 1) -> Any:
         actions, buffer_actions = super()._sample_action(learning_starts, action_noise, n_envs)
         if not np.isfinite(buffer_actions).all():

@@ -267,17 +267,31 @@ def _agent_use(config: Mapping[str, Any], source: str) -> str:
         "action, _ = model.predict(obs, deterministic=True)\n"
         "```\n\n"
         f"`sb3-vpcpm evaluate {source} --episodes 10 --video episode.gif` measures it again and writes a GIF. "
-        f"`load_agent(..., env=env)` continues training (the critics are included; the optimizer states and the "
-        "replay buffer are not)."
+        + ("`load_agent(..., env=env)` continues training (the critics are included; the optimizer states and the "
+           "replay buffer are not)." if agent_format.agent_has_critics(config) else
+           "This folder holds the actor only: it acts, and `load_agent(..., env=env)` is refused (no critics to "
+           "continue training with).")
+        + _referenced_encoder_line(config)
         + (f"\n\nPin a commit for reproducible runs: `{source.rsplit('@', 1)[0]}@<commit sha>`; every file is "
            f"checked against the sha256 in `{CONFIG_NAME}`, and once cached, `HF_HUB_OFFLINE=1` works."
            if source.startswith(HUB_PREFIX) else "")
     )
 
 
+def _referenced_encoder_line(config: Mapping[str, Any]) -> str:
+    if agent_format.agent_encoder_weights(config) != "referenced":
+        return ""
+    reference = agent_format.agent_encoder_reference(config)
+    return (f"\n\nThe frozen encoder is not in this folder: it loads from the encoder artifact "
+            f"`{reference.get('source')}`, whose weights must have the sha256 the agent was trained with "
+            f"(`{reference.get('sha256')}`).")
+
+
 def _agent_files(config: Mapping[str, Any], source: str) -> str:
     files = config.get("files") if isinstance(config.get("files"), Mapping) else {}
-    what = {agent_format.POLICY_NAME: "the policy's state dict: actor, critics, target critics, encoder, in "
+    parts = ["actor", *(("critics", "target critics") if agent_format.agent_has_critics(config) else ()),
+             *(("encoder",) if agent_format.agent_encoder_weights(config) == "stored" else ())]
+    what = {agent_format.POLICY_NAME: f"the policy's state dict: {', '.join(parts)}, in "
                                       f"{agent_format.agent_weights_dtype(config)}",
             agent_format.CURVES_NAME: "the learning curve", agent_format.EPISODE_NAME: "one evaluation episode"}
     rows = [f"- `{name}`: {what.get(name, 'a file')}, sha256 `{digest}`" for name, digest in sorted(files.items())]

@@ -350,6 +350,11 @@ def push_agent(
     if "pixel_spec" not in config:
         raise ValueError(f"{folder / CONFIG_NAME} records no pixel_spec, so nobody could build its env: write the "
                          "folder with `sb3-vpcpm export RUN --out DIR` and push that.")
+    source = str(agent_format.agent_encoder_reference(config).get("source"))
+    if agent_format.agent_encoder_weights(config) == "referenced" and not source.startswith(HUB_PREFIX):
+        raise ValueError(f"{folder} leaves its frozen encoder to the local artifact {source!r}, which the hub copy "
+                         "could not reach: push the encoder first and export the agent with --encoder-source "
+                         "hub:ORG/NAME@COMMIT, or export it with the encoder stored.")
     contents = {name: agent_format.agent_file(folder, name).read_bytes() for name in sorted(config["files"])}
     for name, data in contents.items():
         if hashlib.sha256(data).hexdigest() != config["files"][name]:

@@ -599,7 +599,7 @@ def _returns_record(returns: list[float]) -> dict[str, Any]:
 
 def export_run(run: str | os.PathLike[str], out: str | os.PathLike[str], *, episodes: int = 10,
                seed: int = 12345, gif: bool = True, overwrite: bool = False, device: str = "auto",
-               weights_dtype: str = "float32") -> Path:
+               weights_dtype: str = "float32", critics: bool = True, encoder_source: str | None = None) -> Path:
     """Write a finished run's agent as a shared agent folder: the policy's weights (actor and critics, no
     optimizer states or replay buffer), ``config.json`` with the pixel spec, the encoder (label, spec, sha256),
     the training record, a fresh evaluation and the learning curve, ``curves.png``, ``episode.gif`` (one
@@ -613,6 +613,11 @@ def export_run(run: str | os.PathLike[str], out: str | os.PathLike[str], *, epis
     :param weights_dtype: ``"float32"``, or ``"float16"`` for half the size: the agent is then evaluated twice on
         the same env seed, as trained and with the float16 weights it ships (``config.json``'s ``evaluation``,
         what a user loads, and ``evaluation_float32``)
+    :param critics: include the critics (to continue training); False writes an agent for acting only, a fifth of
+        the size at the paper's 1024-wide heads
+    :param encoder_source: leave the frozen encoder out and reference its artifact instead: a pinned
+        ``"hub:ORG/NAME@COMMIT"`` or a folder relative to ``out`` (``"../../cartpole-swingup"`` in
+        ``models/agents/``), which must hold the weights the agent was trained with (checked here and at load time)
     :return: the folder
     """
     from sb3_vpcpm.cards import agent_card_text
@@ -621,12 +626,15 @@ def export_run(run: str | os.PathLike[str], out: str | os.PathLike[str], *, epis
     if out.exists() and any(out.iterdir()) and not overwrite:
         raise FileExistsError(f"{out} exists and is not empty; pass overwrite=True (--overwrite) to replace it.")
     weights_torch_dtype(weights_dtype)  # refused before the evaluations, not after
+    contents = {"critics": critics, "encoder_weights": "stored" if encoder_source is None else "referenced"}
     model, meta = load_run(run, device=device)
+    if encoder_source is not None:
+        _check_encoder_source(model, encoder_source, out)
     spec = meta["pixel_spec"]
     reference = None
     if weights_dtype != "float32":
         reference = _returns_record(evaluate_agent(model, spec, episodes, seed)[0])
-        round_weights(model, weights_dtype)
+        round_weights(model, weights_dtype, **contents)
     returns, frames = evaluate_agent(model, spec, episodes, seed, record=gif)
     files = {}
     curve = []
@@ -640,6 +648,8 @@ def export_run(run: str | os.PathLike[str], out: str | os.PathLike[str], *, epis
             files[EPISODE_NAME] = write_video(Path(scratch) / EPISODE_NAME, frames, fps=video_fps(spec)).read_bytes()
     encoder = meta.get("encoder")
     portable = encoder if encoder is None or str(encoder).startswith(HUB_PREFIX) else meta.get("encoder_label")
+    if encoder_source is not None:
+        portable = encoder_source
     metadata = {
         "pixel_spec": spec,
         "task": meta["task"],
@@ -661,7 +671,32 @@ def export_run(run: str | os.PathLike[str], out: str | os.PathLike[str], *, epis
     if reference is not None:
         metadata["evaluation_float32"] = reference
     return save_agent(model, out, optimizers=False, metadata=metadata, files=files, weights_dtype=weights_dtype,
-                      card=lambda config: agent_card_text(config, os.fspath(out)))
+                      card=lambda config: agent_card_text(config, os.fspath(out)), **contents)
+
+
+def _check_encoder_source(model: Any, source: str, out: Path) -> None:
+    """``source`` can stand for the frozen encoder of ``model`` in an agent folder at ``out``: a pinned hub spec or
+    a relative folder, holding the artifact whose weights the agent has."""
+    from sb3_vpcpm.agents import referenced_encoder
+
+    reference = referenced_encoder(model)
+    if source.startswith(HUB_PREFIX):
+        if not hub.is_pinned(hub.parse_hub_spec(source)[1]):
+            raise ValueError(f"encoder_source {source!r} names no commit: pin it (hub:ORG/NAME@COMMIT) so that the "
+                             "agent always loads the encoder it was trained with.")
+        folder = hub.resolve_encoder_path(source)
+    elif Path(source).is_absolute():
+        raise ValueError(f"encoder_source {source!r} is an absolute path, which means nothing on another machine: "
+                         "give the artifact's folder relative to the agent folder, or a pinned hub spec.")
+    else:
+        folder = Path(os.path.normpath(out / source))  # out may not exist yet: its ".." are resolved by name
+        if not folder.is_dir():
+            raise FileNotFoundError(f"encoder_source {source!r} is relative to the agent folder {out}, but {folder} "
+                                    "is not there: give the encoder artifact's folder relative to it.")
+    found = hub.read_encoder_config(folder)["weights_sha256"]
+    if found != reference.sha256:
+        raise ValueError(f"The encoder artifact at {folder} has weights sha256 {found}, but the agent was trained with "
+                         f"{reference.sha256}: reference the artifact it was trained with.")
 
 
 def write_video(path: str | os.PathLike[str], frames: Any, fps: int = 30) -> Path:

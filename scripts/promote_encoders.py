@@ -20,7 +20,9 @@ with the probe in its config and its card rendered for ``models/``, then swapped
 old folder whole), and its row in the index updated (``scripts/model_card.py``). Either way the comparison is a
 row of the "Rebuilds" table in ``models/README.md`` (one per shipped folder and candidate), written as soon as
 it is decided, so the table is the before/after record. Running the script again on a candidate that is
-already shipped changes nothing.
+already shipped changes nothing. A shipped agent that leaves its frozen encoder to a folder a rebuild would
+replace (``models/agents/*`` exported with ``--encoder-source``) stops the script before anything ships: such an
+agent loads only with the encoder it was trained with.
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ from typing import Any
 
 from model_card import update_index  # scripts/ is on sys.path when this file runs as a script
 
+from sb3_vpcpm import agent_format
 from sb3_vpcpm.artifacts import CONFIG_NAME, MODEL_CARD_NAME, load_encoder
 from sb3_vpcpm.cards import card_text, shipped_name
 from sb3_vpcpm.fileio import atomic_write_text, fsync_tree, staging_dir, swap_in
@@ -203,6 +206,21 @@ def ship(new: Candidate, target: Path) -> None:
     update_index(target.parent / "README.md", target, config)
 
 
+def referencing_agents(models: Path, target: Path) -> list[Path]:
+    """The agent folders of ``models/agents`` that leave their frozen encoder to ``target`` (exported with
+    ``--encoder-source``): replacing it would leave them without the encoder they were trained with."""
+    found = []
+    for folder in sorted((models / "agents").glob("*/")):
+        if not (folder / CONFIG_NAME).is_file():
+            continue
+        config = agent_format.parse_agent_config((folder / CONFIG_NAME).read_bytes(), folder / CONFIG_NAME)
+        source = str(agent_format.agent_encoder_reference(config).get("source"))
+        if agent_format.agent_encoder_weights(config) == "referenced" and not source.startswith("hub:") and \
+                (folder / source).resolve() == target.resolve():
+            found.append(folder)
+    return found
+
+
 def update_rebuilds(index: Path, key: tuple[str, str], row: str) -> None:
     """Replace or add the row of ``key`` (shipped folder, rebuild) in the "Rebuilds" section of ``index``, adding
     the section before "## Load one" where there is none yet."""
@@ -256,6 +274,13 @@ def main(argv: list[str] | None = None) -> None:
         plan.append((new, target, table_row(target.name, incumbent, old_probe, was_reprobed, new, result), better))
         if better:
             incumbents[target] = new
+    held = {target: referencing_agents(args.models, target) for _, target, _, better in plan if better}
+    if any(held.values()):
+        raise SystemExit("Nothing shipped: " + "; ".join(
+            f"{', '.join(str(a) for a in agents)} leave their frozen encoder to {target}, which a rebuild would replace"
+            for target, agents in held.items() if agents)
+            + ". Train those agents on the rebuilt encoder first, or export them again without --encoder-source "
+              "(the encoder stored in the agent folder).")
     for new, target, row, better in plan:
         if row is None:
             print(f"{new.folder}: already shipped as {target}")

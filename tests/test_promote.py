@@ -253,3 +253,23 @@ def test_reprobe_needs_the_candidates_data(shipped, data, tmp_path, promote_scri
     with pytest.raises(SystemExit, match=r"--reprobe needs the dataset .*elsewhere.*collect it again"):
         promote_script.main([str(candidate), "--models", str(shipped), "--reprobe"])
     assert snapshot(shipped) == before
+
+
+def test_an_encoder_that_a_shipped_agent_references_is_not_replaced(shipped, data, tmp_path, promote_script):
+    # an agent exported with --encoder-source ../../cartpole-swingup: only its config matters here
+    agent = shipped / "agents" / "cartpole-swingup-rad-vpcpm-frozen"
+    agent.mkdir(parents=True)
+    reference = {"source": "../../cartpole-swingup", "sha256": sha(shipped / "cartpole-swingup")}
+    (agent / CONFIG_NAME).write_text(json.dumps({
+        "format": "sb3_vpcpm-agent", "format_version": 1, "files": {"policy.safetensors": "0" * 64},
+        "critics": False, "encoder_weights": "referenced",
+        "policy_kwargs": {"features_extractor_kwargs": {"encoder": {"encoder_reference": reference}}}}))
+    before = snapshot(shipped)
+    root = sweep_root(tmp_path / "sweep", data, r2_mean=0.5)
+    with pytest.raises(SystemExit, match=r"leave their frozen encoder to .*cartpole-swingup, which a rebuild would"):
+        promote_script.main([str(root), "--models", str(shipped)])
+    assert snapshot(shipped) == before, "nothing shipped, no row written"
+    # an agent that stores its encoder does not hold the rebuild back
+    (agent / CONFIG_NAME).write_text((agent / CONFIG_NAME).read_text().replace('"referenced"', '"stored"'))
+    promote_script.main([str(root), "--models", str(shipped)])
+    assert sha(shipped / "cartpole-swingup") == sha(root / "encoders" / "cartpole-swingup-vpcpm")

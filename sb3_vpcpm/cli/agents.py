@@ -115,8 +115,15 @@ def _weights_dtypes() -> tuple[str, ...]:
 @click.option("--weights-dtype", type=LazyChoice(_weights_dtypes), default="float32", show_default=True,
               help="How the weights are stored; float16 halves the folder, and the agent is then evaluated both as "
                    "trained and as shipped.")
+@click.option("--actor-only", is_flag=True,
+              help="Leave out the critics: an agent for acting (a fifth of the size at 1024-wide heads) that cannot "
+                   "continue training.")
+@click.option("--encoder-source", metavar="SPEC",
+              help="Leave out the frozen encoder and reference its artifact: a pinned hub:ORG/NAME@COMMIT, or its "
+                   "folder relative to --out (../../cartpole-swingup in models/agents/). Loading checks its sha256.")
 @user_errors
-def export_command(run, out, episodes, seed, gif, overwrite, device, weights_dtype) -> None:
+def export_command(run, out, episodes, seed, gif, overwrite, device, weights_dtype, actor_only,
+                   encoder_source) -> None:
     """Write a finished run's agent as a shared folder (weights, evaluation, learning curve, GIF, model card),
     ready for `sb3-vpcpm push` (sb3_vpcpm.training.export_run)."""
     import json
@@ -124,7 +131,7 @@ def export_command(run, out, episodes, seed, gif, overwrite, device, weights_dty
     from sb3_vpcpm.training import export_run
 
     folder = export_run(run, out, episodes=episodes, seed=seed, gif=gif, overwrite=overwrite, device=device,
-                        weights_dtype=weights_dtype)
+                        weights_dtype=weights_dtype, critics=not actor_only, encoder_source=encoder_source)
     config = json.loads((folder / "config.json").read_text())
     evaluation, reference = config["evaluation"], config.get("evaluation_float32")
     click.echo(f"Wrote {folder}: {evaluation['mean']:.1f} ± {evaluation['std']:.1f} over {episodes} episodes"

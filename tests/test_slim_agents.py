@@ -1,0 +1,204 @@
+"""Slim agent folders: an agent for acting only (no critics) and a frozen encoder left to the artifact it was
+trained with (``sb3-vpcpm export --actor-only --encoder-source``), as ``models/agents/`` ships them. They act as the
+full folder does, load without unpickling, check the referenced artifact's sha256, refuse to train, and reach the
+hub only with a hub encoder."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+import torch as th
+from click.testing import CliRunner
+from huggingface_hub import constants
+
+from sb3_vpcpm import hub as sb3_hub
+from sb3_vpcpm.agent_format import POLICY_NAME
+from sb3_vpcpm.agents import load_agent, save_agent
+from sb3_vpcpm.artifacts import save_encoder, weights_header
+from sb3_vpcpm.cli import main
+from sb3_vpcpm.encoder import PixelEncoder
+from sb3_vpcpm.envs import make_dmc_env
+from sb3_vpcpm.hub import push_agent, push_encoder
+from sb3_vpcpm.training import export_run, train_agent
+
+try:
+    from test_hub import RecordingHfApi, hub
+    from test_shipped_agents import check_agent_folder
+except ImportError:  # tests/ imported as a package
+    from tests.test_hub import RecordingHfApi, hub  # noqa: F401
+    from tests.test_shipped_agents import check_agent_folder
+
+SPEC = dict(domain="cartpole", task="swingup", image_size=48, frame_stack=3, action_repeat=8, camera_id=0,
+            render_profile="fast")
+TINY = dict(algo_overrides={"batch_size": 8, "buffer_size": 300, "learning_starts": 8, "image_size": 48,
+                            "crop_size": 40},
+            policy_overrides={"net_arch": [16]})
+
+
+def _encoder(folder: Path, seed: int) -> Path:
+    th.manual_seed(seed)
+    return save_encoder(PixelEncoder((9, 40, 40), features_dim=8, n_filters=4, n_layers=2), folder,
+                        {"pixel_spec": SPEC, "objective": "vpcpm",
+                         "training": {"augmentation": {"name": "random_crop", "size": 40}}})
+
+
+@pytest.fixture(scope="module")
+def models(tmp_path_factory):
+    """A models/ folder: the encoder and a frozen RAD run trained on it."""
+    root = tmp_path_factory.mktemp("models")
+    _encoder(root / "cartpole-swingup", seed=0)
+    run = tmp_path_factory.mktemp("run") / "run"
+    train_agent("cartpole-swingup", "rad", str(root / "cartpole-swingup"), "frozen", env_steps=96, seed=1, out=run,
+                eval_freq=48, eval_episodes=1, render_profile="fast", progress_bar=False, **TINY)
+    return root, run
+
+
+@pytest.fixture(scope="module")
+def full(models):
+    root, run = models
+    return export_run(run, root / "agents" / "full", episodes=2, gif=False)
+
+
+@pytest.fixture(scope="module")
+def slim(models):
+    root, run = models
+    out = root / "agents" / "cartpole-swingup-rad-vpcpm-frozen"
+    result = CliRunner().invoke(main, ["export", str(run), "--out", str(out), "--episodes", "2", "--no-gif",
+                                       "--weights-dtype", "float16", "--actor-only",
+                                       "--encoder-source", "../../cartpole-swingup"])
+    assert result.exit_code == 0, result.output
+    return out
+
+
+def _actions(model, n=5):
+    env = make_dmc_env("cartpole", "swingup", image_size=48, render_profile="fast")
+    obs, _ = env.reset(seed=0)
+    actions = []
+    for _ in range(n):
+        action, _ = model.predict(obs, deterministic=True)
+        actions.append(action)
+        obs, *_ = env.step(action)
+    env.close()
+    return actions
+
+
+def test_a_slim_agent_holds_the_actor_alone_and_acts_like_the_full_one(full, slim, no_unpickling):
+    config = json.loads((slim / "config.json").read_text())
+    assert config["critics"] is False and config["encoder_weights"] == "referenced"
+    reference = config["policy_kwargs"]["features_extractor_kwargs"]["encoder"]["encoder_reference"]
+    assert reference["source"] == "../../cartpole-swingup" and config["encoder"]["spec"] == "../../cartpole-swingup"
+    stored = {k for k in weights_header(slim / POLICY_NAME) if k != "__metadata__"}
+    assert stored and all(k.startswith("actor.") for k in stored), sorted(stored)
+    everything = {k for k in weights_header(full / POLICY_NAME) if k != "__metadata__"}
+    assert stored < everything and any(".features_extractor.encoder." in k for k in everything)
+    assert (slim / POLICY_NAME).stat().st_size < 0.3 * (full / POLICY_NAME).stat().st_size
+    agent, reference_agent = load_agent(slim), load_agent(full)
+    assert agent.acting_only and not reference_agent.acting_only
+    # the encoder is the artifact's, bit for bit; the actor is the full agent's rounded to float16
+    encoder = agent.policy.critic.features_extractor.encoder.state_dict()
+    assert all(th.equal(v, reference_agent.policy.critic.features_extractor.encoder.state_dict()[k])
+               for k, v in encoder.items())
+    actor, original = agent.policy.actor.state_dict(), reference_agent.policy.actor.state_dict()
+    assert all(th.equal(actor[k], original[k].half().float()) for k in actor if actor[k].is_floating_point())
+    for a, b in zip(_actions(agent), _actions(reference_agent)):
+        assert a == pytest.approx(b, abs=1e-2)
+    # the float16 evaluation is within noise of the float32 one, the card says what the folder holds
+    config = check_agent_folder(slim)
+    card = (slim / "README.md").read_text()
+    assert "actor only" in card and "state dict: actor, in float16" in card
+    assert f"artifact `../../cartpole-swingup`, whose weights must have the sha256 the agent was trained with " \
+           f"(`{reference['sha256']}`)" in card
+
+
+def test_a_slim_agent_refuses_to_train(models, slim):
+    env = make_dmc_env("cartpole", "swingup", image_size=48, render_profile="fast")
+    with pytest.raises(ValueError, match="holds the actor only"):
+        load_agent(slim, env=env)
+    agent = load_agent(slim)
+    agent.set_env(env)
+    with pytest.raises(ValueError, match="cannot learn"):
+        agent.learn(16)
+    env.close()
+    with pytest.raises(ValueError, match="cannot resume training"):
+        save_agent(load_agent(models[0] / "agents" / "full"), models[0] / "x", critics=False)
+
+
+def test_a_referenced_encoder_with_critics_continues_training(models, tmp_path):
+    root, run = models
+    out = root / "agents" / "with-critics"
+    export_run(run, out, episodes=1, gif=False, encoder_source="../../cartpole-swingup")
+    assert not any(".encoder." in k for k in weights_header(out / POLICY_NAME))
+    env = make_dmc_env("cartpole", "swingup", image_size=48, render_profile="fast")
+    model = load_agent(out, env=env)
+    model.learn(model.num_timesteps + 24, reset_num_timesteps=False)
+    assert model._n_updates > json.loads((out / "config.json").read_text())["counters"]["n_updates"]
+    env.close()
+
+
+def test_the_referenced_artifact_is_checked(models, slim, tmp_path):
+    root, run = models
+    moved = Path(shutil.copytree(root, tmp_path / "moved"))
+    agent = moved / "agents" / slim.name
+    assert load_agent(agent).acting_only, "the reference is relative: the tree moves as one"
+    _encoder(moved / "cartpole-swingup", seed=1)  # other weights in the referenced folder
+    with pytest.raises(ValueError, match=r"not the .* the agent was trained with"):
+        load_agent(agent)
+    shutil.rmtree(moved / "cartpole-swingup")
+    with pytest.raises(FileNotFoundError, match="put that encoder artifact there"):
+        load_agent(agent)
+    # the export checks the source before writing anything
+    _encoder(tmp_path / "other", seed=2)
+    for source, error, message in (("../other", ValueError, "reference the artifact it was trained with"),
+                                   (str(root / "cartpole-swingup"), ValueError, "absolute path"),
+                                   ("../missing", FileNotFoundError, "is not there"),
+                                   ("hub:org/enc@main", ValueError, "names no commit")):
+        with pytest.raises(error, match=message):
+            export_run(run, tmp_path / "x", episodes=1, gif=False, encoder_source=source)
+        assert not (tmp_path / "x").exists()
+
+
+def test_only_frozen_artifact_encoders_are_referenced(tmp_path):
+    run = tmp_path / "run"
+    _encoder(tmp_path / "enc", seed=0)
+    train_agent("cartpole-swingup", "rad", str(tmp_path / "enc"), "finetune", env_steps=96, seed=0, out=run,
+                eval_freq=48, eval_episodes=1, render_profile="fast", progress_bar=False, **TINY)
+    with pytest.raises(ValueError, match="trained or not built from an artifact"):
+        export_run(run, tmp_path / "agent", episodes=1, gif=False, encoder_source="../enc")
+
+
+def test_a_policy_file_that_does_not_match_its_config_is_refused(full, tmp_path):
+    folder = Path(shutil.copytree(full, tmp_path / "mixed"))
+    config = json.loads((folder / "config.json").read_text())
+    config["critics"] = False  # says actor only, holds everything
+    (folder / "config.json").write_text(json.dumps(config))
+    with pytest.raises(ValueError, match=r"does not hold what its config\.json describes"):
+        load_agent(folder)
+    config["critics"] = "no"
+    (folder / "config.json").write_text(json.dumps(config))
+    with pytest.raises(ValueError, match="critics true or false"):
+        load_agent(folder)
+
+
+def test_the_hub_takes_a_slim_agent_with_a_hub_encoder_only(hub, models, full, slim, tmp_path, monkeypatch):
+    root, run = models
+    with pytest.raises(ValueError, match="local artifact"):
+        push_agent(slim, "org/agent", api=RecordingHfApi(hub))
+    commit = push_encoder(root / "cartpole-swingup", "org/encoder", api=RecordingHfApi(hub))
+    out = tmp_path / "hub-slim"
+    export_run(run, out, episodes=1, gif=False, critics=False, encoder_source=f"hub:org/encoder@{commit}")
+    push_agent(out, "org/agent", api=RecordingHfApi(hub))
+    spec = f"hub:org/agent@{hub.repos['org/agent']['refs']['main']}"
+    local = load_agent(full)  # float32 weights, like this export
+    for name in ("HF_HUB_CACHE",):  # a fresh cache: the agent and then its encoder come from the hub
+        monkeypatch.setenv(name, str(tmp_path / "cache"))
+    monkeypatch.setattr(constants, "HF_HUB_CACHE", str(tmp_path / "cache"))
+    remote = load_agent(spec)
+    assert remote.acting_only
+    assert sb3_hub.local_encoder_path(f"hub:org/encoder@{commit}") is not None, "the encoder was downloaded"
+    for a, b in zip(_actions(remote), _actions(local)):
+        assert a == pytest.approx(b, abs=1e-6)
+    monkeypatch.setattr(constants, "HF_HUB_OFFLINE", True)
+    assert load_agent(spec).acting_only, "offline from the warm cache"
