@@ -18,7 +18,11 @@ from typing import Any
 from sb3_vpcpm.serialization import parse_versioned_json, sha256_file, weights_torch_dtype
 
 AGENT_FORMAT = "sb3_vpcpm-agent"
-FORMAT_VERSION = 1
+#: Version 1: every folder; version 2: folders that leave out the critics or the encoder (``critics``,
+#: ``encoder_weights``), so that an sb3_vpcpm older than them says to upgrade. Full folders are still written as
+#: version 1, which every release reads.
+FORMAT_VERSION = 2
+FORMAT_VERSIONS = (1, 2)
 CONFIG_NAME = "config.json"
 POLICY_NAME = "policy.safetensors"
 OPTIMIZERS_NAME = "optimizers.safetensors"
@@ -45,7 +49,7 @@ def parse_agent_config(raw: bytes, source: str | os.PathLike[str]) -> dict[str, 
     :param raw: the file's bytes
     :param source: where they come from (for the messages)
     """
-    config = parse_versioned_json(raw, Path(source), AGENT_FORMAT, FORMAT_VERSION,
+    config = parse_versioned_json(raw, Path(source), AGENT_FORMAT, FORMAT_VERSIONS,
                                   "save the agent again with save_agent")
     files = config.get("files")
     if not isinstance(files, dict) or POLICY_NAME not in files:
@@ -59,7 +63,16 @@ def parse_agent_config(raw: bytes, source: str | os.PathLike[str]) -> dict[str, 
     if agent_encoder_weights(config) not in ENCODER_WEIGHTS or not isinstance(agent_has_critics(config), bool):
         raise ValueError(f"{source}: encoder_weights must be one of {list(ENCODER_WEIGHTS)} and critics true or "
                          f"false, got {config.get('encoder_weights')!r} and {config.get('critics')!r}.")
+    if config["format_version"] != format_version(agent_has_critics(config), agent_encoder_weights(config)):
+        raise ValueError(f"{source}: format_version {config['format_version']} does not match what the folder holds "
+                         f"(critics {agent_has_critics(config)}, encoder {agent_encoder_weights(config)}): the "
+                         "config was edited; download or export the agent again.")
     return config
+
+
+def format_version(critics: bool, encoder_weights: str) -> int:
+    """The ``format_version`` of a folder with these contents: 1 for a full one, 2 for a slim one."""
+    return 1 if critics and encoder_weights == "stored" else 2
 
 
 def agent_weights_dtype(config: Mapping[str, Any]) -> str:

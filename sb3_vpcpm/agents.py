@@ -45,7 +45,7 @@ from sb3_vpcpm.agent_format import (
     BUFFER_NAME,
     CONFIG_NAME,
     ENCODER_WEIGHTS,
-    FORMAT_VERSION,
+    FORMAT_VERSIONS,
     MODEL_CARD_NAME,
     OPTIMIZERS_NAME,
     POLICY_NAME,
@@ -53,6 +53,7 @@ from sb3_vpcpm.agent_format import (
     agent_file,
     agent_has_critics,
     agent_weights_dtype,
+    format_version,
     parse_agent_config,
 )
 from sb3_vpcpm.algorithms import RAD, DrQ, PixelSAC
@@ -146,7 +147,7 @@ def agent_config(model: PixelSAC) -> dict[str, Any]:
     log_ent_coef = None if model.log_ent_coef is None else float(model.log_ent_coef.detach().cpu().item())
     return {
         "format": AGENT_FORMAT,
-        "format_version": FORMAT_VERSION,
+        "format_version": FORMAT_VERSIONS[0],
         "package_version": __version__,
         "algo": _algo_name(model),
         "settings": model.settings.to_dict(),
@@ -197,8 +198,11 @@ def referenced_encoder(model: PixelSAC) -> EncoderReference:
                 not isinstance(reference, EncoderReference):
             raise ValueError("encoder_weights='referenced' leaves out a frozen pretrained encoder, but this agent's "
                              "encoder is trained or not built from an artifact: save it with encoder_weights='stored'.")
-        digest = hashlib.sha256(artifact_weights(extractor.encoder)).hexdigest()
-        if digest != reference.sha256 or (found is not None and reference != found):
+        # the artifact's bytes in float32 or, for a float16 artifact (loaded as float32, so exactly), float16
+        digests = [hashlib.sha256(artifact_weights(extractor.encoder, dtype)).hexdigest()
+                   for dtype in (th.float32, th.float16)]
+        digest = digests[0]
+        if reference.sha256 not in digests or (found is not None and reference != found):
             raise ValueError(f"The agent's frozen encoder is not the artifact {reference.source} it references "
                              f"(weights sha256 {digest}, the artifact's {reference.sha256}): save it with "
                              "encoder_weights='stored'.")
@@ -272,6 +276,10 @@ def save_agent(model: PixelSAC, path: str | os.PathLike[str], *, optimizers: boo
     if not critics and (optimizers or replay_buffer):
         raise ValueError("critics=False writes an agent for acting only, which cannot resume training: pass "
                          "optimizers=False and replay_buffer=False.")
+    if getattr(model, "acting_only", False) and (critics or optimizers or replay_buffer):
+        raise ValueError("This agent was loaded from a folder without critics: its critics are not the trained ones, "
+                         "so it is saved for acting only: pass critics=False, optimizers=False and "
+                         "replay_buffer=False.")
     if encoder_weights == "referenced":
         referenced_encoder(model)
     owned = sorted(set(metadata or {}) & set(_OWN_KEYS))
@@ -281,7 +289,7 @@ def save_agent(model: PixelSAC, path: str | os.PathLike[str], *, optimizers: boo
     if path.exists() and not (path / CONFIG_NAME).is_file() and any(path.iterdir()):
         raise FileExistsError(f"{path} exists and is not an agent folder, so it is not replaced; choose another path.")
     config = {**agent_config(model), **(metadata or {}), "weights_dtype": weights_dtype, "critics": critics,
-              "encoder_weights": encoder_weights}
+              "encoder_weights": encoder_weights, "format_version": format_version(critics, encoder_weights)}
     reserved = {CONFIG_NAME, MODEL_CARD_NAME, POLICY_NAME, OPTIMIZERS_NAME, BUFFER_NAME} & set(files or {})
     if reserved or any("/" in name or name.startswith(".") for name in files or {}):
         raise ValueError(f"files may not name {sorted(reserved) or 'paths or hidden files'}: save_agent writes "
@@ -379,16 +387,20 @@ def _check_stored_dtype(header: dict[str, Any], name: str, path: Path) -> None:
                          f"weights_dtype {name}: the folder was edited or mixed up; download or export it again.")
 
 
-def _local_encoder(policy_kwargs: dict[str, Any], folder: Path) -> dict[str, Any]:
+def _local_encoder(policy_kwargs: dict[str, Any], folder: Path, from_hub: bool) -> dict[str, Any]:
     """``policy_kwargs`` of a folder that references its encoder, the reference pointing at the artifact on this
     machine (a pinned hub spec is downloaded into the cache, a relative folder is relative to the agent folder),
-    after checking that the artifact's weights are the ones the agent was trained with."""
+    after checking that the artifact's weights are the ones the agent was trained with. A folder from the hub may
+    reference hub specs only."""
     extractor_kwargs = dict(policy_kwargs.get("features_extractor_kwargs") or {})
     reference = extractor_kwargs.get("encoder")
     if not isinstance(reference, EncoderReference):
         raise ValueError(f"{folder / CONFIG_NAME} leaves its encoder to an artifact but names none: export the agent "
                          "again.")
     source = reference.source
+    if from_hub and not source.startswith(HUB_PREFIX):
+        raise ValueError(f"{folder} came from the hub but leaves its encoder to the local path {source!r}: refused "
+                         "(a shared agent references its encoder by a pinned hub spec).")
     if source.startswith(HUB_PREFIX):
         artifact = hub.resolve_encoder_path(source)
     else:
@@ -451,7 +463,7 @@ def load_agent(path: str | os.PathLike[str], env: Any = None, *, device: str = "
     cls = ALGO_CLASSES[config["algo"]]
     policy_kwargs = _from_json(config["policy_kwargs"])
     if encoder_storage == "referenced":
-        policy_kwargs = _local_encoder(policy_kwargs, folder)
+        policy_kwargs = _local_encoder(policy_kwargs, folder, os.fspath(path).startswith(HUB_PREFIX))
     model = cls("RADSACPolicy", env, device=device, seed=extras.get("seed"), _init_setup_model=False,
                 policy_kwargs=policy_kwargs, **kwargs)
     if env is None:
@@ -524,6 +536,9 @@ def to_stock_sac(model: PixelSAC, env: Any = None, *, device: str = "auto") -> S
     :param model: a ``RAD`` or ``DrQ``
     :param env: env to continue training on; None for acting only (then the replay buffer holds one transition)
     """
+    if getattr(model, "acting_only", False) and env is not None:
+        raise ValueError("This agent was loaded from a folder without critics (exported with --actor-only): a stock "
+                         "SAC of it acts (env=None) but does not train; continue from an agent folder with critics.")
     settings = model.settings
     kwargs = dict(model.policy_kwargs)
     extractor = model.policy.critic.features_extractor

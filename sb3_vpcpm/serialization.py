@@ -97,10 +97,11 @@ def box_from_json(record: Any, what: str) -> spaces.Box:
     return spaces.Box(low, high, tuple(shape), dtype)
 
 
-def parse_versioned_json(raw: bytes, source: Path, fmt: str, version: int, fix: str,
+def parse_versioned_json(raw: bytes, source: Path, fmt: str, version: int | tuple[int, ...], fix: str,
                          error: type[ValueError] = ValueError) -> dict[str, Any]:
-    """A JSON object with ``"format": fmt`` and ``"format_version": version`` (the files this package writes),
-    or ``error`` naming ``source``, what is wrong and ``fix`` (what to do)."""
+    """A JSON object with ``"format": fmt`` and ``"format_version": version`` (one of them, given several: the
+    files this package writes), or ``error`` naming ``source``, what is wrong and ``fix`` (what to do)."""
+    versions = (version,) if isinstance(version, int) else tuple(version)
     from sb3_vpcpm.version import __version__
 
     try:
@@ -110,9 +111,10 @@ def parse_versioned_json(raw: bytes, source: Path, fmt: str, version: int, fix: 
     if not isinstance(record, dict) or record.get("format") != fmt:
         found = record.get("format") if isinstance(record, dict) else type(record).__name__
         raise error(f"{source} is not an {fmt} file (format {found!r}); {fix}.")
-    if record.get("format_version") != version:
-        raise error(f"{source} has format_version {record.get('format_version')!r}; this sb3_vpcpm ({__version__}) "
-                    f"reads version {version}; {fix}.")
+    found = record.get("format_version")
+    if isinstance(found, bool) or found not in versions:
+        raise error(f"{source} has format_version {found!r}; this sb3_vpcpm ({__version__}) reads version "
+                    f"{' or '.join(map(str, versions))}; {fix}.")
     return record
 
 

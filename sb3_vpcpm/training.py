@@ -553,14 +553,16 @@ def evaluate_run(path: str | os.PathLike[str], episodes: int = 10, seed: int = 1
     return returns
 
 
-def _portable_references(value: Any, source: str | None) -> Any:
-    """``policy_kwargs`` (JSON) with every encoder reference's local folder replaced by ``source``."""
+def _portable_references(value: Any, source: str | None, *, hub_specs: bool = False) -> Any:
+    """``policy_kwargs`` (JSON) with every encoder reference's local folder (and, with ``hub_specs``, hub spec)
+    replaced by ``source``."""
     if isinstance(value, list):
-        return [_portable_references(v, source) for v in value]
+        return [_portable_references(v, source, hub_specs=hub_specs) for v in value]
     if isinstance(value, dict):
-        if set(value) == {"encoder_reference"} and not str(value["encoder_reference"]["source"]).startswith(HUB_PREFIX):
+        if set(value) == {"encoder_reference"} and (
+                hub_specs or not str(value["encoder_reference"]["source"]).startswith(HUB_PREFIX)):
             return {"encoder_reference": {**value["encoder_reference"], "source": str(source)}}
-        return {k: _portable_references(v, source) for k, v in value.items()}
+        return {k: _portable_references(v, source, hub_specs=hub_specs) for k, v in value.items()}
     return value
 
 
@@ -613,8 +615,8 @@ def export_run(run: str | os.PathLike[str], out: str | os.PathLike[str], *, epis
     :param weights_dtype: ``"float32"``, or ``"float16"`` for half the size: the agent is then evaluated twice on
         the same env seed, as trained and with the float16 weights it ships (``config.json``'s ``evaluation``,
         what a user loads, and ``evaluation_float32``)
-    :param critics: include the critics (to continue training); False writes an agent for acting only, a fifth of
-        the size at the paper's 1024-wide heads
+    :param critics: include the critics (to continue training); False writes an agent for acting only (a third of
+        the size at the paper's 1024-wide heads; a ninth with the encoder referenced too)
     :param encoder_source: leave the frozen encoder out and reference its artifact instead: a pinned
         ``"hub:ORG/NAME@COMMIT"`` or a folder relative to ``out`` (``"../../cartpole-swingup"`` in
         ``models/agents/``), which must hold the weights the agent was trained with (checked here and at load time)
@@ -658,7 +660,9 @@ def export_run(run: str | os.PathLike[str], out: str | os.PathLike[str], *, epis
         # a local folder of the trainer's machine means nothing elsewhere: its label, and the weights' sha256
         "encoder": {"label": meta.get("encoder_label"), "spec": portable, "objective": _encoder_objective(encoder),
                     "weights_sha256": meta.get("encoder_weights_sha256")},
-        "policy_kwargs": _portable_references(agent_config(model)["policy_kwargs"], portable),
+        # a given encoder_source is what loads the encoder, whatever the run named
+        "policy_kwargs": _portable_references(agent_config(model)["policy_kwargs"], portable,
+                                              hub_specs=encoder_source is not None),
         "training": {"seed": meta.get("seed"), "env_steps": int(model.num_timesteps) * int(spec["action_repeat"]),
                      "wall_time_s": meta.get("wall_time_s"), "eval_episodes": meta.get("eval_episodes"),
                      "eval_env_seed": None if meta.get("seed") is None else int(meta["seed"]) + EVAL_SEED_OFFSET,
@@ -689,11 +693,11 @@ def _check_encoder_source(model: Any, source: str, out: Path) -> None:
         raise ValueError(f"encoder_source {source!r} is an absolute path, which means nothing on another machine: "
                          "give the artifact's folder relative to the agent folder, or a pinned hub spec.")
     else:
-        folder = Path(os.path.normpath(out / source))  # out may not exist yet: its ".." are resolved by name
+        folder = Path(os.path.realpath(out / source))  # as a load resolves it (out itself may not exist yet)
         if not folder.is_dir():
             raise FileNotFoundError(f"encoder_source {source!r} is relative to the agent folder {out}, but {folder} "
                                     "is not there: give the encoder artifact's folder relative to it.")
-    found = hub.read_encoder_config(folder)["weights_sha256"]
+    found = hub.load_encoder(folder)[1]["weights_sha256"]  # the weights checked against it, not just the config
     if found != reference.sha256:
         raise ValueError(f"The encoder artifact at {folder} has weights sha256 {found}, but the agent was trained with "
                          f"{reference.sha256}: reference the artifact it was trained with.")

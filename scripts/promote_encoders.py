@@ -276,11 +276,14 @@ def main(argv: list[str] | None = None) -> None:
             incumbents[target] = new
     held = {target: referencing_agents(args.models, target) for _, target, _, better in plan if better}
     if any(held.values()):
-        raise SystemExit("Nothing shipped: " + "; ".join(
+        message = "; ".join(
             f"{', '.join(str(a) for a in agents)} leave their frozen encoder to {target}, which a rebuild would replace"
-            for target, agents in held.items() if agents)
-            + ". Train those agents on the rebuilt encoder first, or export them again without --encoder-source "
-              "(the encoder stored in the agent folder).")
+            for target, agents in held.items() if agents) + (
+            ". Train those agents on the rebuilt encoder first, or export them again without --encoder-source "
+            "(the encoder stored in the agent folder).")
+        if not args.dry_run:
+            raise SystemExit("Nothing shipped: " + message)
+        print("Would stop before shipping: " + message)
     for new, target, row, better in plan:
         if row is None:
             print(f"{new.folder}: already shipped as {target}")

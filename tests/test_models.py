@@ -181,7 +181,7 @@ def test_shipped_model_fits_its_env(folder):
 def test_shipped_models_total_size():
     total = sum(path.stat().st_size for path in MODELS_DIR.rglob("*") if path.is_file())
     assert total < MAX_MODELS_BYTES, (f"{MODELS_DIR} holds {total / 2**20:.1f} MiB; export agents slim "
-                                      "(--actor-only --encoder-source ../../<task>, docs/hub.md)")
+                                      "(--actor-only --encoder-source ../../<encoder folder>, docs/hub.md)")
 
 
 @pytest.mark.parametrize("folder", model_params(MODELS_DIR, explicit=MODELS_ENV_VAR in os.environ))

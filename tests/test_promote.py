@@ -261,7 +261,7 @@ def test_an_encoder_that_a_shipped_agent_references_is_not_replaced(shipped, dat
     agent.mkdir(parents=True)
     reference = {"source": "../../cartpole-swingup", "sha256": sha(shipped / "cartpole-swingup")}
     (agent / CONFIG_NAME).write_text(json.dumps({
-        "format": "sb3_vpcpm-agent", "format_version": 1, "files": {"policy.safetensors": "0" * 64},
+        "format": "sb3_vpcpm-agent", "format_version": 2, "files": {"policy.safetensors": "0" * 64},
         "critics": False, "encoder_weights": "referenced",
         "policy_kwargs": {"features_extractor_kwargs": {"encoder": {"encoder_reference": reference}}}}))
     before = snapshot(shipped)

@@ -45,7 +45,7 @@ def agent_params(root: Path) -> list[Any]:
         return [pytest.param(folder, id=folder.name) for folder in folders]
     reason = (f"no agent in {root} yet: train one (sweeps/agents.yaml), write it with `sb3-vpcpm export RUN "
               f"--out {root}/<task>-<algo>-<encoder>-<mode> --weights-dtype float16 --actor-only "
-              f"--encoder-source ../../<task>` and add its row to "
+              f"--encoder-source ../../<its encoder folder>` and add its row to "
               f"models/README.md (or point {MODELS_ENV_VAR} at a folder holding agents/)")
     return [pytest.param(None, id="no-agents", marks=pytest.mark.skip(reason=reason))]
 

@@ -16,7 +16,7 @@ from huggingface_hub import constants
 
 from sb3_vpcpm import hub as sb3_hub
 from sb3_vpcpm.agent_format import POLICY_NAME
-from sb3_vpcpm.agents import load_agent, save_agent
+from sb3_vpcpm.agents import load_agent, save_agent, to_stock_sac
 from sb3_vpcpm.artifacts import save_encoder, weights_header
 from sb3_vpcpm.cli import main
 from sb3_vpcpm.encoder import PixelEncoder
@@ -31,6 +31,7 @@ except ImportError:  # tests/ imported as a package
     from tests.test_hub import RecordingHfApi, hub  # noqa: F401
     from tests.test_shipped_agents import check_agent_folder
 
+SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
 SPEC = dict(domain="cartpole", task="swingup", image_size=48, frame_stack=3, action_repeat=8, camera_id=0,
             render_profile="fast")
 TINY = dict(algo_overrides={"batch_size": 8, "buffer_size": 300, "learning_starts": 8, "image_size": 48,
@@ -71,6 +72,13 @@ def slim(models):
                                        "--encoder-source", "../../cartpole-swingup"])
     assert result.exit_code == 0, result.output
     return out
+
+
+def _obs():
+    env = make_dmc_env("cartpole", "swingup", image_size=48, render_profile="fast")
+    obs, _ = env.reset(seed=0)
+    env.close()
+    return obs
 
 
 def _actions(model, n=5):
@@ -124,6 +132,19 @@ def test_a_slim_agent_refuses_to_train(models, slim):
     env.close()
     with pytest.raises(ValueError, match="cannot resume training"):
         save_agent(load_agent(models[0] / "agents" / "full"), models[0] / "x", critics=False)
+    # its untrained critics never pass for trained ones: not saved with critics, no stock SAC that trains
+    with pytest.raises(ValueError, match="saved for acting only"):
+        save_agent(agent, models[0] / "x", optimizers=False)
+    env = make_dmc_env("cartpole", "swingup", image_size=48, render_profile="fast")
+    with pytest.raises(ValueError, match="does not train"):
+        to_stock_sac(agent, env)
+    env.close()
+    assert not (models[0] / "x").exists()
+    again = save_agent(agent, models[0] / "agents" / "again", optimizers=False, critics=False)
+    for a, b in zip(_actions(load_agent(again)), _actions(agent)):
+        assert a == pytest.approx(b, abs=1e-6)
+    assert to_stock_sac(agent).predict(_obs(), deterministic=True)[0] == pytest.approx(
+        agent.predict(_obs(), deterministic=True)[0], abs=1e-5)
 
 
 def test_a_referenced_encoder_with_critics_continues_training(models, tmp_path):
@@ -145,6 +166,12 @@ def test_the_referenced_artifact_is_checked(models, slim, tmp_path):
     assert load_agent(agent).acting_only, "the reference is relative: the tree moves as one"
     _encoder(moved / "cartpole-swingup", seed=1)  # other weights in the referenced folder
     with pytest.raises(ValueError, match=r"not the .* the agent was trained with"):
+        load_agent(agent)
+    # the config unchanged, the weights file replaced: the artifact's own check refuses it
+    shutil.rmtree(moved / "cartpole-swingup")
+    shutil.copytree(root / "cartpole-swingup", moved / "cartpole-swingup")
+    shutil.copy(_encoder(tmp_path / "swapped", seed=3) / "encoder.safetensors", moved / "cartpole-swingup")
+    with pytest.raises(ValueError, match="could not be read"):
         load_agent(agent)
     shutil.rmtree(moved / "cartpole-swingup")
     with pytest.raises(FileNotFoundError, match="put that encoder artifact there"):
@@ -172,7 +199,7 @@ def test_only_frozen_artifact_encoders_are_referenced(tmp_path):
 def test_a_policy_file_that_does_not_match_its_config_is_refused(full, tmp_path):
     folder = Path(shutil.copytree(full, tmp_path / "mixed"))
     config = json.loads((folder / "config.json").read_text())
-    config["critics"] = False  # says actor only, holds everything
+    config["critics"], config["format_version"] = False, 2  # says actor only, holds everything
     (folder / "config.json").write_text(json.dumps(config))
     with pytest.raises(ValueError, match=r"does not hold what its config\.json describes"):
         load_agent(folder)
@@ -202,3 +229,47 @@ def test_the_hub_takes_a_slim_agent_with_a_hub_encoder_only(hub, models, full, s
         assert a == pytest.approx(b, abs=1e-6)
     monkeypatch.setattr(constants, "HF_HUB_OFFLINE", True)
     assert load_agent(spec).acting_only, "offline from the warm cache"
+
+
+def test_actor_only_with_the_encoder_stored(models, full, tmp_path):
+    root, run = models
+    out = export_run(run, tmp_path / "actor", episodes=1, gif=False, critics=False)
+    config = json.loads((out / "config.json").read_text())
+    assert config["format_version"] == 2 and config["encoder_weights"] == "stored"
+    assert json.loads((full / "config.json").read_text())["format_version"] == 1, "full folders stay version 1"
+    stored = {k for k in weights_header(out / POLICY_NAME) if k != "__metadata__"}
+    assert any(k.startswith("critic.features_extractor.encoder.") for k in stored), "the actor reads this encoder"
+    assert not any(k.startswith(("critic.qf", "critic_target.")) for k in stored)
+    shutil.rmtree(root / "cartpole-swingup.moved", ignore_errors=True)
+    (root / "cartpole-swingup").rename(root / "cartpole-swingup.moved")  # it needs no artifact
+    try:
+        agent = load_agent(out)
+    finally:
+        (root / "cartpole-swingup.moved").rename(root / "cartpole-swingup")
+    for a, b in zip(_actions(agent), _actions(load_agent(full))):
+        assert a == pytest.approx(b, abs=1e-6)
+    config["format_version"] = 1  # says full, holds the actor only
+    (out / "config.json").write_text(json.dumps(config))
+    with pytest.raises(ValueError, match="format_version 1 does not match what the folder holds"):
+        load_agent(out)
+
+
+def test_the_promotion_sees_what_a_real_export_references(models, slim):
+    import sys
+
+    sys.path.insert(0, str(SCRIPTS))
+    try:
+        import promote_encoders
+    finally:
+        sys.path.remove(str(SCRIPTS))
+    root, _ = models
+    assert slim in promote_encoders.referencing_agents(root, root / "cartpole-swingup")
+    assert promote_encoders.referencing_agents(root, root / "other") == []
+
+
+def test_a_given_encoder_source_replaces_hub_specs_too():
+    from sb3_vpcpm.training import _portable_references
+
+    kwargs = {"encoder": {"encoder_reference": {"source": "hub:org/enc@" + "b" * 40, "sha256": "a" * 64}}}
+    assert _portable_references(kwargs, "../../enc", hub_specs=True) == {
+        "encoder": {"encoder_reference": {"source": "../../enc", "sha256": "a" * 64}}}

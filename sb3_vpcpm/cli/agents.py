@@ -116,11 +116,12 @@ def _weights_dtypes() -> tuple[str, ...]:
               help="How the weights are stored; float16 halves the folder, and the agent is then evaluated both as "
                    "trained and as shipped.")
 @click.option("--actor-only", is_flag=True,
-              help="Leave out the critics: an agent for acting (a fifth of the size at 1024-wide heads) that cannot "
-                   "continue training.")
+              help="Leave out the critics: an agent for acting (a third of the size at 1024-wide heads, a ninth "
+                   "with --encoder-source) that cannot continue training.")
 @click.option("--encoder-source", metavar="SPEC",
               help="Leave out the frozen encoder and reference its artifact: a pinned hub:ORG/NAME@COMMIT, or its "
-                   "folder relative to --out (../../cartpole-swingup in models/agents/). Loading checks its sha256.")
+                   "folder relative to --out (../../cartpole-swingup in models/agents/; ../../<task>-drq for the "
+                   "DrQ-matched encoders). Loading checks its sha256.")
 @user_errors
 def export_command(run, out, episodes, seed, gif, overwrite, device, weights_dtype, actor_only,
                    encoder_source) -> None:
