@@ -22,9 +22,10 @@ Each job is the package's own job (``collect_dataset``, ``pretrain_encoder``, ``
 ``train_agent``) writing to ``ROOT/<run-id>``: ``data/<task>``, ``encoders/<task>-<objective>``,
 ``probes/<task>-<objective>.json``, ``runs/<task>-<algo>-<encoder>-<mode>-s<seed>``. A train job on a
 pretrained encoder waits for it, an encoder for its dataset (Ray object references carry the order). A job
-whose output is complete is skipped, so starting a sweep again runs only what is missing; a job whose worker
-or node dies is retried by Ray and continues from its checkpoint (collection and pretraining resume, training
-resumes from its last checkpoint, its ``eval.csv`` trimmed to it). A job that raises is reported as failed and
+whose output is complete is skipped, so starting a sweep again runs only what is missing (a finished training
+run whose encoder folder now holds other weights is reported as failed instead, see :func:`stale_reason`); a job
+whose worker or node dies is retried by Ray and continues from its checkpoint (collection and pretraining resume,
+training resumes from its last checkpoint, its ``eval.csv`` trimmed to it). A job that raises is reported as failed and
 the others go on.
 
 Why Ray core tasks and not Ray Tune: the sweep is a fixed DAG of long, resumable jobs, not a search. Tasks give
@@ -242,6 +243,30 @@ def is_done(job: Job, root: Path) -> bool:
     return (out / "agent" / "config.json").is_file()
 
 
+def stale_reason(job: Job, root: Path) -> str | None:
+    """Why a finished training run is no longer its job's output (None when it is): the encoder artifact the job
+    names (a ready folder such as ``models/{task}``, or the sweep's own pretraining output) now holds other weights
+    than the run was trained with, as after a rebuilt encoder is shipped in its place. Such a run is neither
+    skipped as done nor trained over: the sweep reports the job as failed, saying what to do."""
+    from sb3_vpcpm.artifacts import read_encoder_config
+    from sb3_vpcpm.training import RUN_FILE
+
+    encoder = job.args.get("encoder") if job.stage == "train" else None
+    if encoder is None or str(encoder).startswith("hub:"):  # no encoder, or a hub spec (pinned by the run itself)
+        return None
+    folder = Path(encoder) if Path(encoder).is_absolute() else root / encoder
+    try:
+        recorded = json.loads((root / job.run_id / RUN_FILE).read_text()).get("encoder_weights_sha256")
+        current = read_encoder_config(folder)["weights_sha256"]
+    except (OSError, ValueError, KeyError):
+        return None  # nothing to compare: the run's own checks decide when it resumes
+    if recorded is None or recorded == current:
+        return None
+    return (f"{job.run_id} was trained with encoder weights {recorded[:12]}..., but {folder} now holds "
+            f"{current[:12]}...: move the finished run away (or start the sweep in another --root) to train it on "
+            "the new encoder")
+
+
 def run_job(job: Job, root: str, threads: int, device: str, *upstream: Any) -> dict[str, Any]:
     """Run (or continue) one job in this process; what a Ray worker executes (``upstream``: the results of the
     jobs it waits for, which Ray hands over once they are done)."""
@@ -318,7 +343,8 @@ def run_sweep(spec: dict[str, Any], root: str | os.PathLike[str] | None = None, 
     stage_of: dict[Any, Job] = {}
     for job in jobs:
         if is_done(job, root):
-            status[job.run_id] = "skipped"
+            reason = stale_reason(job, root)
+            status[job.run_id] = f"failed: {reason}" if reason else "skipped"
             continue
         cpus = float(job.resources.get("num_cpus", 1))
         gpus = float(job.resources.get("num_gpus", 0))

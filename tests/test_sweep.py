@@ -198,3 +198,35 @@ def test_a_spec_without_train_builds_and_probes_encoders_only():
                           "cartpole-swingup": 10000, "ball_in_cup-catch": 10000}
     narrowed = plan(narrow(load_spec(SPECS / "encoders-cpu-4x.yaml"), ["cartpole-swingup"], [0, 1]))
     assert [job.stage for job in narrowed] == ["collect", "pretrain", "probe"]
+
+
+def test_a_run_on_an_encoder_since_replaced_is_reported_not_skipped(local_ray, tmp_path):
+    # a ready encoder (sweeps/agents.yaml's models/{task}) replaced by a rebuild after its agents were trained
+    from sb3_vpcpm.artifacts import save_encoder
+    from sb3_vpcpm.encoder import PixelEncoder
+
+    def encoder(seed):
+        import torch as th
+
+        th.manual_seed(seed)
+        spec = dict(domain="cartpole", task="swingup", image_size=48, frame_stack=3, action_repeat=8, camera_id=0,
+                    render_profile="fast")
+        save_encoder(PixelEncoder((9, 40, 40), features_dim=8, n_filters=4, n_layers=2),
+                     tmp_path / "models" / "cartpole-swingup",
+                     {"pixel_spec": spec, "training": {"augmentation": {"name": "random_crop", "size": 40}}})
+
+    encoder(0)
+    spec = check_spec({
+        "name": "agents", "tasks": ["cartpole-swingup"], "encoders": str(tmp_path / "models" / "{task}"),
+        "train": {"grid": {"algo": ["rad"], "encoder": ["pretrained"], "mode": ["frozen"], "seed": [0]},
+                  "args": TRAIN_ARGS}})
+    root = tmp_path / "root"
+    assert set(run_sweep(spec, root, report=False, on_update=lambda s: None).values()) == {"done"}
+    assert set(run_sweep(spec, root, report=False, on_update=lambda s: None).values()) == {"skipped"}
+    run = root / "runs" / "cartpole-swingup-rad-vpcpm-frozen-s0"
+    before = (run / "run.json").read_bytes()
+    encoder(1)  # other weights in the same folder
+    (status,) = run_sweep(spec, root, report=False, on_update=lambda s: None).values()
+    assert status.startswith("failed: runs/cartpole-swingup-rad-vpcpm-frozen-s0 was trained with encoder weights")
+    assert "move the finished run away" in status
+    assert (run / "run.json").read_bytes() == before, "the finished run is kept as it was"
