@@ -1,23 +1,28 @@
 """Paper-scale encoders within one device call: collect, pretrain, probe and (as time allows) RAD, per task.
 
-Run by ``scripts/paper_scale.sh`` after it installed the bundle. For each task of ``--tasks``: collect the paper's
-transitions with the paper's rendering (``--workers`` processes), pretrain VPCPM at batch 512 for as many
-iterations as transitions, or as many as the remaining time allows (measured: a short first stretch times one
-iteration, then training resumes up to what fits), probe against a random encoder, and, with time left, a short
-RAD fine-tuning run on the new encoder. Everything goes under ``--out``, with ``timings.md`` (a row per step) and
+Run by ``scripts/paper_scale.sh`` after it installed the bundle. Each task of ``--tasks`` gets its share of the
+time left (``--budget-s`` split evenly over the tasks still to do): collect the paper's transitions with the
+paper's rendering (``--workers`` processes), pretrain VPCPM at batch 512 for as many iterations as transitions, or
+as many as the task's share allows (measured: a short first stretch times one iteration, then training resumes up
+to what fits), probe against a random encoder, and, with time left in its share, a short RAD fine-tuning run on the
+new encoder. A device call brings back at most 8 files (16 MiB each, 64 MiB in all): the bulk (datasets, logs,
+checkpoints, run folders) stays in ``--work``, and ``--out`` gets one ``<task>.tar`` per task (the encoder artifact
+in ``models/<task>/``, its probe, the RAD run's results and evaluations) with ``timings.md`` (a row per step) and
 ``timings.json``. ``--scale tiny`` runs the same steps at test sizes (for a CPU).
 """
 
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import os
+import tarfile
 import time
 from pathlib import Path
 
 from sb3_vpcpm.envs import parse_task
-from sb3_vpcpm.fileio import atomic_write_text
+from sb3_vpcpm.fileio import atomic_write_bytes, atomic_write_text
 from sb3_vpcpm.pretraining.collect import collect_dataset, default_transitions
 from sb3_vpcpm.pretraining.probe import probe_encoder
 from sb3_vpcpm.pretraining.trainer import pretrain_encoder
@@ -26,25 +31,53 @@ from sb3_vpcpm.training import train_agent
 #: Per scale: collection, pretraining and RL arguments (paper: the paper's; tiny: seconds on a CPU).
 SCALES = {
     "paper": dict(collect=dict(image_size=100, render_profile="paper"), pretrain=dict(batch_size=512),
-                  train=dict(eval_freq=10_000, eval_episodes=10), first=50, rad_env_steps=20_000, rad_needs_s=240),
+                  train=dict(eval_freq=10_000, eval_episodes=10), first=50, rad_env_steps=20_000, rad_needs_s=240,
+                  reserve_s=90),
     "tiny": dict(collect=dict(image_size=48, render_profile="fast", transitions=1100),
                  pretrain=dict(batch_size=8, image_size=40, n_filters=4, n_layers=2),
                  train=dict(eval_freq=80, eval_episodes=1,
                             algo_overrides=dict(batch_size=8, buffer_size=500, learning_starts=10, image_size=48,
                                                 crop_size=40),
-                            policy_overrides=dict(net_arch=[16])), first=2, rad_env_steps=160, rad_needs_s=5),
+                            policy_overrides=dict(net_arch=[16])), first=2, rad_env_steps=160, rad_needs_s=5,
+                 reserve_s=0),
 }
+#: What a device call brings back: at most 8 files of 16 MiB (one tar per task, and the two timings files).
+MAX_FILES, MAX_FILE_BYTES = 8, 16 << 20
+#: The files of a RAD run that travel back in its task's tar (the run's weights and logs stay in --work).
+RUN_FILES = ("run.json", "eval.csv", "results.md")
+
+
+def pack(task: str, encoder: Path, probe: Path, run: Path, out: Path) -> Path:
+    """``out/<task>.tar``: the encoder artifact (``models/<task>/``), its probe and the RAD run's records,
+    written atomically; refused over what one file back from a device call may be."""
+    buffer = io.BytesIO()
+    with tarfile.open(fileobj=buffer, mode="w") as archive:
+        archive.add(encoder, arcname=f"models/{task}")
+        archive.add(probe, arcname=f"models/{task}.probe.json")
+        for name in RUN_FILES:
+            if (run / name).is_file():
+                archive.add(run / name, arcname=f"runs/{task}/{name}")
+    data = buffer.getvalue()
+    if len(data) > MAX_FILE_BYTES:
+        raise SystemExit(f"{task}.tar would be {len(data) / 2**20:.1f} MiB, more than a device call brings back "
+                         f"({MAX_FILE_BYTES >> 20} MiB a file).")
+    atomic_write_bytes(out / f"{task}.tar", data)
+    return out / f"{task}.tar"
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--tasks", nargs="+", required=True)
-    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--out", type=Path, required=True, help="what comes back: a tar per task and the timings")
+    parser.add_argument("--work", type=Path, required=True, help="the bulk: datasets, logs, run folders")
     parser.add_argument("--budget-s", type=float, default=480, help="wall time for everything (a device call: 9 min)")
     parser.add_argument("--workers", type=int, default=max((os.cpu_count() or 2) - 1, 1))
     parser.add_argument("--device", default="auto")
     parser.add_argument("--scale", choices=sorted(SCALES), default="paper")
     args = parser.parse_args()
+    if len(args.tasks) > MAX_FILES - 2:
+        parser.error(f"at most {MAX_FILES - 2} tasks a call: a device call brings back {MAX_FILES} files, a tar per "
+                     "task and the two timings files; give the others to the next call.")
     scale = SCALES[args.scale]
     start, rows = time.perf_counter(), []
 
@@ -61,9 +94,14 @@ def main() -> None:
         atomic_write_text(args.out / "timings.md", "\n".join(table) + "\n")
 
     args.out.mkdir(parents=True, exist_ok=True)
-    for task in args.tasks:
+    for index, task in enumerate(args.tasks):
+        deadline = time.perf_counter() + left() / (len(args.tasks) - index)  # the task's share of what is left
+
+        def task_left(deadline: float = deadline) -> float:
+            return deadline - time.perf_counter()
+
         domain, name = parse_task(task)
-        data, encoder = args.out / "data" / task, args.out / "models" / task
+        data, encoder = args.work / "data" / task, args.work / "models" / task
         t = time.perf_counter()
         collect_kwargs = {"transitions": default_transitions(domain), **scale["collect"]}
         collect_dataset(domain, name, data, workers=args.workers, progress=False, resume=data.exists(),
@@ -78,7 +116,7 @@ def main() -> None:
         trainer = pretrain_encoder(data, encoder, "vpcpm", log_dir=log_dir, iterations=first, overwrite=True,
                                    device=args.device, progress=False, checkpoint_every=0, **scale["pretrain"])
         per_iteration = trainer.stats["wall_time_s"] / max(first, 1)
-        fit = int(max(left() - 90, 0) / max(per_iteration, 1e-6))  # 90 s kept for the probe and the files
+        fit = int(max(task_left() - scale["reserve_s"], 0) / max(per_iteration, 1e-6))  # reserve: probe, files
         iterations = max(first, min(transitions, first + fit))
         if iterations > first:
             trainer = pretrain_encoder(data, encoder, "vpcpm", log_dir=log_dir, iterations=iterations, resume=True,
@@ -89,16 +127,21 @@ def main() -> None:
 
         t = time.perf_counter()
         result = probe_encoder(encoder, data, device=args.device)
-        atomic_write_text(encoder.with_name(task + ".probe.json"), json.dumps(result.to_dict(), indent=2) + "\n")
+        probe = encoder.with_name(task + ".probe.json")
+        atomic_write_text(probe, json.dumps(result.to_dict(), indent=2) + "\n")
         record(task, "probe", time.perf_counter() - t, r2=round(result.r2_mean, 3),
                random_r2=round(result.random_r2_mean or float("nan"), 3))
 
-        if left() > scale["rad_needs_s"]:  # RAD fine-tuned on the new encoder, when the call has time left
+        run = args.work / "runs" / task
+        if task_left() > scale["rad_needs_s"]:  # RAD fine-tuned on the new encoder, when the share has time left
             t = time.perf_counter()
-            train_agent(task, "rad", str(encoder), "finetune", env_steps=scale["rad_env_steps"],
-                        out=args.out / "runs" / task, overwrite=True, device=args.device, progress_bar=False,
+            train_agent(task, "rad", str(encoder), "finetune", env_steps=scale["rad_env_steps"], out=run,
+                        overwrite=True, device=args.device, progress_bar=False,
                         render_profile=scale["collect"]["render_profile"], **scale["train"])
             record(task, "rad finetune", time.perf_counter() - t, env_steps=scale["rad_env_steps"])
+        t = time.perf_counter()
+        archive = pack(task, encoder, probe, run, args.out)
+        record(task, "pack", time.perf_counter() - t, mib=round(archive.stat().st_size / 2**20, 1))
 
 
 if __name__ == "__main__":

@@ -5,7 +5,8 @@
 
 Each argument is a sweep root (its ``encoders/<task>-<objective>`` artifacts, probed in ``probes/<same>.json``,
 as ``sb3-vpcpm sweep`` writes them) or one encoder artifact with a probe in its ``config.json`` (``sb3-vpcpm probe
---write-card``). Its shipped counterpart is ``models/<domain>-<task>`` (``-drq`` for shift-augmented ones,
+--write-card``) or beside it in ``<artifact>.probe.json`` (a ``scripts/paper_scale.sh`` tar unpacked). Its
+shipped counterpart is ``models/<domain>-<task>`` (``-drq`` for shift-augmented ones,
 :func:`sb3_vpcpm.cards.shipped_name`). The two probes must be comparable: the same dataset (fingerprint; the
 sweep collects the shipped recipe's data again with the same seed), the same held-out episodes and the same
 probe settings. Where they are not (the data a seed gives can differ between CPUs: ball_in_cup-catch's did,
@@ -72,7 +73,7 @@ class Candidate:
 
 def candidates(path: Path) -> list[Candidate]:
     """The encoders a sweep root holds (``encoders/*`` with a ``config.json``; their ``.train`` log folders are
-    not encoders), or the one artifact ``path`` is."""
+    not encoders), or the one artifact ``path`` is (its probe in its config or in ``<path>.probe.json``)."""
     if (path / "encoders").is_dir() and not (path / CONFIG_NAME).is_file():
         folders = sorted(p for p in (path / "encoders").iterdir() if (p / CONFIG_NAME).is_file())
         if not folders:
@@ -80,7 +81,7 @@ def candidates(path: Path) -> list[Candidate]:
         return [candidate(folder, path / "probes" / f"{folder.name}.json") for folder in folders]
     if not (path / CONFIG_NAME).is_file():
         raise SystemExit(f"{path} is neither an encoder artifact (no {CONFIG_NAME}) nor a sweep root (no encoders/).")
-    return [candidate(path, None)]
+    return [candidate(path, path.with_name(path.name + ".probe.json"))]  # beside it, as paper_scale.py writes it
 
 
 def candidate(folder: Path, probe_file: Path | None) -> Candidate:

@@ -273,3 +273,12 @@ def test_an_encoder_that_a_shipped_agent_references_is_not_replaced(shipped, dat
     (agent / CONFIG_NAME).write_text((agent / CONFIG_NAME).read_text().replace('"referenced"', '"stored"'))
     promote_script.main([str(root), "--models", str(shipped)])
     assert sha(shipped / "cartpole-swingup") == sha(root / "encoders" / "cartpole-swingup-vpcpm")
+
+
+def test_an_unpacked_paper_scale_artifact_is_read_with_its_probe_beside_it(shipped, data, tmp_path, promote_script):
+    # scripts/paper_scale.sh's TASK.tar unpacks into models/TASK/ and models/TASK.probe.json
+    folder = tmp_path / "paper" / "models" / "cartpole-swingup"
+    encoder(folder, data, iterations=3, seed=2, r2_mean=0.6, probe_file=folder.with_name("cartpole-swingup.probe.json"))
+    promote_script.main([str(folder), "--models", str(shipped)])
+    assert sha(shipped / "cartpole-swingup") == sha(folder)
+    assert json.loads((shipped / "cartpole-swingup" / CONFIG_NAME).read_text())["probe"]["r2_mean"] == 0.6
