@@ -1,4 +1,7 @@
+import importlib
 import os
+import sys
+from pathlib import Path
 
 import pytest
 import torch as th
@@ -14,6 +17,16 @@ def _one_torch_thread():
     th.set_num_threads(1)
     yield
     th.set_num_threads(previous)
+
+
+def import_script(name):
+    """The module ``scripts/<name>.py`` (the scripts are not a package: imported with scripts/ on the path)."""
+    scripts = str(Path(__file__).resolve().parents[1] / "scripts")
+    sys.path.insert(0, scripts)
+    try:
+        return importlib.import_module(name)
+    finally:
+        sys.path.remove(scripts)
 
 
 def random_dataset(path, *, image_size=48, episodes=2, length=8, seed=0):

@@ -16,6 +16,11 @@ from pathlib import Path
 
 import pytest
 
+try:
+    from conftest import import_script
+except ImportError:  # tests/ imported as a package
+    from tests.conftest import import_script
+
 REPO = Path(__file__).resolve().parents[1]
 SCRIPTS = REPO / "scripts"
 #: The packages of the GPU machines' image (what the bundle need not carry).
@@ -34,11 +39,7 @@ print(len(SUITE_TASKS))
 
 
 def test_the_slim_dm_control_builds_every_suite_task(tmp_path):
-    sys.path.insert(0, str(SCRIPTS))
-    try:
-        import slim_dm_control
-    finally:
-        sys.path.remove(str(SCRIPTS))
+    slim_dm_control = import_script("slim_dm_control")
     wheel = slim_dm_control.slim(slim_dm_control.installed_files(), tmp_path / "wheels")
     assert wheel.stat().st_size < 20 * 2**20
     site = tmp_path / "site"
@@ -159,12 +160,7 @@ def test_the_device_bundle_is_for_python_312_and_fits(tmp_path):
 
 @pytest.fixture(scope="module")
 def device_tree():
-    sys.path.insert(0, str(SCRIPTS))
-    try:
-        import device_tree
-    finally:
-        sys.path.remove(str(SCRIPTS))
-    return device_tree
+    return import_script("device_tree")
 
 
 def test_the_checkout_without_models_travels_with_a_full_bundle(device_tree):

@@ -18,8 +18,10 @@ from sb3_vpcpm.pretraining.probe import probe_encoder, write_probe_to_artifact
 from sb3_vpcpm.pretraining.trainer import pretrain_encoder
 
 try:
+    from conftest import import_script
     from test_models import check_model_folder
 except ImportError:  # rootdir-relative imports
+    from tests.conftest import import_script
     from tests.test_models import check_model_folder
 
 SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
@@ -43,12 +45,7 @@ Not shipped yet: x; `scripts/build_models.sh TASK` builds each.
 
 @pytest.fixture(scope="module")
 def promote_script():
-    sys.path.insert(0, str(SCRIPTS))
-    try:
-        import promote_encoders
-    finally:
-        sys.path.remove(str(SCRIPTS))
-    return promote_encoders
+    return import_script("promote_encoders")
 
 
 @pytest.fixture(scope="module")

@@ -25,13 +25,14 @@ from sb3_vpcpm.hub import push_agent, push_encoder
 from sb3_vpcpm.training import export_run, train_agent
 
 try:
-    from test_hub import RecordingHfApi, hub
+    from conftest import import_script
+    from test_hub import RecordingHfApi, hub  # hub: the loopback fake hub fixture
     from test_shipped_agents import check_agent_folder
 except ImportError:  # tests/ imported as a package
+    from tests.conftest import import_script
     from tests.test_hub import RecordingHfApi, hub  # noqa: F401
     from tests.test_shipped_agents import check_agent_folder
 
-SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
 SPEC = dict(domain="cartpole", task="swingup", image_size=48, frame_stack=3, action_repeat=8, camera_id=0,
             render_profile="fast")
 TINY = dict(algo_overrides={"batch_size": 8, "buffer_size": 300, "learning_starts": 8, "image_size": 48,
@@ -255,13 +256,7 @@ def test_actor_only_with_the_encoder_stored(models, full, tmp_path):
 
 
 def test_the_promotion_sees_what_a_real_export_references(models, slim):
-    import sys
-
-    sys.path.insert(0, str(SCRIPTS))
-    try:
-        import promote_encoders
-    finally:
-        sys.path.remove(str(SCRIPTS))
+    promote_encoders = import_script("promote_encoders")
     root, _ = models
     assert slim in promote_encoders.referencing_agents(root, root / "cartpole-swingup")
     assert promote_encoders.referencing_agents(root, root / "other") == []
