@@ -107,11 +107,33 @@ def check_card(folder: Path, config: dict[str, Any]) -> None:
             f"{reference['mean']:.1f} as trained, more than the noise ({noise:.1f})")
 
 
+#: Episodes of the recorded evaluation that the checks play again (its first ones: the same env seed).
+REPLAYED_EPISODES = 3
+
+
+def check_replays(config: dict[str, Any], model: Any) -> None:
+    """The shipped weights give the returns the config records: the first episodes of its evaluation protocol
+    (deterministic, one env seeded with its seed) played again, their mean within noise of the recorded one (the
+    same machine gives the same returns; another CPU or encoder precision may drift within the noise)."""
+    from sb3_vpcpm.training import evaluate_agent
+
+    evaluation = config["evaluation"]
+    n = min(REPLAYED_EPISODES, evaluation["episodes"])
+    replayed, _ = evaluate_agent(model, config["pixel_spec"], n, evaluation["env_seed"])
+    recorded = evaluation["returns"][:n]
+    noise = 3 * math.sqrt(2 / n) * evaluation["std"] + 0.05 * abs(float(np.mean(recorded))) + 1.0
+    assert abs(float(np.mean(replayed)) - float(np.mean(recorded))) <= noise, (
+        f"the weights return {[round(r, 1) for r in replayed]} on the first {n} episodes of the recorded "
+        f"evaluation, which recorded {[round(r, 1) for r in recorded]}: more than the noise ({noise:.1f})")
+
+
 def check_agent_folder(folder: Path) -> dict[str, Any]:
     """All the checks (run under the ``no_unpickling`` fixture: loading fails the test if it unpickles)."""
     config = check_files(folder)
-    check_acts(folder, config, load_agent(folder, device="cpu"))
+    model = load_agent(folder, device="cpu")
+    check_acts(folder, config, model)
     check_card(folder, config)
+    check_replays(config, model)
     return config
 
 
@@ -172,6 +194,19 @@ def _far(config: dict[str, Any]) -> float:  # well beyond three standard errors 
     return 10 * (config["evaluation"]["std"] + config["evaluation_float32"]["std"]) + 50.0
 
 
+def _other_returns(folder: Path) -> None:
+    """Both evaluations moved far, the card rendered again: only playing the episodes again finds it out."""
+    from sb3_vpcpm.cards import agent_card_text
+
+    config = json.loads((folder / CONFIG_NAME).read_text())
+    far = _far(config)
+    for key in ("evaluation", "evaluation_float32"):
+        config[key] = {**config[key], "mean": config[key]["mean"] + far,
+                       "returns": [r + far for r in config[key]["returns"]]}
+    (folder / CONFIG_NAME).write_text(json.dumps(config))
+    (folder / MODEL_CARD_NAME).write_text(agent_card_text(config, str(folder)))
+
+
 BROKEN = {
     "damaged weights": (lambda f: (f / POLICY_NAME).write_bytes((f / POLICY_NAME).read_bytes()[:-4] + b"\0" * 4),
                         "damaged"),
@@ -182,6 +217,7 @@ BROKEN = {
         **c["evaluation"], "mean": c["evaluation"]["mean"] + _far(c),
         "returns": [r + _far(c) for r in c["evaluation"]["returns"]]}), "more than the noise"),
     "float16 without the float32 evaluation": (_edit("evaluation_float32", None), "without the float32 evaluation"),
+    "returns not the weights'": (_other_returns, "on the first 2 episodes of the recorded evaluation"),
 }
 
 
