@@ -139,6 +139,18 @@ def check_agent_folder(folder: Path) -> dict[str, Any]:
 
 # --------------------------------------------------------------------------------------- shipped agents
 @pytest.mark.parametrize("folder", agent_params(AGENTS_DIR))
+def test_shipped_agent_card_is_its_config_rendered(folder):
+    # the card is the one file config.json does not hash: it must be exactly what the config renders
+    from sb3_vpcpm.cards import agent_card_text
+
+    config = json.loads((folder / CONFIG_NAME).read_text())
+    expected = agent_card_text(config, f"models/{AGENTS_SUBDIR}/{folder.name}")
+    assert (folder / MODEL_CARD_NAME).read_text() == expected, (
+        f"{folder / MODEL_CARD_NAME} is not its config rendered: write it with sb3_vpcpm.cards.agent_card_text("
+        f"config, 'models/{AGENTS_SUBDIR}/{folder.name}'), or export the agent again")
+
+
+@pytest.mark.parametrize("folder", agent_params(AGENTS_DIR))
 def test_shipped_agent(folder, no_unpickling):
     config = check_agent_folder(folder)
     assert agent_weights_dtype(config) == "float16", (
