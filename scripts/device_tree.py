@@ -9,9 +9,11 @@ the shipped encoders and agents), so a call is refused until ``models/``, which 
     # ... the device calls (scripts/paper_scale.sh; docs/gpu.md) ...
     python scripts/device_tree.py restore                      # track it again: the index as it was
 
-``hide`` changes the index only (``git rm -r --cached``: the files stay on disk) and ignores the paths in
-``.git/info/exclude``; it refuses while anything else is staged, so that nothing can be committed with it.
-``restore`` undoes both. Nothing is committed either way.
+``hide`` changes the index only (``git rm -r --cached``: the files stay on disk), ignores the paths in
+``.git/info/exclude`` and, where there is no pre-commit hook, installs one that refuses every commit until
+``restore``; it refuses while anything else is staged or something is hidden already. ``restore`` undoes all three
+(and says how to recover where a commit was made in between anyway). Nothing is committed either way. Run them in
+the session's own checkout: that is what a device call sends.
 """
 
 from __future__ import annotations
@@ -44,14 +46,21 @@ def travelling(root: Path, carry: Iterable[str] = (), without: Iterable[str] = (
             sizes[name] = path.stat().st_size
     for extra in carry:
         base = root / extra
+        if not base.exists():
+            raise SystemExit(f"--carry {extra}: {base} does not exist.")
         for path in [base] if base.is_file() else sorted(base.rglob("*")):
             if path.is_file():
                 sizes[str(path.relative_to(root))] = path.stat().st_size
     return sizes
 
 
+def _git_path(root: Path, name: str) -> Path:
+    """A file of the repository's git directory (shared by its worktrees), e.g. ``info/exclude``."""
+    return (root / git(root, "rev-parse", "--git-path", name).strip()).resolve()
+
+
 def _exclude_lines(root: Path) -> list[str]:
-    exclude = root / ".git" / "info" / "exclude"
+    exclude = _git_path(root, "info/exclude")
     return exclude.read_text().splitlines() if exclude.is_file() else []
 
 
@@ -61,30 +70,61 @@ def hidden(root: Path) -> list[str]:
     return [lines[i + 1].strip("/") for i, line in enumerate(lines[:-1]) if line == MARK]
 
 
+#: A pre-commit hook ``hide`` installs (where there is none) so that nothing is committed while paths are hidden.
+HOOK = f"""#!/bin/sh
+{MARK}
+echo "Paths are hidden for a device call (scripts/device_tree.py): run 'python scripts/device_tree.py restore' \\
+before committing, or the commit deletes them." >&2
+exit 1
+"""
+
+
 def hide(root: Path, paths: list[str]) -> None:
+    """Untrack ``paths`` in the index and ignore them locally; every check first, so that a refusal changes
+    nothing."""
+    paths = [Path(p).as_posix().strip("/").removeprefix("./") for p in paths]
+    if hidden(root):
+        raise SystemExit(f"Already hidden: {', '.join(hidden(root))}. Run `python scripts/device_tree.py restore` "
+                         "first.")
     staged = git(root, "diff", "--cached", "--name-only").split()
     if staged:
-        raise SystemExit(f"Staged changes ({', '.join(staged[:3])}...): commit or unstage them first, so that nothing "
-                         "is committed together with the hidden paths.")
-    exclude = root / ".git" / "info" / "exclude"
+        raise SystemExit(f"Staged changes ({', '.join(staged[:3])}...): unstage them (git restore --staged) or "
+                         "commit them first, so that nothing is committed together with the hidden paths.")
+    for path in paths:
+        if not git(root, "ls-files", "--", path).strip():
+            raise SystemExit(f"{path} holds no tracked file: nothing to hide.")
+    hook = _git_path(root, "hooks/pre-commit")
+    if not hook.exists():
+        hook.parent.mkdir(parents=True, exist_ok=True)
+        hook.write_text(HOOK)
+        hook.chmod(0o755)
+    exclude = _git_path(root, "info/exclude")
     exclude.parent.mkdir(parents=True, exist_ok=True)
     lines = _exclude_lines(root)
     for path in paths:
+        lines += [MARK, f"/{path}/"]
+        exclude.write_text("\n".join(lines) + "\n")  # marked before the index changes: restore finds it
         git(root, "rm", "-r", "-q", "--cached", "--", path)
-        lines += [MARK, f"/{path.strip('/')}/"]
-    exclude.write_text("\n".join(lines) + "\n")
 
 
 def restore(root: Path) -> list[str]:
+    """Track the hidden paths again (the index as HEAD has them) and drop the marks and the hook; says so where a
+    commit made in between deleted them."""
     paths = hidden(root)
+    for path in paths:
+        if not git(root, "ls-tree", "-r", "--name-only", "HEAD", "--", path).strip():
+            raise SystemExit(f"HEAD holds no {path}: a commit made while it was hidden deleted it. Bring it back "
+                             f"with `git checkout HEAD~1 -- {path}` (the commit before), then run restore again.")
     if paths:
         git(root, "reset", "-q", "--", *paths)
-    exclude = root / ".git" / "info" / "exclude"
     lines = _exclude_lines(root)
     marks = {i for i, line in enumerate(lines) if line == MARK}
     if marks:
         kept = [line for i, line in enumerate(lines) if i not in marks and i - 1 not in marks]
-        exclude.write_text("\n".join(kept) + ("\n" if kept else ""))
+        _git_path(root, "info/exclude").write_text("\n".join(kept) + ("\n" if kept else ""))
+    hook = _git_path(root, "hooks/pre-commit")
+    if hook.is_file() and MARK in hook.read_text():
+        hook.unlink()
     return paths
 
 

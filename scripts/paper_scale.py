@@ -17,6 +17,7 @@ import argparse
 import io
 import json
 import os
+import shutil
 import tarfile
 import time
 from pathlib import Path
@@ -32,17 +33,17 @@ from sb3_vpcpm.training import train_agent
 SCALES = {
     "paper": dict(collect=dict(image_size=100, render_profile="paper"), pretrain=dict(batch_size=512),
                   train=dict(eval_freq=10_000, eval_episodes=10), first=50, rad_env_steps=20_000, rad_needs_s=240,
-                  reserve_s=90),
+                  reserve_s=90, min_task_s=150),
     "tiny": dict(collect=dict(image_size=48, render_profile="fast", transitions=1100),
                  pretrain=dict(batch_size=8, image_size=40, n_filters=4, n_layers=2),
                  train=dict(eval_freq=80, eval_episodes=1,
                             algo_overrides=dict(batch_size=8, buffer_size=500, learning_starts=10, image_size=48,
                                                 crop_size=40),
                             policy_overrides=dict(net_arch=[16])), first=2, rad_env_steps=160, rad_needs_s=5,
-                 reserve_s=0),
+                 reserve_s=0, min_task_s=0),
 }
 #: What a device call brings back: at most 8 files of 16 MiB (one tar per task, and the two timings files).
-MAX_FILES, MAX_FILE_BYTES = 8, 16 << 20
+MAX_FILES, MAX_FILE_BYTES, MAX_BACK_BYTES = 8, 16 << 20, 64 << 20
 #: The files of a RAD run that travel back in its task's tar (the run's weights and logs stay in --work).
 RUN_FILES = ("run.json", "eval.csv", "results.md")
 
@@ -58,11 +59,29 @@ def pack(task: str, encoder: Path, probe: Path, run: Path, out: Path) -> Path:
             if (run / name).is_file():
                 archive.add(run / name, arcname=f"runs/{task}/{name}")
     data = buffer.getvalue()
-    if len(data) > MAX_FILE_BYTES:
-        raise SystemExit(f"{task}.tar would be {len(data) / 2**20:.1f} MiB, more than a device call brings back "
-                         f"({MAX_FILE_BYTES >> 20} MiB a file).")
+    others = sum(p.stat().st_size for p in out.glob("*.tar") if p.name != f"{task}.tar")
+    if len(data) > MAX_FILE_BYTES or others + len(data) > MAX_BACK_BYTES - (1 << 20):  # 1 MiB for the timings
+        raise ValueError(f"{task}.tar would be {len(data) / 2**20:.1f} MiB (with the other tars "
+                         f"{(others + len(data)) / 2**20:.1f}), more than a device call brings back "
+                         f"({MAX_FILE_BYTES >> 20} MiB a file, {MAX_BACK_BYTES >> 20} MiB in all).")
     atomic_write_bytes(out / f"{task}.tar", data)
     return out / f"{task}.tar"
+
+
+def preflight(task: str, device: str, scale: str) -> str:
+    """Fail in seconds, not minutes into the call: the env renders (EGL), the package imports, and at the paper's
+    scale the GPU is there (``--device auto`` falling back to the CPU would spend the call for nothing)."""
+    import torch as th
+    from dm_control import suite
+
+    domain, name = parse_task(task)
+    env = suite.load(domain, name)
+    env.reset()
+    env.physics.render(16, 16)
+    resolved = ("cuda" if th.cuda.is_available() else "cpu") if device == "auto" else device
+    if scale == "paper" and resolved == "cpu":
+        raise SystemExit("No GPU: the paper's scale needs one (pass --device cpu to run it on a CPU anyway).")
+    return resolved
 
 
 def main() -> None:
@@ -94,51 +113,74 @@ def main() -> None:
         atomic_write_text(args.out / "timings.md", "\n".join(table) + "\n")
 
     args.out.mkdir(parents=True, exist_ok=True)
+    t = time.perf_counter()
+    device = preflight(args.tasks[0], args.device, args.scale)
+    record("all", "preflight", time.perf_counter() - t, device=device)
     for index, task in enumerate(args.tasks):
-        deadline = time.perf_counter() + left() / (len(args.tasks) - index)  # the task's share of what is left
+        share = left() / (len(args.tasks) - index)  # the task's share of what is left
+        if share < scale["min_task_s"]:
+            record(task, "skipped", 0.0, reason=f"{share:.0f} s left for it, under {scale['min_task_s']} s")
+            continue
+        try:
+            run_task(task, share, device, args, scale, record)
+        except Exception as exc:  # the next task still gets its share, and the timings say why
+            record(task, "failed", 0.0, error=f"{type(exc).__name__}: {str(exc)[:300]}")
 
-        def task_left(deadline: float = deadline) -> float:
-            return deadline - time.perf_counter()
 
-        domain, name = parse_task(task)
-        data, encoder = args.work / "data" / task, args.work / "models" / task
+def run_task(task: str, share: float, device: str, args: argparse.Namespace, scale: dict, record) -> None:
+    """One task within ``share`` seconds: collect, pretrain to what fits, probe, pack (then RAD, packed again,
+    where the share plans for it from the start)."""
+    deadline = time.perf_counter() + share
+
+    def task_left() -> float:
+        return deadline - time.perf_counter()
+
+    domain, name = parse_task(task)
+    data, encoder = args.work / "data" / task, args.work / "models" / task
+    run = args.work / "runs" / task
+    shutil.rmtree(run, ignore_errors=True)  # a warm machine's earlier call must not be packed as this one's
+    with_rad = share > 2 * scale["rad_needs_s"]  # RAD's time is kept out of the pretraining from the start
+    t = time.perf_counter()
+    collect_kwargs = {"transitions": default_transitions(domain), **scale["collect"]}
+    collect_dataset(domain, name, data, workers=args.workers, progress=False, resume=data.exists(), **collect_kwargs)
+    transitions = collect_kwargs["transitions"]
+    record(task, "collect", time.perf_counter() - t, transitions=transitions, workers=args.workers)
+
+    # A first stretch times an iteration (its last window: cuDNN autotuning and start-up are in the first ones);
+    # training then resumes up to what fits (at most the paper's count).
+    t = time.perf_counter()
+    log_dir = encoder.with_name(task + ".train")
+    first = min(scale["first"], transitions)
+    trainer = pretrain_encoder(data, encoder, "vpcpm", log_dir=log_dir, iterations=first, overwrite=True,
+                               device=device, progress=False, checkpoint_every=0, **scale["pretrain"])
+    window_ms = trainer.last_metrics.get("time/ms_per_iteration")
+    per_iteration = window_ms / 1000 if window_ms else trainer.stats["wall_time_s"] / max(first, 1)
+    reserve = scale["reserve_s"] + (scale["rad_needs_s"] if with_rad else 0)
+    fit = int(max(task_left() - reserve, 0) / max(per_iteration, 1e-6))
+    iterations = max(first, min(transitions, first + fit))
+    if iterations > first:
+        trainer = pretrain_encoder(data, encoder, "vpcpm", log_dir=log_dir, iterations=iterations, resume=True,
+                                   overwrite=True, device=device, progress=False, checkpoint_every=0,
+                                   **scale["pretrain"])
+    record(task, "pretrain", time.perf_counter() - t, iterations=trainer.iteration, of=transitions,
+           ms_per_iteration=round(1000 * per_iteration, 1), device=str(trainer.device))
+
+    t = time.perf_counter()
+    result = probe_encoder(encoder, data, device=device)
+    probe = encoder.with_name(task + ".probe.json")
+    atomic_write_text(probe, json.dumps(result.to_dict(), indent=2) + "\n")
+    record(task, "probe", time.perf_counter() - t, r2=round(result.r2_mean, 3),
+           random_r2=round(result.random_r2_mean or float("nan"), 3))
+    t = time.perf_counter()
+    archive = pack(task, encoder, probe, run, args.out)  # the encoder comes back even if RAD is cut short
+    record(task, "pack", time.perf_counter() - t, mib=round(archive.stat().st_size / 2**20, 1))
+
+    if with_rad:  # RAD fine-tuned on the new encoder, in the time kept for it
         t = time.perf_counter()
-        collect_kwargs = {"transitions": default_transitions(domain), **scale["collect"]}
-        collect_dataset(domain, name, data, workers=args.workers, progress=False, resume=data.exists(),
-                        **collect_kwargs)
-        transitions = collect_kwargs["transitions"]
-        record(task, "collect", time.perf_counter() - t, transitions=transitions, workers=args.workers)
-
-        # A first stretch times an iteration; training then resumes up to what fits (at most the paper's count).
-        t = time.perf_counter()
-        log_dir = encoder.with_name(task + ".train")
-        first = min(scale["first"], transitions)
-        trainer = pretrain_encoder(data, encoder, "vpcpm", log_dir=log_dir, iterations=first, overwrite=True,
-                                   device=args.device, progress=False, checkpoint_every=0, **scale["pretrain"])
-        per_iteration = trainer.stats["wall_time_s"] / max(first, 1)
-        fit = int(max(task_left() - scale["reserve_s"], 0) / max(per_iteration, 1e-6))  # reserve: probe, files
-        iterations = max(first, min(transitions, first + fit))
-        if iterations > first:
-            trainer = pretrain_encoder(data, encoder, "vpcpm", log_dir=log_dir, iterations=iterations, resume=True,
-                                       overwrite=True, device=args.device, progress=False, checkpoint_every=0,
-                                       **scale["pretrain"])
-        record(task, "pretrain", time.perf_counter() - t, iterations=trainer.iteration, of=transitions,
-               ms_per_iteration=round(1000 * per_iteration, 1), device=str(trainer.device))
-
-        t = time.perf_counter()
-        result = probe_encoder(encoder, data, device=args.device)
-        probe = encoder.with_name(task + ".probe.json")
-        atomic_write_text(probe, json.dumps(result.to_dict(), indent=2) + "\n")
-        record(task, "probe", time.perf_counter() - t, r2=round(result.r2_mean, 3),
-               random_r2=round(result.random_r2_mean or float("nan"), 3))
-
-        run = args.work / "runs" / task
-        if task_left() > scale["rad_needs_s"]:  # RAD fine-tuned on the new encoder, when the share has time left
-            t = time.perf_counter()
-            train_agent(task, "rad", str(encoder), "finetune", env_steps=scale["rad_env_steps"], out=run,
-                        overwrite=True, device=args.device, progress_bar=False,
-                        render_profile=scale["collect"]["render_profile"], **scale["train"])
-            record(task, "rad finetune", time.perf_counter() - t, env_steps=scale["rad_env_steps"])
+        train_agent(task, "rad", str(encoder), "finetune", env_steps=scale["rad_env_steps"], out=run,
+                    overwrite=True, device=device, progress_bar=False,
+                    render_profile=scale["collect"]["render_profile"], **scale["train"])
+        record(task, "rad finetune", time.perf_counter() - t, env_steps=scale["rad_env_steps"])
         t = time.perf_counter()
         archive = pack(task, encoder, probe, run, args.out)
         record(task, "pack", time.perf_counter() - t, mib=round(archive.stat().st_size / 2**20, 1))

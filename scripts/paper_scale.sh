@@ -5,7 +5,7 @@
 # runs RAD fine-tuned if time is left. OUT gets what a device call brings back (a TASK.tar per task: the encoder
 # artifact, its probe, the RAD run's records; timings.md and .json); the bulk stays in WORK.
 #
-#   TASKS="cartpole-swingup reacher-easy" BUNDLE=.whl OUT=$OUT scripts/paper_scale.sh     # one device call
+#   GL_DEBS=.gl TASKS="cartpole-swingup reacher-easy" BUNDLE=.whl OUT=$OUT DEVICE=cuda scripts/paper_scale.sh
 #   SCALE=tiny DEVICE=cpu ... scripts/paper_scale.sh                                     # the same steps on a CPU
 set -euo pipefail
 bundle=${BUNDLE:-.whl}
@@ -14,6 +14,10 @@ work=${WORK:-/tmp/paper_scale}
 site=${SITE:-/tmp/site}
 py=${PYTHON:-python3}
 export MUJOCO_GL=${MUJOCO_GL:-egl} PYTHONUNBUFFERED=1
+if [ -n "${GL_DEBS:-}" ]; then  # the GL loaders the image lacks (the device README's .gl debs), unpacked into /
+  for f in "$GL_DEBS"/*.deb; do dpkg -x "$f" /; done
+  ldconfig
+fi
 "$py" -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$site" "$bundle"/*.whl
 export PYTHONPATH="$site${PYTHONPATH:+:$PYTHONPATH}"
 here=$(cd "$(dirname "$0")" && pwd)

@@ -120,8 +120,8 @@ def test_paper_scale_runs_end_to_end_from_the_bundle(bundle, tmp_path):
                             timeout=900, cwd=tmp_path)
     assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-3000:]
     rows = json.loads((out / "timings.json").read_text())
-    assert [r["step"] for r in rows] == ["collect", "pretrain", "probe", "rad finetune", "pack"]
-    assert rows[1]["iterations"] > 2, "the measured iteration time sized a longer pretraining"
+    assert [r["step"] for r in rows] == ["preflight", "collect", "pretrain", "probe", "pack", "rad finetune", "pack"]
+    assert rows[2]["iterations"] > 2, "the measured iteration time sized a longer pretraining"
     # what comes back from a device call: at most 8 files, none over 16 MiB, no deeper than 2 folders
     back = [p for p in out.rglob("*") if p.is_file()]
     assert sorted(p.name for p in back) == ["cartpole-swingup.tar", "timings.json", "timings.md"]
@@ -134,7 +134,7 @@ def test_paper_scale_runs_end_to_end_from_the_bundle(bundle, tmp_path):
     from sb3_vpcpm.artifacts import load_encoder
 
     _, config = load_encoder(tmp_path / "back" / "models" / "cartpole-swingup")  # whole, its sha256 checked
-    assert config["iterations"] == rows[1]["iterations"]
+    assert config["iterations"] == rows[2]["iterations"]
     assert (work / "runs" / "cartpole-swingup" / "agent" / "config.json").is_file(), "the bulk stays in WORK"
     loaded = subprocess.run([str(python), "-c", "import dm_control, sb3_vpcpm; print(dm_control.__file__); "
                              "print(sb3_vpcpm.__file__)"], env={**env, "PYTHONPATH": f"{tmp_path / 'site'}:{base}"},
@@ -194,11 +194,24 @@ def test_hide_and_restore_models_for_a_device_call(device_tree, tmp_path):
     with pytest.raises(SystemExit, match="Staged changes"):
         device_tree.hide(tmp_path, ["models"])
     git("reset", "-q")
-    device_tree.hide(tmp_path, ["models"])
+    with pytest.raises(SystemExit, match="holds no tracked file"):
+        device_tree.hide(tmp_path, ["models", "nosuch"])
+    assert git("status", "--porcelain") == " M code.py\n" and device_tree.hidden(tmp_path) == [], "nothing changed"
+    device_tree.hide(tmp_path, ["./models"])
     assert set(device_tree.travelling(tmp_path)) == {"code.py"}, "tracked no more, and not untracked-not-ignored"
     assert (tmp_path / "models" / "enc" / "encoder.safetensors").stat().st_size == 1 << 20, "the files stay"
     assert device_tree.hidden(tmp_path) == ["models"]
+    with pytest.raises(SystemExit, match="Already hidden"):
+        device_tree.hide(tmp_path, ["models"])
+    committing = subprocess.run(["git", "-C", str(tmp_path), "commit", "-q", "-am", "oops"], capture_output=True,
+                                text=True)
+    assert committing.returncode != 0 and "device_tree.py restore" in committing.stderr, "the hook refuses"
     assert device_tree.restore(tmp_path) == ["models"]
     assert git("status", "--porcelain") == " M code.py\n", "the index as it was; the edit untouched"
-    assert git_exclude.read_text() == "/.whl/\n"
+    assert git_exclude.read_text() == "/.whl/\n" and not (tmp_path / ".git" / "hooks" / "pre-commit").exists()
     assert device_tree.restore(tmp_path) == []
+    # a commit made anyway (past the hook) deleted models/: restore says how to bring it back
+    device_tree.hide(tmp_path, ["models"])
+    git("commit", "-q", "--no-verify", "-m", "deleted")
+    with pytest.raises(SystemExit, match=r"git checkout HEAD~1 -- models"):
+        device_tree.restore(tmp_path)
