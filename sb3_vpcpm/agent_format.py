@@ -8,6 +8,7 @@ card, which is a rendering of ``config.json`` and can always be rebuilt.
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import stat
@@ -15,14 +16,16 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from sb3_vpcpm.artifacts import HUB_PREFIX
 from sb3_vpcpm.serialization import parse_versioned_json, sha256_file, weights_torch_dtype
 
 AGENT_FORMAT = "sb3_vpcpm-agent"
-#: Version 1: every folder; version 2: folders that leave out the critics or the encoder (``critics``,
-#: ``encoder_weights``), so that an sb3_vpcpm older than them says to upgrade. Full folders are still written as
-#: version 1, which every release reads.
-FORMAT_VERSION = 2
-FORMAT_VERSIONS = (1, 2)
+#: Version 1: a full folder (critics and encoder stored), which every release reads; version 2: a slim folder,
+#: leaving out the critics or the encoder (``critics``, ``encoder_weights``), so that an sb3_vpcpm older than it
+#: says to upgrade instead of misreading it.
+FULL_FORMAT_VERSION = 1
+SLIM_FORMAT_VERSION = 2
+FORMAT_VERSIONS = (FULL_FORMAT_VERSION, SLIM_FORMAT_VERSION)
 CONFIG_NAME = "config.json"
 POLICY_NAME = "policy.safetensors"
 OPTIMIZERS_NAME = "optimizers.safetensors"
@@ -50,13 +53,13 @@ def parse_agent_config(raw: bytes, source: str | os.PathLike[str]) -> dict[str, 
     :param source: where they come from (for the messages)
     """
     config = parse_versioned_json(raw, Path(source), AGENT_FORMAT, FORMAT_VERSIONS,
-                                  "save the agent again with save_agent")
+                                  "save the agent again with save_agent", newer="upgrade sb3_vpcpm to load it")
     files = config.get("files")
     if not isinstance(files, dict) or POLICY_NAME not in files:
         raise ValueError(f"{source} lists no {POLICY_NAME} with its sha256.")
     for name, digest in files.items():
-        if not isinstance(name, str) or "/" in name or "\\" in name or name.startswith(".") or \
-                name in (CONFIG_NAME, MODEL_CARD_NAME) or not isinstance(digest, str) or not _SHA_RE.fullmatch(digest):
+        if not isinstance(name, str) or not is_plain_file_name(name) or name in (CONFIG_NAME, MODEL_CARD_NAME) or \
+                not isinstance(digest, str) or not _SHA_RE.fullmatch(digest):
             raise ValueError(f"{source}: files must map plain file names (not {CONFIG_NAME} or {MODEL_CARD_NAME}) to "
                              f"sha256 hex digests, got {name!r}: {digest!r}.")
     weights_torch_dtype(agent_weights_dtype(config), str(source))
@@ -71,8 +74,44 @@ def parse_agent_config(raw: bytes, source: str | os.PathLike[str]) -> dict[str, 
 
 
 def format_version(critics: bool, encoder_weights: str) -> int:
-    """The ``format_version`` of a folder with these contents: 1 for a full one, 2 for a slim one."""
-    return 1 if critics and encoder_weights == "stored" else 2
+    """The ``format_version`` of a folder with these contents (see :data:`FORMAT_VERSIONS`)."""
+    return FULL_FORMAT_VERSION if critics and encoder_weights == "stored" else SLIM_FORMAT_VERSION
+
+
+def is_plain_file_name(name: str) -> bool:
+    """Whether ``name`` may name a file of an agent folder: a plain, visible file name (no folder, no
+    separator of any platform): the one rule for writing a folder and for reading one."""
+    return bool(name) and "/" not in name and "\\" not in name and not name.startswith(".")
+
+
+def is_hub_snapshot(folder: Path) -> bool:
+    """Whether ``folder`` is a snapshot of the Hugging Face cache (``models--ORG--NAME/snapshots/COMMIT``): a
+    folder someone else wrote, whatever path names it."""
+    return folder.parent.name == "snapshots" and folder.parent.parent.name.startswith("models--")
+
+
+def is_agent_folder(folder: Path) -> bool:
+    """Whether ``folder`` holds an agent folder's ``config.json`` (its format, not yet its contents, checked):
+    what :func:`sb3_vpcpm.agents.save_agent` may replace."""
+    try:
+        record = json.loads((folder / CONFIG_NAME).read_bytes())
+    except (OSError, ValueError, RecursionError):
+        return False
+    return isinstance(record, dict) and record.get("format") == AGENT_FORMAT
+
+
+def referencing_agents(agents: Path, target: Path) -> list[Path]:
+    """The agent folders in ``agents`` (e.g. ``models/agents``) that leave their frozen encoder to the local
+    artifact ``target`` (exported with a relative ``--encoder-source``): replacing or removing ``target`` would leave
+    them without the encoder they were trained with."""
+    found = []
+    for folder in sorted(p for p in agents.glob("*/") if (p / CONFIG_NAME).is_file()):
+        config = parse_agent_config(agent_file(folder, CONFIG_NAME).read_bytes(), folder / CONFIG_NAME)
+        source = str(agent_encoder_reference(config).get("source"))
+        if agent_encoder_weights(config) == "referenced" and not source.startswith(HUB_PREFIX) and \
+                (folder / source).resolve() == target.resolve():
+            found.append(folder)
+    return found
 
 
 def agent_weights_dtype(config: Mapping[str, Any]) -> str:
@@ -113,7 +152,7 @@ def agent_file(folder: Path, name: str) -> Path:
     except FileNotFoundError:
         raise FileNotFoundError(f"{path} is missing.") from None
     roots = {folder.resolve()}
-    if folder.parent.name == "snapshots" and folder.parent.parent.name.startswith("models--"):
+    if is_hub_snapshot(folder):
         roots.add((folder.parent.parent / "blobs").resolve())  # a Hugging Face cache snapshot links into its blobs
     if target.parent not in roots:
         raise ValueError(f"{path} is a link to {target}, outside the agent folder: refused.")

@@ -45,19 +45,22 @@ from sb3_vpcpm.agent_format import (
     BUFFER_NAME,
     CONFIG_NAME,
     ENCODER_WEIGHTS,
-    FORMAT_VERSIONS,
     MODEL_CARD_NAME,
     OPTIMIZERS_NAME,
     POLICY_NAME,
+    agent_encoder_reference,
     agent_encoder_weights,
     agent_file,
     agent_has_critics,
     agent_weights_dtype,
     format_version,
+    is_agent_folder,
+    is_hub_snapshot,
+    is_plain_file_name,
     parse_agent_config,
 )
-from sb3_vpcpm.algorithms import RAD, DrQ, PixelSAC
-from sb3_vpcpm.artifacts import ARCHITECTURE_BOUNDS, HUB_PREFIX, expected_state, read_encoder_config, weights_header
+from sb3_vpcpm.algorithms import ACTING_ONLY_MESSAGE, RAD, DrQ, PixelSAC
+from sb3_vpcpm.artifacts import ARCHITECTURE_BOUNDS, HUB_PREFIX, expected_state, weights_header
 from sb3_vpcpm.artifacts import encoder_weights as artifact_weights
 from sb3_vpcpm.buffers import FeatureCacheReplayBuffer, PixelReplayBuffer
 from sb3_vpcpm.fileio import fsync_tree, fsync_write, staging_dir, swap_in
@@ -147,7 +150,7 @@ def agent_config(model: PixelSAC) -> dict[str, Any]:
     log_ent_coef = None if model.log_ent_coef is None else float(model.log_ent_coef.detach().cpu().item())
     return {
         "format": AGENT_FORMAT,
-        "format_version": FORMAT_VERSIONS[0],
+        "format_version": format_version(True, "stored"),  # save_agent sets the folder's own
         "package_version": __version__,
         "algo": _algo_name(model),
         "settings": model.settings.to_dict(),
@@ -246,7 +249,8 @@ def round_weights(model: PixelSAC, weights_dtype: str, *, critics: bool = True,
 def save_agent(model: PixelSAC, path: str | os.PathLike[str], *, optimizers: bool = True,
                replay_buffer: bool = False, metadata: dict[str, Any] | None = None,
                files: dict[str, bytes] | None = None, card: Callable[[dict[str, Any]], str] | None = None,
-               weights_dtype: str = "float32", critics: bool = True, encoder_weights: str = "stored") -> Path:
+               weights_dtype: str = "float32", critics: bool = True, encoder_weights: str = "stored",
+               encoder_source: str | None = None) -> Path:
     """Write ``model`` as an agent folder (see the module docstring): built next to ``path``, fsynced, swapped
     in, so a crash leaves the previous folder intact.
 
@@ -266,9 +270,16 @@ def save_agent(model: PixelSAC, path: str | os.PathLike[str], *, optimizers: boo
     :param encoder_weights: ``"stored"``, or ``"referenced"`` to leave out a frozen pretrained encoder: the folder
         then loads it from the artifact its encoder reference names, checked against the sha256 the agent was
         trained with (see :func:`referenced_encoder`)
+    :param encoder_source: with ``encoder_weights="referenced"``, what the folder names as its encoder: a pinned
+        ``"hub:ORG/NAME@COMMIT"`` or the artifact's folder relative to ``path`` (``"../../cartpole-swingup"`` in
+        ``models/agents/``); checked to hold the agent's encoder. Default: the model's own reference, which must
+        then be one of these (a local folder the model was built from is an absolute path: name it relative)
     :return: the folder
     """
     _check_contents(critics, encoder_weights)
+    if encoder_source is not None and encoder_weights != "referenced":
+        raise ValueError("encoder_source names the artifact of a referenced encoder: pass "
+                         "encoder_weights='referenced' with it, or leave it out to store the encoder.")
     dtype = weights_torch_dtype(weights_dtype)
     if dtype != th.float32 and (optimizers or replay_buffer):
         raise ValueError(f"weights_dtype={weights_dtype!r} is for shared agents (sb3-vpcpm export); a folder that "
@@ -280,18 +291,23 @@ def save_agent(model: PixelSAC, path: str | os.PathLike[str], *, optimizers: boo
         raise ValueError("This agent was loaded from a folder without critics: its critics are not the trained ones, "
                          "so it is saved for acting only: pass critics=False, optimizers=False and "
                          "replay_buffer=False.")
-    if encoder_weights == "referenced":
-        referenced_encoder(model)
     owned = sorted(set(metadata or {}) & set(_OWN_KEYS))
     if owned:
         raise ValueError(f"metadata may not set {owned}: save_agent writes them itself.")
     path = Path(path)
-    if path.exists() and not (path / CONFIG_NAME).is_file() and any(path.iterdir()):
-        raise FileExistsError(f"{path} exists and is not an agent folder, so it is not replaced; choose another path.")
+    if path.exists() and any(path.iterdir()) and not is_agent_folder(path):
+        raise FileExistsError(f"{path} exists and is not an agent folder (an encoder artifact, a run?), so it is not "
+                              "replaced; choose another path.")
     config = {**agent_config(model), **(metadata or {}), "weights_dtype": weights_dtype, "critics": critics,
               "encoder_weights": encoder_weights, "format_version": format_version(critics, encoder_weights)}
+    if encoder_weights == "referenced":
+        reference = referenced_encoder(model)
+        if encoder_source is not None:
+            config["policy_kwargs"] = _with_encoder_source(config["policy_kwargs"], encoder_source)
+        source = str(agent_encoder_reference(config).get("source"))
+        referenced_artifact(path, source, reference.sha256, shared=False)
     reserved = {CONFIG_NAME, MODEL_CARD_NAME, POLICY_NAME, OPTIMIZERS_NAME, BUFFER_NAME} & set(files or {})
-    if reserved or any("/" in name or name.startswith(".") for name in files or {}):
+    if reserved or not all(is_plain_file_name(name) for name in files or {}):
         raise ValueError(f"files may not name {sorted(reserved) or 'paths or hidden files'}: save_agent writes "
                          "those itself; pass plain file names.")
     state = {k: v for k, v in model.policy.state_dict().items() if is_stored(k, critics, encoder_weights)}
@@ -387,34 +403,59 @@ def _check_stored_dtype(header: dict[str, Any], name: str, path: Path) -> None:
                          f"weights_dtype {name}: the folder was edited or mixed up; download or export it again.")
 
 
+def _with_encoder_source(value: Any, source: str) -> Any:
+    """``value`` (a config's JSON policy kwargs) with every encoder reference's source set to ``source``."""
+    if isinstance(value, list):
+        return [_with_encoder_source(v, source) for v in value]
+    if isinstance(value, dict):
+        if set(value) == {"encoder_reference"}:
+            return {"encoder_reference": {**value["encoder_reference"], "source": source}}
+        return {k: _with_encoder_source(v, source) for k, v in value.items()}
+    return value
+
+
+def referenced_artifact(folder: Path, source: str, sha256: str, *, shared: bool) -> Path:
+    """The encoder artifact that the agent folder ``folder`` (or the one about to be written there) references as
+    ``source``, on this machine: a pinned hub spec downloaded into the cache, or a folder relative to ``folder``;
+    checked against the rule of :func:`sb3_vpcpm.hub.check_encoder_source` and verified (its weights against its
+    config, and against the ``sha256`` the agent was trained with), so that loading the agent can only read those
+    weights.
+
+    :param shared: whether the folder is someone else's (from the hub), which references hub specs only
+    :return: the artifact's folder (absolute)
+    """
+    hub.check_encoder_source(source, str(folder), shared=shared)
+    if source.startswith(HUB_PREFIX):
+        artifact = hub.resolve_encoder_path(source)
+    else:
+        artifact = Path(os.path.realpath(folder / source))  # folder itself may not exist yet
+        if not artifact.is_dir():
+            raise FileNotFoundError(f"{folder} leaves its frozen encoder to the artifact {source!r} (relative to the "
+                                    f"agent folder), which is not at {artifact}: put that encoder artifact there, or "
+                                    "use an agent folder that stores its encoder.")
+    try:
+        found = hub.load_encoder(artifact)[1]["weights_sha256"]  # the weights checked against their config
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"The encoder artifact {artifact} that {folder} references fails its checks ({exc}): restore "
+                         "that artifact (download or copy it again), or use an agent folder that stores its "
+                         "encoder.") from exc
+    if found != sha256:
+        raise ValueError(f"The encoder artifact {artifact} that {folder} references has weights sha256 {found}, not "
+                         f"the {sha256} the agent was trained with: reference (or restore) the artifact it was trained "
+                         "with, or use an agent folder that stores its encoder.")
+    return artifact
+
+
 def _local_encoder(policy_kwargs: dict[str, Any], folder: Path, from_hub: bool) -> dict[str, Any]:
-    """``policy_kwargs`` of a folder that references its encoder, the reference pointing at the artifact on this
-    machine (a pinned hub spec is downloaded into the cache, a relative folder is relative to the agent folder),
-    after checking that the artifact's weights are the ones the agent was trained with. A folder from the hub may
-    reference hub specs only."""
+    """``policy_kwargs`` of a folder that references its encoder, the reference pointing at the verified artifact
+    on this machine (:func:`referenced_artifact`)."""
     extractor_kwargs = dict(policy_kwargs.get("features_extractor_kwargs") or {})
     reference = extractor_kwargs.get("encoder")
     if not isinstance(reference, EncoderReference):
         raise ValueError(f"{folder / CONFIG_NAME} leaves its encoder to an artifact but names none: export the agent "
                          "again.")
     source = reference.source
-    if from_hub and not source.startswith(HUB_PREFIX):
-        raise ValueError(f"{folder} came from the hub but leaves its encoder to the local path {source!r}: refused "
-                         "(a shared agent references its encoder by a pinned hub spec).")
-    if source.startswith(HUB_PREFIX):
-        artifact = hub.resolve_encoder_path(source)
-    else:
-        artifact = Path(source) if Path(source).is_absolute() else folder / source
-        if not artifact.is_dir():
-            raise FileNotFoundError(f"{folder} leaves its frozen encoder to the artifact {source!r} (relative to the "
-                                    f"agent folder), which is not at {artifact}: put that encoder artifact there, or "
-                                    "load an agent folder that stores its encoder.")
-        artifact = artifact.resolve()
-    found = read_encoder_config(artifact)["weights_sha256"]
-    if found != reference.sha256:
-        raise ValueError(f"The encoder artifact {artifact} that {folder} references has weights sha256 {found}, not "
-                         f"the {reference.sha256} the agent was trained with: restore that artifact, or load an agent "
-                         "folder that stores its encoder.")
+    artifact = referenced_artifact(folder, source, reference.sha256, shared=from_hub)
     local = source if source.startswith(HUB_PREFIX) else str(artifact)
     extractor_kwargs["encoder"] = EncoderReference(local, reference.sha256, from_saved_model=True)
     return {**policy_kwargs, "features_extractor_kwargs": extractor_kwargs}
@@ -463,7 +504,9 @@ def load_agent(path: str | os.PathLike[str], env: Any = None, *, device: str = "
     cls = ALGO_CLASSES[config["algo"]]
     policy_kwargs = _from_json(config["policy_kwargs"])
     if encoder_storage == "referenced":
-        policy_kwargs = _local_encoder(policy_kwargs, folder, os.fspath(path).startswith(HUB_PREFIX))
+        # a folder of the Hugging Face cache is someone else's, however it is named
+        from_hub = os.fspath(path).startswith(HUB_PREFIX) or is_hub_snapshot(folder.absolute())
+        policy_kwargs = _local_encoder(policy_kwargs, folder, from_hub)
     model = cls("RADSACPolicy", env, device=device, seed=extras.get("seed"), _init_setup_model=False,
                 policy_kwargs=policy_kwargs, **kwargs)
     if env is None:
@@ -485,8 +528,8 @@ def load_agent(path: str | os.PathLike[str], env: Any = None, *, device: str = "
         model.policy.load_state_dict(weights, strict=False)
         if encoder_storage == "referenced" and any(
                 getattr(m, "_awaiting_weights", False) for m in model.policy.modules()):
-            raise ValueError(f"The encoder artifact that {folder} references could not be read: load an agent "
-                             "folder that stores its encoder.")
+            raise ValueError(f"The encoder artifact that {folder} references, checked a moment ago, could not be "
+                             "read by the extractor (was it replaced meanwhile?): load the agent again.")
     tensors: dict[str, th.Tensor] = {}
     if optimizers and OPTIMIZERS_NAME in sha:
         tensors = tensors_from_file(agent_file(folder, OPTIMIZERS_NAME), "sb3_vpcpm.agent.optimizers",
@@ -522,6 +565,20 @@ def load_agent(path: str | os.PathLike[str], env: Any = None, *, device: str = "
 
 
 
+class ActingOnlySAC(SAC):
+    """SB3's ``SAC`` of an agent folder without critics (:func:`to_stock_sac` of an ``--actor-only`` export): it
+    acts as the agent does, but its critics are not trained ones, so learning is refused and so is ``save``
+    (SB3's zip would pass for an agent that can continue training)."""
+
+    def _setup_learn(self, *args: Any, **kwargs: Any) -> Any:
+        raise ValueError(ACTING_ONLY_MESSAGE)
+
+    def save(self, *args: Any, **kwargs: Any) -> None:
+        raise ValueError("This SAC acts for an agent folder without critics (exported with --actor-only), which it "
+                         "cannot stand for in SB3's zip: share the agent folder itself, or convert an agent folder "
+                         "with critics.")
+
+
 def to_stock_sac(model: PixelSAC, env: Any = None, *, device: str = "auto") -> SAC:
     """The same agent as SB3's own ``SAC("CnnPolicy")`` with its features extractor (the design card's path).
 
@@ -535,8 +592,10 @@ def to_stock_sac(model: PixelSAC, env: Any = None, *, device: str = "auto") -> S
 
     :param model: a ``RAD`` or ``DrQ``
     :param env: env to continue training on; None for acting only (then the replay buffer holds one transition)
+    :return: the ``SAC``; an :class:`ActingOnlySAC` for an agent loaded without critics
     """
-    if getattr(model, "acting_only", False) and env is not None:
+    acting_only = getattr(model, "acting_only", False)
+    if acting_only and env is not None:
         raise ValueError("This agent was loaded from a folder without critics (exported with --actor-only): a stock "
                          "SAC of it acts (env=None) but does not train; continue from an agent folder with critics.")
     settings = model.settings
@@ -553,7 +612,7 @@ def to_stock_sac(model: PixelSAC, env: Any = None, *, device: str = "auto") -> S
                       f"{tuple(kwargs['log_std_bounds'])}: the same weights give another exploration noise.",
                       stacklevel=2)
     temperature = float(th.exp(model.log_ent_coef.detach()).item()) if model.log_ent_coef is not None else None
-    sac = SAC("CnnPolicy", env, learning_rate=settings.learning_rate,
+    sac = (ActingOnlySAC if acting_only else SAC)("CnnPolicy", env, learning_rate=settings.learning_rate,
               buffer_size=settings.buffer_size if env is not None else settings.frame_stack + 1,
               replay_buffer_class=PixelReplayBuffer,
               learning_starts=model.learning_starts, batch_size=settings.batch_size, tau=settings.tau,

@@ -57,6 +57,12 @@ class TrainingDivergedError(FloatingPointError):
 AUGMENTATIONS = ("crop", "shift", "none")
 
 
+#: Why an agent loaded from a folder without critics does not learn, and what to do instead.
+ACTING_ONLY_MESSAGE = ("This agent was loaded from a folder without critics (exported with --actor-only): it acts but "
+                       "cannot learn. Continue training from an agent folder with critics (the run's own, or "
+                       "`sb3-vpcpm export RUN --out DIR` without --actor-only).")
+
+
 class PixelSAC(SAC):
     """SAC from pixels with RAD/DrQ-style updates (see the module docstring).
 
@@ -343,9 +349,7 @@ class PixelSAC(SAC):
 
     def _setup_learn(self, *args: Any, **kwargs: Any) -> Any:
         if self.acting_only:
-            raise ValueError("This agent was loaded from a folder without critics (exported with --actor-only): it "
-                             "acts but cannot learn. Continue training from an agent folder with critics (the run's "
-                             "own, or `sb3-vpcpm export RUN --out DIR` without --actor-only).")
+            raise ValueError(ACTING_ONLY_MESSAGE)
         return super()._setup_learn(*args, **kwargs)
 
     def _sample_action(self, learning_starts: int, action_noise: Any = None, n_envs: int = 1) -> Any:

@@ -125,6 +125,31 @@ def is_pinned(revision: str | None) -> bool:
     return revision is not None and _COMMIT_RE.fullmatch(revision) is not None
 
 
+def check_encoder_source(source: str, where: str, *, shared: bool) -> None:
+    """The rule for what an agent folder that leaves its frozen encoder out (``"encoder_weights": "referenced"``)
+    may name as that encoder: a hub spec pinned to a commit (``hub:ORG/NAME@COMMIT``, always the encoder the agent
+    was trained with) or, for a folder on this machine, a folder relative to the agent folder (the two move
+    together). A shared folder (pushed, downloaded, or in the Hugging Face cache) names pinned hub specs only.
+
+    :param source: the encoder reference's source
+    :param where: the agent folder (or what writes it), for the message
+    :param shared: whether the folder is, or is about to be, someone else's
+    :raises ValueError: naming what to do
+    """
+    if source.startswith(HUB_PREFIX):
+        if not is_pinned(parse_hub_spec(source)[1]):
+            raise ValueError(f"{where}: the encoder source {source!r} names no commit: pin it (hub:ORG/NAME@COMMIT) so "
+                             "that the agent always loads the encoder it was trained with.")
+    elif shared:
+        raise ValueError(f"{where} leaves its frozen encoder to the local path {source!r}, which nobody else has: a "
+                         "shared agent references its encoder by a pinned hub spec; push the encoder first and export "
+                         "the agent with --encoder-source hub:ORG/NAME@COMMIT, or export it with the encoder stored.")
+    elif not source or Path(source).is_absolute():
+        raise ValueError(f"{where}: the encoder source {source!r} is not a folder relative to the agent folder, which "
+                         "is what moves with it to another machine: give the encoder artifact's folder relative to the "
+                         "agent folder (e.g. '../../cartpole-swingup'), or a pinned hub spec.")
+
+
 def resolve_encoder_path(spec: str | os.PathLike[str]) -> Path:
     """The local folder of an encoder spec: a hub spec is downloaded into the cache (see :func:`resolve`), a
     folder is checked (:func:`sb3_vpcpm.artifacts.artifact_folder`).
@@ -350,11 +375,9 @@ def push_agent(
     if "pixel_spec" not in config:
         raise ValueError(f"{folder / CONFIG_NAME} records no pixel_spec, so nobody could build its env: write the "
                          "folder with `sb3-vpcpm export RUN --out DIR` and push that.")
-    source = str(agent_format.agent_encoder_reference(config).get("source"))
-    if agent_format.agent_encoder_weights(config) == "referenced" and not source.startswith(HUB_PREFIX):
-        raise ValueError(f"{folder} leaves its frozen encoder to the local artifact {source!r}, which the hub copy "
-                         "could not reach: push the encoder first and export the agent with --encoder-source "
-                         "hub:ORG/NAME@COMMIT, or export it with the encoder stored.")
+    if agent_format.agent_encoder_weights(config) == "referenced":
+        check_encoder_source(str(agent_format.agent_encoder_reference(config).get("source")), str(folder),
+                             shared=True)
     contents = {name: agent_format.agent_file(folder, name).read_bytes() for name in sorted(config["files"])}
     for name, data in contents.items():
         if hashlib.sha256(data).hexdigest() != config["files"][name]:
@@ -580,6 +603,9 @@ def _agent_verified_or_evicted(folder: Path, spec: str) -> str | None:
         if unlisted:
             raise ValueError(f"{source} does not list {', '.join(unlisted)}, which the repo holds, so they cannot be "
                              "verified: refused; ask its author to push an `sb3-vpcpm export` folder.")
+        if agent_format.agent_encoder_weights(config) == "referenced":  # and so do its downloaded copies
+            check_encoder_source(str(agent_format.agent_encoder_reference(config).get("source")), source,
+                                 shared=True)
         problem = agent_format.agent_problem(folder, config)
         if problem is None:
             return None
@@ -635,6 +661,14 @@ def _download_to(spec: str | os.PathLike[str], out: str | os.PathLike[str], *, o
                                   "choose another.")
     snapshot = resolve(spec, kind=kind)
     found = KINDS[_local_kind(snapshot)]
+    if out.exists() and any(out.iterdir()):
+        try:
+            existing = _local_kind(out)
+        except FileNotFoundError:
+            existing = None
+        if existing != found.name:  # an agent never replaces an encoder (agents may reference it), nor the reverse
+            raise FileExistsError(f"{out} holds {'an ' + existing if existing else 'no artifact'}, not an "
+                                  f"{found.name}, so it is not replaced by {spec}: choose another folder.")
     out.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
     try:

@@ -98,9 +98,10 @@ def box_from_json(record: Any, what: str) -> spaces.Box:
 
 
 def parse_versioned_json(raw: bytes, source: Path, fmt: str, version: int | tuple[int, ...], fix: str,
-                         error: type[ValueError] = ValueError) -> dict[str, Any]:
+                         error: type[ValueError] = ValueError, newer: str | None = None) -> dict[str, Any]:
     """A JSON object with ``"format": fmt`` and ``"format_version": version`` (one of them, given several: the
-    files this package writes), or ``error`` naming ``source``, what is wrong and ``fix`` (what to do)."""
+    files this package writes), or ``error`` naming ``source``, what is wrong and ``fix`` (what to do; ``newer``
+    instead where the file's version is newer than any this package reads, e.g. "upgrade sb3_vpcpm")."""
     versions = (version,) if isinstance(version, int) else tuple(version)
     from sb3_vpcpm.version import __version__
 
@@ -113,8 +114,9 @@ def parse_versioned_json(raw: bytes, source: Path, fmt: str, version: int | tupl
         raise error(f"{source} is not an {fmt} file (format {found!r}); {fix}.")
     found = record.get("format_version")
     if isinstance(found, bool) or found not in versions:
+        later = newer is not None and isinstance(found, int) and found > max(versions)
         raise error(f"{source} has format_version {found!r}; this sb3_vpcpm ({__version__}) reads version "
-                    f"{' or '.join(map(str, versions))}; {fix}.")
+                    f"{' or '.join(map(str, versions))}; {newer if later else fix}.")
     return record
 
 

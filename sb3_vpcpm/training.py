@@ -553,16 +553,15 @@ def evaluate_run(path: str | os.PathLike[str], episodes: int = 10, seed: int = 1
     return returns
 
 
-def _portable_references(value: Any, source: str | None, *, hub_specs: bool = False) -> Any:
-    """``policy_kwargs`` (JSON) with every encoder reference's local folder (and, with ``hub_specs``, hub spec)
-    replaced by ``source``."""
+def _portable_references(value: Any, source: str | None) -> Any:
+    """``policy_kwargs`` (JSON) with every encoder reference's local folder replaced by ``source`` (a given
+    ``encoder_source`` is :func:`sb3_vpcpm.agents.save_agent`'s to write)."""
     if isinstance(value, list):
-        return [_portable_references(v, source, hub_specs=hub_specs) for v in value]
+        return [_portable_references(v, source) for v in value]
     if isinstance(value, dict):
-        if set(value) == {"encoder_reference"} and (
-                hub_specs or not str(value["encoder_reference"]["source"]).startswith(HUB_PREFIX)):
+        if set(value) == {"encoder_reference"} and not str(value["encoder_reference"]["source"]).startswith(HUB_PREFIX):
             return {"encoder_reference": {**value["encoder_reference"], "source": str(source)}}
-        return {k: _portable_references(v, source, hub_specs=hub_specs) for k, v in value.items()}
+        return {k: _portable_references(v, source) for k, v in value.items()}
     return value
 
 
@@ -660,9 +659,8 @@ def export_run(run: str | os.PathLike[str], out: str | os.PathLike[str], *, epis
         # a local folder of the trainer's machine means nothing elsewhere: its label, and the weights' sha256
         "encoder": {"label": meta.get("encoder_label"), "spec": portable, "objective": _encoder_objective(encoder),
                     "weights_sha256": meta.get("encoder_weights_sha256")},
-        # a given encoder_source is what loads the encoder, whatever the run named
-        "policy_kwargs": _portable_references(agent_config(model)["policy_kwargs"], portable,
-                                              hub_specs=encoder_source is not None),
+        # local folders of the trainer's machine become portable (save_agent writes a given encoder_source)
+        "policy_kwargs": _portable_references(agent_config(model)["policy_kwargs"], portable),
         "training": {"seed": meta.get("seed"), "env_steps": int(model.num_timesteps) * int(spec["action_repeat"]),
                      "wall_time_s": meta.get("wall_time_s"), "eval_episodes": meta.get("eval_episodes"),
                      "eval_env_seed": None if meta.get("seed") is None else int(meta["seed"]) + EVAL_SEED_OFFSET,
@@ -675,32 +673,16 @@ def export_run(run: str | os.PathLike[str], out: str | os.PathLike[str], *, epis
     if reference is not None:
         metadata["evaluation_float32"] = reference
     return save_agent(model, out, optimizers=False, metadata=metadata, files=files, weights_dtype=weights_dtype,
-                      card=lambda config: agent_card_text(config, os.fspath(out)), **contents)
+                      card=lambda config: agent_card_text(config, os.fspath(out)), encoder_source=encoder_source,
+                      **contents)
 
 
 def _check_encoder_source(model: Any, source: str, out: Path) -> None:
-    """``source`` can stand for the frozen encoder of ``model`` in an agent folder at ``out``: a pinned hub spec or
-    a relative folder, holding the artifact whose weights the agent has."""
-    from sb3_vpcpm.agents import referenced_encoder
+    """``source`` can stand for the frozen encoder of ``model`` in an agent folder at ``out`` (checked before the
+    evaluations, not after them: :func:`sb3_vpcpm.agents.save_agent` checks it again when it writes the folder)."""
+    from sb3_vpcpm.agents import referenced_artifact, referenced_encoder
 
-    reference = referenced_encoder(model)
-    if source.startswith(HUB_PREFIX):
-        if not hub.is_pinned(hub.parse_hub_spec(source)[1]):
-            raise ValueError(f"encoder_source {source!r} names no commit: pin it (hub:ORG/NAME@COMMIT) so that the "
-                             "agent always loads the encoder it was trained with.")
-        folder = hub.resolve_encoder_path(source)
-    elif Path(source).is_absolute():
-        raise ValueError(f"encoder_source {source!r} is an absolute path, which means nothing on another machine: "
-                         "give the artifact's folder relative to the agent folder, or a pinned hub spec.")
-    else:
-        folder = Path(os.path.realpath(out / source))  # as a load resolves it (out itself may not exist yet)
-        if not folder.is_dir():
-            raise FileNotFoundError(f"encoder_source {source!r} is relative to the agent folder {out}, but {folder} "
-                                    "is not there: give the encoder artifact's folder relative to it.")
-    found = hub.load_encoder(folder)[1]["weights_sha256"]  # the weights checked against it, not just the config
-    if found != reference.sha256:
-        raise ValueError(f"The encoder artifact at {folder} has weights sha256 {found}, but the agent was trained with "
-                         f"{reference.sha256}: reference the artifact it was trained with.")
+    referenced_artifact(out, source, referenced_encoder(model).sha256, shared=False)
 
 
 def write_video(path: str | os.PathLike[str], frames: Any, fps: int = 30) -> Path:

@@ -29,10 +29,21 @@ sb3-vpcpm pretrain --data "$data" --objective vpcpm --out "$work" --device "$dev
   --checkpoint-every 500 "${iters[@]}" "${resume[@]}" --overwrite
 sb3-vpcpm probe --encoder "$work" --data "$data" --write-card --json "$work.probe.json"
 mkdir -p "$(dirname "$out")"
-rm -rf "$out.tmp"
+# An agent in models/agents/ that references this encoder (a slim export) was trained with the old weights.
+python - "$out" <<'PY'
+import sys
+from pathlib import Path
+from sb3_vpcpm.agent_format import referencing_agents
+out = Path(sys.argv[1])
+if out.exists() and (found := referencing_agents(out.parent / "agents", out)):
+    sys.exit(f"{out} is referenced by {', '.join(map(str, found))}: retrain and export those agents on the new "
+             f"encoder (or store their encoder: sb3-vpcpm export without --encoder-source) before replacing it.")
+PY
+rm -rf "$out.tmp" "$out.old"
 cp -r "$work" "$out.tmp"
-rm -rf "$out"
+[ -e "$out" ] && mv "$out" "$out.old"
 mv "$out.tmp" "$out"
+rm -rf "$out.old"
 # The card's "Use it" / "How it was built" sections and the folder's row in models/README.md.
 python "$(dirname "$0")/model_card.py" "$out"
 echo "built $out"

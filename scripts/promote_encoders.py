@@ -207,21 +207,6 @@ def ship(new: Candidate, target: Path) -> None:
     update_index(target.parent / "README.md", target, config)
 
 
-def referencing_agents(models: Path, target: Path) -> list[Path]:
-    """The agent folders of ``models/agents`` that leave their frozen encoder to ``target`` (exported with
-    ``--encoder-source``): replacing it would leave them without the encoder they were trained with."""
-    found = []
-    for folder in sorted((models / "agents").glob("*/")):
-        if not (folder / CONFIG_NAME).is_file():
-            continue
-        config = agent_format.parse_agent_config((folder / CONFIG_NAME).read_bytes(), folder / CONFIG_NAME)
-        source = str(agent_format.agent_encoder_reference(config).get("source"))
-        if agent_format.agent_encoder_weights(config) == "referenced" and not source.startswith("hub:") and \
-                (folder / source).resolve() == target.resolve():
-            found.append(folder)
-    return found
-
-
 def update_rebuilds(index: Path, key: tuple[str, str], row: str) -> None:
     """Replace or add the row of ``key`` (shipped folder, rebuild) in the "Rebuilds" section of ``index``, adding
     the section before "## Load one" where there is none yet."""
@@ -275,7 +260,8 @@ def main(argv: list[str] | None = None) -> None:
         plan.append((new, target, table_row(target.name, incumbent, old_probe, was_reprobed, new, result), better))
         if better:
             incumbents[target] = new
-    held = {target: referencing_agents(args.models, target) for _, target, _, better in plan if better}
+    held = {target: agent_format.referencing_agents(args.models / "agents", target)
+            for _, target, _, better in plan if better}
     if any(held.values()):
         message = "; ".join(
             f"{', '.join(str(a) for a in agents)} leave their frozen encoder to {target}, which a rebuild would replace"

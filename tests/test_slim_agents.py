@@ -6,6 +6,7 @@ hub only with a hub encoder."""
 from __future__ import annotations
 
 import json
+import re
 import shutil
 from pathlib import Path
 
@@ -13,10 +14,12 @@ import pytest
 import torch as th
 from click.testing import CliRunner
 from huggingface_hub import constants
+from stable_baselines3 import SAC
 
+from sb3_vpcpm import agent_format
 from sb3_vpcpm import hub as sb3_hub
 from sb3_vpcpm.agent_format import POLICY_NAME
-from sb3_vpcpm.agents import load_agent, save_agent, to_stock_sac
+from sb3_vpcpm.agents import ActingOnlySAC, load_agent, save_agent, to_stock_sac
 from sb3_vpcpm.artifacts import save_encoder, weights_header
 from sb3_vpcpm.cli import main
 from sb3_vpcpm.encoder import PixelEncoder
@@ -25,11 +28,9 @@ from sb3_vpcpm.hub import push_agent, push_encoder
 from sb3_vpcpm.training import export_run, train_agent
 
 try:
-    from conftest import import_script
     from test_hub import RecordingHfApi, hub  # hub: the loopback fake hub fixture
     from test_shipped_agents import check_agent_folder
 except ImportError:  # tests/ imported as a package
-    from tests.conftest import import_script
     from tests.test_hub import RecordingHfApi, hub  # noqa: F401
     from tests.test_shipped_agents import check_agent_folder
 
@@ -122,7 +123,7 @@ def test_a_slim_agent_holds_the_actor_alone_and_acts_like_the_full_one(full, sli
            f"(`{reference['sha256']}`)" in card
 
 
-def test_a_slim_agent_refuses_to_train(models, slim):
+def test_a_slim_agent_refuses_to_train(models, full, slim):
     env = make_dmc_env("cartpole", "swingup", image_size=48, render_profile="fast")
     with pytest.raises(ValueError, match="holds the actor only"):
         load_agent(slim, env=env)
@@ -144,8 +145,20 @@ def test_a_slim_agent_refuses_to_train(models, slim):
     again = save_agent(agent, models[0] / "agents" / "again", optimizers=False, critics=False)
     for a, b in zip(_actions(load_agent(again)), _actions(agent)):
         assert a == pytest.approx(b, abs=1e-6)
-    assert to_stock_sac(agent).predict(_obs(), deterministic=True)[0] == pytest.approx(
+    sac = to_stock_sac(agent)
+    assert isinstance(sac, ActingOnlySAC)
+    assert sac.predict(_obs(), deterministic=True)[0] == pytest.approx(
         agent.predict(_obs(), deterministic=True)[0], abs=1e-5)
+    # its critics are random: SB3's learn and zip would pass them for trained ones
+    env = make_dmc_env("cartpole", "swingup", image_size=48, render_profile="fast")
+    sac.set_env(env)
+    with pytest.raises(ValueError, match="cannot learn"):
+        sac.learn(16)
+    env.close()
+    with pytest.raises(ValueError, match="share the agent folder itself"):
+        sac.save(models[0] / "x.zip")
+    assert not (models[0] / "x.zip").exists()
+    assert type(to_stock_sac(load_agent(models[0] / "agents" / "full"))) is SAC, "a full agent gives SB3's own"
 
 
 def test_a_referenced_encoder_with_critics_continues_training(models, tmp_path):
@@ -172,16 +185,16 @@ def test_the_referenced_artifact_is_checked(models, slim, tmp_path):
     shutil.rmtree(moved / "cartpole-swingup")
     shutil.copytree(root / "cartpole-swingup", moved / "cartpole-swingup")
     shutil.copy(_encoder(tmp_path / "swapped", seed=3) / "encoder.safetensors", moved / "cartpole-swingup")
-    with pytest.raises(ValueError, match="could not be read"):
+    with pytest.raises(ValueError, match=r"fails its checks \(.*sha256"):
         load_agent(agent)
     shutil.rmtree(moved / "cartpole-swingup")
     with pytest.raises(FileNotFoundError, match="put that encoder artifact there"):
         load_agent(agent)
     # the export checks the source before writing anything
     _encoder(tmp_path / "other", seed=2)
-    for source, error, message in (("../other", ValueError, "reference the artifact it was trained with"),
-                                   (str(root / "cartpole-swingup"), ValueError, "absolute path"),
-                                   ("../missing", FileNotFoundError, "is not there"),
+    for source, error, message in (("../other", ValueError, r"reference \(or restore\) the artifact it was trained"),
+                                   (str(root / "cartpole-swingup"), ValueError, "not a folder relative to"),
+                                   ("../missing", FileNotFoundError, "put that encoder artifact there"),
                                    ("hub:org/enc@main", ValueError, "names no commit")):
         with pytest.raises(error, match=message):
             export_run(run, tmp_path / "x", episodes=1, gif=False, encoder_source=source)
@@ -212,7 +225,7 @@ def test_a_policy_file_that_does_not_match_its_config_is_refused(full, tmp_path)
 
 def test_the_hub_takes_a_slim_agent_with_a_hub_encoder_only(hub, models, full, slim, tmp_path, monkeypatch):
     root, run = models
-    with pytest.raises(ValueError, match="local artifact"):
+    with pytest.raises(ValueError, match="local path"):
         push_agent(slim, "org/agent", api=RecordingHfApi(hub))
     commit = push_encoder(root / "cartpole-swingup", "org/encoder", api=RecordingHfApi(hub))
     out = tmp_path / "hub-slim"
@@ -256,15 +269,76 @@ def test_actor_only_with_the_encoder_stored(models, full, tmp_path):
 
 
 def test_the_promotion_sees_what_a_real_export_references(models, slim):
-    promote_encoders = import_script("promote_encoders")
     root, _ = models
-    assert slim in promote_encoders.referencing_agents(root, root / "cartpole-swingup")
-    assert promote_encoders.referencing_agents(root, root / "other") == []
+    assert slim in agent_format.referencing_agents(root / "agents", root / "cartpole-swingup")
+    assert agent_format.referencing_agents(root / "agents", root / "other") == []
 
 
 def test_a_given_encoder_source_replaces_hub_specs_too():
-    from sb3_vpcpm.training import _portable_references
+    from sb3_vpcpm.agents import _with_encoder_source
 
     kwargs = {"encoder": {"encoder_reference": {"source": "hub:org/enc@" + "b" * 40, "sha256": "a" * 64}}}
-    assert _portable_references(kwargs, "../../enc", hub_specs=True) == {
+    assert _with_encoder_source(kwargs, "../../enc") == {
         "encoder": {"encoder_reference": {"source": "../../enc", "sha256": "a" * 64}}}
+
+
+def test_a_shared_agent_references_hub_encoders_only(hub, models, slim, tmp_path):
+    """Whatever path names it, a folder of the Hugging Face cache is someone else's: a local reference there (a
+    crafted repo; push refuses to make one) is refused on download and on load, and so are absolute paths."""
+    files = {name: (slim / name).read_bytes() for name in ("config.json", "README.md", POLICY_NAME)}
+    oid = hub.add_commit("org/crafted", files, branch="main")
+    for attempt in (lambda: load_agent(f"hub:org/crafted@{oid}"),
+                    lambda: sb3_hub.download(f"hub:org/crafted@{oid}", tmp_path / "copy")):
+        with pytest.raises(ValueError, match=re.escape("local path '../../cartpole-swingup', which nobody else has")):
+            attempt()
+    assert not (tmp_path / "copy").exists()
+    snapshot = tmp_path / "elsewhere" / "models--org--crafted" / "snapshots" / ("c" * 40)
+    shutil.copytree(slim, snapshot)
+    with pytest.raises(ValueError, match="which nobody else has"):
+        load_agent(snapshot)
+    config = json.loads((slim / "config.json").read_text())
+    reference = config["policy_kwargs"]["features_extractor_kwargs"]["encoder"]["encoder_reference"]
+    for source, message in ((str(models[0] / "cartpole-swingup"), "not a folder relative to"),
+                            ("hub:org/encoder@main", "names no commit")):
+        reference["source"] = source
+        folder = Path(shutil.copytree(slim, tmp_path / f"edited-{len(source)}"))
+        (folder / "config.json").write_text(json.dumps(config))
+        with pytest.raises(ValueError, match=message):
+            load_agent(folder)
+
+
+def test_save_agent_names_the_encoder_source_and_replaces_agents_only(models, slim, tmp_path):
+    root, _ = models
+    agent = load_agent(slim)
+    out = root / "agents" / "saved"
+    with pytest.raises(ValueError, match="not a folder relative to"):  # the model's own reference is absolute
+        save_agent(agent, out, optimizers=False, critics=False, encoder_weights="referenced")
+    save_agent(agent, out, optimizers=False, critics=False, encoder_weights="referenced",
+               encoder_source="../../cartpole-swingup")
+    assert agent_format.agent_encoder_reference(json.loads((out / "config.json").read_text()))["source"] == \
+        "../../cartpole-swingup"
+    for a, b in zip(_actions(load_agent(out)), _actions(agent)):
+        assert a == pytest.approx(b, abs=1e-6)
+    with pytest.raises(ValueError, match="pass encoder_weights='referenced' with it"):
+        save_agent(agent, tmp_path / "x", optimizers=False, critics=False, encoder_source="../enc")
+    with pytest.raises(ValueError, match="plain file names"):
+        save_agent(agent, tmp_path / "x", optimizers=False, critics=False, files={"a\\b.png": b""})
+    # an encoder artifact has a config.json too, and agents rely on it: never replaced by an agent
+    before = (root / "cartpole-swingup" / "encoder.safetensors").read_bytes()
+    with pytest.raises(FileExistsError, match="not an agent folder"):
+        save_agent(agent, root / "cartpole-swingup", optimizers=False, critics=False)
+    assert (root / "cartpole-swingup" / "encoder.safetensors").read_bytes() == before
+    assert not (tmp_path / "x").exists()
+
+
+def test_a_newer_format_asks_for_an_upgrade(slim, tmp_path):
+    folder = Path(shutil.copytree(slim, tmp_path / "future"))
+    config = json.loads((folder / "config.json").read_text())
+    config["format_version"] = max(agent_format.FORMAT_VERSIONS) + 1
+    (folder / "config.json").write_text(json.dumps(config))
+    with pytest.raises(ValueError, match="reads version 1 or 2; upgrade sb3_vpcpm to load it"):
+        load_agent(folder)
+    config["format_version"] = 0
+    (folder / "config.json").write_text(json.dumps(config))
+    with pytest.raises(ValueError, match="save the agent again with save_agent"):
+        load_agent(folder)
