@@ -295,17 +295,17 @@ def save_agent(model: PixelSAC, path: str | os.PathLike[str], *, optimizers: boo
     if owned:
         raise ValueError(f"metadata may not set {owned}: save_agent writes them itself.")
     path = Path(path)
-    if path.exists() and any(path.iterdir()) and not is_agent_folder(path):
-        raise FileExistsError(f"{path} exists and is not an agent folder (an encoder artifact, a run?), so it is not "
-                              "replaced; choose another path.")
+    check_replaceable(path)
     config = {**agent_config(model), **(metadata or {}), "weights_dtype": weights_dtype, "critics": critics,
               "encoder_weights": encoder_weights, "format_version": format_version(critics, encoder_weights)}
     if encoder_weights == "referenced":
         reference = referenced_encoder(model)
         if encoder_source is not None:
-            config["policy_kwargs"] = _with_encoder_source(config["policy_kwargs"], encoder_source)
+            config["policy_kwargs"] = with_encoder_source(config["policy_kwargs"], encoder_source)
         source = str(agent_encoder_reference(config).get("source"))
-        referenced_artifact(path, source, reference.sha256, shared=False)
+        referenced_artifact(path, source, reference.sha256, shared=False,
+                            fix=None if encoder_source else "pass encoder_source=, the encoder artifact's folder "
+                            "relative to the agent folder (e.g. '../../cartpole-swingup') or a pinned hub spec.")
     reserved = {CONFIG_NAME, MODEL_CARD_NAME, POLICY_NAME, OPTIMIZERS_NAME, BUFFER_NAME} & set(files or {})
     if reserved or not all(is_plain_file_name(name) for name in files or {}):
         raise ValueError(f"files may not name {sorted(reserved) or 'paths or hidden files'}: save_agent writes "
@@ -403,18 +403,32 @@ def _check_stored_dtype(header: dict[str, Any], name: str, path: Path) -> None:
                          f"weights_dtype {name}: the folder was edited or mixed up; download or export it again.")
 
 
-def _with_encoder_source(value: Any, source: str) -> Any:
-    """``value`` (a config's JSON policy kwargs) with every encoder reference's source set to ``source``."""
+def check_replaceable(path: Path) -> None:
+    """Refuse to write an agent over a folder that is not one (agents rely on encoder artifacts; runs hold
+    checkpoints).
+
+    :raises FileExistsError: naming what to do
+    """
+    if path.exists() and any(path.iterdir()) and not is_agent_folder(path):
+        raise FileExistsError(f"{path} exists and is not an agent folder (an encoder artifact, a run?), so it is not "
+                              "replaced; choose another path.")
+
+
+def with_encoder_source(value: Any, source: str, *, keep_hub_specs: bool = False) -> Any:
+    """``value`` (a config's JSON policy kwargs) with every encoder reference's source set to ``source`` (with
+    ``keep_hub_specs``, only the references to local folders, which mean nothing on another machine)."""
     if isinstance(value, list):
-        return [_with_encoder_source(v, source) for v in value]
+        return [with_encoder_source(v, source, keep_hub_specs=keep_hub_specs) for v in value]
     if isinstance(value, dict):
         if set(value) == {"encoder_reference"}:
+            if keep_hub_specs and str(value["encoder_reference"]["source"]).startswith(HUB_PREFIX):
+                return value
             return {"encoder_reference": {**value["encoder_reference"], "source": source}}
-        return {k: _with_encoder_source(v, source) for k, v in value.items()}
+        return {k: with_encoder_source(v, source, keep_hub_specs=keep_hub_specs) for k, v in value.items()}
     return value
 
 
-def referenced_artifact(folder: Path, source: str, sha256: str, *, shared: bool) -> Path:
+def referenced_artifact(folder: Path, source: str, sha256: str, *, shared: bool, fix: str | None = None) -> Path:
     """The encoder artifact that the agent folder ``folder`` (or the one about to be written there) references as
     ``source``, on this machine: a pinned hub spec downloaded into the cache, or a folder relative to ``folder``;
     checked against the rule of :func:`sb3_vpcpm.hub.check_encoder_source` and verified (its weights against its
@@ -422,9 +436,10 @@ def referenced_artifact(folder: Path, source: str, sha256: str, *, shared: bool)
     weights.
 
     :param shared: whether the folder is someone else's (from the hub), which references hub specs only
+    :param fix: what a refusal advises, instead of the rule's default advice
     :return: the artifact's folder (absolute)
     """
-    hub.check_encoder_source(source, str(folder), shared=shared)
+    hub.check_encoder_source(source, str(folder), shared=shared, fix=fix or (hub.RECEIVED_FIX if shared else None))
     if source.startswith(HUB_PREFIX):
         artifact = hub.resolve_encoder_path(source)
     else:

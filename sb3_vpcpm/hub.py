@@ -125,7 +125,12 @@ def is_pinned(revision: str | None) -> bool:
     return revision is not None and _COMMIT_RE.fullmatch(revision) is not None
 
 
-def check_encoder_source(source: str, where: str, *, shared: bool) -> None:
+#: What to do about a folder from the hub whose encoder reference breaks the rule: it is not the reader's to mend.
+RECEIVED_FIX = ("ask its author to push it again with the encoder referenced as hub:ORG/NAME@COMMIT (or stored in "
+                "the folder).")
+
+
+def check_encoder_source(source: str, where: str, *, shared: bool, fix: str | None = None) -> None:
     """The rule for what an agent folder that leaves its frozen encoder out (``"encoder_weights": "referenced"``)
     may name as that encoder: a hub spec pinned to a commit (``hub:ORG/NAME@COMMIT``, always the encoder the agent
     was trained with) or, for a folder on this machine, a folder relative to the agent folder (the two move
@@ -134,20 +139,25 @@ def check_encoder_source(source: str, where: str, *, shared: bool) -> None:
     :param source: the encoder reference's source
     :param where: the agent folder (or what writes it), for the message
     :param shared: whether the folder is, or is about to be, someone else's
+    :param fix: what to do, instead of the default advice (for a folder received from the hub:
+        :data:`RECEIVED_FIX`)
     :raises ValueError: naming what to do
     """
     if source.startswith(HUB_PREFIX):
         if not is_pinned(parse_hub_spec(source)[1]):
-            raise ValueError(f"{where}: the encoder source {source!r} names no commit: pin it (hub:ORG/NAME@COMMIT) so "
-                             "that the agent always loads the encoder it was trained with.")
+            raise ValueError(f"{where}: the encoder source {source!r} names no commit, so the agent could load another "
+                             "encoder than the one it was trained with: "
+                             + (fix or "pin it (hub:ORG/NAME@COMMIT)."))
     elif shared:
         raise ValueError(f"{where} leaves its frozen encoder to the local path {source!r}, which nobody else has: a "
-                         "shared agent references its encoder by a pinned hub spec; push the encoder first and export "
-                         "the agent with --encoder-source hub:ORG/NAME@COMMIT, or export it with the encoder stored.")
+                         "shared agent references its encoder by a pinned hub spec; "
+                         + (fix or "push the encoder first and export the agent with --encoder-source "
+                                   "hub:ORG/NAME@COMMIT, or export it with the encoder stored."))
     elif not source or Path(source).is_absolute():
         raise ValueError(f"{where}: the encoder source {source!r} is not a folder relative to the agent folder, which "
-                         "is what moves with it to another machine: give the encoder artifact's folder relative to the "
-                         "agent folder (e.g. '../../cartpole-swingup'), or a pinned hub spec.")
+                         "is what moves with it to another machine: "
+                         + (fix or "give the encoder artifact's folder relative to the agent folder (e.g. "
+                                   "'../../cartpole-swingup'), or a pinned hub spec."))
 
 
 def resolve_encoder_path(spec: str | os.PathLike[str]) -> Path:
@@ -605,7 +615,7 @@ def _agent_verified_or_evicted(folder: Path, spec: str) -> str | None:
                              "verified: refused; ask its author to push an `sb3-vpcpm export` folder.")
         if agent_format.agent_encoder_weights(config) == "referenced":  # and so do its downloaded copies
             check_encoder_source(str(agent_format.agent_encoder_reference(config).get("source")), source,
-                                 shared=True)
+                                 shared=True, fix=RECEIVED_FIX)
         problem = agent_format.agent_problem(folder, config)
         if problem is None:
             return None

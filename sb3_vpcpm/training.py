@@ -40,7 +40,16 @@ from stable_baselines3.common.vec_env import VecCheckNan, VecEnv
 
 from sb3_vpcpm import hub
 from sb3_vpcpm.agent_format import CONFIG_NAME, CURVES_NAME, EPISODE_NAME
-from sb3_vpcpm.agents import ALGO_CLASSES, agent_config, load_agent, read_agent_config, round_weights, save_agent
+from sb3_vpcpm.agents import (
+    ALGO_CLASSES,
+    agent_config,
+    check_replaceable,
+    load_agent,
+    read_agent_config,
+    round_weights,
+    save_agent,
+    with_encoder_source,
+)
 from sb3_vpcpm.algorithms import PixelSAC, TrainingDivergedError
 from sb3_vpcpm.artifacts import HUB_PREFIX, read_encoder_config
 from sb3_vpcpm.callbacks import CheckpointCallback, PaperEvalCallback, ProgressCallback, read_eval_csv
@@ -553,18 +562,6 @@ def evaluate_run(path: str | os.PathLike[str], episodes: int = 10, seed: int = 1
     return returns
 
 
-def _portable_references(value: Any, source: str | None) -> Any:
-    """``policy_kwargs`` (JSON) with every encoder reference's local folder replaced by ``source`` (a given
-    ``encoder_source`` is :func:`sb3_vpcpm.agents.save_agent`'s to write)."""
-    if isinstance(value, list):
-        return [_portable_references(v, source) for v in value]
-    if isinstance(value, dict):
-        if set(value) == {"encoder_reference"} and not str(value["encoder_reference"]["source"]).startswith(HUB_PREFIX):
-            return {"encoder_reference": {**value["encoder_reference"], "source": str(source)}}
-        return {k: _portable_references(v, source) for k, v in value.items()}
-    return value
-
-
 def _versions() -> dict[str, str | None]:
     """Versions of what an evaluation's returns depend on."""
     from importlib.metadata import PackageNotFoundError, version
@@ -626,7 +623,8 @@ def export_run(run: str | os.PathLike[str], out: str | os.PathLike[str], *, epis
     run, out = Path(run), Path(out)
     if out.exists() and any(out.iterdir()) and not overwrite:
         raise FileExistsError(f"{out} exists and is not empty; pass overwrite=True (--overwrite) to replace it.")
-    weights_torch_dtype(weights_dtype)  # refused before the evaluations, not after
+    check_replaceable(out)  # these are refused before the evaluations, not after
+    weights_torch_dtype(weights_dtype)
     contents = {"critics": critics, "encoder_weights": "stored" if encoder_source is None else "referenced"}
     model, meta = load_run(run, device=device)
     if encoder_source is not None:
@@ -660,7 +658,8 @@ def export_run(run: str | os.PathLike[str], out: str | os.PathLike[str], *, epis
         "encoder": {"label": meta.get("encoder_label"), "spec": portable, "objective": _encoder_objective(encoder),
                     "weights_sha256": meta.get("encoder_weights_sha256")},
         # local folders of the trainer's machine become portable (save_agent writes a given encoder_source)
-        "policy_kwargs": _portable_references(agent_config(model)["policy_kwargs"], portable),
+        "policy_kwargs": with_encoder_source(agent_config(model)["policy_kwargs"], str(portable),
+                                             keep_hub_specs=True),
         "training": {"seed": meta.get("seed"), "env_steps": int(model.num_timesteps) * int(spec["action_repeat"]),
                      "wall_time_s": meta.get("wall_time_s"), "eval_episodes": meta.get("eval_episodes"),
                      "eval_env_seed": None if meta.get("seed") is None else int(meta["seed"]) + EVAL_SEED_OFFSET,

@@ -19,6 +19,19 @@ case $scale in
   paper) profile=paper; iters=(--batch-size 512) ;;  # iterations default to the number of transitions
   *) echo "SCALE must be cpu or paper, got $scale" >&2; exit 2 ;;
 esac
+# A build cut off between the two moves below left the old folder as $out.old: put it back first.
+[ ! -e "$out" ] && [ -e "$out.old" ] && mv "$out.old" "$out"
+# Checked before the hours of work: an agent in models/agents/ that references this encoder (a slim export)
+# was trained with the old weights.
+python - "$out" <<'PY'
+import sys
+from pathlib import Path
+from sb3_vpcpm.agent_format import referencing_agents
+out = Path(sys.argv[1])
+if out.exists() and (found := referencing_agents(out.parent / "agents", out)):
+    sys.exit(f"{out} is referenced by {', '.join(map(str, found))}: retrain and export those agents on the new "
+             f"encoder (or store their encoder: sb3-vpcpm export without --encoder-source) before replacing it.")
+PY
 mkdir -p "$(dirname "$work")"
 if [ ! -f "$data/manifest.json" ] || ! grep -q '"status": "complete"' "$data/manifest.json"; then
   resume=(); [ -d "$data" ] && resume=(--resume)
@@ -29,16 +42,6 @@ sb3-vpcpm pretrain --data "$data" --objective vpcpm --out "$work" --device "$dev
   --checkpoint-every 500 "${iters[@]}" "${resume[@]}" --overwrite
 sb3-vpcpm probe --encoder "$work" --data "$data" --write-card --json "$work.probe.json"
 mkdir -p "$(dirname "$out")"
-# An agent in models/agents/ that references this encoder (a slim export) was trained with the old weights.
-python - "$out" <<'PY'
-import sys
-from pathlib import Path
-from sb3_vpcpm.agent_format import referencing_agents
-out = Path(sys.argv[1])
-if out.exists() and (found := referencing_agents(out.parent / "agents", out)):
-    sys.exit(f"{out} is referenced by {', '.join(map(str, found))}: retrain and export those agents on the new "
-             f"encoder (or store their encoder: sb3-vpcpm export without --encoder-source) before replacing it.")
-PY
 rm -rf "$out.tmp" "$out.old"
 cp -r "$work" "$out.tmp"
 [ -e "$out" ] && mv "$out" "$out.old"

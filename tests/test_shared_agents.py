@@ -88,6 +88,9 @@ def test_export_refuses_to_replace_a_folder_and_unfinished_runs(run, tmp_path):
     (tmp_path / "taken" / "notes.txt").write_text("mine")
     with pytest.raises(FileExistsError, match="overwrite"):
         export_run(run, tmp_path / "taken", episodes=1)
+    with pytest.raises(FileExistsError, match="not an agent folder"):  # before the evaluations
+        export_run(run, tmp_path / "taken", episodes=1, overwrite=True)
+    assert (tmp_path / "taken" / "notes.txt").read_text() == "mine"
     unfinished = tmp_path / "unfinished"
     shutil.copytree(run, unfinished)
     shutil.rmtree(unfinished / "agent")
@@ -368,15 +371,15 @@ def test_push_accepts_a_file_of_the_folder_and_refuses_specs_and_incomplete_agen
 
 
 def test_exported_configs_carry_no_local_paths():
-    from sb3_vpcpm.training import _portable_references
+    from sb3_vpcpm.agents import with_encoder_source
 
     kwargs = {"net_arch": [16], "features_extractor_kwargs": {
         "encoder": {"encoder_reference": {"source": "/home/me/models/cartpole-swingup", "sha256": "a" * 64}}}}
-    portable = _portable_references(kwargs, "cartpole-swingup")
+    portable = with_encoder_source(kwargs, "cartpole-swingup", keep_hub_specs=True)
     assert portable["features_extractor_kwargs"]["encoder"] == {
         "encoder_reference": {"source": "cartpole-swingup", "sha256": "a" * 64}}
     hub_kwargs = {"encoder": {"encoder_reference": {"source": "hub:org/enc@" + "b" * 40, "sha256": "a" * 64}}}
-    assert _portable_references(hub_kwargs, "x") == hub_kwargs, "a pinned hub spec is portable as it is"
+    assert with_encoder_source(hub_kwargs, "x", keep_hub_specs=True) == hub_kwargs, "a pinned hub spec is portable"
 
 
 def test_an_agent_whose_kwargs_leave_the_architecture_to_its_encoder_loads(tmp_path):

@@ -275,10 +275,10 @@ def test_the_promotion_sees_what_a_real_export_references(models, slim):
 
 
 def test_a_given_encoder_source_replaces_hub_specs_too():
-    from sb3_vpcpm.agents import _with_encoder_source
+    from sb3_vpcpm.agents import with_encoder_source
 
     kwargs = {"encoder": {"encoder_reference": {"source": "hub:org/enc@" + "b" * 40, "sha256": "a" * 64}}}
-    assert _with_encoder_source(kwargs, "../../enc") == {
+    assert with_encoder_source(kwargs, "../../enc") == {
         "encoder": {"encoder_reference": {"source": "../../enc", "sha256": "a" * 64}}}
 
 
@@ -289,8 +289,10 @@ def test_a_shared_agent_references_hub_encoders_only(hub, models, slim, tmp_path
     oid = hub.add_commit("org/crafted", files, branch="main")
     for attempt in (lambda: load_agent(f"hub:org/crafted@{oid}"),
                     lambda: sb3_hub.download(f"hub:org/crafted@{oid}", tmp_path / "copy")):
-        with pytest.raises(ValueError, match=re.escape("local path '../../cartpole-swingup', which nobody else has")):
+        with pytest.raises(ValueError, match=re.escape("local path '../../cartpole-swingup', which nobody else has")) \
+                as refused:
             attempt()
+        assert "ask its author to push it again" in str(refused.value)  # not the reader's to mend
     assert not (tmp_path / "copy").exists()
     snapshot = tmp_path / "elsewhere" / "models--org--crafted" / "snapshots" / ("c" * 40)
     shutil.copytree(slim, snapshot)
@@ -311,7 +313,7 @@ def test_save_agent_names_the_encoder_source_and_replaces_agents_only(models, sl
     root, _ = models
     agent = load_agent(slim)
     out = root / "agents" / "saved"
-    with pytest.raises(ValueError, match="not a folder relative to"):  # the model's own reference is absolute
+    with pytest.raises(ValueError, match=r"not a folder relative to.*pass encoder_source="):  # the model's is absolute
         save_agent(agent, out, optimizers=False, critics=False, encoder_weights="referenced")
     save_agent(agent, out, optimizers=False, critics=False, encoder_weights="referenced",
                encoder_source="../../cartpole-swingup")
