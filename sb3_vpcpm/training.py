@@ -46,6 +46,8 @@ from sb3_vpcpm.agents import (
     check_replaceable,
     load_agent,
     read_agent_config,
+    referenced_artifact,
+    referenced_encoder,
     round_weights,
     save_agent,
     with_encoder_source,
@@ -628,7 +630,8 @@ def export_run(run: str | os.PathLike[str], out: str | os.PathLike[str], *, epis
     contents = {"critics": critics, "encoder_weights": "stored" if encoder_source is None else "referenced"}
     model, meta = load_run(run, device=device)
     if encoder_source is not None:
-        _check_encoder_source(model, encoder_source, out)
+        # checked before the evaluations, not after them (save_agent checks it again when it writes)
+        referenced_artifact(out, encoder_source, referenced_encoder(model).sha256, shared=False)
     spec = meta["pixel_spec"]
     reference = None
     if weights_dtype != "float32":
@@ -674,14 +677,6 @@ def export_run(run: str | os.PathLike[str], out: str | os.PathLike[str], *, epis
     return save_agent(model, out, optimizers=False, metadata=metadata, files=files, weights_dtype=weights_dtype,
                       card=lambda config: agent_card_text(config, os.fspath(out)), encoder_source=encoder_source,
                       **contents)
-
-
-def _check_encoder_source(model: Any, source: str, out: Path) -> None:
-    """``source`` can stand for the frozen encoder of ``model`` in an agent folder at ``out`` (checked before the
-    evaluations, not after them: :func:`sb3_vpcpm.agents.save_agent` checks it again when it writes the folder)."""
-    from sb3_vpcpm.agents import referenced_artifact, referenced_encoder
-
-    referenced_artifact(out, source, referenced_encoder(model).sha256, shared=False)
 
 
 def write_video(path: str | os.PathLike[str], frames: Any, fps: int = 30) -> Path:
