@@ -108,8 +108,7 @@ def _build(config: Mapping[str, Any], source: str) -> str:
         f"## How it was built ({'paper' if paper else 'CPU'} scale)\n\n"
         f"```bash\n{collect}\n{pretrain}\nsb3-vpcpm probe --encoder ENCODER --data data/{task} --write-card\n```\n\n"
         f"{_thousands(transitions)} random-policy transitions, {config['iterations']} iterations at batch {batch}"
-        f"{cost} ({config.get('precision')}; {scale}). In this repository `scripts/build_models.sh {task}` runs "
-        "the three commands."
+        f"{cost} ({config.get('precision')}; {scale})."
     )
 
 

@@ -334,7 +334,9 @@ def test_model_card_script_writes_card_sections_and_index_rows(tmp_path):
             assert card == card_text(json.loads((folder / CONFIG_NAME).read_text()), f"models/{folder.name}")
             assert "stale" not in card and card.count("## Use it") == 1 and card.count("## How it was built") == 1
             assert f'encoder = "models/{folder.name}"' in card and "vpcpm_policy_kwargs(encoder, freeze=True)" in card
-            assert f"scripts/build_models.sh {folder.name}" in card
+            # the card shows the commands that made this folder (not a script of this repository, which the
+            # shipped cartpole-swingup encoder, a 6000-iteration rebuild, did not come from)
+            assert "--iterations 2500 --batch-size 128" in card and "build_models.sh" not in card
             assert card.index("## Use it") < card.index("## Probe")  # before the probe section
         for folder in folders:
             check_model_folder(folder)

@@ -273,6 +273,25 @@ def test_resume_gives_identical_weights(name, cartpole, tmp_path):
     assert json.loads((tmp_path / CHECKPOINT_NAME).read_text())["iteration"] == 6
 
 
+def test_an_artifact_written_from_a_checkpoint_keeps_the_final_metrics(cartpole, tmp_path):
+    # models/cartpole-swingup was written by resuming its 6000-iteration checkpoint with --iterations 6000:
+    # no iteration ran, and its card lost the "Final training metrics" of the run
+    kwargs = dict(TINY, precision="fp32", seed=3, log_interval=2)
+    run = VPCPMPretrainer(cartpole, "vpcpm", iterations=4, log_dir=tmp_path / "run", checkpoint_every=2, **kwargs)
+    run.train()
+    run.save(tmp_path / "whole")
+    expected = load_encoder(tmp_path / "whole")[1]["training"]["final_metrics"]
+    assert expected and "loss/forward" in expected
+
+    again = VPCPMPretrainer(cartpole, "vpcpm", iterations=4, log_dir=tmp_path / "run", checkpoint_every=2, **kwargs)
+    assert again.resume() == 4
+    again.train()  # nothing left to run
+    again.save(tmp_path / "from-checkpoint")
+    _, config = load_encoder(tmp_path / "from-checkpoint")
+    assert config["training"]["final_metrics"] == expected
+    assert "## Final training metrics" in (tmp_path / "from-checkpoint" / "README.md").read_text()
+
+
 def test_resume_refuses_other_settings_and_fresh_runs_refuse_to_clobber(cartpole, tmp_path):
     VPCPMPretrainer(cartpole, "vpcpm", iterations=2, log_dir=tmp_path, **TINY).train()
     saved = (tmp_path / CHECKPOINT_NAME).read_bytes()

@@ -486,6 +486,7 @@ class VPCPMPretrainer:
             "optimizers": optimizers,
             "sampler": {"seed": self.seed, "scheme": "numpy SeedSequence(seed, spawn_key=(iteration,))"},
             "stats": self.stats,
+            "metrics": _finite(self.last_metrics),  # the artifact's final_metrics, if it is written from here
         }
         path = self.log_dir / CHECKPOINT_NAME
         atomic_write_bytes(path, (json.dumps(record, indent=2) + "\n").encode())
@@ -515,6 +516,7 @@ class VPCPMPretrainer:
             th.cuda.set_rng_state(tensors["rng/torch_cuda"], self.device)
         self.iteration = int(record["iteration"])
         self.stats = dict(record["stats"])
+        self.last_metrics = dict(record.get("metrics", {}))  # absent from checkpoints before 0.2.1
         return self.iteration
 
     def _check_resumable(self, saved: dict[str, Any], path: Path) -> None:
@@ -581,7 +583,7 @@ class VPCPMPretrainer:
                 "optimizers": run["optimizers"], "steps": run["steps"],
                 "augmentation": run["augmentation"], "wall_time_s": round(self.stats["wall_time_s"], 3),
                 "data_wait_fraction": round(self.data_wait_fraction, 4), "device_name": _device_name(self.device),
-                "final_metrics": {k: v for k, v in self.last_metrics.items() if math.isfinite(v)},
+                "final_metrics": _finite(self.last_metrics),
             },
         }
 
@@ -595,6 +597,11 @@ class VPCPMPretrainer:
         encoder = copy.deepcopy(self.encoder).to("cpu", memory_format=th.contiguous_format)
         return save_encoder(encoder, out, self.artifact_config(), overwrite=overwrite,
                             model_card=lambda config: card_text(config, os.fspath(out)))
+
+
+def _finite(metrics: dict[str, float]) -> dict[str, float]:
+    """The metrics that JSON can hold (a NaN or an infinity is left out)."""
+    return {k: v for k, v in metrics.items() if math.isfinite(v)}
 
 
 def read_checkpoint(checkpoint: str | os.PathLike, remedy: str = "pass a pretraining run's log dir"
