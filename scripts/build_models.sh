@@ -2,10 +2,11 @@
 # Build the shipped encoder of one task into models/DOMAIN-TASK: collect reward-free data, pretrain VPCPM,
 # probe it against a random encoder, write the result into the model card and list it in models/README.md.
 #
-#   scripts/build_models.sh cartpole-swingup                  # CPU scale (what models/ ships)
+#   scripts/build_models.sh cartpole-swingup                  # CPU scale (the recipe of most of models/)
 #   SCALE=paper DEVICE=cuda scripts/build_models.sh cheetah-run  # the paper's scale on a GPU
 #
-# CPU scale: 25k transitions (50k cheetah/walker) rendered with the fast profile, 2500 iterations at batch 128.
+# CPU scale: 25k transitions (50k cheetah/walker) rendered with the fast profile, 2500 iterations at batch 128
+# (the shipped encoders that were rebuilt with more compute came from sweeps/encoders-cpu*.yaml: each card says).
 # Paper scale: the paper's transitions, iterations = transitions, batch 512, dm_control's default rendering.
 set -euo pipefail
 task=${1:?usage: scripts/build_models.sh DOMAIN-TASK}

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The pretraining recipe study (docs/results.md, "Pretraining recipe"): vpcpm on one dataset at batch 128, 256 and
-# 512 for the same number of samples (ITERATIONS x 128; default 2500, the shipped encoders' budget), seed 0, one
+# 512 for the same number of samples (ITERATIONS x 128; default 2500, the shipped encoders' first budget), seed 0, one
 # torch thread per run, two runs at a time; each encoder is probed, and the table gives probe R^2, wall time and
 # R^2 per CPU-hour. Finished arms are skipped; an interrupted one resumes. JOBS=1 runs the arms one after another;
 # ARMS="512" runs only those (one after another), and the table lists the arms finished so far. EQUAL_WALL=1 then

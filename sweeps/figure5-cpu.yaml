@@ -1,4 +1,4 @@
-# Figure 5 at CPU scale: every objective pretrained with the shipped encoders' recipe (2500 iterations at batch
+# Figure 5 at CPU scale: every objective pretrained with the shipped encoders' first recipe (2500 iterations at batch
 # 128), probed, then RAD fine-tuned at batch 128 with 256-wide heads for 20k environment steps, 3 seeds.
 #   sb3-vpcpm sweep sweeps/figure5-cpu.yaml --task cartpole-swingup
 name: figure5-cpu

@@ -1,4 +1,4 @@
-# Table 2 at CPU scale: the shipped encoders' recipe (25k/50k fast-profile transitions, 2500 iterations at batch
+# Table 2 at CPU scale: the shipped encoders' first recipe (25k/50k fast-profile transitions, 2500 iterations at batch
 # 128), RAD and DrQ fine-tuned at batch 128 with 256-wide heads for 20k environment steps, 3 seeds. One core per
 # job. For one task and 2 seeds (what docs/results.md reports):
 #   sb3-vpcpm sweep sweeps/table2-cpu.yaml --task cartpole-swingup --seeds 0,1

@@ -1,4 +1,4 @@
-# Table 3 / Figure 8 at CPU scale: the shipped encoders' recipe, RAD at batch 128 with 256-wide heads, frozen
+# Table 3 / Figure 8 at CPU scale: the shipped encoders' first recipe (2500 iterations), RAD at batch 128 with 256-wide heads, frozen
 # (features cached) and fine-tuned, 20k environment steps, 3 seeds.
 #   sb3-vpcpm sweep sweeps/table3-cpu.yaml
 name: table3-cpu
