@@ -15,8 +15,10 @@ without unpickling::
     replay_buffer.safetensors   the filled part of the replay buffer (checkpoints that resume training)
 
 :func:`save_agent` writes one atomically, :func:`load_agent` rebuilds a ready ``RAD`` / ``DrQ`` from it,
-checking every file's sha256. The classes a config may name (extractor, optimizer) come from a fixed list,
-so a crafted config cannot make the loader import anything else.
+checking the sha256 of every file it reads (the weights, and the optimizer states and the buffer when it
+resumes them; a shared folder's curve and GIF are checked by ``download`` and ``push``). The classes a config
+may name (extractor, optimizer) come from a fixed list, so a crafted config cannot make the loader import
+anything else.
 """
 
 from __future__ import annotations
@@ -338,6 +340,10 @@ def read_agent_config(path: str | os.PathLike[str]) -> dict[str, Any]:
     """The validated ``config.json`` of an agent folder (no weights read)."""
     config_path = Path(path) / CONFIG_NAME
     if not config_path.is_file():
+        aside = sorted(Path(path).parent.glob(f".{Path(path).name}.old-*/{CONFIG_NAME}"))
+        if not Path(path).exists() and aside:  # a crash between swap_in's two renames
+            raise FileNotFoundError(f"{path} is missing: a save into it was interrupted and left the previous agent "
+                                    f"at {aside[-1].parent}: rename that folder back to {path}.")
         raise FileNotFoundError(f"{config_path} is missing: {path} is not an agent folder (save_agent writes one).")
     config = parse_agent_config(agent_file(Path(path), CONFIG_NAME).read_bytes(), config_path)
     if config.get("algo") not in ALGO_CLASSES:
@@ -563,9 +569,10 @@ def load_agent(path: str | os.PathLike[str], env: Any = None, *, device: str = "
         if BUFFER_NAME not in sha:
             raise FileNotFoundError(f"{folder} holds no {BUFFER_NAME} to resume training from.")
         buffer_path = agent_file(folder, BUFFER_NAME)
-        if sha256_file(buffer_path) != sha[BUFFER_NAME]:
+        data = buffer_path.read_bytes()  # hashed and loaded from the same bytes
+        if hashlib.sha256(data).hexdigest() != sha[BUFFER_NAME]:
             raise ValueError(f"{buffer_path} does not match the sha256 its config records: the file is damaged.")
-        arrays = load_numpy(buffer_path.read_bytes())
+        arrays = load_numpy(data)
         model.replay_buffer.load_state_arrays({k: np.asarray(v) for k, v in arrays.items()})
         if model.cache_features:
             model._attach_cache()

@@ -23,7 +23,6 @@ import math
 import os
 import shutil
 import stat
-import tempfile
 import warnings
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -37,6 +36,7 @@ from safetensors.torch import save as save_safetensors
 from sb3_vpcpm.encoder import PixelEncoder
 from sb3_vpcpm.fileio import fsync_dir as _fsync_dir
 from sb3_vpcpm.fileio import fsync_write as _fsync_write
+from sb3_vpcpm.fileio import staging_dir as _staging_dir
 from sb3_vpcpm.fileio import swap_in as _swap_in
 from sb3_vpcpm.serialization import SAFETENSORS_CODES, WEIGHTS_DTYPES, weights_torch_dtype
 from sb3_vpcpm.version import __version__
@@ -179,8 +179,7 @@ def save_encoder(
     except (TypeError, ValueError) as exc:
         raise ValueError(f"The artifact config must be JSON-serialisable without NaN/inf: {exc}") from exc
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
+    staging = _staging_dir(path)
     try:
         _fsync_write(staging / WEIGHTS_NAME, weights)
         _fsync_write(staging / CONFIG_NAME, config_text.encode())

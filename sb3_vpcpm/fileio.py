@@ -67,10 +67,15 @@ def fsync_tree(folder: str | os.PathLike[str]) -> None:
 
 
 def staging_dir(path: str | os.PathLike[str]) -> Path:
-    """A fresh hidden folder next to ``path`` to build its replacement in (then :func:`swap_in`)."""
+    """A fresh hidden folder next to ``path`` to build its replacement in (then :func:`swap_in`).
+
+    Its mode is a plain folder's under the umask (``tempfile.mkdtemp`` makes it 0700, and the rename into place
+    would keep that, leaving the folder unreadable to other users of a shared install)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    return Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
+    staging = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
+    os.chmod(staging, 0o777 & ~_UMASK)
+    return staging
 
 
 def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:

@@ -24,7 +24,6 @@ import logging
 import os
 import re
 import shutil
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -51,6 +50,7 @@ from sb3_vpcpm.artifacts import (
 from sb3_vpcpm.cards import LIBRARY_NAME, agent_card_text, card_text, objective_name, task_name
 from sb3_vpcpm.encoder import PixelEncoder
 from sb3_vpcpm.fileio import atomic_write_text
+from sb3_vpcpm.fileio import staging_dir as _staging_dir
 from sb3_vpcpm.fileio import swap_in as _swap_in
 from sb3_vpcpm.version import __version__
 
@@ -385,9 +385,16 @@ def push_agent(
     if "pixel_spec" not in config:
         raise ValueError(f"{folder / CONFIG_NAME} records no pixel_spec, so nobody could build its env: write the "
                          "folder with `sb3-vpcpm export RUN --out DIR` and push that.")
+    if not isinstance(config.get("evaluation"), dict):
+        raise ValueError(f"{folder / CONFIG_NAME} records no evaluation, so it is not a shared agent folder (a run's "
+                         "own agent/ folder?): write one with `sb3-vpcpm export RUN --out DIR` and push that.")
+    source = str(agent_format.agent_encoder_reference(config).get("source", ""))
     if agent_format.agent_encoder_weights(config) == "referenced":
-        check_encoder_source(str(agent_format.agent_encoder_reference(config).get("source")), str(folder),
-                             shared=True)
+        check_encoder_source(source, str(folder), shared=True)
+    elif os.path.isabs(os.path.expanduser(source)):
+        raise ValueError(f"{folder / CONFIG_NAME} names its encoder by the local path {source!r}, which means nothing "
+                         "on other machines: write the folder with `sb3-vpcpm export RUN --out DIR` (it records the "
+                         "encoder's label) and push that.")
     contents = {name: agent_format.agent_file(folder, name).read_bytes() for name in sorted(config["files"])}
     for name, data in contents.items():
         if hashlib.sha256(data).hexdigest() != config["files"][name]:
@@ -679,8 +686,7 @@ def _download_to(spec: str | os.PathLike[str], out: str | os.PathLike[str], *, o
         if existing != found.name:  # an agent never replaces an encoder (agents may reference it), nor the reverse
             raise FileExistsError(f"{out} holds {'an ' + existing if existing else 'no artifact'}, not an "
                                   f"{found.name}, so it is not replaced by {spec}: choose another folder.")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    staging = _staging_dir(out)
     try:
         for name in found.files:
             if (snapshot / name).is_file():
@@ -693,6 +699,13 @@ def _download_to(spec: str | os.PathLike[str], out: str | os.PathLike[str], *, o
             problem = agent_format.agent_problem(staging, config)
             if problem is not None:
                 raise ValueError(problem)
+            if agent_format.agent_encoder_weights(config) == "referenced":  # into the cache too: it loads offline
+                reference = agent_format.agent_encoder_reference(config)
+                source = str(reference.get("source"))
+                check_encoder_source(source, os.fspath(spec), shared=True, fix=RECEIVED_FIX)
+                if load_encoder(source)[1]["weights_sha256"] != reference.get("sha256"):
+                    raise ValueError(f"The encoder {source} that {spec} references does not have the weights sha256 "
+                                     f"{reference.get('sha256')} the agent was trained with: {RECEIVED_FIX}")
         _swap_in(staging, out)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)

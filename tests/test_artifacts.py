@@ -1,5 +1,7 @@
 import hashlib
 import json
+import os
+import stat
 import warnings
 
 import numpy as np
@@ -79,6 +81,13 @@ def test_round_trip(tmp_path, dtype):
     x = th.rand(3, 9, 40, 40)
     tol = 0 if dtype == th.float32 else 2e-2
     assert th.allclose(loaded(x), encoder(x), atol=tol)
+
+
+def test_an_artifact_folder_is_readable_by_others(artifact):
+    # tempfile.mkdtemp makes the staging folder 0700, and the rename into place would keep it
+    umask = os.umask(0)
+    os.umask(umask)
+    assert stat.S_IMODE(artifact.stat().st_mode) == 0o777 & ~umask
 
 
 def test_float16_halves_the_file(tmp_path):

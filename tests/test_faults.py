@@ -447,3 +447,26 @@ def test_non_finite_weights_are_never_checkpointed(tmp_path):
     with pytest.raises(TrainingDivergedError, match=r"are NaN/inf at update \d+ \(20 agent steps\)"):
         save_checkpoint(model, out / "checkpoint")
     assert {p.name: p.read_bytes() for p in (out / "checkpoint").iterdir()} == before
+
+
+def test_a_damaged_replay_buffer_is_refused_on_resume(tmp_path):
+    out = tmp_path / "run"
+    run(out, keep_buffer=True)
+    buffer = out / "checkpoint" / "replay_buffer.safetensors"
+    data = bytearray(buffer.read_bytes())
+    data[-1] ^= 0xFF
+    buffer.write_bytes(bytes(data))
+    load_agent(out / "checkpoint")  # the weights alone still load
+    with pytest.raises(ValueError, match=r"replay_buffer\.safetensors does not match the sha256"):
+        load_agent(out / "checkpoint", replay_buffer=True)
+
+
+def test_an_agent_folder_set_aside_by_an_interrupted_save_is_named(tmp_path):
+    out = tmp_path / "run"
+    run(out)
+    aside = out / ".agent.old-deadbeef"  # killed between swap_in's two renames
+    (out / "agent").rename(aside)
+    with pytest.raises(FileNotFoundError, match=r"interrupted and left the previous agent at .*\.agent\.old-deadbeef"):
+        load_agent(out / "agent")
+    aside.rename(out / "agent")  # what the message says to do
+    assert load_agent(out / "agent").num_timesteps > 0

@@ -4,7 +4,9 @@ to a loopback fake hub and loaded, evaluated and downloaded back from it, with t
 from __future__ import annotations
 
 import json
+import os
 import shutil
+import stat
 from pathlib import Path
 
 import pytest
@@ -44,12 +46,23 @@ def exported(run, tmp_path_factory):
     return export_run(run, tmp_path_factory.mktemp("shared") / "agent", episodes=2, seed=7)
 
 
+def _mode(path):
+    return stat.S_IMODE(path.stat().st_mode)
+
+
+def _umask():
+    umask = os.umask(0)
+    os.umask(umask)
+    return umask
+
+
 def test_an_exported_agent_lists_every_file_and_records_its_protocol(run, exported):
     config = json.loads((exported / "config.json").read_text())
     assert set(config["files"]) == {POLICY_NAME, CURVES_NAME, EPISODE_NAME}
     for name, digest in config["files"].items():
         assert sha256_file(exported / name) == digest, name
     assert sorted(p.name for p in exported.iterdir()) == sorted([*config["files"], "config.json", "README.md"])
+    assert _mode(exported) == 0o777 & ~_umask(), "not the 0700 of the staging folder"
     assert (exported / EPISODE_NAME).read_bytes()[:6] == b"GIF89a"
     assert config["pixel_spec"]["image_size"] == 48 and config["pixel_spec"]["render_profile"] == "fast"
     assert config["training"]["seed"] == 3 and config["training"]["env_steps"] == 160
@@ -127,6 +140,7 @@ def test_push_then_load_evaluate_and_download_from_the_hub(hub, exported, tmp_pa
     assert result.exit_code == 0 and "agent" in result.output, result.output
     assert json.loads((tmp_path / "copy" / "config.json").read_text())["files"] == \
         json.loads((exported / "config.json").read_text())["files"]
+    assert _mode(tmp_path / "copy") == 0o777 & ~_umask()
 
 
 def test_agents_and_encoders_are_not_confused(hub, exported, tmp_path, monkeypatch):
@@ -357,7 +371,7 @@ def test_shared_files_the_config_does_not_list_are_refused(hub, exported, tmp_pa
     assert result.exit_code != 0 and not (tmp_path / "copy").exists()
 
 
-def test_push_accepts_a_file_of_the_folder_and_refuses_specs_and_incomplete_agents(hub, exported, tmp_path,
+def test_push_accepts_a_file_of_the_folder_and_refuses_specs_and_incomplete_agents(hub, run, exported, tmp_path,
                                                                                   monkeypatch):
     result = _push(hub, exported / "config.json", monkeypatch)
     assert result.exit_code == 0 and "load_agent" in result.output, result.output
@@ -368,6 +382,15 @@ def test_push_accepts_a_file_of_the_folder_and_refuses_specs_and_incomplete_agen
     _write_config(folder, lambda c: c.pop("pixel_spec"))
     with pytest.raises(ValueError, match="records no pixel_spec"):
         push_agent(folder, REPO, api=RecordingHfApi(hub))
+    # a run's own agent/ folder is not an export: no evaluation, and the trainer's local encoder path
+    with pytest.raises(ValueError, match="records no evaluation"):
+        push_agent(run / "agent", REPO, api=RecordingHfApi(hub))
+    folder = Path(shutil.copytree(exported, tmp_path / "local-path"))
+    _write_config(folder, lambda c: c["policy_kwargs"].setdefault("features_extractor_kwargs", {}).update(
+        encoder={"encoder_reference": {"source": str(tmp_path / "enc"), "sha256": "a" * 64}}))
+    with pytest.raises(ValueError, match="local path"):
+        push_agent(folder, REPO, api=RecordingHfApi(hub))
+    assert len(hub.requests) == requests
 
 
 def test_exported_configs_carry_no_local_paths():

@@ -243,6 +243,12 @@ def test_the_hub_takes_a_slim_agent_with_a_hub_encoder_only(hub, models, full, s
         assert a == pytest.approx(b, abs=1e-6)
     monkeypatch.setattr(constants, "HF_HUB_OFFLINE", True)
     assert load_agent(spec).acting_only, "offline from the warm cache"
+    # `download` (what the offline error advises) fills the cache with the referenced encoder as well
+    monkeypatch.setattr(constants, "HF_HUB_OFFLINE", False)
+    monkeypatch.setattr(constants, "HF_HUB_CACHE", str(tmp_path / "cache2"))
+    sb3_hub.download(spec, tmp_path / "copy")
+    monkeypatch.setattr(constants, "HF_HUB_OFFLINE", True)
+    assert load_agent(spec).acting_only, "offline after download"
 
 
 def test_actor_only_with_the_encoder_stored(models, full, tmp_path):
