@@ -8,7 +8,7 @@ data=data/cartpole-swingup
   --render-profile fast --seed 0 --out $data
 # The RL runs below use the shipped models/cartpole-swingup. docs/results.md's RL figures were measured on the one
 # shipped before 2026-12-20 (2500 iterations at batch 128, weights sha256 be45bf8f...), which
-# `git checkout 32337b1^ -- models/cartpole-swingup` restores; the one shipped now is a 6000-iteration rebuild.
+# `git checkout 32337b1^ -- models/cartpole-swingup` restores; the one shipped now is the 10000-iteration rebuild.
 [ -f models/cartpole-swingup/config.json ] || scripts/build_models.sh cartpole-swingup
 # Equal-budget comparison of objectives: 1000 iterations at batch 128 each, probed against a random encoder.
 for obj in vpcpm atc curl ae; do

@@ -1,6 +1,6 @@
 # Rebuild two shipped encoders at four times their first compute: the shipped recipe (25k fast-profile transitions
-# at 100 px, vpcpm at batch 128) for 10000 iterations instead of 2500 (cartpole-swingup's rebuild shipped from
-# its 6000-iteration checkpoint), then the probe; the other four tasks are in
+# at 100 px, vpcpm at batch 128) for 10000 iterations instead of 2500 (cartpole-swingup's rebuild shipped at
+# 10000 iterations), then the probe; the other four tasks are in
 # encoders-cpu.yaml (twice). A run checkpoints every 500 iterations (about 20 min here) and resumes when the sweep
 # starts again; iterations are not part of a run's identity, so a run of the same recipe left in this root's
 # encoders/<task>-vpcpm.train (a shorter one, or a copy of one) continues into this one.
