@@ -340,7 +340,8 @@ def read_agent_config(path: str | os.PathLike[str]) -> dict[str, Any]:
     """The validated ``config.json`` of an agent folder (no weights read)."""
     config_path = Path(path) / CONFIG_NAME
     if not config_path.is_file():
-        aside = sorted(Path(path).parent.glob(f".{Path(path).name}.old-*/{CONFIG_NAME}"))
+        aside = sorted(Path(path).parent.glob(f".{Path(path).name}.old-*/{CONFIG_NAME}"),
+                       key=lambda p: p.stat().st_mtime)  # the newest, where earlier swaps left some behind
         if not Path(path).exists() and aside:  # a crash between swap_in's two renames
             raise FileNotFoundError(f"{path} is missing: a save into it was interrupted and left the previous agent "
                                     f"at {aside[-1].parent}: rename that folder back to {path}.")

@@ -69,13 +69,18 @@ def fsync_tree(folder: str | os.PathLike[str]) -> None:
 def staging_dir(path: str | os.PathLike[str]) -> Path:
     """A fresh hidden folder next to ``path`` to build its replacement in (then :func:`swap_in`).
 
-    Its mode is a plain folder's under the umask (``tempfile.mkdtemp`` makes it 0700, and the rename into place
-    would keep that, leaving the folder unreadable to other users of a shared install)."""
+    Made like any folder (mode 0777 under the process's umask, inheriting a setgid parent's group and default
+    ACLs), not 0700 as ``tempfile.mkdtemp`` would: the rename into place keeps the mode, and a shared install or
+    another user must be able to read the folder."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
-    os.chmod(staging, 0o777 & ~_UMASK)
-    return staging
+    while True:
+        staging = path.parent / f".{path.name}.tmp-{uuid.uuid4().hex[:12]}"
+        try:
+            os.mkdir(staging, 0o777)
+        except FileExistsError:
+            continue
+        return staging
 
 
 def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:

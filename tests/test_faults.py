@@ -461,6 +461,34 @@ def test_a_damaged_replay_buffer_is_refused_on_resume(tmp_path):
         load_agent(out / "checkpoint", replay_buffer=True)
 
 
+def test_the_replay_buffer_loaded_is_the_one_hashed(tmp_path, monkeypatch):
+    """A buffer file replaced between its hash and its read must not load unverified: one read serves both."""
+    from sb3_vpcpm import agents
+
+    out = tmp_path / "run"
+    run(out, keep_buffer=True)
+    buffer = out / "checkpoint" / "replay_buffer.safetensors"
+    intact = load_agent(out / "checkpoint", replay_buffer=True).replay_buffer.state_arrays()
+    real = agents.sha256_file
+
+    def hash_then_damage(path):
+        digest = real(path)
+        if Path(path).name == buffer.name:
+            data = bytearray(buffer.read_bytes())
+            data[len(data) // 2] ^= 0xFF  # in the frames (the last bytes may be a bool array's)
+            buffer.write_bytes(bytes(data))
+        return digest
+
+    monkeypatch.setattr(agents, "sha256_file", hash_then_damage)
+    try:
+        loaded = load_agent(out / "checkpoint", replay_buffer=True).replay_buffer.state_arrays()
+    except ValueError as exc:
+        assert "does not match the sha256" in str(exc)
+    else:
+        assert loaded.keys() == intact.keys()
+        assert all(np.array_equal(loaded[k], intact[k]) for k in intact), "a buffer loaded that was not the one hashed"
+
+
 def test_an_agent_folder_set_aside_by_an_interrupted_save_is_named(tmp_path):
     out = tmp_path / "run"
     run(out)

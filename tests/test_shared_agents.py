@@ -382,7 +382,7 @@ def test_push_accepts_a_file_of_the_folder_and_refuses_specs_and_incomplete_agen
     _write_config(folder, lambda c: c.pop("pixel_spec"))
     with pytest.raises(ValueError, match="records no pixel_spec"):
         push_agent(folder, REPO, api=RecordingHfApi(hub))
-    # a run's own agent/ folder is not an export: no evaluation, and the trainer's local encoder path
+    # a run's own agent/ folder is not an export (no evaluation); a config naming a local encoder path is refused
     with pytest.raises(ValueError, match="records no evaluation"):
         push_agent(run / "agent", REPO, api=RecordingHfApi(hub))
     folder = Path(shutil.copytree(exported, tmp_path / "local-path"))

@@ -227,6 +227,7 @@ def test_the_hub_takes_a_slim_agent_with_a_hub_encoder_only(hub, models, full, s
     root, run = models
     with pytest.raises(ValueError, match="local path"):
         push_agent(slim, "org/agent", api=RecordingHfApi(hub))
+    push_agent(full, "org/full", api=RecordingHfApi(hub))  # trained on a local artifact, stored: it records the label
     commit = push_encoder(root / "cartpole-swingup", "org/encoder", api=RecordingHfApi(hub))
     out = tmp_path / "hub-slim"
     export_run(run, out, episodes=1, gif=False, critics=False, encoder_source=f"hub:org/encoder@{commit}")
