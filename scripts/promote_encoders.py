@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import re
 import shutil
 import sys
 from collections.abc import Mapping
@@ -221,8 +220,10 @@ def update_rebuilds(index: Path, key: tuple[str, str], row: str) -> None:
     end = header + 1
     while end < len(lines) and lines[end].startswith("| `"):
         end += 1
-    table = {tuple(re.findall(r"`([^`]+)`", line)[:2]): line for line in lines[header + 1:end]}
-    table[key] = row
+    # keyed by the first two cells whole: a rebuild's cell may have been rewritten by hand into a description
+    # with backticks of its own, and two such rows of one folder must stay two rows
+    table = {tuple(cell.strip() for cell in line.strip("|").split(" | ")[:2]): line for line in lines[header + 1:end]}
+    table[(f"`{key[0]}`", f"`{key[1]}`")] = row
     lines[header + 1:end] = [table[k] for k in sorted(table)]
     atomic_write_text(index, "\n".join(lines) + "\n")
 

@@ -279,3 +279,21 @@ def test_an_unpacked_paper_scale_artifact_is_read_with_its_probe_beside_it(shipp
     promote_script.main([str(folder), "--models", str(shipped)])
     assert sha(shipped / "cartpole-swingup") == sha(folder)
     assert json.loads((shipped / "cartpole-swingup" / CONFIG_NAME).read_text())["probe"]["r2_mean"] == 0.6
+
+
+def test_rows_rewritten_by_hand_stay_distinct(shipped, promote_script):
+    """Two rows of one folder whose rebuild cells were rewritten into descriptions with backticks of their own
+    (a committed table should not show a machine's paths) must stay two rows when a third is added."""
+    index = shipped / "README.md"
+    first = "| `cartpole-swingup` | the 4x rebuild (`sweeps/x.yaml`), its checkpoint at 6000 | a | b | 0.1 | 0.2 | r | s |"
+    second = "| `cartpole-swingup` | the 4x rebuild (`sweeps/x.yaml`), run to 10000 | a | b | 0.2 | 0.3 | r | s |"
+    promote_script.update_rebuilds(index, ("cartpole-swingup", "/runs/one"), first)
+    promote_script.update_rebuilds(index, ("cartpole-swingup", "/runs/two"), second)
+    third = "| `cartpole-swingup` | `/runs/three` | a | b | 0.3 | 0.4 | r | s |"
+    promote_script.update_rebuilds(index, ("cartpole-swingup", "/runs/three"), third)
+    lines = index.read_text().splitlines()
+    assert first in lines and second in lines and third in lines
+    again = third.replace("0.4", "0.5")  # the same rebuild again replaces its row
+    promote_script.update_rebuilds(index, ("cartpole-swingup", "/runs/three"), again)
+    lines = index.read_text().splitlines()
+    assert again in lines and third not in lines and first in lines and second in lines
