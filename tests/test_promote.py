@@ -285,7 +285,7 @@ def test_rows_rewritten_by_hand_stay_distinct(shipped, promote_script):
     """Two rows of one folder whose rebuild cells were rewritten into descriptions with backticks of their own
     (a committed table should not show a machine's paths) must stay two rows when a third is added."""
     index = shipped / "README.md"
-    first = "| `cartpole-swingup` | the 4x rebuild (`sweeps/x.yaml`), its checkpoint at 6000 | a | b | 0.1 | 0.2 | r | s |"
+    first = "| `cartpole-swingup` | the 4x rebuild (`sweeps/x.yaml`), at 6000 | a | b | 0.1 | 0.2 | r | s |"
     second = "| `cartpole-swingup` | the 4x rebuild (`sweeps/x.yaml`), run to 10000 | a | b | 0.2 | 0.3 | r | s |"
     promote_script.update_rebuilds(index, ("cartpole-swingup", "/runs/one"), first)
     promote_script.update_rebuilds(index, ("cartpole-swingup", "/runs/two"), second)
