@@ -65,7 +65,8 @@ from sb3_vpcpm.algorithms import ACTING_ONLY_MESSAGE, RAD, DrQ, PixelSAC
 from sb3_vpcpm.artifacts import ARCHITECTURE_BOUNDS, HUB_PREFIX, expected_state, weights_header
 from sb3_vpcpm.artifacts import encoder_weights as artifact_weights
 from sb3_vpcpm.buffers import FeatureCacheReplayBuffer, PixelReplayBuffer
-from sb3_vpcpm.fileio import fsync_tree, fsync_write, staging_dir, swap_in
+from sb3_vpcpm.fileio import fsync_tree, fsync_write, set_aside, staging_dir, swap_in
+from sb3_vpcpm.hub import referenced_artifact
 from sb3_vpcpm.serialization import (
     SAFETENSORS_CODES,
     box_from_json,
@@ -340,11 +341,11 @@ def read_agent_config(path: str | os.PathLike[str]) -> dict[str, Any]:
     """The validated ``config.json`` of an agent folder (no weights read)."""
     config_path = Path(path) / CONFIG_NAME
     if not config_path.is_file():
-        aside = sorted(Path(path).parent.glob(f".{Path(path).name}.old-*/{CONFIG_NAME}"),
-                       key=lambda p: p.stat().st_mtime)  # the newest, where earlier swaps left some behind
+        aside = sorted((p for p in set_aside(path) if (p / CONFIG_NAME).is_file()),
+                       key=lambda p: (p / CONFIG_NAME).stat().st_mtime)  # the newest, where several were left
         if not Path(path).exists() and aside:  # a crash between swap_in's two renames
             raise FileNotFoundError(f"{path} is missing: a save into it was interrupted and left the previous agent "
-                                    f"at {aside[-1].parent}: rename that folder back to {path}.")
+                                    f"at {aside[-1]}: rename that folder back to {path}.")
         raise FileNotFoundError(f"{config_path} is missing: {path} is not an agent folder (save_agent writes one).")
     config = parse_agent_config(agent_file(Path(path), CONFIG_NAME).read_bytes(), config_path)
     if config.get("algo") not in ALGO_CLASSES:
@@ -433,39 +434,6 @@ def with_encoder_source(value: Any, source: str, *, keep_hub_specs: bool = False
             return {"encoder_reference": {**value["encoder_reference"], "source": source}}
         return {k: with_encoder_source(v, source, keep_hub_specs=keep_hub_specs) for k, v in value.items()}
     return value
-
-
-def referenced_artifact(folder: Path, source: str, sha256: str, *, shared: bool, fix: str | None = None) -> Path:
-    """The encoder artifact that the agent folder ``folder`` (or the one about to be written there) references as
-    ``source``, on this machine: a pinned hub spec downloaded into the cache, or a folder relative to ``folder``;
-    checked against the rule of :func:`sb3_vpcpm.hub.check_encoder_source` and verified (its weights against its
-    config, and against the ``sha256`` the agent was trained with), so that loading the agent can only read those
-    weights.
-
-    :param shared: whether the folder is someone else's (from the hub), which references hub specs only
-    :param fix: what a refusal advises, instead of the rule's default advice
-    :return: the artifact's folder (absolute)
-    """
-    hub.check_encoder_source(source, str(folder), shared=shared, fix=fix or (hub.RECEIVED_FIX if shared else None))
-    if source.startswith(HUB_PREFIX):
-        artifact = hub.resolve_encoder_path(source)
-    else:
-        artifact = Path(os.path.realpath(folder / source))  # folder itself may not exist yet
-        if not artifact.is_dir():
-            raise FileNotFoundError(f"{folder} leaves its frozen encoder to the artifact {source!r} (relative to the "
-                                    f"agent folder), which is not at {artifact}: put that encoder artifact there, or "
-                                    "use an agent folder that stores its encoder.")
-    try:
-        found = hub.load_encoder(artifact)[1]["weights_sha256"]  # the weights checked against their config
-    except (OSError, ValueError) as exc:
-        raise ValueError(f"The encoder artifact {artifact} that {folder} references fails its checks ({exc}): restore "
-                         "that artifact (download or copy it again), or use an agent folder that stores its "
-                         "encoder.") from exc
-    if found != sha256:
-        raise ValueError(f"The encoder artifact {artifact} that {folder} references has weights sha256 {found}, not "
-                         f"the {sha256} the agent was trained with: reference (or restore) the artifact it was trained "
-                         "with, or use an agent folder that stores its encoder.")
-    return artifact
 
 
 def _local_encoder(policy_kwargs: dict[str, Any], folder: Path, from_hub: bool) -> dict[str, Any]:

@@ -129,6 +129,13 @@ def swap_in(staging: str | os.PathLike[str], path: str | os.PathLike[str]) -> No
     shutil.rmtree(aside, ignore_errors=True)
 
 
+def set_aside(path: str | os.PathLike[str]) -> list[Path]:
+    """The folders :func:`swap_in` set aside for ``path`` (``.NAME.old-*``), that a crash between its two renames
+    (or a failed delete) left behind."""
+    path = Path(path)
+    return list(path.parent.glob(f".{path.name}.old-*"))
+
+
 def recover_swapped(path: str | os.PathLike[str], rank: Callable[[Path], Any]) -> bool:
     """Put back the folder :func:`swap_in` had set aside, where a crash came between its two renames (``path``
     missing, ``.NAME.old-*`` next to it); True if one was put back.
@@ -139,7 +146,7 @@ def recover_swapped(path: str | os.PathLike[str], rank: Callable[[Path], Any]) -
     path = Path(path)
     if path.exists():
         return False
-    ranked = [(r, p) for p in path.parent.glob(f".{path.name}.old-*") if (r := rank(p)) is not None]
+    ranked = [(r, p) for p in set_aside(path) if (r := rank(p)) is not None]
     if not ranked:
         return False
     os.rename(max(ranked, key=lambda item: item[0])[1], path)

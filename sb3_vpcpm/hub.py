@@ -305,6 +305,39 @@ def download(spec: str | os.PathLike[str], out: str | os.PathLike[str], *, overw
     return _download_to(spec, out, overwrite=overwrite, kind=kind)[0]
 
 
+def referenced_artifact(folder: Path, source: str, sha256: str, *, shared: bool, fix: str | None = None) -> Path:
+    """The encoder artifact that the agent folder ``folder`` (or the one about to be written there) references as
+    ``source``, on this machine: a pinned hub spec downloaded into the cache, or a folder relative to ``folder``;
+    checked against the rule of :func:`sb3_vpcpm.hub.check_encoder_source` and verified (its weights against its
+    config, and against the ``sha256`` the agent was trained with), so that loading the agent can only read those
+    weights.
+
+    :param shared: whether the folder is someone else's (from the hub), which references hub specs only
+    :param fix: what a refusal advises, instead of the rule's default advice
+    :return: the artifact's folder (absolute)
+    """
+    check_encoder_source(source, str(folder), shared=shared, fix=fix or (RECEIVED_FIX if shared else None))
+    if source.startswith(HUB_PREFIX):
+        artifact = resolve_encoder_path(source)
+    else:
+        artifact = Path(os.path.realpath(folder / source))  # folder itself may not exist yet
+        if not artifact.is_dir():
+            raise FileNotFoundError(f"{folder} leaves its frozen encoder to the artifact {source!r} (relative to the "
+                                    f"agent folder), which is not at {artifact}: put that encoder artifact there, or "
+                                    "use an agent folder that stores its encoder.")
+    try:
+        found = load_encoder(artifact)[1]["weights_sha256"]  # the weights checked against their config
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"The encoder artifact {artifact} that {folder} references fails its checks ({exc}): restore "
+                         "that artifact (download or copy it again), or use an agent folder that stores its "
+                         "encoder.") from exc
+    if found != sha256:
+        raise ValueError(f"The encoder artifact {artifact} that {folder} references has weights sha256 {found}, not "
+                         f"the {sha256} the agent was trained with: reference (or restore) the artifact it was trained "
+                         "with, or use an agent folder that stores its encoder.")
+    return artifact
+
+
 def push_encoder(
     path: str | os.PathLike[str],
     repo_id: str,
@@ -701,11 +734,7 @@ def _download_to(spec: str | os.PathLike[str], out: str | os.PathLike[str], *, o
                 raise ValueError(problem)
             if agent_format.agent_encoder_weights(config) == "referenced":  # into the cache too: it loads offline
                 reference = agent_format.agent_encoder_reference(config)
-                source = str(reference.get("source"))
-                check_encoder_source(source, os.fspath(spec), shared=True, fix=RECEIVED_FIX)
-                if load_encoder(source)[1]["weights_sha256"] != reference.get("sha256"):
-                    raise ValueError(f"The encoder {source} that {spec} references does not have the weights sha256 "
-                                     f"{reference.get('sha256')} the agent was trained with: {RECEIVED_FIX}")
+                referenced_artifact(out, str(reference.get("source")), str(reference.get("sha256")), shared=True)
         _swap_in(staging, out)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
