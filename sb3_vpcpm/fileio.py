@@ -16,6 +16,8 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
+import filelock
+
 #: Suffix of temporary files: loaders never count a file that ends with it.
 TEMP_SUFFIX = ".tmp"
 # mkstemp creates files readable by their owner only; written files should get the usual permissions.
@@ -81,6 +83,58 @@ def staging_dir(path: str | os.PathLike[str]) -> Path:
         except FileExistsError:
             continue
         return staging
+
+
+class FolderInUseError(OSError):
+    """Another process is writing the folder now (a pretraining, collection or training job in it); an OSError,
+    like ``EBUSY``, so the commands report it as one line."""
+
+
+def lock_path(folder: str | os.PathLike[str]) -> Path:
+    """The lock file of a job's folder: ``.NAME.lock`` next to it (outside it, so it can be taken before the
+    folder exists and is never mistaken for the job's output)."""
+    folder = Path(folder)
+    return folder.parent / f".{folder.name}.lock"
+
+
+_LOCKS: dict[str, filelock.FileLock] = {}
+
+
+@contextlib.contextmanager
+def exclusive(folder: str | os.PathLike[str], job: str) -> Iterator[None]:
+    """Hold ``folder``'s lock for a job that writes it, or raise :class:`FolderInUseError` at once.
+
+    Two processes resuming (or one overwriting) the folder another is writing would interleave its checkpoints,
+    metrics and files. The lock is an OS file lock (``filelock``), dropped when the process ends however it ends,
+    so a killed job leaves nothing to clean up; it is re-entrant within a process (a job's steps take it again).
+    The holder's pid is written in the lock file, for the error message.
+
+    :param folder: the folder the job writes
+    :param job: what the job does, for the message ("pretraining", "collecting", "training")
+    """
+    path = lock_path(folder)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    lock = _LOCKS.setdefault(str(path.resolve()), filelock.FileLock(path, timeout=0))
+    first = not lock.is_locked
+    try:
+        lock.acquire()
+    except filelock.Timeout:
+        try:
+            pid = int(path.read_text().strip())
+        except (OSError, ValueError):
+            pid = None
+        holder = f"another process (pid {pid})" if pid is not None else "another process"
+        raise FolderInUseError(
+            f"{folder} is in use: {holder} is {job} in it now. Wait for it to finish or stop it first (a job killed "
+            "at any point can be resumed); two processes writing one folder would interleave its checkpoints and "
+            f"logs. The lock is {path}; the operating system drops it when its process ends."
+        ) from None
+    try:
+        if first:
+            path.write_text(f"{os.getpid()}\n")
+        yield
+    finally:
+        lock.release()
 
 
 def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:

@@ -56,7 +56,7 @@ from sb3_vpcpm.algorithms import PixelSAC, TrainingDivergedError
 from sb3_vpcpm.artifacts import HUB_PREFIX, read_encoder_config
 from sb3_vpcpm.callbacks import CheckpointCallback, PaperEvalCallback, ProgressCallback, read_eval_csv
 from sb3_vpcpm.envs import PixelSpec, default_camera_id, make_dmc_vec_env, parse_task
-from sb3_vpcpm.fileio import atomic_write_bytes, atomic_write_text, recover_swapped, remove, write_leftovers
+from sb3_vpcpm.fileio import atomic_write_bytes, atomic_write_text, exclusive, recover_swapped, remove, write_leftovers
 from sb3_vpcpm.precision import resolve_device
 from sb3_vpcpm.report import build_report
 from sb3_vpcpm.serialization import weights_torch_dtype
@@ -446,28 +446,29 @@ def train_agent(
         render_profile = (config or {}).get("pixel_spec", {}).get("render_profile", "paper")
     record = _run_record(domain, task_name, algo, mode, encoder, config, label, seed, env_steps, settings,
                          render_profile, cache_features, eval_freq, eval_episodes, extra_algo)
-    saved = _prepare_out(out, resume, overwrite, record, extend)
-    checkpoint_every = checkpoint_every or max(env_steps // 10, 1)
+    with exclusive(out, "training"):  # from the checks of the folder to the final agent: one process at a time
+        saved = _prepare_out(out, resume, overwrite, record, extend)
+        checkpoint_every = checkpoint_every or max(env_steps // 10, 1)
 
-    envs = _make_envs(domain, task_name, settings, render_profile, seed, debug)
-    try:
-        if saved is not None:
-            model = _resumed_model(envs, out, device)
-            resumes = [*saved.get("resumes", []), int(model.num_timesteps)]  # agent steps at each resume
-            atomic_write_text(out / RUN_FILE, json.dumps({**saved, "env_steps": env_steps, "resumes": resumes},
-                                                         indent=2))
-        else:
-            model = _new_model(algo, envs, settings, encoder, mode, seed, out, device, cache_features,
-                               dict(extra_algo, debug=debug), extra_policy, verbose)
-            agent_config(model)  # what the agent folder cannot hold fails now, not at the first checkpoint
-            atomic_write_text(out / RUN_FILE, json.dumps(record, indent=2))
-        model.debug = debug
-        wall = _learn(model, envs, out, env_steps, saved is not None, eval_freq, eval_episodes, checkpoint_every,
-                      progress_bar, f"{domain}-{task_name}")
-        _finalize(model, out, wall, eval_freq, env_steps, keep_buffer, sb3_zip)
-    finally:
-        envs.close()
-    return model
+        envs = _make_envs(domain, task_name, settings, render_profile, seed, debug)
+        try:
+            if saved is not None:
+                model = _resumed_model(envs, out, device)
+                resumes = [*saved.get("resumes", []), int(model.num_timesteps)]  # agent steps at each resume
+                atomic_write_text(out / RUN_FILE, json.dumps({**saved, "env_steps": env_steps, "resumes": resumes},
+                                                             indent=2))
+            else:
+                model = _new_model(algo, envs, settings, encoder, mode, seed, out, device, cache_features,
+                                   dict(extra_algo, debug=debug), extra_policy, verbose)
+                agent_config(model)  # what the agent folder cannot hold fails now, not at the first checkpoint
+                atomic_write_text(out / RUN_FILE, json.dumps(record, indent=2))
+            model.debug = debug
+            wall = _learn(model, envs, out, env_steps, saved is not None, eval_freq, eval_episodes, checkpoint_every,
+                          progress_bar, f"{domain}-{task_name}")
+            _finalize(model, out, wall, eval_freq, env_steps, keep_buffer, sb3_zip)
+        finally:
+            envs.close()
+        return model
 
 
 def load_run(path: str | os.PathLike[str], device: str = "auto", *, trust_pickle: bool = False

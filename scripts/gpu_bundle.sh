@@ -13,9 +13,10 @@ py=${PYTHON:-python3}
 here=$(cd "$(dirname "$0")" && pwd)
 max_mib=${MAX_MIB:-48}
 # What the image lacks (its packages: scripts/device_image.txt), or has at a version below this package's floor
-# (huggingface-hub 1.33 there, >=2.7 here, with the httpx2 it needs); studio and labmaze are not needed.
+# (huggingface-hub 1.33 there, >=2.7 here, with the httpx2 it needs; filelock, whose version there was not
+# recorded, >=4.7 here); studio and labmaze are not needed.
 packages=(mujoco mujoco-core dm-env dm-tree glfw pyopengl gymnasium farama-notifications shimmy stable-baselines3
-          huggingface-hub httpx2 httpcore2 truststore)
+          huggingface-hub httpx2 httpcore2 truststore filelock)
 version() { "$py" -c "import importlib.metadata as m; print(m.version('$1'))"; }
 pins=()
 for name in "${packages[@]}"; do pins+=("$name==$(version "$name")"); done

@@ -16,6 +16,7 @@ import pickle
 import stat
 import subprocess
 import sys
+import time
 import warnings
 from pathlib import Path
 
@@ -498,3 +499,60 @@ def test_an_agent_folder_set_aside_by_an_interrupted_save_is_named(tmp_path):
         load_agent(out / "agent")
     aside.rename(out / "agent")  # what the message says to do
     assert load_agent(out / "agent").num_timesteps > 0
+
+
+# ---------------------------------------------------------------------------------------------- 9. one writer
+# A job still writing its folder, the one a second process is told to resume or replace (two sweeps on one root,
+# a pretrain --resume while the first runs): the second must stop at once, naming the first, and work once the
+# first is gone however it ended. Found when two sweeps resumed one encoder's log folder and interleaved its
+# metrics.
+HOLDER = """
+import sys
+import time
+from sb3_vpcpm.pretraining.collect import collect_dataset
+from sb3_vpcpm.pretraining.trainer import pretrain_encoder
+from sb3_vpcpm.training import train_agent
+job, out, data = sys.argv[1], sys.argv[2], sys.argv[3]
+kwargs = {kwargs}
+if job == "pretrain":
+    pretrain_encoder(data, out, **{{**kwargs, "iterations": 10**7, "checkpoint_every": 1}})
+elif job == "train":
+    train_agent(out=out, **{{**kwargs, "env_steps": 10**6}})
+else:
+    collect_dataset("cartpole", "swingup", out, transitions=400, image_size=32, render_profile="fast",
+                    progress=False)
+"""
+WRITING = {"pretrain": ("enc.train", "checkpoint.json"), "train": ("run", "run.json"),
+           "collect": ("data", "manifest.json")}  # the folder a job writes, and its first file there
+
+
+@pytest.mark.parametrize("job", ["pretrain", "train", "collect"])
+def test_a_folder_another_process_is_writing_is_refused_until_it_ends(tmp_path, job):
+    from sb3_vpcpm.fileio import FolderInUseError
+    from sb3_vpcpm.pretraining.collect import collect_dataset
+
+    data = _dataset(tmp_path / "source")
+    folder = tmp_path / WRITING[job][0]
+    second = {
+        "pretrain": lambda: pretrain_encoder(data, tmp_path / "enc", resume=True, **PRETRAIN),
+        "train": lambda: run(folder, overwrite=True),
+        "collect": lambda: collect_dataset("cartpole", "swingup", folder, transitions=400, image_size=32,
+                                           render_profile="fast", progress=False, resume=True),
+    }[job]
+    script = HOLDER.format(kwargs=repr(PRETRAIN if job == "pretrain" else TINY))
+    out = tmp_path / "enc" if job == "pretrain" else folder
+    holder = subprocess.Popen([sys.executable, "-c", script, job, str(out), str(data)],
+                              env={**os.environ, "MUJOCO_GL": "egl"}, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while not (folder / WRITING[job][1]).exists():
+            assert holder.poll() is None, holder.stderr.read()[-2000:]
+            assert time.monotonic() < deadline, "the first job never started writing"
+            time.sleep(0.05)
+        with pytest.raises(FolderInUseError, match=rf"{folder.name} is in use: another process \(pid {holder.pid}\)"):
+            second()
+        assert holder.poll() is None, "the refused job stopped the first one"
+    finally:
+        holder.kill()
+        holder.wait()
+    second()  # the lock went with its process (killed with -9): nothing to clean up, the job goes on

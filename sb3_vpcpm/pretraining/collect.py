@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from sb3_vpcpm.envs import make_dmc_env
-from sb3_vpcpm.fileio import TEMP_SUFFIX
+from sb3_vpcpm.fileio import TEMP_SUFFIX, exclusive
 from sb3_vpcpm.pretraining.dataset import (
     MANIFEST_NAME,
     DatasetError,
@@ -90,25 +90,26 @@ def collect_dataset(
     if int(frame_stack) < 1:
         raise ValueError(f"frame_stack must be >= 1, got {frame_stack}")
     out = Path(out)
-    _check_out(out, resume)  # before building an env: a wrong --out should fail at once
-    # Single frames on disk: stacks are rebuilt when sampling, so each frame is stored once.
-    env_kwargs = dict(image_size=image_size, frame_stack=1, action_repeat=action_repeat, camera_id=camera_id,
-                      render_profile=render_profile)
-    env = make_dmc_env(domain, task, **env_kwargs)
-    try:
-        spec = {**env.unwrapped.pixel_spec.to_dict(), "frame_stack": int(frame_stack)}
-        max_length = _max_episode_length(env)
-        entries = _prepare_folder(out, spec, seed, transitions, resume)
-        collector = _Collection(out, spec, seed, transitions, entries)
-        if workers == 1:
-            collector.run(max_length, _InProcess(env), progress)
-        else:
-            env.close()  # the workers render; this process only plans
-            with _WorkerPool(int(workers), domain, task, env_kwargs) as pool:
-                collector.run(max_length, pool, progress)
-    finally:
-        env.close()
-    return out
+    with exclusive(out, "collecting"):  # from the checks of the folder to the last episode: one process at a time
+        _check_out(out, resume)  # before building an env: a wrong --out should fail at once
+        # Single frames on disk: stacks are rebuilt when sampling, so each frame is stored once.
+        env_kwargs = dict(image_size=image_size, frame_stack=1, action_repeat=action_repeat, camera_id=camera_id,
+                          render_profile=render_profile)
+        env = make_dmc_env(domain, task, **env_kwargs)
+        try:
+            spec = {**env.unwrapped.pixel_spec.to_dict(), "frame_stack": int(frame_stack)}
+            max_length = _max_episode_length(env)
+            entries = _prepare_folder(out, spec, seed, transitions, resume)
+            collector = _Collection(out, spec, seed, transitions, entries)
+            if workers == 1:
+                collector.run(max_length, _InProcess(env), progress)
+            else:
+                env.close()  # the workers render; this process only plans
+                with _WorkerPool(int(workers), domain, task, env_kwargs) as pool:
+                    collector.run(max_length, pool, progress)
+        finally:
+            env.close()
+        return out
 
 
 # ---------------------------------------------------------------------------------------------- episodes

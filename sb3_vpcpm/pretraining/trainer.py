@@ -42,7 +42,7 @@ from safetensors.torch import save as save_safetensors
 from sb3_vpcpm.artifacts import save_encoder
 from sb3_vpcpm.cards import card_text
 from sb3_vpcpm.encoder import PixelEncoder
-from sb3_vpcpm.fileio import atomic_write_bytes
+from sb3_vpcpm.fileio import atomic_write_bytes, exclusive
 from sb3_vpcpm.precision import autocast_context, resolve_precision
 from sb3_vpcpm.precision import resolve_device as _resolve_device
 from sb3_vpcpm.pretraining.dataset import (
@@ -284,7 +284,16 @@ class VPCPMPretrainer:
 
     # ------------------------------------------------------------------------------------------ training
     def train(self) -> PixelEncoder:
-        """Train from the current iteration up to ``iterations`` and return the online encoder."""
+        """Train from the current iteration up to ``iterations`` and return the online encoder.
+
+        :raises ~sb3_vpcpm.fileio.FolderInUseError: another process is training in ``log_dir`` now
+        """
+        if self.log_dir is None:
+            return self._train()
+        with exclusive(self.log_dir, "pretraining"):
+            return self._train()
+
+    def _train(self) -> PixelEncoder:
         if self.iteration == 0 and self.log_dir is not None and self._log_files():
             raise FileExistsError(
                 f"{self.log_dir} already holds {', '.join(self._log_files())} of another run; call resume() "
@@ -546,6 +555,10 @@ class VPCPMPretrainer:
         present = self._log_files()
         if not present:
             return
+        with exclusive(self.log_dir, "pretraining"):  # never under a run that is writing there now
+            self._reset_log_files(present)
+
+    def _reset_log_files(self, present: list[str]) -> None:
         if not (self.log_dir / LOG_MARKER).is_file() and not (self.log_dir / CHECKPOINT_NAME).is_file():
             raise FileExistsError(f"{self.log_dir} holds {', '.join(present)} that sb3-vpcpm pretrain did not write, "
                                   "so --overwrite deletes nothing there; choose another --log-dir.")
@@ -890,10 +903,11 @@ def pretrain_encoder(
                               "another out (--out).")
     log_path = Path(log_dir) if log_dir is not None else out.with_name(out.name + ".train")
     trainer = VPCPMPretrainer(data, objective, log_dir=log_path, **trainer_kwargs)
-    if resume:
-        trainer.resume()
-    elif overwrite:
-        trainer.reset_log_dir()
-    trainer.train()
-    trainer.save(out, overwrite=overwrite)
+    with exclusive(log_path, "pretraining"):  # from the resume to the artifact: one process at a time
+        if resume:
+            trainer.resume()
+        elif overwrite:
+            trainer.reset_log_dir()
+        trainer.train()
+        trainer.save(out, overwrite=overwrite)
     return trainer
