@@ -8,8 +8,10 @@ renamed into place, and the folder is fsynced so the rename itself survives a cr
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import shutil
+import socket
 import tempfile
 import uuid
 from collections.abc import Callable, Iterator
@@ -92,12 +94,37 @@ class FolderInUseError(OSError):
 
 def lock_path(folder: str | os.PathLike[str]) -> Path:
     """The lock file of a job's folder: ``.NAME.lock`` next to it (outside it, so it can be taken before the
-    folder exists and is never mistaken for the job's output)."""
-    folder = Path(folder)
+    folder exists and is never mistaken for the job's output), for the folder's resolved path (``.``, ``..`` and
+    symlinked aliases of one folder share one lock)."""
+    folder = Path(folder).resolve()
     return folder.parent / f".{folder.name}.lock"
 
 
 _LOCKS: dict[str, filelock.FileLock] = {}
+os.register_at_fork(after_in_child=_LOCKS.clear)  # a forked child holds nothing of its parent's
+
+
+def _holder_record(job: str) -> Callable[[int], None]:
+    """Write who holds the lock into the locked file itself (pid, host, job), for a contender's message."""
+    record = json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "job": job}).encode()
+
+    def write(fd: int) -> None:
+        with contextlib.suppress(OSError):  # a diagnostic: never a reason to fail the job
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, record, 0)
+
+    return write
+
+
+def _holder_text(path: Path) -> str:
+    try:
+        holder = json.loads(path.read_text())
+        pid, host, job = int(holder["pid"]), str(holder["host"]), str(holder["job"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return "another process"
+    if pid == os.getpid() and host == socket.gethostname():
+        return f"another thread of this process (a {job} job)"
+    return f"a {job} job (pid {pid} on {host})"
 
 
 @contextlib.contextmanager
@@ -105,33 +132,29 @@ def exclusive(folder: str | os.PathLike[str], job: str) -> Iterator[None]:
     """Hold ``folder``'s lock for a job that writes it, or raise :class:`FolderInUseError` at once.
 
     Two processes resuming (or one overwriting) the folder another is writing would interleave its checkpoints,
-    metrics and files. The lock is an OS file lock (``filelock``), dropped when the process ends however it ends,
-    so a killed job leaves nothing to clean up; it is re-entrant within a process (a job's steps take it again).
-    The holder's pid is written in the lock file, for the error message.
+    metrics and files. The lock is an OS file lock (``filelock``, flock on Linux) on :func:`lock_path`, which the
+    system drops when its process ends however it ends, so a killed job leaves nothing to clean up (on a local
+    disk; an NFS server keeps a dead client's lock until its lease ends, about 90 s). It is re-entrant within a
+    thread (a job's steps take it again); the holder's pid, host and job are written in the lock file.
 
     :param folder: the folder the job writes
-    :param job: what the job does, for the message ("pretraining", "collecting", "training")
+    :param job: the job's name, for another's message (``"collect"``, ``"pretrain"``, ``"train"``)
     """
     path = lock_path(folder)
     path.parent.mkdir(parents=True, exist_ok=True)
-    lock = _LOCKS.setdefault(str(path.resolve()), filelock.FileLock(path, timeout=0))
-    first = not lock.is_locked
+    key = str(path)
+    if key not in _LOCKS:
+        _LOCKS[key] = filelock.FileLock(path, timeout=0, fallback_to_soft=False, on_acquired=_holder_record(job))
+    lock = _LOCKS[key]
     try:
         lock.acquire()
     except filelock.Timeout:
-        try:
-            pid = int(path.read_text().strip())
-        except (OSError, ValueError):
-            pid = None
-        holder = f"another process (pid {pid})" if pid is not None else "another process"
         raise FolderInUseError(
-            f"{folder} is in use: {holder} is {job} in it now. Wait for it to finish or stop it first (a job killed "
-            "at any point can be resumed); two processes writing one folder would interleave its checkpoints and "
-            f"logs. The lock is {path}; the operating system drops it when its process ends."
+            f"{folder} is in use by {_holder_text(path)} now. Wait for it to finish or stop it, then run this "
+            f"again: it resumes. (Its lock, {path.name}, goes with its process; deleting it would let a second "
+            "writer in.)"
         ) from None
     try:
-        if first:
-            path.write_text(f"{os.getpid()}\n")
         yield
     finally:
         lock.release()

@@ -35,6 +35,7 @@ workers directly; Tune's trial scheduler and its own checkpointing would duplica
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import itertools
 import json
@@ -272,46 +273,52 @@ def run_job(job: Job, root: str, threads: int, device: str, *upstream: Any) -> d
     jobs it waits for, which Ray hands over once they are done)."""
     import torch as th
 
+    from sb3_vpcpm.fileio import exclusive
+
     th.set_num_threads(max(1, threads))
     root_path = Path(root)
     out = root_path / job.run_id
-    if is_done(job, root_path):
-        return {"run_id": job.run_id, "status": "skipped"}
-    out.parent.mkdir(parents=True, exist_ok=True)
-    pid_file(root_path, job).parent.mkdir(parents=True, exist_ok=True)
-    pid_file(root_path, job).write_text(str(os.getpid()))
-    start = time.perf_counter()
-    args = dict(job.args)
-    if job.stage == "collect":
-        from sb3_vpcpm.envs import parse_task
-        from sb3_vpcpm.pretraining.collect import collect_dataset
+    # The folder the job writes, locked before anything is decided from what is in it (done, resume, overwrite):
+    # a second sweep on this root then fails this job at once instead of deciding from a half-written folder.
+    writes = {"collect": out, "pretrain": out.with_name(out.name + ".train"), "train": out}.get(job.stage)
+    with exclusive(writes, job.stage) if writes is not None else contextlib.nullcontext():
+        if is_done(job, root_path):
+            return {"run_id": job.run_id, "status": "skipped"}
+        out.parent.mkdir(parents=True, exist_ok=True)
+        pid_file(root_path, job).parent.mkdir(parents=True, exist_ok=True)
+        pid_file(root_path, job).write_text(str(os.getpid()))
+        start = time.perf_counter()
+        args = dict(job.args)
+        if job.stage == "collect":
+            from sb3_vpcpm.envs import parse_task
+            from sb3_vpcpm.pretraining.collect import collect_dataset
 
-        domain, task = parse_task(args.pop("task"))
-        collect_dataset(domain, task, out, resume=out.exists(), progress=False, **args)
-    elif job.stage == "pretrain":
-        from sb3_vpcpm.pretraining.trainer import pretrain_encoder
+            domain, task = parse_task(args.pop("task"))
+            collect_dataset(domain, task, out, resume=out.exists(), progress=False, **args)
+        elif job.stage == "pretrain":
+            from sb3_vpcpm.pretraining.trainer import pretrain_encoder
 
-        log_dir = out.with_name(out.name + ".train")
-        pretrain_encoder(root_path / args.pop("data"), out, args.pop("objective"), log_dir=log_dir,
-                         resume=(log_dir / "checkpoint.json").is_file(), overwrite=True, progress=False,
-                         device=device, **args)
-    elif job.stage == "probe":
-        from sb3_vpcpm.fileio import atomic_write_text
-        from sb3_vpcpm.pretraining.probe import probe_encoder
+            log_dir = out.with_name(out.name + ".train")
+            pretrain_encoder(root_path / args.pop("data"), out, args.pop("objective"), log_dir=log_dir,
+                             resume=(log_dir / "checkpoint.json").is_file(), overwrite=True, progress=False,
+                             device=device, **args)
+        elif job.stage == "probe":
+            from sb3_vpcpm.fileio import atomic_write_text
+            from sb3_vpcpm.pretraining.probe import probe_encoder
 
-        result = probe_encoder(root_path / args.pop("encoder"), root_path / args.pop("data"), device=device, **args)
-        atomic_write_text(out, json.dumps(result.to_dict(), indent=2, allow_nan=False) + "\n")
-    else:
-        from sb3_vpcpm.training import CHECKPOINT_DIR, is_run_folder, train_agent
+            result = probe_encoder(root_path / args.pop("encoder"), root_path / args.pop("data"), device=device, **args)
+            atomic_write_text(out, json.dumps(result.to_dict(), indent=2, allow_nan=False) + "\n")
+        else:
+            from sb3_vpcpm.training import CHECKPOINT_DIR, is_run_folder, train_agent
 
-        if args.get("encoder") is not None and not args["encoder"].startswith("hub:"):
-            args["encoder"] = str(root_path / args["encoder"])  # a run id; a ready encoder's path is absolute
-        resume = (out / CHECKPOINT_DIR / "config.json").is_file()
-        # A run killed before its first checkpoint starts again (only what the run wrote is deleted).
-        overwrite = not resume and is_run_folder(out)
-        train_agent(out=out, resume=resume, overwrite=overwrite, device=device, progress_bar=False,
-                    torch_threads=max(1, threads), **args)
-    return {"run_id": job.run_id, "status": "done", "seconds": time.perf_counter() - start}
+            if args.get("encoder") is not None and not args["encoder"].startswith("hub:"):
+                args["encoder"] = str(root_path / args["encoder"])  # a run id; a ready encoder's path is absolute
+            resume = (out / CHECKPOINT_DIR / "config.json").is_file()
+            # A run killed before its first checkpoint starts again (only what the run wrote is deleted).
+            overwrite = not resume and is_run_folder(out)
+            train_agent(out=out, resume=resume, overwrite=overwrite, device=device, progress_bar=False,
+                        torch_threads=max(1, threads), **args)
+        return {"run_id": job.run_id, "status": "done", "seconds": time.perf_counter() - start}
 
 
 # ---------------------------------------------------------------------------------------------- the sweep

@@ -446,7 +446,7 @@ def train_agent(
         render_profile = (config or {}).get("pixel_spec", {}).get("render_profile", "paper")
     record = _run_record(domain, task_name, algo, mode, encoder, config, label, seed, env_steps, settings,
                          render_profile, cache_features, eval_freq, eval_episodes, extra_algo)
-    with exclusive(out, "training"):  # from the checks of the folder to the final agent: one process at a time
+    with exclusive(out, "train"):  # from the checks of the folder to the final agent: one process at a time
         saved = _prepare_out(out, resume, overwrite, record, extend)
         checkpoint_every = checkpoint_every or max(env_steps // 10, 1)
 

@@ -13,6 +13,7 @@ import errno
 import json
 import os
 import pickle
+import signal
 import stat
 import subprocess
 import sys
@@ -526,31 +527,42 @@ WRITING = {"pretrain": ("enc.train", "checkpoint.json"), "train": ("run", "run.j
            "collect": ("data", "manifest.json")}  # the folder a job writes, and its first file there
 
 
-@pytest.mark.parametrize("job", ["pretrain", "train", "collect"])
+def _snapshot(folder):
+    return {p.relative_to(folder): (p.stat().st_size, p.stat().st_mtime_ns) for p in sorted(folder.rglob("*"))}
+
+
+@pytest.mark.parametrize("job", ["pretrain", "pretrain-overwrite", "train", "collect"])
 def test_a_folder_another_process_is_writing_is_refused_until_it_ends(tmp_path, job):
     from sb3_vpcpm.fileio import FolderInUseError
     from sb3_vpcpm.pretraining.collect import collect_dataset
 
     data = _dataset(tmp_path / "source")
-    folder = tmp_path / WRITING[job][0]
+    holder_job = job.split("-")[0]
+    folder = tmp_path / WRITING[holder_job][0]
     second = {
         "pretrain": lambda: pretrain_encoder(data, tmp_path / "enc", resume=True, **PRETRAIN),
+        "pretrain-overwrite": lambda: pretrain_encoder(data, tmp_path / "enc", overwrite=True, **PRETRAIN),
         "train": lambda: run(folder, overwrite=True),
         "collect": lambda: collect_dataset("cartpole", "swingup", folder, transitions=400, image_size=32,
                                            render_profile="fast", progress=False, resume=True),
     }[job]
-    script = HOLDER.format(kwargs=repr(PRETRAIN if job == "pretrain" else TINY))
-    out = tmp_path / "enc" if job == "pretrain" else folder
-    holder = subprocess.Popen([sys.executable, "-c", script, job, str(out), str(data)],
-                              env={**os.environ, "MUJOCO_GL": "egl"}, stderr=subprocess.PIPE, text=True)
+    script = HOLDER.format(kwargs=repr(PRETRAIN if holder_job == "pretrain" else TINY))
+    out = tmp_path / "enc" if holder_job == "pretrain" else folder
+    with open(tmp_path / "holder.log", "w") as log:
+        holder = subprocess.Popen([sys.executable, "-c", script, holder_job, str(out), str(data)], stderr=log)
     try:
         deadline = time.monotonic() + 120
-        while not (folder / WRITING[job][1]).exists():
-            assert holder.poll() is None, holder.stderr.read()[-2000:]
+        while not (folder / WRITING[holder_job][1]).exists():
+            assert holder.poll() is None, (tmp_path / "holder.log").read_text()[-2000:]
             assert time.monotonic() < deadline, "the first job never started writing"
             time.sleep(0.05)
-        with pytest.raises(FolderInUseError, match=rf"{folder.name} is in use: another process \(pid {holder.pid}\)"):
+        holder.send_signal(signal.SIGSTOP)  # keeps its lock, cannot finish meanwhile
+        time.sleep(0.2)  # a write in flight when it stopped lands before the snapshot
+        before = _snapshot(folder)
+        with pytest.raises(FolderInUseError, match=rf"{folder.name} is in use by a {holder_job} job \(pid "
+                                                    rf"{holder.pid} on "):
             second()
+        assert _snapshot(folder) == before, "the refused job changed the folder"
         assert holder.poll() is None, "the refused job stopped the first one"
     finally:
         holder.kill()

@@ -90,7 +90,7 @@ def collect_dataset(
     if int(frame_stack) < 1:
         raise ValueError(f"frame_stack must be >= 1, got {frame_stack}")
     out = Path(out)
-    with exclusive(out, "collecting"):  # from the checks of the folder to the last episode: one process at a time
+    with exclusive(out, "collect"):  # from the checks of the folder to the last episode: one process at a time
         _check_out(out, resume)  # before building an env: a wrong --out should fail at once
         # Single frames on disk: stacks are rebuilt when sampling, so each frame is stored once.
         env_kwargs = dict(image_size=image_size, frame_stack=1, action_repeat=action_repeat, camera_id=camera_id,

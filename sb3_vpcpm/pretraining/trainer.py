@@ -290,7 +290,7 @@ class VPCPMPretrainer:
         """
         if self.log_dir is None:
             return self._train()
-        with exclusive(self.log_dir, "pretraining"):
+        with exclusive(self.log_dir, "pretrain"):
             return self._train()
 
     def _train(self) -> PixelEncoder:
@@ -552,11 +552,10 @@ class VPCPMPretrainer:
         A folder that holds such names but was not written by a trainer (no ``pretrain.json`` marker, no
         checkpoint of this format) is left alone: ``FileExistsError``.
         """
-        present = self._log_files()
-        if not present:
+        if not self._log_files():
             return
-        with exclusive(self.log_dir, "pretraining"):  # never under a run that is writing there now
-            self._reset_log_files(present)
+        with exclusive(self.log_dir, "pretrain"):  # never under a run that is writing there now
+            self._reset_log_files(self._log_files())
 
     def _reset_log_files(self, present: list[str]) -> None:
         if not (self.log_dir / LOG_MARKER).is_file() and not (self.log_dir / CHECKPOINT_NAME).is_file():
@@ -902,8 +901,8 @@ def pretrain_encoder(
         raise FileExistsError(f"{out} exists and is not an encoder artifact, so it is never replaced; choose "
                               "another out (--out).")
     log_path = Path(log_dir) if log_dir is not None else out.with_name(out.name + ".train")
-    trainer = VPCPMPretrainer(data, objective, log_dir=log_path, **trainer_kwargs)
-    with exclusive(log_path, "pretraining"):  # from the resume to the artifact: one process at a time
+    with exclusive(log_path, "pretrain"):  # from the trainer's start to the artifact: one process at a time
+        trainer = VPCPMPretrainer(data, objective, log_dir=log_path, **trainer_kwargs)
         if resume:
             trainer.resume()
         elif overwrite:
