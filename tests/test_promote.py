@@ -125,7 +125,8 @@ def test_a_better_rebuild_from_a_sweep_is_shipped_and_tabled(shipped, data, tmp_
     assert config["probe"]["r2_mean"] == 0.5  # the sweep's probe, recorded in the shipped config
     assert (target / MODEL_CARD_NAME).read_text() == card_text(config, "models/cartpole-swingup")
     check_model_folder(target)
-    assert not [p for p in shipped.iterdir() if p.name.startswith(".")]  # no staging folder left
+    # no staging folder left (the lock files of the jobs that wrote the folders, `.NAME.lock`, stay: see fileio)
+    assert not [p for p in shipped.iterdir() if p.name.startswith(".") and p.is_dir()]
     index = (shipped / "README.md").read_text()
     assert "**0.500**" in next(line for line in index.splitlines() if line.startswith("| [`cartpole-swingup`]"))
     (cells,) = rebuild_rows(shipped)
