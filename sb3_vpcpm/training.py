@@ -3,7 +3,7 @@
 A run folder holds everything about one run, and nothing in it needs unpickling to be read:
 
 - ``run.json``: task, algo, mode, encoder (spec, label, sha256), seed, the effective settings, eval protocol,
-  wall time and the folder's size
+  wall time (over all sessions, counted up to each checkpoint) and the folder's size
 - ``eval.csv``: the paper's evaluation protocol (:class:`~sb3_vpcpm.callbacks.PaperEvalCallback`)
 - ``tb/``: TensorBoard logs
 - ``checkpoint/``: an agent folder with optimizers and the filled part of the replay buffer
@@ -84,13 +84,19 @@ EVAL_SEED_OFFSET = 10_000
 MAX_SEED = 2**32 - EVAL_SEED_OFFSET - 1  # numpy seeds are < 2**32
 
 
-def save_checkpoint(model: PixelSAC, folder: str | os.PathLike[str]) -> None:
+def save_checkpoint(model: PixelSAC, folder: str | os.PathLike[str], wall_time_s: float | None = None) -> None:
     """The model, its optimizers and the filled part of its replay buffer, without pickle
     (:func:`sb3_vpcpm.agents.save_agent`): written next to ``folder``, fsynced, swapped in. Weights that are not
     finite are refused (:class:`~sb3_vpcpm.algorithms.TrainingDivergedError`), so the previous checkpoint stays
-    the last good state."""
+    the last good state.
+
+    :param wall_time_s: the run's training time up to this checkpoint (recorded in its ``config.json``, where a
+        resume continues the count from: the time a killed session spent after its last checkpoint is not kept,
+        as its work is not)
+    """
     _check_finite(model)
-    save_agent(model, folder, optimizers=True, replay_buffer=True)
+    save_agent(model, folder, optimizers=True, replay_buffer=True,
+               metadata=None if wall_time_s is None else {"wall_time_s": wall_time_s})
 
 
 def _check_finite(model: PixelSAC) -> None:
@@ -305,14 +311,18 @@ def _run_record(domain: str, task: str, algo: str, mode: str, encoder: str | Non
 
 
 def _learn(model: PixelSAC, envs: _Envs, out: Path, env_steps: int, resuming: bool, eval_freq: int,
-           eval_episodes: int, checkpoint_every: int, progress_bar: bool, task: str) -> float:
-    """Train up to ``env_steps``; return the wall time."""
+           eval_episodes: int, checkpoint_every: int, progress_bar: bool, task: str, wall_before: float) -> float:
+    """Train up to ``env_steps``; return the run's wall time (``wall_before``, that of the checkpoint resumed
+    from, plus this session's), which each checkpoint records."""
     action_repeat = envs.train.get_attr("pixel_spec")[0].action_repeat
+
+    def save(model: PixelSAC, folder: Path) -> None:
+        save_checkpoint(model, folder, wall_time_s=wall_before + time.perf_counter() - start)
+
     callbacks = [
         PaperEvalCallback(envs.eval, out / "eval.csv", eval_freq=eval_freq, n_eval_episodes=eval_episodes,
                           action_repeat=action_repeat, verbose=1),
-        CheckpointCallback(out / CHECKPOINT_DIR, checkpoint_every, action_repeat, save=save_checkpoint,
-                           last=env_steps),
+        CheckpointCallback(out / CHECKPOINT_DIR, checkpoint_every, action_repeat, save=save, last=env_steps),
     ]
     if progress_bar:
         callbacks.append(ProgressCallback(env_steps, desc=f"train {task}", action_repeat=action_repeat))
@@ -325,7 +335,7 @@ def _learn(model: PixelSAC, envs: _Envs, out: Path, env_steps: int, resuming: bo
     if total > model.num_timesteps:
         model.learn(total - model.num_timesteps, callback=CallbackList(callbacks), reset_num_timesteps=not resuming,
                     tb_log_name="run")
-    return time.perf_counter() - start
+    return wall_before + time.perf_counter() - start
 
 
 def folder_bytes(path: Path, exclude: tuple[str, ...] = ()) -> int:
@@ -337,7 +347,8 @@ def folder_bytes(path: Path, exclude: tuple[str, ...] = ()) -> int:
 def _finalize(model: PixelSAC, out: Path, wall: float, eval_freq: int, env_steps: int, keep_buffer: bool,
               sb3_zip: bool) -> None:
     """The final agent (a pickle-free folder of its weights; an SB3 zip too with ``sb3_zip``), the checkpoint
-    kept only with ``keep_buffer``, the report, and ``run.json`` with the wall time and the folder's size."""
+    kept only with ``keep_buffer``, the report, and ``run.json`` with the run's wall time ``wall`` and the
+    folder's size."""
     _check_finite(model)
     meta = json.loads((out / RUN_FILE).read_text())
     save_agent(model, out / AGENT_DIR, optimizers=False, replay_buffer=False,
@@ -345,14 +356,14 @@ def _finalize(model: PixelSAC, out: Path, wall: float, eval_freq: int, env_steps
     if sb3_zip:
         atomic_write_bytes(out / SB3_ZIP, _sb3_zip(model))
     if keep_buffer:
-        save_checkpoint(model, out / CHECKPOINT_DIR)
+        save_checkpoint(model, out / CHECKPOINT_DIR, wall_time_s=wall)
     else:
         shutil.rmtree(out / CHECKPOINT_DIR, ignore_errors=True)
     if (out / "eval.csv").exists():
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             build_report([out], out, at_steps=sorted({eval_freq * (env_steps // eval_freq), env_steps}))
-    meta["wall_time_s"] = meta.get("wall_time_s", 0.0) + wall
+    meta["wall_time_s"] = wall
     meta["folder_bytes"] = folder_bytes(out, exclude=(RUN_FILE,))  # what the run left, run.json aside
     atomic_write_text(out / RUN_FILE, json.dumps(meta, indent=2))
     logger.info("%s holds %.1f MB", out, meta["folder_bytes"] / 1e6)
@@ -452,8 +463,13 @@ def train_agent(
 
         envs = _make_envs(domain, task_name, settings, render_profile, seed, debug)
         try:
+            wall_before = 0.0
             if saved is not None:
                 model = _resumed_model(envs, out, device)
+                # The training time up to the checkpoint resumed from (a checkpoint without one, from an older
+                # version: run.json's, the sum of the sessions that finished).
+                wall_before = float(read_agent_config(out / CHECKPOINT_DIR).get("wall_time_s",
+                                                                                 saved.get("wall_time_s", 0.0)))
                 resumes = [*saved.get("resumes", []), int(model.num_timesteps)]  # agent steps at each resume
                 atomic_write_text(out / RUN_FILE, json.dumps({**saved, "env_steps": env_steps, "resumes": resumes},
                                                              indent=2))
@@ -464,7 +480,7 @@ def train_agent(
                 atomic_write_text(out / RUN_FILE, json.dumps(record, indent=2))
             model.debug = debug
             wall = _learn(model, envs, out, env_steps, saved is not None, eval_freq, eval_episodes, checkpoint_every,
-                          progress_bar, f"{domain}-{task_name}")
+                          progress_bar, f"{domain}-{task_name}", wall_before)
             _finalize(model, out, wall, eval_freq, env_steps, keep_buffer, sb3_zip)
         finally:
             envs.close()

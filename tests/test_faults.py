@@ -184,8 +184,8 @@ def test_resume_accumulates_wall_time_and_checkpoints_every_tenth(tmp_path, monk
 
     saved = []
     real = training.save_checkpoint
-    monkeypatch.setattr(training, "save_checkpoint", lambda model, folder: saved.append(model.num_timesteps)
-                        or real(model, folder))
+    monkeypatch.setattr(training, "save_checkpoint", lambda model, folder, **kw: saved.append(model.num_timesteps)
+                        or real(model, folder, **kw))
     out = tmp_path / "run"
     run(out, env_steps=800, keep_buffer=True)
     assert saved[:10] == [10 * i for i in range(1, 11)], "every 80 env steps (10 agent steps): a tenth of the run"
@@ -222,8 +222,12 @@ def test_kill_9_during_the_final_save_leaves_the_checkpoint_and_no_broken_file(t
     assert all(p.stat().st_size > 0 for p in out.rglob("*") if p.is_file()), "no 0-byte file"
     model = load_agent(out / "checkpoint", replay_buffer=False)  # the last checkpoint is complete
     assert model.num_timesteps == 10, "none at the last step: the run's end saves what it keeps"
+    trained = read_agent_config(out / "checkpoint")["wall_time_s"]  # the killed session's time up to it
+    assert trained > 0
     run(out, resume=True)  # and the run finishes from it
     assert (out / "agent" / "config.json").is_file()
+    # The run's wall time counts the killed session up to its checkpoint (it was lost with the kill before).
+    assert json.loads((out / "run.json").read_text())["wall_time_s"] > trained
 
 
 @pytest.mark.parametrize("command", ["collect", "pretrain", "train"])
