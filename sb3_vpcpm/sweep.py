@@ -273,7 +273,7 @@ def run_job(job: Job, root: str, threads: int, device: str, *upstream: Any) -> d
     jobs it waits for, which Ray hands over once they are done)."""
     import torch as th
 
-    from sb3_vpcpm.fileio import exclusive
+    from sb3_vpcpm.fileio import atomic_write_text, exclusive
 
     th.set_num_threads(max(1, threads))
     root_path = Path(root)
@@ -303,7 +303,6 @@ def run_job(job: Job, root: str, threads: int, device: str, *upstream: Any) -> d
                              resume=(log_dir / "checkpoint.json").is_file(), overwrite=True, progress=False,
                              device=device, **args)
         elif job.stage == "probe":
-            from sb3_vpcpm.fileio import atomic_write_text
             from sb3_vpcpm.pretraining.probe import probe_encoder
 
             result = probe_encoder(root_path / args.pop("encoder"), root_path / args.pop("data"), device=device, **args)
