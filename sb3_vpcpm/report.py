@@ -20,6 +20,7 @@ import numpy as np
 
 from sb3_vpcpm.callbacks import read_eval_csv
 from sb3_vpcpm.fileio import atomic_write_bytes, atomic_write_text
+from sb3_vpcpm.published import REFERENCES, Reference, references_for
 
 
 @dataclass
@@ -74,6 +75,23 @@ def find_runs(paths: list[str | os.PathLike[str]]) -> list[RunResult]:
     return results
 
 
+def run_algo(result: RunResult) -> str:
+    """The run's algorithm (``"rad"``, ``"drq"``): its ``run.json``'s, else the first word of its label."""
+    return str(result.meta.get("algo") or result.label.split(" ")[0]).lower()
+
+
+def _references(results: list[RunResult], at_steps: list[int]) -> list[Reference]:
+    return references_for({run_algo(r) for r in results}, {r.task for r in results}, at_steps)
+
+
+def _reference_cell(reference: Reference, task: str, step: int) -> str:
+    value = reference.at(task, step)
+    if value is None:
+        return "–"
+    mean, std = value
+    return f"{mean:.0f}" if std is None else f"{mean:.0f} ± {std:.0f}"
+
+
 def _group(results: list[RunResult]) -> dict[tuple[str, str], list[RunResult]]:
     groups: dict[tuple[str, str], list[RunResult]] = defaultdict(list)
     for result in results:
@@ -105,17 +123,23 @@ def _cell(runs: list[RunResult], step: int) -> str:
     return f"{scores.mean():.0f} ± {scores.std():.0f} ({len(scores)} seeds)"
 
 
-def summary_table(results: list[RunResult], at_steps: list[int]) -> str:
+def summary_table(results: list[RunResult], at_steps: list[int], references: bool = True) -> str:
     """Markdown table: one row per task and step, one column per configuration, ``mean ± std (n seeds)``
-    (std over seeds; with a single seed, the std over its evaluation episodes, labelled so)."""
+    (std over seeds; with a single seed, the std over its evaluation episodes, labelled so).
+
+    :param references: add a column for each published result of the runs' algorithms at these tasks and steps
+        (:data:`sb3_vpcpm.published.REFERENCES`: the paper's Table 2, state SAC), ``–`` where it has no entry
+    """
     groups = _group(results)
     labels = sorted({label for _, label in groups})
     tasks = sorted({task for task, _ in groups})
-    header = "| task | env steps | " + " | ".join(labels) + " |"
-    lines = [header, "|" + "---|" * (2 + len(labels))]
+    published = _references(results, at_steps) if references else []
+    header = "| task | env steps | " + " | ".join(labels + [ref.label for ref in published]) + " |"
+    lines = [header, "|" + "---|" * (2 + len(labels) + len(published))]
     for task in tasks:
         for step in at_steps:
             cells = [_cell(groups.get((task, label), []), step) for label in labels]
+            cells += [_reference_cell(ref, task, step) for ref in published]
             lines.append(f"| {task} | {step:,} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -130,8 +154,10 @@ def curves(results: list[RunResult]) -> dict[tuple[str, str], tuple[np.ndarray, 
     return out
 
 
-def plot_curves(results: list[RunResult], out: str | os.PathLike[str], title: str | None = None) -> Path:
-    """Learning curves (mean ± 1 std over seeds), one panel per task, one line per configuration."""
+def plot_curves(results: list[RunResult], out: str | os.PathLike[str], title: str | None = None,
+                references: bool = True) -> Path:
+    """Learning curves (mean ± 1 std over seeds), one panel per task, one line per configuration; with
+    ``references``, the published results of the runs' algorithms within the runs' steps as points with ± 1 std."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -139,6 +165,8 @@ def plot_curves(results: list[RunResult], out: str | os.PathLike[str], title: st
     from matplotlib.ticker import FuncFormatter
 
     data = curves(results)
+    algos = {run_algo(r) for r in results}
+    shown = [ref for ref in REFERENCES if ref.algo is None or ref.algo in algos] if references else []
     tasks = sorted({task for task, _ in data})
     fig, axes = plt.subplots(1, len(tasks), figsize=(5 * len(tasks), 3.8), squeeze=False)
     for ax, task in zip(axes[0], tasks):
@@ -146,8 +174,16 @@ def plot_curves(results: list[RunResult], out: str | os.PathLike[str], title: st
             if t != task:
                 continue
             n = len(_group(results)[(t, label)])
-            ax.plot(steps, mean, label=f"{label} ({n} seeds)")
+            ax.plot(steps, mean, label=f"{label} ({n} seed{'s' if n > 1 else ''})")
             ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
+        last = max(r.env_steps.max() for r in results if r.task == task)
+        for i, ref in enumerate(shown):
+            points = [(step, *ref.returns[step][task]) for step in sorted(ref.returns)
+                      if step <= last and task in ref.returns[step]]
+            if points:
+                x, y, err = zip(*points)
+                ax.errorbar(x, y, yerr=None if err[0] is None else err, fmt="D^sov"[i % 5], color="0.35",
+                            markersize=5, capsize=3, linestyle="none", label=ref.label)
         ax.set_title(task)
         ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: f"{x / 1000:g}k"))
         ax.set_xlabel("environment steps")
@@ -167,18 +203,26 @@ def plot_curves(results: list[RunResult], out: str | os.PathLike[str], title: st
 
 
 def build_report(run_paths: list[str | os.PathLike[str]], out_dir: str | os.PathLike[str],
-                 at_steps: list[int] | None = None) -> tuple[Path, Path]:
-    """Write ``results.md`` (table) and ``curves.png`` into ``out_dir``; return both paths."""
+                 at_steps: list[int] | None = None, references: bool = True) -> tuple[Path, Path]:
+    """Write ``results.md`` (table) and ``curves.png`` into ``out_dir``; return both paths.
+
+    :param references: show the published results of the runs' algorithms (the paper's Table 2, state SAC)
+        next to the runs, in the table and the curves, where the published tables have the tasks and steps
+    """
     results = find_runs(run_paths)
     if at_steps is None:
         at_steps = sorted({int(max(r.env_steps.max() for r in results))})
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    table = summary_table(results, at_steps)
+    table = summary_table(results, at_steps, references=references)
+    published = _references(results, at_steps) if references else []
+    sources = "".join(f"\n- {ref.label}: {ref.source}" for ref in published)
+    if sources:
+        sources = "\n\nPublished results next to the runs (mean ± std where the source gives one):" + sources
     runs_list = "\n".join(f"- `{r.path}`: {r.task}, {r.label}, seed {r.seed}" for r in results)
     md = out_dir / "results.md"
     atomic_write_text(md, "# Results\n\nEpisode return at each step: mean ± std over seeds (number of seeds); a "
-                          f"single seed shows the std over its evaluation episodes.\n\n{table}\n\n"
+                          f"single seed shows the std over its evaluation episodes.{sources}\n\n{table}\n\n"
                           f"![learning curves](curves.png)\n\n## Runs\n\n{runs_list}\n")
-    png = plot_curves(results, out_dir / "curves.png")
+    png = plot_curves(results, out_dir / "curves.png", references=references)
     return md, png

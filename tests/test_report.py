@@ -72,3 +72,59 @@ def test_one_seed_shows_the_std_over_its_episodes(tmp_path):
     table = summary_table(find_runs([tmp_path]), [10_000])
     # returns 209 and 211: std over the two episodes is 1, not the "± 0" of a single seed
     assert "210 ± 1 (1 seed, 2 episodes)" in table
+
+
+def test_published_results_of_the_runs_algorithm_sit_next_to_them(tmp_path):
+    for seed in range(2):
+        _fake_run(tmp_path / f"rad_s{seed}", "cartpole-swingup", "RAD frozen vpcpm", seed, [0, 300, 400 + seed],
+                  step=50_000)
+    results = find_runs([tmp_path])
+    table = summary_table(results, [50_000, 100_000]).splitlines()
+    assert table[0] == "| task | env steps | RAD frozen vpcpm | paper RAD | paper RAD+VPCPM | state SAC |"
+    # the paper has no 50k column; at 100k: Table 2's RAD and RAD+VPCPM, the CURL paper's state SAC (no std)
+    assert table[2] == "| cartpole-swingup | 50,000 | 300 ± 0 (2 seeds) | – | – | – |"
+    assert table[3] == "| cartpole-swingup | 100,000 | 400 ± 0 (2 seeds) | 454 ± 155 | 798 ± 42 | 835 |"
+    assert "paper" not in summary_table(results, [100_000], references=False)
+    md, _ = build_report([tmp_path], tmp_path / "report", at_steps=[100_000], references=True)
+    assert "- paper RAD+VPCPM: VPCPM paper, Table 2 (5 seeds)" in md.read_text()
+
+
+def test_published_results_follow_the_algorithm_task_and_steps(tmp_path):
+    _fake_run(tmp_path / "drq", "walker-walk", "DrQ finetune scratch", 0, [0, 100, 200], step=250_000)
+    _fake_run(tmp_path / "balance", "cartpole-balance", "DrQ finetune scratch", 0, [0, 100, 200], step=250_000)
+    table = summary_table(find_runs([tmp_path]), [500_000]).splitlines()
+    assert table[0] == "| task | env steps | DrQ finetune scratch | paper DrQ | paper DrQ+VPCPM |", \
+        "RAD's columns are not shown for DrQ runs, nor state SAC where it has no entry (500k)"
+    assert table[2] == "| cartpole-balance | 500,000 | 200 ± 1 (1 seed, 2 episodes) | – | – |"
+    assert table[3] == "| walker-walk | 500,000 | 200 ± 1 (1 seed, 2 episodes) | 921 ± 45 | 960 ± 10 |"
+    _, png = build_report([tmp_path / "balance"], tmp_path / "report", at_steps=[500_000])
+    assert "paper" not in (tmp_path / "report" / "results.md").read_text(), "no published result for the task"
+    assert png.is_file()
+
+
+def test_published_results_cover_the_papers_six_tasks():
+    from sb3_vpcpm.envs import PAPER_TASKS
+    from sb3_vpcpm.published import REFERENCES
+
+    tasks = {f"{domain}-{task}" for domain, task in PAPER_TASKS}
+    for reference in REFERENCES:
+        for steps, returns in reference.returns.items():
+            assert set(returns) == tasks, (reference.label, steps)
+    rad = next(r for r in REFERENCES if r.label == "paper RAD+VPCPM")
+    assert rad.at("ball_in_cup-catch", 100_000) == (918.0, 25.0) and rad.at("finger-spin", 500_000) == (985.0, 15.0)
+
+
+def test_report_command_leaves_the_published_results_out_when_asked(tmp_path):
+    from click.testing import CliRunner
+
+    from sb3_vpcpm.cli import main
+
+    _fake_run(tmp_path / "runs" / "rad", "cartpole-swingup", "RAD frozen vpcpm", 0, [0, 300, 400], step=50_000)
+    runner = CliRunner()
+    shown = runner.invoke(main, ["report", str(tmp_path / "runs"), "--out", str(tmp_path / "a"), "--at", "100000"])
+    assert shown.exit_code == 0, shown.output
+    assert "| 454 ± 155 | 798 ± 42 | 835 |" in shown.output
+    left_out = runner.invoke(main, ["report", str(tmp_path / "runs"), "--out", str(tmp_path / "b"), "--at", "100000",
+                                    "--no-references"])
+    assert left_out.exit_code == 0, left_out.output
+    assert "paper" not in (tmp_path / "b" / "results.md").read_text()

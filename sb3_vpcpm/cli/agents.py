@@ -145,13 +145,15 @@ def export_command(run, out, episodes, seed, gif, overwrite, device, weights_dty
 @click.option("--out", type=click.Path(file_okay=False), required=True, help="Folder for results.md and curves.png.")
 @click.option("--at", "at_steps", multiple=True, type=click.IntRange(min=0),
               help="Environment steps of the table rows (repeatable); default: the last evaluation.")
+@click.option("--references/--no-references", default=True, show_default=True,
+              help="Show the published results (the paper's Table 2, state SAC) of the runs' algorithms and tasks.")
 @user_errors
-def report_command(runs, out, at_steps) -> None:
+def report_command(runs, out, at_steps, references) -> None:
     """Aggregate runs (seeds of configurations) into the paper's table and learning curves
     (sb3_vpcpm.report.build_report)."""
     from sb3_vpcpm.report import build_report
 
-    md, png = build_report(list(runs), out, at_steps=sorted(at_steps) or None)
+    md, png = build_report(list(runs), out, at_steps=sorted(at_steps) or None, references=references)
     click.echo(md.read_text())
     click.echo(f"wrote {md} and {png}")
 
