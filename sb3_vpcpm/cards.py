@@ -20,6 +20,7 @@ from huggingface_hub import EvalResult, ModelCard, ModelCardData
 from sb3_vpcpm import agent_format
 from sb3_vpcpm.artifacts import CONFIG_NAME, HUB_PREFIX, WEIGHTS_NAME
 from sb3_vpcpm.envs import default_action_repeat, default_camera_id
+from sb3_vpcpm.published import references_for
 
 LIBRARY_NAME = "sb3-vpcpm"
 BASE_TAGS = ("reinforcement-learning", "stable-baselines3", "dm-control", "vpcpm", "pixel-encoder")
@@ -246,12 +247,31 @@ def _agent_results(config: Mapping[str, Any], source: str) -> str:
         parts.append("Evaluations during training (deterministic, on an env seeded with "
                      f"{training.get('eval_env_seed')}):"
                      "\n\n| environment steps | return | episodes |\n|---:|---:|---:|\n" + "\n".join(rows))
+    published = _published_line(config)
+    if published:
+        parts.append(published)
     files = config.get("files") if isinstance(config.get("files"), Mapping) else {}
     if agent_format.CURVES_NAME in files:
         parts.append(f"![learning curve]({agent_format.CURVES_NAME})")
     if agent_format.EPISODE_NAME in files:
         parts.append(f"![one evaluation episode]({agent_format.EPISODE_NAME})")
     return "## Results\n\n" + "\n\n".join(parts) if parts else ""
+
+
+def _published_line(config: Mapping[str, Any]) -> str:
+    """The published results of the agent's algorithm on its task at its training steps, for comparison."""
+    training = config.get("training") if isinstance(config.get("training"), Mapping) else {}
+    task, steps = task_name(config), training.get("env_steps")
+    if task is None or not isinstance(steps, int):
+        return ""
+    by_source: dict[str, list[str]] = {}
+    for reference in references_for({str(config.get("algo"))}, {task}, [steps]):
+        mean, std = reference.at(task, steps) or (0.0, None)
+        by_source.setdefault(reference.source, []).append(
+            f"{reference.label} {mean:.0f}" + (f" ± {std:.0f}" if std is not None else ""))
+    cells = [f"{', '.join(values)} ({source})" for source, values in by_source.items()]
+    return (f"Published results on {task} at {_thousands(steps)} environment steps, for comparison: "
+            + "; ".join(cells) + ".") if cells else ""
 
 
 def _agent_use(config: Mapping[str, Any], source: str) -> str:

@@ -80,11 +80,11 @@ _STATE_SAC = """
 
 #: Every published reference, in the order a report shows them.
 REFERENCES: tuple[Reference, ...] = (
-    Reference("paper RAD", "VPCPM paper, Table 2 (5 seeds)", "rad", _paper_table2(0)),
-    Reference("paper RAD+VPCPM", "VPCPM paper, Table 2 (5 seeds)", "rad", _paper_table2(1)),
-    Reference("paper DrQ", "VPCPM paper, Table 2 (5 seeds)", "drq", _paper_table2(2)),
-    Reference("paper DrQ+VPCPM", "VPCPM paper, Table 2 (5 seeds)", "drq", _paper_table2(3)),
-    Reference("state SAC", "CURL paper, Table 1 (SAC on the true state)", None, {100_000: _columns(_STATE_SAC)[0]}),
+    Reference("paper RAD", "VPCPM paper, Table 2, 5 seeds", "rad", _paper_table2(0)),
+    Reference("paper RAD+VPCPM", "VPCPM paper, Table 2, 5 seeds", "rad", _paper_table2(1)),
+    Reference("paper DrQ", "VPCPM paper, Table 2, 5 seeds", "drq", _paper_table2(2)),
+    Reference("paper DrQ+VPCPM", "VPCPM paper, Table 2, 5 seeds", "drq", _paper_table2(3)),
+    Reference("state SAC", "CURL paper, Table 1: SAC on the true state", None, {100_000: _columns(_STATE_SAC)[0]}),
 )
 
 

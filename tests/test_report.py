@@ -86,7 +86,7 @@ def test_published_results_of_the_runs_algorithm_sit_next_to_them(tmp_path):
     assert table[3] == "| cartpole-swingup | 100,000 | 400 ± 0 (2 seeds) | 454 ± 155 | 798 ± 42 | 835 |"
     assert "paper" not in summary_table(results, [100_000], references=False)
     md, _ = build_report([tmp_path], tmp_path / "report", at_steps=[100_000], references=True)
-    assert "- paper RAD+VPCPM: VPCPM paper, Table 2 (5 seeds)" in md.read_text()
+    assert "- paper RAD+VPCPM: VPCPM paper, Table 2, 5 seeds" in md.read_text()
 
 
 def test_published_results_follow_the_algorithm_task_and_steps(tmp_path):

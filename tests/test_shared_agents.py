@@ -91,6 +91,19 @@ def test_the_card_states_seed_steps_wall_time_and_protocol(exported):
         assert fact in text, fact
 
 
+def test_the_card_compares_with_the_published_results_at_the_agents_steps(exported):
+    from sb3_vpcpm.cards import agent_card_text
+
+    config = json.loads((exported / "config.json").read_text())
+    assert "Published results" not in agent_card_text(config, "x"), "the paper has no 160-step results"
+    at_100k = {**config, "training": {**config["training"], "env_steps": 100_000}}
+    assert ("Published results on cartpole-swingup at 100k environment steps, for comparison: paper RAD 454 ± 155, "
+            "paper RAD+VPCPM 798 ± 42 (VPCPM paper, Table 2, 5 seeds); state SAC 835 (CURL paper, Table 1: SAC on "
+            "the true state).") in agent_card_text(at_100k, "x")
+    drq = agent_card_text({**at_100k, "algo": "drq"}, "x")
+    assert "paper DrQ 759 ± 92, paper DrQ+VPCPM 825 ± 40" in drq and "paper RAD" not in drq
+
+
 def test_an_exported_agent_loads_without_unpickling(exported, no_unpickling):
     model = load_agent(exported)
     assert model.num_timesteps == 20 and type(model).__name__ == "RAD"
