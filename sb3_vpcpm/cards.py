@@ -266,7 +266,10 @@ def _published_line(config: Mapping[str, Any]) -> str:
         return ""
     by_source: dict[str, list[str]] = {}
     for reference in references_for({str(config.get("algo"))}, {task}, [steps]):
-        mean, std = reference.at(task, steps) or (0.0, None)
+        value = reference.at(task, steps)
+        if value is None:
+            continue
+        mean, std = value
         by_source.setdefault(reference.source, []).append(
             f"{reference.label} {mean:.0f}" + (f" ± {std:.0f}" if std is not None else ""))
     cells = [f"{', '.join(values)} ({source})" for source, values in by_source.items()]

@@ -1,13 +1,14 @@
 """Published returns to compare runs with: the paper's Table 2 and the state-based SAC reference.
 
-The one place these numbers are written; ``sb3-vpcpm report`` (:func:`sb3_vpcpm.report.build_report`) puts them
-next to a run's table and curves. Returns are episode returns, mean ± std over 5 seeds, 10 evaluation episodes
-every 10k environment steps (action repeat counted).
+The one place the code takes these numbers from: ``sb3-vpcpm report`` (:func:`sb3_vpcpm.report.build_report`)
+puts them next to a run's table and curves, and an agent's model card next to its evaluation
+(:mod:`sb3_vpcpm.cards`). All are episode returns.
 
-- **Table 2** of the paper (VPCPM), at 100k and 500k environment steps: RAD and DrQ from scratch, and with the
-  VPCPM-pretrained encoder.
+- **Table 2** of the paper (VPCPM), at 100k and 500k environment steps, mean ± std over 5 seeds (10 evaluation
+  episodes every 10k environment steps, action repeat counted): RAD and DrQ from scratch (the encoder learnt end
+  to end), and with the VPCPM-pretrained encoder, which the paper fine-tunes (its section 5.2).
 - **State SAC**: SAC on the true state at 100k environment steps, from the CURL paper (Laskin et al., 2020,
-  Table 1), which reports no std. An upper reference for what a perfect representation could give.
+  Table 1), quoted by its mean. An upper reference for what a perfect representation could give.
 """
 
 from __future__ import annotations
@@ -17,14 +18,17 @@ from dataclasses import dataclass
 
 @dataclass(frozen=True)
 class Reference:
-    """One published configuration: its label, where it comes from, the algorithm it is compared with and its
-    returns by environment steps and task (``std`` None where the source gives none)."""
+    """One published configuration: its label, where it comes from, the algorithm it is compared with, its
+    returns by environment steps and task (``std`` None where it is quoted without one) and how plots draw it."""
 
     label: str
     source: str
     #: the runs' algorithm this reference is shown for (None: every algorithm)
     algo: str | None
     returns: dict[int, dict[str, tuple[float, float | None]]]
+    #: matplotlib marker and colour, the same in every plot
+    marker: str = "o"
+    color: str = "0.35"
 
     def at(self, task: str, env_steps: int) -> tuple[float, float | None] | None:
         """``(mean, std)`` at exactly ``env_steps`` for ``task``, or None if the source has no such entry."""
@@ -66,6 +70,7 @@ _TABLE2 = {steps: _columns(text) for steps, text in _TABLE2_TEXT.items()}
 
 
 def _paper_table2(column: int) -> dict[int, dict[str, tuple[float, float | None]]]:
+    """One column of Table 2 (0: RAD, 1: RAD+VPCPM, 2: DrQ, 3: DrQ+VPCPM), by environment steps and task."""
     return {steps: columns[column] for steps, columns in _TABLE2.items()}
 
 
@@ -78,19 +83,26 @@ _STATE_SAC = """
     ball_in_cup-catch  746
 """
 
+_SCRATCH = "VPCPM paper, Table 2, 5 seeds: encoder learnt end to end"
+_PRETRAINED = "VPCPM paper, Table 2, 5 seeds: VPCPM encoder, fine-tuned"
+
 #: Every published reference, in the order a report shows them.
 REFERENCES: tuple[Reference, ...] = (
-    Reference("paper RAD", "VPCPM paper, Table 2, 5 seeds", "rad", _paper_table2(0)),
-    Reference("paper RAD+VPCPM", "VPCPM paper, Table 2, 5 seeds", "rad", _paper_table2(1)),
-    Reference("paper DrQ", "VPCPM paper, Table 2, 5 seeds", "drq", _paper_table2(2)),
-    Reference("paper DrQ+VPCPM", "VPCPM paper, Table 2, 5 seeds", "drq", _paper_table2(3)),
-    Reference("state SAC", "CURL paper, Table 1: SAC on the true state", None, {100_000: _columns(_STATE_SAC)[0]}),
+    Reference("Table 2 RAD", _SCRATCH, "rad", _paper_table2(0), marker="v", color="tab:gray"),
+    Reference("Table 2 RAD+VPCPM", _PRETRAINED, "rad", _paper_table2(1), marker="^", color="black"),
+    Reference("Table 2 DrQ", _SCRATCH, "drq", _paper_table2(2), marker="<", color="tab:gray"),
+    Reference("Table 2 DrQ+VPCPM", _PRETRAINED, "drq", _paper_table2(3), marker=">", color="black"),
+    Reference("state SAC", "CURL paper, Table 1: SAC on the true state, mean", None,
+              {100_000: _columns(_STATE_SAC)[0]}, marker="*", color="tab:olive"),
 )
+
+#: The algorithms some reference is published for.
+ALGOS = frozenset(ref.algo for ref in REFERENCES if ref.algo is not None)
 
 
 def references_for(algos: set[str], tasks: set[str], env_steps: list[int]) -> list[Reference]:
-    """The references worth a column for runs of ``algos`` on ``tasks`` tabled at ``env_steps``: those of the
-    runs' algorithms (and the algorithm-free ones) with an entry for at least one of the tasks and steps."""
+    """The references worth showing next to runs of ``algos`` on ``tasks`` at ``env_steps``: those of the runs'
+    algorithms (and the algorithm-free ones) with an entry for at least one of the tasks and steps."""
     return [ref for ref in REFERENCES
             if (ref.algo is None or ref.algo in algos)
             and any(ref.at(task, step) is not None for task in tasks for step in env_steps)]

@@ -11,6 +11,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import re
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,7 +21,7 @@ import numpy as np
 
 from sb3_vpcpm.callbacks import read_eval_csv
 from sb3_vpcpm.fileio import atomic_write_bytes, atomic_write_text
-from sb3_vpcpm.published import REFERENCES, Reference, references_for
+from sb3_vpcpm.published import ALGOS, REFERENCES, Reference, references_for
 
 
 @dataclass
@@ -76,12 +77,27 @@ def find_runs(paths: list[str | os.PathLike[str]]) -> list[RunResult]:
 
 
 def run_algo(result: RunResult) -> str:
-    """The run's algorithm (``"rad"``, ``"drq"``): its ``run.json``'s, else the first word of its label."""
-    return str(result.meta.get("algo") or result.label.split(" ")[0]).lower()
+    """The run's algorithm: its ``run.json``'s ``algo``, else the word its label starts with if that names an
+    algorithm with published results (``"RAD+VPCPM"``, ``"drq-finetune"``); ``""`` if neither says."""
+    if result.meta.get("algo"):
+        return str(result.meta["algo"]).lower()
+    word = re.match(r"[a-z]*", result.label.lower()).group()
+    return word if word in ALGOS else ""
 
 
 def _references(results: list[RunResult], at_steps: list[int]) -> list[Reference]:
+    """The references of the table's columns (published at one of ``at_steps`` for one of the runs' tasks)."""
     return references_for({run_algo(r) for r in results}, {r.task for r in results}, at_steps)
+
+
+def _plotted_references(results: list[RunResult], task: str) -> list[tuple[Reference, list[int]]]:
+    """The references a task's panel draws, with their steps: those of the algorithms run on the task, published
+    for it at steps within its runs' range."""
+    runs = [r for r in results if r.task == task]
+    last = max(int(r.env_steps.max()) for r in runs)
+    steps = sorted({step for ref in REFERENCES for step in ref.returns if step <= last})
+    return [(ref, [s for s in steps if ref.at(task, s) is not None])
+            for ref in references_for({run_algo(r) for r in runs}, {task}, steps)]
 
 
 def _reference_cell(reference: Reference, task: str, step: int) -> str:
@@ -165,8 +181,6 @@ def plot_curves(results: list[RunResult], out: str | os.PathLike[str], title: st
     from matplotlib.ticker import FuncFormatter
 
     data = curves(results)
-    algos = {run_algo(r) for r in results}
-    shown = [ref for ref in REFERENCES if ref.algo is None or ref.algo in algos] if references else []
     tasks = sorted({task for task, _ in data})
     fig, axes = plt.subplots(1, len(tasks), figsize=(5 * len(tasks), 3.8), squeeze=False)
     for ax, task in zip(axes[0], tasks):
@@ -176,14 +190,14 @@ def plot_curves(results: list[RunResult], out: str | os.PathLike[str], title: st
             n = len(_group(results)[(t, label)])
             ax.plot(steps, mean, label=f"{label} ({n} seed{'s' if n > 1 else ''})")
             ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
-        last = max(r.env_steps.max() for r in results if r.task == task)
-        for i, ref in enumerate(shown):
-            points = [(step, *ref.returns[step][task]) for step in sorted(ref.returns)
-                      if step <= last and task in ref.returns[step]]
-            if points:
-                x, y, err = zip(*points)
-                ax.errorbar(x, y, yerr=None if err[0] is None else err, fmt="D^sov"[i % 5], color="0.35",
-                            markersize=5, capsize=3, linestyle="none", label=ref.label)
+        plotted = _plotted_references(results, task) if references else []
+        for i, (ref, steps) in enumerate(plotted):
+            # side by side around their step (1% of it apart), so that overlapping error bars stay readable
+            x = [step * (1 + 0.01 * (i - (len(plotted) - 1) / 2)) for step in steps]
+            y, err = zip(*(ref.at(task, step) for step in steps))
+            yerr = None if all(e is None for e in err) else [e or 0.0 for e in err]
+            ax.errorbar(x, y, yerr=yerr, fmt=ref.marker, color=ref.color, markersize=6, capsize=3,
+                        linestyle="none", label=ref.label)
         ax.set_title(task)
         ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: f"{x / 1000:g}k"))
         ax.set_xlabel("environment steps")
@@ -215,10 +229,12 @@ def build_report(run_paths: list[str | os.PathLike[str]], out_dir: str | os.Path
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     table = summary_table(results, at_steps, references=references)
-    published = _references(results, at_steps) if references else []
-    sources = "".join(f"\n- {ref.label}: {ref.source}" for ref in published)
+    shown = {ref.label for ref in _references(results, at_steps)} | {
+        ref.label for task in {r.task for r in results} for ref, _ in _plotted_references(results, task)}
+    sources = "".join(f"\n- {ref.label}: {ref.source}" for ref in REFERENCES if references and ref.label in shown)
     if sources:
-        sources = "\n\nPublished results next to the runs (mean ± std where the source gives one):" + sources
+        sources = ("\n\nPublished results next to the runs (in the table where they have the row's step, on the "
+                   "curves within the runs' steps):" + sources)
     runs_list = "\n".join(f"- `{r.path}`: {r.task}, {r.label}, seed {r.seed}" for r in results)
     md = out_dir / "results.md"
     atomic_write_text(md, "# Results\n\nEpisode return at each step: mean ± std over seeds (number of seeds); a "

@@ -80,25 +80,25 @@ def test_published_results_of_the_runs_algorithm_sit_next_to_them(tmp_path):
                   step=50_000)
     results = find_runs([tmp_path])
     table = summary_table(results, [50_000, 100_000]).splitlines()
-    assert table[0] == "| task | env steps | RAD frozen vpcpm | paper RAD | paper RAD+VPCPM | state SAC |"
+    assert table[0] == "| task | env steps | RAD frozen vpcpm | Table 2 RAD | Table 2 RAD+VPCPM | state SAC |"
     # the paper has no 50k column; at 100k: Table 2's RAD and RAD+VPCPM, the CURL paper's state SAC (no std)
     assert table[2] == "| cartpole-swingup | 50,000 | 300 ± 0 (2 seeds) | – | – | – |"
     assert table[3] == "| cartpole-swingup | 100,000 | 400 ± 0 (2 seeds) | 454 ± 155 | 798 ± 42 | 835 |"
-    assert "paper" not in summary_table(results, [100_000], references=False)
+    assert "Table 2" not in summary_table(results, [100_000], references=False)
     md, _ = build_report([tmp_path], tmp_path / "report", at_steps=[100_000], references=True)
-    assert "- paper RAD+VPCPM: VPCPM paper, Table 2, 5 seeds" in md.read_text()
+    assert "- Table 2 RAD+VPCPM: VPCPM paper, Table 2, 5 seeds: VPCPM encoder, fine-tuned" in md.read_text()
 
 
 def test_published_results_follow_the_algorithm_task_and_steps(tmp_path):
     _fake_run(tmp_path / "drq", "walker-walk", "DrQ finetune scratch", 0, [0, 100, 200], step=250_000)
     _fake_run(tmp_path / "balance", "cartpole-balance", "DrQ finetune scratch", 0, [0, 100, 200], step=250_000)
     table = summary_table(find_runs([tmp_path]), [500_000]).splitlines()
-    assert table[0] == "| task | env steps | DrQ finetune scratch | paper DrQ | paper DrQ+VPCPM |", \
+    assert table[0] == "| task | env steps | DrQ finetune scratch | Table 2 DrQ | Table 2 DrQ+VPCPM |", \
         "RAD's columns are not shown for DrQ runs, nor state SAC where it has no entry (500k)"
     assert table[2] == "| cartpole-balance | 500,000 | 200 ± 1 (1 seed, 2 episodes) | – | – |"
     assert table[3] == "| walker-walk | 500,000 | 200 ± 1 (1 seed, 2 episodes) | 921 ± 45 | 960 ± 10 |"
     _, png = build_report([tmp_path / "balance"], tmp_path / "report", at_steps=[500_000])
-    assert "paper" not in (tmp_path / "report" / "results.md").read_text(), "no published result for the task"
+    assert "Table 2" not in (tmp_path / "report" / "results.md").read_text(), "no published result for the task"
     assert png.is_file()
 
 
@@ -110,7 +110,7 @@ def test_published_results_cover_the_papers_six_tasks():
     for reference in REFERENCES:
         for steps, returns in reference.returns.items():
             assert set(returns) == tasks, (reference.label, steps)
-    rad = next(r for r in REFERENCES if r.label == "paper RAD+VPCPM")
+    rad = next(r for r in REFERENCES if r.label == "Table 2 RAD+VPCPM")
     assert rad.at("ball_in_cup-catch", 100_000) == (918.0, 25.0) and rad.at("finger-spin", 500_000) == (985.0, 15.0)
 
 
@@ -127,4 +127,42 @@ def test_report_command_leaves_the_published_results_out_when_asked(tmp_path):
     left_out = runner.invoke(main, ["report", str(tmp_path / "runs"), "--out", str(tmp_path / "b"), "--at", "100000",
                                     "--no-references"])
     assert left_out.exit_code == 0, left_out.output
-    assert "paper" not in (tmp_path / "b" / "results.md").read_text()
+    assert "Table 2" not in (tmp_path / "b" / "results.md").read_text()
+
+
+def test_the_curves_draw_each_tasks_published_results_within_its_runs_steps(tmp_path, monkeypatch):
+    import matplotlib.axes
+
+    drawn = []
+    monkeypatch.setattr(matplotlib.axes.Axes, "errorbar",
+                        lambda ax, x, y, **kw: drawn.append((ax.get_title() or None, kw["label"], list(x), list(y))))
+    # RAD on cartpole to 500k, DrQ on walker to 100k, a task the paper does not have
+    _fake_run(tmp_path / "rad", "cartpole-swingup", "RAD frozen vpcpm", 0, [0, 100, 200], step=250_000)
+    _fake_run(tmp_path / "drq", "walker-walk", "DrQ+VPCPM finetune", 0, [0, 100, 200], step=50_000)
+    _fake_run(tmp_path / "other", "cartpole-balance", "RAD frozen vpcpm", 0, [0, 100, 200], step=50_000)
+    md, _ = build_report([tmp_path], tmp_path / "report", at_steps=[50_000])
+    by_label = {}
+    for _, label, x, y in drawn:
+        by_label.setdefault(label, []).append((x, y))
+    # one panel each: cartpole (RAD's two columns at 100k and 500k, state SAC at 100k), walker (DrQ's, at 100k)
+    assert sorted(by_label) == ["Table 2 DrQ", "Table 2 DrQ+VPCPM", "Table 2 RAD", "Table 2 RAD+VPCPM", "state SAC"]
+    assert by_label["Table 2 RAD"][0][1] == [454.0, 867.0]
+    assert by_label["Table 2 DrQ"][0][1] == [612.0], "walker's DrQ panel only, up to its 100k"
+    assert len(by_label["state SAC"]) == 2, "state SAC on both paper tasks, none on cartpole-balance"
+    rad_x, plus_x = by_label["Table 2 RAD"][0][0], by_label["Table 2 RAD+VPCPM"][0][0]
+    assert rad_x[0] != plus_x[0] and abs(rad_x[0] - 100_000) < 2_000, "side by side around their step"
+    text = md.read_text()
+    assert "- Table 2 DrQ: VPCPM paper, Table 2, 5 seeds: encoder learnt end to end" in text, \
+        "the curves' references are listed even where the table (50k) has no column for them"
+
+
+@pytest.mark.parametrize("label, algo", [("RAD frozen vpcpm", "rad"), ("RAD+VPCPM", "rad"), ("drq-finetune", "drq"),
+                                         ("DrQ_frozen", "drq"), ("radical", ""), ("scratch", "")])
+def test_a_runs_algorithm_is_its_run_json_or_the_start_of_its_label(tmp_path, label, algo):
+    from sb3_vpcpm.report import run_algo
+
+    _fake_run(tmp_path / "run", "cartpole-swingup", label, 0, [0.0])
+    result = find_runs([tmp_path])[0]
+    assert run_algo(result) == algo
+    result.meta["algo"] = "DrQ"
+    assert run_algo(result) == "drq", "run.json's algo wins"

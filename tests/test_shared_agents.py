@@ -97,11 +97,12 @@ def test_the_card_compares_with_the_published_results_at_the_agents_steps(export
     config = json.loads((exported / "config.json").read_text())
     assert "Published results" not in agent_card_text(config, "x"), "the paper has no 160-step results"
     at_100k = {**config, "training": {**config["training"], "env_steps": 100_000}}
-    assert ("Published results on cartpole-swingup at 100k environment steps, for comparison: paper RAD 454 ± 155, "
-            "paper RAD+VPCPM 798 ± 42 (VPCPM paper, Table 2, 5 seeds); state SAC 835 (CURL paper, Table 1: SAC on "
-            "the true state).") in agent_card_text(at_100k, "x")
+    assert ("Published results on cartpole-swingup at 100k environment steps, for comparison: Table 2 RAD 454 ± 155 "
+            "(VPCPM paper, Table 2, 5 seeds: encoder learnt end to end); Table 2 RAD+VPCPM 798 ± 42 (VPCPM paper, "
+            "Table 2, 5 seeds: VPCPM encoder, fine-tuned); state SAC 835 (CURL paper, Table 1: SAC on the true state, "
+            "mean).") in agent_card_text(at_100k, "x")
     drq = agent_card_text({**at_100k, "algo": "drq"}, "x")
-    assert "paper DrQ 759 ± 92, paper DrQ+VPCPM 825 ± 40" in drq and "paper RAD" not in drq
+    assert "Table 2 DrQ 759 ± 92 (" in drq and "Table 2 DrQ+VPCPM 825 ± 40 (" in drq and "Table 2 RAD" not in drq
 
 
 def test_an_exported_agent_loads_without_unpickling(exported, no_unpickling):
