@@ -160,6 +160,21 @@ def summary_table(results: list[RunResult], at_steps: list[int], references: boo
     return "\n".join(lines)
 
 
+def seed_table(results: list[RunResult], at_steps: list[int]) -> str:
+    """Markdown table: one row per run (its folder, task, configuration and seed), its score at each of
+    ``at_steps`` (the mean return of its evaluation there, ``–`` before the run got there) and its wall time
+    (``run.json``'s ``wall_time_s``, where recorded)."""
+    header = "| run | task | configuration | seed | " + " | ".join(f"{step:,}" for step in at_steps) + " | wall time |"
+    lines = [header, "|" + "---|" * (5 + len(at_steps))]
+    for r in sorted(results, key=lambda r: (r.task, r.label, r.seed, str(r.path))):
+        scores = [score_at(r, step) for step in at_steps]
+        wall = r.meta.get("wall_time_s")
+        lines.append(f"| `{r.path}` | {r.task} | {r.label} | {r.seed} | "
+                     + " | ".join("–" if np.isnan(v) else f"{v:.1f}" for v in scores)
+                     + f" | {f'{wall / 60:.0f} min' if isinstance(wall, (int, float)) else '–'} |")
+    return "\n".join(lines)
+
+
 def curves(results: list[RunResult]) -> dict[tuple[str, str], tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """Per (task, label): env steps shared by all its seeds, mean and std over seeds."""
     out = {}
@@ -218,7 +233,8 @@ def plot_curves(results: list[RunResult], out: str | os.PathLike[str], title: st
 
 def build_report(run_paths: list[str | os.PathLike[str]], out_dir: str | os.PathLike[str],
                  at_steps: list[int] | None = None, references: bool = True) -> tuple[Path, Path]:
-    """Write ``results.md`` (table) and ``curves.png`` into ``out_dir``; return both paths.
+    """Write ``results.md`` (the table over seeds, then each run's scores) and ``curves.png`` into ``out_dir``;
+    return both paths.
 
     :param references: show the published results of the runs' algorithms (the paper's Table 2, state SAC)
         next to the runs, in the table and the curves, where the published tables have the tasks and steps
@@ -235,10 +251,11 @@ def build_report(run_paths: list[str | os.PathLike[str]], out_dir: str | os.Path
     if sources:
         sources = ("\n\nPublished results next to the runs (in the table where they have the row's step, on the "
                    "curves within the runs' steps):" + sources)
-    runs_list = "\n".join(f"- `{r.path}`: {r.task}, {r.label}, seed {r.seed}" for r in results)
     md = out_dir / "results.md"
     atomic_write_text(md, "# Results\n\nEpisode return at each step: mean ± std over seeds (number of seeds); a "
                           f"single seed shows the std over its evaluation episodes.{sources}\n\n{table}\n\n"
-                          f"![learning curves](curves.png)\n\n## Runs\n\n{runs_list}\n")
+                          "![learning curves](curves.png)\n\n## Runs\n\nEach run's score (the mean return of its "
+                          "evaluation at the step) and wall time:\n\n"
+                          f"{seed_table(results, at_steps)}\n")
     png = plot_curves(results, out_dir / "curves.png", references=references)
     return md, png

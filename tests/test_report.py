@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from sb3_vpcpm.callbacks import EVAL_FIELDS, read_eval_csv
-from sb3_vpcpm.report import build_report, curves, find_runs, score_at, summary_table
+from sb3_vpcpm.report import build_report, curves, find_runs, score_at, seed_table, summary_table
 
 
 def _fake_run(folder, task, label, seed, means, step=10_000):
@@ -166,3 +166,16 @@ def test_a_runs_algorithm_is_its_run_json_or_the_start_of_its_label(tmp_path, la
     assert run_algo(result) == algo
     result.meta["algo"] = "DrQ"
     assert run_algo(result) == "drq", "run.json's algo wins"
+
+
+def test_the_report_lists_each_runs_score_and_wall_time(runs, tmp_path):
+    run_json = runs / "vpcpm_s1" / "run.json"
+    run_json.write_text(json.dumps({**json.loads(run_json.read_text()), "wall_time_s": 1800.0}))
+    table = seed_table(find_runs([runs]), [10_000, 30_000]).splitlines()
+    assert table[0] == "| run | task | configuration | seed | 10,000 | 30,000 | wall time |"
+    assert len(table) == 2 + 6
+    # sorted by task, configuration and seed; a run that stopped at 20k has no score at 30k
+    assert table[6] == f"| `{runs / 'vpcpm_s1'}` | cartpole-swingup | RAD frozen vpcpm | 1 | 310.0 | – | 30 min |"
+    assert table[2].startswith(f"| `{runs / 'random_s0'}` |") and table[2].endswith("| 150.0 | – | – |")
+    md, _ = build_report([runs], tmp_path / "report", at_steps=[10_000])
+    assert f"| `{runs / 'vpcpm_s2'}` | cartpole-swingup | RAD frozen vpcpm | 2 | 320.0 | – |" in md.read_text()
