@@ -266,12 +266,9 @@ def _published_line(config: Mapping[str, Any]) -> str:
         return ""
     by_source: dict[str, list[str]] = {}
     for reference in references_for({str(config.get("algo"))}, {task}, [steps]):
-        value = reference.at(task, steps)
-        if value is None:
-            continue
-        mean, std = value
-        by_source.setdefault(reference.source, []).append(
-            f"{reference.label} {mean:.0f}" + (f" ± {std:.0f}" if std is not None else ""))
+        value = reference.text(task, steps)
+        if value is not None:
+            by_source.setdefault(reference.source, []).append(f"{reference.label} {value}")
     cells = [f"{', '.join(values)} ({source})" for source, values in by_source.items()]
     return (f"Published results on {task} at {_thousands(steps)} environment steps, for comparison: "
             + "; ".join(cells) + ".") if cells else ""

@@ -34,6 +34,14 @@ class Reference:
         """``(mean, std)`` at exactly ``env_steps`` for ``task``, or None if the source has no such entry."""
         return self.returns.get(env_steps, {}).get(task)
 
+    def text(self, task: str, env_steps: int) -> str | None:
+        """``"454 ± 155"`` (``"835"`` without a std) at ``env_steps`` for ``task``, or None without an entry."""
+        value = self.at(task, env_steps)
+        if value is None:
+            return None
+        mean, std = value
+        return f"{mean:.0f}" if std is None else f"{mean:.0f} ± {std:.0f}"
+
 
 def _value(cell: str) -> tuple[float, float | None]:
     """``"454±155"`` -> ``(454.0, 155.0)``; ``"835"`` -> ``(835.0, None)``."""

@@ -100,14 +100,6 @@ def _plotted_references(results: list[RunResult], task: str) -> list[tuple[Refer
             for ref in references_for({run_algo(r) for r in runs}, {task}, steps)]
 
 
-def _reference_cell(reference: Reference, task: str, step: int) -> str:
-    value = reference.at(task, step)
-    if value is None:
-        return "–"
-    mean, std = value
-    return f"{mean:.0f}" if std is None else f"{mean:.0f} ± {std:.0f}"
-
-
 def _group(results: list[RunResult]) -> dict[tuple[str, str], list[RunResult]]:
     groups: dict[tuple[str, str], list[RunResult]] = defaultdict(list)
     for result in results:
@@ -155,7 +147,7 @@ def summary_table(results: list[RunResult], at_steps: list[int], references: boo
     for task in tasks:
         for step in at_steps:
             cells = [_cell(groups.get((task, label), []), step) for label in labels]
-            cells += [_reference_cell(ref, task, step) for ref in published]
+            cells += [ref.text(task, step) or "–" for ref in published]
             lines.append(f"| {task} | {step:,} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
