@@ -185,18 +185,24 @@ def plot_curves(results: list[RunResult], out: str | os.PathLike[str], title: st
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.colors import to_hex
     from matplotlib.ticker import FuncFormatter
 
     data = curves(results)
     tasks = sorted({task for task, _ in data})
+    # one colour per configuration in every panel (a panel missing one must not shift the others'), none of them
+    # a published result's
+    taken = {to_hex(ref.color) for ref in REFERENCES}
+    palette = [c for c in plt.rcParams["axes.prop_cycle"].by_key()["color"] if to_hex(c) not in taken]
+    colour = {label: palette[i % len(palette)] for i, label in enumerate(sorted({label for _, label in data}))}
     fig, axes = plt.subplots(1, len(tasks), figsize=(5 * len(tasks), 3.8), squeeze=False)
     for ax, task in zip(axes[0], tasks):
         for (t, label), (steps, mean, std) in sorted(data.items()):
             if t != task:
                 continue
             n = len(_group(results)[(t, label)])
-            ax.plot(steps, mean, label=f"{label} ({n} seed{'s' if n > 1 else ''})")
-            ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
+            ax.plot(steps, mean, color=colour[label], label=f"{label} ({n} seed{'s' if n > 1 else ''})")
+            ax.fill_between(steps, mean - std, mean + std, color=colour[label], alpha=0.2)
         plotted = _plotted_references(results, task) if references else []
         for i, (ref, steps) in enumerate(plotted):
             # side by side around their step (1% of it apart), so that overlapping error bars stay readable

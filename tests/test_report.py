@@ -179,3 +179,40 @@ def test_the_report_lists_each_runs_score_and_wall_time(runs, tmp_path):
     assert table[2].startswith(f"| `{runs / 'random_s0'}` |") and table[2].endswith("| 150.0 | – | – |")
     md, _ = build_report([runs], tmp_path / "report", at_steps=[10_000])
     assert f"| `{runs / 'vpcpm_s2'}` | cartpole-swingup | RAD frozen vpcpm | 2 | 320.0 | – |" in md.read_text()
+
+
+def test_a_configuration_keeps_its_colour_in_every_panel(tmp_path, monkeypatch):
+    import matplotlib.axes
+
+    from sb3_vpcpm.published import REFERENCES
+
+    lines, bands = [], []
+    original_plot, original_fill = matplotlib.axes.Axes.plot, matplotlib.axes.Axes.fill_between
+
+    def plot(ax, *args, **kw):
+        drawn = original_plot(ax, *args, **kw)
+        lines.append((ax.get_title(), kw["label"].rsplit(" (", 1)[0], matplotlib.colors.to_hex(drawn[0].get_color())))
+        return drawn
+
+    def fill_between(ax, *args, **kw):
+        bands.append(kw.get("color"))
+        return original_fill(ax, *args, **kw)
+
+    monkeypatch.setattr(matplotlib.axes.Axes, "plot", plot)
+    monkeypatch.setattr(matplotlib.axes.Axes, "fill_between", fill_between)
+    # cartpole has the control and the pretrained arm, reacher only the pretrained arm: the arm's colour must not
+    # shift to the control's when the control is missing from a panel
+    _fake_run(tmp_path / "c_ctrl", "cartpole-swingup", "RAD frozen random (control)", 0, [0, 100])
+    _fake_run(tmp_path / "c_vpcpm", "cartpole-swingup", "RAD frozen vpcpm", 0, [0, 200])
+    _fake_run(tmp_path / "r_vpcpm", "reacher-easy", "RAD frozen vpcpm", 0, [0, 300])
+    build_report([tmp_path], tmp_path / "report", at_steps=[10_000])
+    colours = {}
+    for _, label, colour in lines:
+        colours.setdefault(label, set()).add(colour)
+    assert len(lines) == 3
+    assert all(len(c) == 1 for c in colours.values()), f"one colour per configuration across panels: {colours}"
+    assert colours["RAD frozen vpcpm"] != colours["RAD frozen random (control)"]
+    assert None not in bands, "each band takes its line's colour"
+    published = {matplotlib.colors.to_hex(ref.color) for ref in REFERENCES}
+    assert not {c for c, in colours.values()} & published, \
+        "a run's line never takes a published result's colour"
