@@ -193,7 +193,8 @@ def plot_curves(results: list[RunResult], out: str | os.PathLike[str], title: st
     # one colour per configuration in every panel (a panel missing one must not shift the others'), none of them
     # a published result's
     taken = {to_hex(ref.color) for ref in REFERENCES}
-    palette = [c for c in plt.rcParams["axes.prop_cycle"].by_key()["color"] if to_hex(c) not in taken]
+    cycle = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    palette = [c for c in cycle if to_hex(c) not in taken] or cycle
     colour = {label: palette[i % len(palette)] for i, label in enumerate(sorted({label for _, label in data}))}
     fig, axes = plt.subplots(1, len(tasks), figsize=(5 * len(tasks), 3.8), squeeze=False)
     for ax, task in zip(axes[0], tasks):

@@ -191,7 +191,7 @@ def test_a_configuration_keeps_its_colour_in_every_panel(tmp_path, monkeypatch):
 
     def plot(ax, *args, **kw):
         drawn = original_plot(ax, *args, **kw)
-        lines.append((ax.get_title(), kw["label"].rsplit(" (", 1)[0], matplotlib.colors.to_hex(drawn[0].get_color())))
+        lines.append((kw["label"].rsplit(" (", 1)[0], matplotlib.colors.to_hex(drawn[0].get_color())))
         return drawn
 
     def fill_between(ax, *args, **kw):
@@ -200,6 +200,11 @@ def test_a_configuration_keeps_its_colour_in_every_panel(tmp_path, monkeypatch):
 
     monkeypatch.setattr(matplotlib.axes.Axes, "plot", plot)
     monkeypatch.setattr(matplotlib.axes.Axes, "fill_between", fill_between)
+    # a colour cycle that starts with the published results' colours: the runs' lines must skip them
+    from cycler import cycler
+
+    monkeypatch.setitem(matplotlib.rcParams, "axes.prop_cycle",
+                        cycler(color=["tab:gray", "tab:olive", "tab:blue", "tab:orange"]))
     # cartpole has the control and the pretrained arm, reacher only the pretrained arm: the arm's colour must not
     # shift to the control's when the control is missing from a panel
     _fake_run(tmp_path / "c_ctrl", "cartpole-swingup", "RAD frozen random (control)", 0, [0, 100])
@@ -207,7 +212,7 @@ def test_a_configuration_keeps_its_colour_in_every_panel(tmp_path, monkeypatch):
     _fake_run(tmp_path / "r_vpcpm", "reacher-easy", "RAD frozen vpcpm", 0, [0, 300])
     build_report([tmp_path], tmp_path / "report", at_steps=[10_000])
     colours = {}
-    for _, label, colour in lines:
+    for label, colour in lines:
         colours.setdefault(label, set()).add(colour)
     assert len(lines) == 3
     assert all(len(c) == 1 for c in colours.values()), f"one colour per configuration across panels: {colours}"
