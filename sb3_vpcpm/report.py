@@ -196,12 +196,13 @@ def plot_curves(results: list[RunResult], out: str | os.PathLike[str], title: st
     cycle = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     palette = [c for c in cycle if to_hex(c) not in taken] or cycle
     colour = {label: palette[i % len(palette)] for i, label in enumerate(sorted({label for _, label in data}))}
+    seeds = {key: len(runs) for key, runs in _group(results).items()}
     fig, axes = plt.subplots(1, len(tasks), figsize=(5 * len(tasks), 3.8), squeeze=False)
     for ax, task in zip(axes[0], tasks):
         for (t, label), (steps, mean, std) in sorted(data.items()):
             if t != task:
                 continue
-            n = len(_group(results)[(t, label)])
+            n = seeds[(t, label)]
             ax.plot(steps, mean, color=colour[label], label=f"{label} ({n} seed{'s' if n > 1 else ''})")
             ax.fill_between(steps, mean - std, mean + std, color=colour[label], alpha=0.2)
         plotted = _plotted_references(results, task) if references else []
