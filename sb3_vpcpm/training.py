@@ -582,11 +582,12 @@ def evaluate_run(path: str | os.PathLike[str], episodes: int = 10, seed: int = 1
 
 
 def _versions() -> dict[str, str | None]:
-    """Versions of what an evaluation's returns depend on."""
+    """Versions of what an evaluation's returns depend on. This package's own is the code's (``__version__``):
+    the metadata of an editable install keeps the version it was installed at."""
     from importlib.metadata import PackageNotFoundError, version
 
-    found = {}
-    for name in ("sb3-vpcpm", "torch", "stable-baselines3", "mujoco", "dm-control", "gymnasium", "shimmy"):
+    found: dict[str, str | None] = {"sb3-vpcpm": __version__}
+    for name in ("torch", "stable-baselines3", "mujoco", "dm-control", "gymnasium", "shimmy"):
         try:
             found[name] = version(name)
         except PackageNotFoundError:

@@ -435,3 +435,20 @@ def test_an_agent_whose_kwargs_leave_the_architecture_to_its_encoder_loads(tmp_p
                 policy_kwargs={"net_arch": [16], "features_extractor_kwargs": {"encoder": str(encoder)}})
     folder = save_agent(model, tmp_path / "agent", optimizers=False)
     _same_mean_actions(model, load_agent(folder))
+
+
+def test_an_evaluation_records_the_code_s_version_not_a_stale_install_s(exported, monkeypatch):
+    # an editable install keeps the metadata of the version it was installed at (0.2.0 while the code said 0.2.1:
+    # every agent exported on 2026-12-21 recorded 0.2.0 in its evaluation)
+    import importlib.metadata
+
+    from sb3_vpcpm.training import _versions
+    from sb3_vpcpm.version import __version__
+
+    config = json.loads((exported / "config.json").read_text())
+    assert config["evaluation"]["versions"]["sb3-vpcpm"] == config["package_version"] == __version__
+    assert f"sb3-vpcpm {__version__}," in (exported / "README.md").read_text()
+    real = importlib.metadata.version
+    monkeypatch.setattr(importlib.metadata, "version", lambda name: "0.0.1" if name == "sb3-vpcpm" else real(name))
+    versions = _versions()
+    assert versions["sb3-vpcpm"] == __version__ and versions["torch"] == real("torch")
