@@ -1,9 +1,11 @@
 # Two entry points on a fresh clone: `make demo` (the main job) and `make test` (the test suite).
-# Each creates .venv with everything it needs. Override TORCH to pick another torch build,
-# e.g. `make test TORCH="torch --index-url https://download.pytorch.org/whl/cpu"`.
+# Each creates .venv with everything it needs. TORCH is the torch requirement (one pip requirement, e.g.
+# TORCH="torch>=2.11,<3"); TORCH_INDEX, when set, is the package index torch alone comes from, e.g.
+# `make test TORCH=torch TORCH_INDEX=https://download.pytorch.org/whl/cpu`.
 PYTHON ?= python3
 VENV ?= .venv
 TORCH ?= torch==2.13.0
+TORCH_INDEX ?=
 BIN := $(VENV)/bin
 export MUJOCO_GL ?= egl
 
@@ -12,7 +14,7 @@ export MUJOCO_GL ?= egl
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet "$(TORCH)"
+	$(BIN)/pip install --quiet "$(TORCH)" $(if $(TORCH_INDEX),--index-url "$(TORCH_INDEX)")
 	$(BIN)/pip install --quiet -e ".[test,sweep]"
 	touch $@
 
