@@ -67,6 +67,7 @@ from sb3_vpcpm.artifacts import encoder_weights as artifact_weights
 from sb3_vpcpm.buffers import FeatureCacheReplayBuffer, PixelReplayBuffer
 from sb3_vpcpm.fileio import fsync_tree, fsync_write, set_aside, staging_dir, swap_in
 from sb3_vpcpm.hub import referenced_artifact
+from sb3_vpcpm.precision import resolve_device
 from sb3_vpcpm.serialization import (
     SAFETENSORS_CODES,
     box_from_json,
@@ -202,8 +203,9 @@ def referenced_encoder(model: PixelSAC) -> EncoderReference:
         reference = getattr(extractor, "encoder_reference", None)
         if not isinstance(extractor, VPCPMExtractor) or not extractor.freeze or \
                 not isinstance(reference, EncoderReference):
-            raise ValueError("encoder_weights='referenced' leaves out a frozen pretrained encoder, but this agent's "
-                             "encoder is trained or not built from an artifact: save it with encoder_weights='stored'.")
+            raise ValueError("A referenced encoder (encoder_source=..., `export --encoder-source`) leaves out a frozen "
+                             "pretrained encoder, but this agent's encoder is trained or not built from an artifact: "
+                             "store it in the agent (drop --encoder-source; encoder_weights='stored').")
         # the artifact's bytes in float32 or, for a float16 artifact (loaded as float32, so exactly), float16
         digests = [hashlib.sha256(artifact_weights(extractor.encoder, dtype)).hexdigest()
                    for dtype in (th.float32, th.float16)]
@@ -466,6 +468,7 @@ def load_agent(path: str | os.PathLike[str], env: Any = None, *, device: str = "
     """
     if stock_sac and replay_buffer:
         raise ValueError("stock_sac=True starts SB3's own replay buffer; load the agent's with stock_sac=False.")
+    resolve_device(device)  # a wrong device is refused before any download or file is read
     folder = hub.resolve(path, kind="agent") if os.fspath(path).startswith(HUB_PREFIX) else Path(path)
     config = read_agent_config(folder)
     critics, encoder_storage = agent_has_critics(config), agent_encoder_weights(config)

@@ -446,7 +446,10 @@ def push_agent(
 def _check_push(path: str | os.PathLike[str], repo_id: str, revision: str | None, what: str) -> None:
     if os.fspath(path).startswith(HUB_PREFIX):
         raise ValueError(f"{what}, got the hub spec {os.fspath(path)!r}.")
-    parse_hub_spec(f"{HUB_PREFIX}{repo_id}")
+    parts = repo_id.split("/") if isinstance(repo_id, str) else []
+    if len(parts) != 2 or not all(parts) or repo_id.startswith(HUB_PREFIX) or "@" in repo_id:
+        raise ValueError(f"repo_id (--repo) must be ORG/NAME, without {HUB_PREFIX!r} or @REVISION (--revision "
+                         f"names the branch), got {repo_id!r}.")
     if revision is not None and (is_pinned(revision) or not revision.strip()):
         raise ValueError(f"revision must be a branch name to commit to, got {revision!r}.")
 

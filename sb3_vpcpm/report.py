@@ -38,6 +38,10 @@ class RunResult:
     meta: dict[str, Any] = field(default_factory=dict)
 
 
+#: The record a run folder of ``sb3-vpcpm train`` holds (its settings, wall time, ...).
+RUN_FILE = "run.json"
+
+
 def run_label(meta: dict[str, Any]) -> str:
     """``"RAD frozen vpcpm"``-style label of a run from its ``run.json``."""
     if "label" in meta:
@@ -55,7 +59,7 @@ def find_runs(paths: list[str | os.PathLike[str]]) -> list[RunResult]:
             raise FileNotFoundError(f"No run folder at {root}")
         candidates = [root] if (root / "eval.csv").exists() else sorted(p.parent for p in root.rglob("eval.csv"))
         for run_dir in candidates:
-            meta_path = run_dir / "run.json"
+            meta_path = run_dir / RUN_FILE
             meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
             rows = read_eval_csv(run_dir / "eval.csv")
             if not rows:
@@ -239,10 +243,16 @@ def build_report(run_paths: list[str | os.PathLike[str]], out_dir: str | os.Path
     :param references: show the published results of the runs' algorithms (the paper's Table 2, state SAC)
         next to the runs, in the table and the curves, where the published tables have the tasks and steps
     """
+    out_dir = Path(out_dir)
+    own_run = [Path(p).resolve() for p in run_paths] == [out_dir.resolve()]  # a run's own report, by train
+    for name in (RUN_FILE, "config.json"):
+        if (out_dir / name).is_file() and not (own_run and name == RUN_FILE):
+            raise FileExistsError(
+                f"{out_dir} holds {name}: it is a run folder or an artifact, and a report there would replace its "
+                "own results.md and curves.png; choose another out_dir (--out), e.g. a new folder.")
     results = find_runs(run_paths)
     if at_steps is None:
         at_steps = sorted({int(max(r.env_steps.max() for r in results))})
-    out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     table = summary_table(results, at_steps, references=references)
     shown = {ref.label for ref in _references(results, at_steps)} | {

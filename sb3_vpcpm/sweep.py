@@ -54,6 +54,14 @@ SPEC_KEYS = {"name", "root", "tasks", "objectives", "transfer", "encoders", *STA
 STAGE_KEYS = {"resources", "args", "grid"}
 TRAIN_GRID = {"algo": ["rad"], "encoder": ["pretrained"], "mode": ["finetune"], "seed": [0]}
 RESOURCE_KEYS = {"num_cpus", "num_gpus"}
+#: Arguments of each stage's function that the sweep sets itself (a spec's ``args`` cannot).
+SWEEP_ARGS = {
+    "collect": {"domain", "task", "out", "resume", "progress"},
+    "pretrain": {"data", "objective", "out", "log_dir", "resume", "overwrite", "progress", "device"},
+    "probe": {"encoder", "data", "device"},
+    "train": {"task", "algo", "encoder", "mode", "seed", "label", "out", "resume", "overwrite", "device",
+              "progress_bar", "torch_threads"},
+}
 #: How long a finished sweep waits between two refreshes of the progress table.
 REFRESH_S = 1.0
 
@@ -76,14 +84,70 @@ def load_spec(path: str | os.PathLike[str]) -> dict[str, Any]:
     if path.suffix in (".yaml", ".yml"):
         import yaml
 
-        spec = yaml.safe_load(text)
+        try:
+            spec = yaml.safe_load(text)
+        except yaml.YAMLError as exc:
+            raise ValueError(f"{path} is not valid YAML: {' '.join(str(exc).split())}") from None
     elif path.suffix == ".toml":
         import tomllib
 
-        spec = tomllib.loads(text)
+        try:
+            spec = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise ValueError(f"{path} is not valid TOML: {exc}") from None
     else:
         raise ValueError(f"{path}: a sweep spec is .yaml, .yml or .toml, got {path.suffix!r}.")
     return check_spec(spec, str(path))
+
+
+def _stage_function(stage: str) -> Callable[..., Any]:
+    """What a job of ``stage`` calls, whose keywords its spec ``args`` are."""
+    if stage == "collect":
+        from sb3_vpcpm.pretraining.collect import collect_dataset
+
+        return collect_dataset
+    if stage == "pretrain":  # pretrain_encoder passes its other keywords on to the trainer
+        from sb3_vpcpm.pretraining.trainer import VPCPMPretrainer
+
+        return VPCPMPretrainer
+    if stage == "probe":
+        from sb3_vpcpm.pretraining.probe import probe_encoder
+
+        return probe_encoder
+    from sb3_vpcpm.training import train_agent
+
+    return train_agent
+
+
+def check_jobs(spec: dict[str, Any], source: str = "spec") -> None:
+    """What :func:`check_spec` leaves to the jobs, checked before any job starts: the task names, the grid's
+    algorithms and modes, and each stage's ``args`` against the keywords of the function it calls (their values
+    each job checks as it starts)."""
+    import inspect
+
+    from sb3_vpcpm.envs import parse_task
+    from sb3_vpcpm.settings import ALGOS
+    from sb3_vpcpm.training import MODES
+
+    for task in {*spec["tasks"], *itertools.chain.from_iterable((spec.get("transfer") or {}).values())}:
+        try:
+            parse_task(task)
+        except ValueError as exc:
+            raise ValueError(f"{source}: {exc}") from None
+    for grid in _grids(spec):
+        for key, valid in (("algo", ALGOS), ("mode", MODES)):
+            if set(grid[key]) - set(valid):
+                raise ValueError(f"{source}: train.grid.{key} values are {', '.join(valid)}, got {grid[key]!r}.")
+    for stage in STAGES:
+        args = (spec.get(stage) or {}).get("args") or {}
+        if not isinstance(args, dict):
+            raise ValueError(f"{source}: {stage}.args is a mapping of keyword arguments, got {args!r}.")
+        function = _stage_function(stage)
+        takes = sorted(set(inspect.signature(function).parameters) - SWEEP_ARGS[stage] - {"self"})
+        unknown = sorted(set(args) - set(takes))
+        if unknown:
+            raise ValueError(f"{source}: {stage}.args has {unknown}, which {function.__name__} does not take or the "
+                             f"sweep sets itself; it takes {takes}.")
 
 
 def check_spec(spec: Any, source: str = "spec") -> dict[str, Any]:
@@ -336,12 +400,13 @@ def run_sweep(spec: dict[str, Any], root: str | os.PathLike[str] | None = None, 
     """
     import ray
 
+    check_jobs(check_spec(spec))  # a typo fails here, not in a job after hours of the jobs before it
+    jobs = plan(spec)
     root = Path(root or spec.get("root") or f"runs/sweeps/{spec.get('name', 'sweep')}").absolute()
     root.mkdir(parents=True, exist_ok=True)
     if not ray.is_initialized():
         ray.init(address=address, include_dashboard=False, log_to_driver=False)
     remote = ray.remote(run_job)
-    jobs = plan(spec)
     for job in jobs:  # what an earlier start left: a job is running once its worker writes its file again
         pid_file(root, job).unlink(missing_ok=True)
     status = {job.run_id: "pending" for job in jobs}

@@ -21,6 +21,7 @@ weights, its evaluation, learning curve, a GIF of one episode and a model card, 
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import logging
@@ -53,12 +54,12 @@ from sb3_vpcpm.agents import (
     with_encoder_source,
 )
 from sb3_vpcpm.algorithms import PixelSAC, TrainingDivergedError
-from sb3_vpcpm.artifacts import HUB_PREFIX, read_encoder_config
+from sb3_vpcpm.artifacts import ARTIFACT_FORMAT, HUB_PREFIX, read_encoder_config
 from sb3_vpcpm.callbacks import CheckpointCallback, PaperEvalCallback, ProgressCallback, read_eval_csv
 from sb3_vpcpm.envs import PixelSpec, default_camera_id, make_dmc_vec_env, parse_task
 from sb3_vpcpm.fileio import atomic_write_bytes, atomic_write_text, exclusive, recover_swapped, remove, write_leftovers
 from sb3_vpcpm.precision import resolve_device
-from sb3_vpcpm.report import build_report
+from sb3_vpcpm.report import RUN_FILE, build_report
 from sb3_vpcpm.serialization import weights_torch_dtype
 from sb3_vpcpm.settings import ALGOS, AgentSettings, paper_settings
 from sb3_vpcpm.torch_layers import vpcpm_policy_kwargs
@@ -68,7 +69,6 @@ logger = logging.getLogger("sb3_vpcpm")
 
 MODES = ("frozen", "finetune")
 RUN_FORMAT = "sb3_vpcpm-run"
-RUN_FILE = "run.json"
 CHECKPOINT_DIR = "checkpoint"
 AGENT_DIR = "agent"
 SB3_ZIP = "model.zip"
@@ -176,9 +176,10 @@ def _check_resumable(out: Path, record: dict[str, Any], extend: bool) -> dict[st
     if recover_swapped(out / CHECKPOINT_DIR, _checkpoint_steps):
         logger.warning("%s: put back the checkpoint an interrupted save had set aside.", out / CHECKPOINT_DIR)
     saved = json.loads((out / RUN_FILE).read_text())
-    differ = [key for key in RESUMED_KEYS if saved.get(key) != json.loads(json.dumps(record.get(key)))]
+    asked = json.loads(json.dumps({key: record.get(key) for key in RESUMED_KEYS}))
+    differ = [key for key in RESUMED_KEYS if saved.get(key) != asked[key]]
     if differ:
-        details = "; ".join(f"{key}: the run has {saved.get(key)!r}, now {record.get(key)!r}" for key in differ)
+        details = "; ".join(_differences(key, saved.get(key), asked[key]) for key in differ)
         raise ValueError(f"--resume: {out} is another run ({details}). Resume with the same options, or train into "
                          "another --out.")
     if record["env_steps"] != saved["env_steps"]:
@@ -193,11 +194,21 @@ def _check_resumable(out: Path, record: dict[str, Any], extend: bool) -> dict[st
     return saved
 
 
+def _differences(key: str, saved: Any, asked: Any) -> str:
+    """``key: the run has A, now B``, for each differing entry of a dict (``settings.batch_size: ...``)."""
+    if isinstance(saved, dict) and isinstance(asked, dict):
+        return "; ".join(_differences(f"{key}.{name}", saved.get(name), asked.get(name))
+                         for name in dict.fromkeys([*saved, *asked]) if saved.get(name) != asked.get(name))
+    return f"{key}: the run has {saved!r}, now {asked!r}"
+
+
 def _prepare_out(out: Path, resume: bool, overwrite: bool, record: dict[str, Any], extend: bool
                  ) -> dict[str, Any] | None:
     """The recorded run when resuming (checked against ``record``), None for a new run; refuse to clobber."""
     if resume and overwrite:
         raise ValueError("Pass either --resume or --overwrite, not both.")
+    if extend and not resume:
+        raise ValueError("--extend trains a run further: pass it with --resume (and the larger --env-steps).")
     if out.exists() and not out.is_dir():
         raise FileExistsError(f"--out {out} is a file; choose a folder.")
     if resume:
@@ -208,6 +219,9 @@ def _prepare_out(out: Path, resume: bool, overwrite: bool, record: dict[str, Any
             remove(path)
         return saved
     if out.exists() and any(out.iterdir()):
+        if not is_run_folder(out):
+            raise FileExistsError(f"{out} is not empty and is not a run folder of sb3-vpcpm train (it has no "
+                                  f"{RUN_FILE} written by it); choose another --out, a new or empty folder.")
         if not overwrite:
             raise FileExistsError(
                 f"The run folder {out} exists. Pass --resume to continue it, --overwrite to replace it, or "
@@ -458,6 +472,7 @@ def train_agent(
     record = _run_record(domain, task_name, algo, mode, encoder, config, label, seed, env_steps, settings,
                          render_profile, cache_features, eval_freq, eval_episodes, extra_algo)
     with exclusive(out, "train"):  # from the checks of the folder to the final agent: one process at a time
+        created = not out.exists()
         saved = _prepare_out(out, resume, overwrite, record, extend)
         checkpoint_every = checkpoint_every or max(env_steps // 10, 1)
 
@@ -474,9 +489,15 @@ def train_agent(
                 atomic_write_text(out / RUN_FILE, json.dumps({**saved, "env_steps": env_steps, "resumes": resumes},
                                                              indent=2))
             else:
-                model = _new_model(algo, envs, settings, encoder, mode, seed, out, device, cache_features,
-                                   dict(extra_algo, debug=debug), extra_policy, verbose)
-                agent_config(model)  # what the agent folder cannot hold fails now, not at the first checkpoint
+                try:
+                    model = _new_model(algo, envs, settings, encoder, mode, seed, out, device, cache_features,
+                                       dict(extra_algo, debug=debug), extra_policy, verbose)
+                    agent_config(model)  # what the agent folder cannot hold fails now, not at the first checkpoint
+                except BaseException:
+                    if created:  # a run that never started leaves no empty folder behind (nothing else is touched)
+                        with contextlib.suppress(OSError):
+                            out.rmdir()
+                    raise
                 atomic_write_text(out / RUN_FILE, json.dumps(record, indent=2))
             model.debug = debug
             wall = _learn(model, envs, out, env_steps, saved is not None, eval_freq, eval_episodes, checkpoint_every,
@@ -505,8 +526,12 @@ def load_run(path: str | os.PathLike[str], device: str = "auto", *, trust_pickle
         raise ValueError(f"{meta_path}: algo must be one of {sorted(ALGO_CLASSES)}, got {meta.get('algo')!r}.")
     if path.is_dir():
         if not (path / AGENT_DIR).is_dir():
-            raise FileNotFoundError(f"No trained agent in {path} ({path / AGENT_DIR} is missing): the run has not "
-                                    "finished; --resume it.")
+            if (path / CHECKPOINT_DIR).is_dir():
+                raise FileNotFoundError(f"No trained agent in {path} ({path / AGENT_DIR} is missing): the run has "
+                                        "not finished; --resume it.")
+            raise FileNotFoundError(f"No trained agent in {path}: {path / AGENT_DIR} is missing and there is no "
+                                    "checkpoint to resume (the folder keeps the run's record, e.g. a copy of its "
+                                    "run.json and eval.csv); evaluate the folder the run was trained in.")
         return load_agent(path / AGENT_DIR, device=device, optimizers=False), meta
     if not trust_pickle:
         raise ValueError(
@@ -530,12 +555,24 @@ def load_trained(target: str | os.PathLike[str], device: str = "auto", *, trust_
         return model, meta["pixel_spec"]
     if not name.startswith(HUB_PREFIX) and not (folder / CONFIG_NAME).is_file():
         raise FileNotFoundError(f"{name} is not a run folder, an agent folder or a hub:ORG/NAME@REV spec.")
+    if not name.startswith(HUB_PREFIX) and _config_format(folder / CONFIG_NAME) == ARTIFACT_FORMAT:
+        raise ValueError(f"{name} is an encoder artifact, not an agent: train an agent on it (`sb3-vpcpm train "
+                         f"--encoder {name} ...`), or pass a run folder, an agent folder or hub:ORG/NAME@REV.")
     folder = hub.resolve(name, kind="agent") if name.startswith(HUB_PREFIX) else folder
     config = read_agent_config(folder)
     if not isinstance(config.get("pixel_spec"), dict):
         raise ValueError(f"{folder / CONFIG_NAME} records no pixel_spec, so its env cannot be built: evaluate the run "
                          "folder it came from, or write a shared folder with `sb3-vpcpm export RUN`.")
     return load_agent(folder, device=device, optimizers=False), config["pixel_spec"]
+
+
+def _config_format(path: Path) -> Any:
+    """The ``"format"`` a JSON file declares, None for anything else."""
+    try:
+        record = json.loads(path.read_bytes())
+    except (OSError, ValueError, RecursionError):
+        return None
+    return record.get("format") if isinstance(record, dict) else None
 
 
 def evaluate_agent(model: PixelSAC, pixel_spec: dict[str, Any], episodes: int = 10, seed: int = 12345,
@@ -574,6 +611,8 @@ def evaluate_run(path: str | os.PathLike[str], episodes: int = 10, seed: int = 1
         ``trust_pickle``, a run's ``model.zip``
     :return: the episode returns
     """
+    if video:
+        check_video_path(video)  # before the episodes, not after them
     model, spec = load_trained(path, device=device, trust_pickle=trust_pickle)
     returns, frames = evaluate_agent(model, spec, episodes, seed, record=bool(video))
     if video:
@@ -697,19 +736,33 @@ def export_run(run: str | os.PathLike[str], out: str | os.PathLike[str], *, epis
                       **contents)
 
 
-def write_video(path: str | os.PathLike[str], frames: Any, fps: int = 30) -> Path:
-    """Write (T, H, W, 3) uint8 frames as .mp4 (needs ``imageio-ffmpeg``: ``pip install sb3-vpcpm[video]``)
-    or .gif."""
-    import imageio.v2 as imageio
+#: The video formats :func:`write_video` writes, by suffix.
+VIDEO_SUFFIXES = (".gif", ".mp4")
 
+
+def check_video_path(path: str | os.PathLike[str]) -> Path:
+    """``path`` as a :class:`~pathlib.Path` if :func:`write_video` can write it (a ``.gif``, or an ``.mp4`` with
+    ``imageio-ffmpeg`` installed); else a one-line error saying what to pass."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if path.suffix == ".mp4":
+    if path.suffix.lower() not in VIDEO_SUFFIXES:
+        raise ValueError(f"Cannot write a video to {path}: its name must end in {' or '.join(VIDEO_SUFFIXES)}.")
+    if path.suffix.lower() == ".mp4":
         try:
             import imageio_ffmpeg  # noqa: F401
         except ImportError as exc:
             raise ImportError("Writing .mp4 needs imageio-ffmpeg: pip install 'sb3-vpcpm[video]', or use a "
                               ".gif path.") from exc
+    return path
+
+
+def write_video(path: str | os.PathLike[str], frames: Any, fps: int = 30) -> Path:
+    """Write (T, H, W, 3) uint8 frames as .mp4 (needs ``imageio-ffmpeg``: ``pip install sb3-vpcpm[video]``)
+    or .gif (see :func:`check_video_path`)."""
+    import imageio.v2 as imageio
+
+    path = check_video_path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.suffix.lower() == ".mp4":
         imageio.mimwrite(path, list(frames), fps=fps, macro_block_size=1)
     else:
         imageio.mimwrite(path, list(frames), duration=1000 / fps, loop=0)

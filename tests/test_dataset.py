@@ -163,6 +163,9 @@ def test_existing_out_needs_resume(reference, tmp_path):
         collect_dataset("cartpole", "swingup", other, transitions=10, **TINY)
     with pytest.raises(DatasetError, match="not a dataset folder"):
         collect_dataset("cartpole", "swingup", other, transitions=10, resume=True, **TINY)
+    with pytest.raises(FileNotFoundError, match=r"no collection at .*typo to continue; check --out"):
+        collect_dataset("cartpole", "swingup", tmp_path / "typo", transitions=10, resume=True, **TINY)
+    assert not (tmp_path / "typo").exists()
     assert (other / "notes.txt").read_text() == "mine"
     assert folder_bytes(reference) == before
 

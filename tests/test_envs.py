@@ -194,3 +194,14 @@ def test_gl_backend_selection(monkeypatch):
     import os
 
     assert os.environ["MUJOCO_GL"] == "osmesa"
+
+
+def test_check_env_writes_its_frames_into_a_new_folder(tmp_path):
+    from click.testing import CliRunner
+
+    from sb3_vpcpm.cli import main
+
+    out = tmp_path / "new" / "frames.png"  # its folder does not exist yet: it used to fail after the steps
+    result = CliRunner().invoke(main, ["check-env", "--steps", "3", "--image-size", "32", "--out", str(out)])
+    assert result.exit_code == 0 and f"wrote {out}" in result.output, result.output
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -165,8 +165,11 @@ def test_an_agent_config_cannot_name_other_classes(tmp_path):
 # ---------------------------------------------------------------------------------------------- 4. resume
 @pytest.mark.parametrize(("change", "setting"), [
     (dict(task="cartpole-balance"), "task"),
-    (dict(algo_overrides={**TINY["algo_overrides"], "batch_size": 16}), "settings"),
-    (dict(policy_overrides={**TINY["policy_overrides"], "net_arch": [32]}), "settings"),
+    # only the entries that differ, not the whole settings (about 1,500 characters)
+    (dict(algo_overrides={**TINY["algo_overrides"], "batch_size": 16}),
+     r"is another run \(settings\.batch_size: the run has 8, now 16\)\."),
+    (dict(policy_overrides={**TINY["policy_overrides"], "net_arch": [32]}),
+     r"is another run \(settings\.net_arch: the run has \[16\], now \[32\]\)\."),
     (dict(seed=3), "seed"),
     (dict(env_steps=320), "--extend"),
 ])
@@ -572,3 +575,69 @@ def test_a_folder_another_process_is_writing_is_refused_until_it_ends(tmp_path, 
         holder.kill()
         holder.wait()
     second()  # the lock went with its process (killed with -9): nothing to clean up, the job goes on
+
+
+# ---------------------------------------------------------------------------------------------- 9. wrong folders
+def test_pretrain_refuses_a_log_dir_that_is_its_out_or_another_s_folder_before_training(tmp_path):
+    data = _dataset(tmp_path / "data")
+    with pytest.raises(ValueError, match="overlap"):  # it used to train, then fail to write the artifact
+        pretrain_encoder(data, tmp_path / "enc", log_dir=tmp_path / "enc", **PRETRAIN)
+    with pytest.raises(ValueError, match="overlap"):
+        pretrain_encoder(data, tmp_path / "enc", log_dir=tmp_path / "enc" / "logs", **PRETRAIN)
+    assert not (tmp_path / "enc").exists()
+    artifact = _artifact(tmp_path / "artifact")
+    before = {path.name: path.read_bytes() for path in artifact.iterdir()}
+    result = CliRunner().invoke(main, ["pretrain", "--data", str(data), "--out", str(tmp_path / "other"),
+                                       "--log-dir", str(artifact), "--iterations", "2", "--batch-size", "8",
+                                       "--image-size", "40", "--no-progress"])
+    assert result.exit_code == 1 and "which sb3-vpcpm pretrain did not write" in result.output, result.output
+    assert {path.name: path.read_bytes() for path in artifact.iterdir()} == before  # nothing written into it
+    assert not (tmp_path / "other").exists()
+
+
+def test_unknown_objective_options_are_refused_by_name_with_the_options(tmp_path):
+    data = _dataset(tmp_path / "data")
+    with pytest.raises(ValueError, match=r"'vpcpm' has no option 'bogus_key'.*its options: inverse_loss, target"):
+        pretrain_encoder(data, tmp_path / "enc", objective_kwargs={"bogus_key": 1}, **PRETRAIN)
+    with pytest.raises(ValueError, match="has no option 'forward_loss'"):  # vpcpm sets it itself
+        pretrain_encoder(data, tmp_path / "enc", objective_kwargs={"forward_loss": "mse"}, **PRETRAIN)
+    result = CliRunner().invoke(main, ["pretrain", "--data", str(data), "--out", str(tmp_path / "enc"),
+                                       "--objective", "curl", "-O", "tau=0.1", "--no-progress"])
+    assert result.exit_code == 1 and result.output.count("\n") == 1, result.output
+    assert "'curl' has no option 'tau'" in result.output and "encoder_tau, target_update_interval" in result.output
+    assert not (tmp_path / "enc").exists()
+
+
+def test_a_run_that_cannot_start_leaves_no_folder_and_bad_flags_are_refused(tmp_path):
+    broken = _artifact(tmp_path / "broken")
+    weights = broken / WEIGHTS_NAME
+    weights.write_bytes(weights.read_bytes()[:100])  # truncated
+    with pytest.raises(ValueError):
+        run(tmp_path / "run", encoder=str(broken), mode="frozen")
+    assert not (tmp_path / "run").exists()  # it used to leave an empty run folder
+    with pytest.raises(ValueError, match="--extend trains a run further: pass it with --resume"):
+        run(tmp_path / "run", extend=True)
+    artifact = _artifact(tmp_path / "artifact")
+    result = CliRunner().invoke(main, ["train", *TINY_CLI, "--out", str(artifact)])
+    assert result.exit_code == 1 and "is not a run folder of sb3-vpcpm train" in result.output, result.output
+    assert "--resume" not in result.output  # it used to advise --resume and --overwrite, which both fail here
+
+
+def test_a_report_never_replaces_a_run_s_or_an_artifact_s_own_files(tmp_path):
+    from sb3_vpcpm.report import build_report
+
+    out = tmp_path / "run"
+    run(out)
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "run.json").write_text((out / "run.json").read_text())
+    (other / "results.md").write_text("its own")
+    artifact = _artifact(tmp_path / "artifact")
+    for folder in (other, artifact):
+        with pytest.raises(FileExistsError, match="choose another out_dir"):
+            build_report([out], folder)
+        result = CliRunner().invoke(main, ["report", str(out), "--out", str(folder)])
+        assert result.exit_code == 1 and "choose another out_dir (--out)" in result.output, result.output
+    assert (other / "results.md").read_text() == "its own" and not (artifact / "results.md").exists()
+    md, _ = build_report([out], out)  # a run's own report (what train writes) stays allowed
+    assert md == out / "results.md"

@@ -435,7 +435,15 @@ def test_push_refuses_a_broken_artifact(tmp_path):
         push_encoder(folder, REPO, api=api)
     with pytest.raises(ValueError, match="branch name"):
         push_encoder(folder, REPO, revision="a" * 40, api=api)
+    good = make_artifact(tmp_path / "good")
+    for repo in ("foo", "a/b/c", "hub:a/b", "a/b@main", "/b"):
+        with pytest.raises(ValueError, match=r"repo_id \(--repo\) must be ORG/NAME, without 'hub:' or @REVISION"):
+            push_encoder(good, repo, api=api)
     assert api.calls == []
+    text = tmp_path / "notes.txt"
+    text.write_text("not an artifact")
+    result = CliRunner().invoke(push_command, [str(text), "--repo", REPO])
+    assert result.exit_code == 2 and f"{text} is not an encoder artifact or an agent folder" in result.output
 
 
 def test_push_then_load_from_the_hub(hub, tmp_path, monkeypatch):

@@ -121,8 +121,33 @@ def test_export_refuses_to_replace_a_folder_and_unfinished_runs(run, tmp_path):
     unfinished = tmp_path / "unfinished"
     shutil.copytree(run, unfinished)
     shutil.rmtree(unfinished / "agent")
-    with pytest.raises(FileNotFoundError, match="has not finished"):
+    with pytest.raises(FileNotFoundError, match="no checkpoint to resume"):  # a run's record (run.json, eval.csv)
         export_run(unfinished, tmp_path / "out", episodes=1)
+    (unfinished / "checkpoint").mkdir()  # a run stopped part way keeps its checkpoint
+    with pytest.raises(FileNotFoundError, match="has not finished; --resume it"):
+        export_run(unfinished, tmp_path / "out", episodes=1)
+
+
+def test_a_wrong_device_or_video_name_is_refused_before_any_episode(run, exported, tmp_path, monkeypatch):
+    import sb3_vpcpm.training as training
+
+    def no_episodes(*args, **kwargs):
+        raise AssertionError("an episode was run")
+
+    monkeypatch.setattr(training, "evaluate_agent", no_episodes)
+    with pytest.raises(ValueError, match=r"out\.avi: its name must end in \.gif or \.mp4"):
+        evaluate_run(exported, episodes=1, video=str(tmp_path / "out.avi"))  # the returns used to be lost
+    for target in (exported, run):
+        with pytest.raises(ValueError, match="device='bogus' is not a torch device"):
+            evaluate_run(target, episodes=1, device="bogus")
+    with pytest.raises(ValueError, match="device='bogus' is not a torch device"):
+        export_run(run, tmp_path / "out", episodes=1, device="bogus")
+    for args in (["evaluate", str(exported), "--device", "bogus"], ["evaluate", str(exported), "--video", "x.avi"],
+                 ["export", str(run), "--out", str(tmp_path / "out"), "--device", "bogus"]):
+        result = CliRunner().invoke(main, args)
+        assert result.exit_code == 1 and result.output.startswith("Error: ") and result.output.count("\n") == 1, (
+            args, result.output)
+    assert not (tmp_path / "out").exists()
 
 
 def _push(hub, folder, monkeypatch, *args):
@@ -452,3 +477,12 @@ def test_an_evaluation_records_the_code_s_version_not_a_stale_install_s(exported
     monkeypatch.setattr(importlib.metadata, "version", lambda name: "0.0.1" if name == "sb3-vpcpm" else real(name))
     versions = _versions()
     assert versions["sb3-vpcpm"] == __version__ and versions["torch"] == real("torch")
+
+
+def test_an_encoder_given_for_an_agent_is_named_as_one(tmp_path):
+    encoder = Path(__file__).resolve().parents[1] / "models" / "cartpole-swingup"
+    with pytest.raises(ValueError, match="is an encoder artifact, not an agent: train an agent on it"):
+        evaluate_run(encoder, episodes=1)
+    result = CliRunner().invoke(main, ["evaluate", str(encoder), "--episodes", "1"])
+    assert result.exit_code == 1 and "sb3-vpcpm train --encoder" in result.output, result.output
+    assert "save_agent" not in result.output  # it used to advise saving "the agent" again

@@ -15,7 +15,16 @@ import pytest
 ray = pytest.importorskip("ray")
 
 from sb3_vpcpm.callbacks import read_eval_csv  # noqa: E402
-from sb3_vpcpm.sweep import check_spec, load_spec, narrow, pid_file, plan, run_job, run_sweep  # noqa: E402
+from sb3_vpcpm.sweep import (  # noqa: E402
+    check_jobs,
+    check_spec,
+    load_spec,
+    narrow,
+    pid_file,
+    plan,
+    run_job,
+    run_sweep,
+)
 
 SPECS = Path(__file__).resolve().parents[1] / "sweeps"
 TRAIN_ARGS = {"env_steps": 160, "eval_freq": 10_000, "eval_episodes": 1, "render_profile": "fast",
@@ -86,6 +95,7 @@ def test_a_failing_run_is_reported_and_the_others_finish(local_ray, tmp_path):
 
 @pytest.mark.parametrize("path", sorted(SPECS.glob("*.yaml")), ids=lambda p: p.stem)
 def test_the_shipped_specs_plan(path):
+    check_jobs(load_spec(path), str(path))
     jobs = plan(load_spec(path))
     ids = [job.run_id for job in jobs]
     assert len(ids) == len(set(ids)) and jobs
@@ -141,6 +151,42 @@ def test_bad_specs_are_refused_naming_the_key():
         check_spec({"tasks": ["cartpole-swingup"], "train": {"resources": {"cpus": 1}}})
     with pytest.raises(ValueError, match="'scratch' or 'pretrained'"):
         check_spec({"tasks": ["cartpole-swingup"], "train": {"grid": {"encoder": ["random"]}}})
+
+
+def test_a_spec_that_does_not_parse_is_one_line_naming_the_file(tmp_path):
+    for name, text, message in (("broken.yaml", "tasks: [cartpole-swingup\ntrain: {", "is not valid YAML: .*line 2"),
+                                ("broken.toml", "tasks = [", "is not valid TOML: .*end of document")):
+        (tmp_path / name).write_text(text)
+        with pytest.raises(ValueError, match=rf"{name.replace('.', '[.]')} {message}"):
+            load_spec(tmp_path / name)
+
+
+@pytest.mark.parametrize(("edit", "message"), [
+    ({"tasks": ["cartpole-swingup", "foo-bar"]}, "Unknown task 'foo-bar'"),
+    ({"transfer": {"cartpole-swingup": ["cartpole-swingupp"]}}, "Unknown task 'cartpole-swingupp'"),
+    ({"train": {"grid": {"algo": ["sac"]}}}, r"train\.grid\.algo values are rad, drq"),
+    ({"train": {"grid": {"mode": ["freeze"]}}}, r"train\.grid\.mode values are frozen, finetune"),
+    ({"train": {"args": {"env_stepz": 100}}}, r"train\.args has \['env_stepz'\], which train_agent does not take"),
+    ({"train": {"args": {"seed": 3}}}, r"train\.args has \['seed'\].*the sweep sets itself"),
+    ({"pretrain": {"args": {"iteration": 10}}}, r"pretrain\.args has \['iteration'\]"),
+    ({"collect": {"args": {"transition": 10}}}, r"collect\.args has \['transition'\]"),
+    ({"probe": {"args": {"holdout": 0.3}}}, r"probe\.args has \['holdout'\]"),
+])
+def test_a_spec_s_typos_are_refused_before_ray_starts(edit, message, tmp_path, monkeypatch):
+    import ray
+
+    spec = check_spec({"tasks": ["cartpole-swingup"], **edit})
+    with pytest.raises(ValueError, match=message):
+        check_jobs(spec)
+
+    def no_ray(*args, **kwargs):
+        raise AssertionError("ray.init was reached")
+
+    monkeypatch.setattr(ray, "is_initialized", lambda: False)
+    monkeypatch.setattr(ray, "init", no_ray)
+    with pytest.raises(ValueError, match=message):  # before Ray, and before any job of the spec
+        run_sweep(spec, tmp_path / "root", on_update=lambda s: None)
+    assert not (tmp_path / "root").exists()
 
 
 def test_every_stage_marks_itself_running_before_its_work(tmp_path, monkeypatch):

@@ -72,8 +72,12 @@ def test_cli_errors(tmp_path):
     (tmp_path / "taken").mkdir()
     (tmp_path / "taken" / "run.json").write_text("{}")
     result = runner.invoke(main, ["train", "--task", "cartpole-swingup", "--out", str(tmp_path / "taken")])
-    assert result.exit_code != 0 and "--overwrite" in result.output
+    assert result.exit_code != 0 and "is not a run folder of sb3-vpcpm train" in result.output
     assert (tmp_path / "taken" / "run.json").read_text() == "{}"
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "run.json").write_text('{"format": "sb3_vpcpm-run"}')
+    result = runner.invoke(main, ["train", "--task", "cartpole-swingup", "--out", str(tmp_path / "run")])
+    assert result.exit_code != 0 and "Pass --resume to continue it, --overwrite to replace it" in result.output
     result = runner.invoke(main, ["evaluate", str(tmp_path / "taken")])
     assert result.exit_code != 0 and "not a run folder" in result.output
 

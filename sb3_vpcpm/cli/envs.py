@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import click
 
 from sb3_vpcpm.cli._common import parse_task_option, user_errors
@@ -36,6 +38,7 @@ def check_env_command(task: str, steps: int, image_size: int, render_profile: st
         for ax, frame in zip(axes[0], frames):
             ax.imshow(frame.transpose(1, 2, 0))
             ax.axis("off")
+        Path(out).parent.mkdir(parents=True, exist_ok=True)  # like the other commands' outputs
         fig.savefig(out, bbox_inches="tight")
         click.echo(f"wrote {out}")
 

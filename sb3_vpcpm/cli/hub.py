@@ -24,7 +24,11 @@ def push_command(path: str, repo_id: str, revision: str | None, private: bool, c
 
     folder = Path(path).expanduser()
     folder = folder if folder.is_dir() else folder.parent  # an artifact's file names its folder
-    agent = artifact_kind(folder) == "agent"
+    try:
+        agent = artifact_kind(folder) == "agent"
+    except FileNotFoundError as exc:
+        raise click.BadParameter(f"{path} is not an encoder artifact or an agent folder (or one of their files): "
+                                 f"{exc}", param_hint="PATH") from None
     push = push_agent if agent else push_encoder
     sha = push(folder, repo_id, revision=revision, private=private, commit_message=commit_message)
     click.echo(f"Pushed {path} to {endpoint()}/{repo_id} (commit {sha}).")

@@ -280,6 +280,9 @@ class _Collection:
 def _check_out(out: Path, resume: bool) -> None:
     if out.exists() and not out.is_dir():
         raise FileExistsError(f"--out {out} is a file; choose a folder")
+    if resume and not out.exists():  # a mistyped --out would otherwise start another collection
+        raise FileNotFoundError(f"--resume: there is no collection at {out} to continue; check --out, or drop "
+                                "--resume to start one there.")
     if not resume and out.exists() and any(out.iterdir()):
         raise FileExistsError(f"{out} already exists and is not empty; pass --resume to continue or choose "
                               "another --out")

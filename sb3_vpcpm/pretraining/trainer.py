@@ -52,7 +52,7 @@ from sb3_vpcpm.pretraining.dataset import (
     load_datasets,
     read_manifest,
 )
-from sb3_vpcpm.pretraining.objectives import Objective, get_objective_class
+from sb3_vpcpm.pretraining.objectives import Objective, check_objective_kwargs, get_objective_class
 from sb3_vpcpm.progress import progress_bar
 from sb3_vpcpm.serialization import load_optimizer_state, optimizer_state
 from sb3_vpcpm.version import __version__
@@ -167,6 +167,7 @@ class VPCPMPretrainer:
         collapse_patience: int = 100,
     ) -> None:
         objective_class = get_objective_class(objective)
+        check_objective_kwargs(objective_class, objective_kwargs or {})
         self.datasets = _load_data(data, verify=verify)
         if len(self.datasets) > 1 and objective_class.name != "classification":
             raise ValueError(f"{len(self.datasets)} datasets were given, but only the classification objective "
@@ -294,6 +295,13 @@ class VPCPMPretrainer:
             return self._train()
 
     def _train(self) -> PixelEncoder:
+        if self.iteration == 0 and self.log_dir is not None and self.log_dir.is_dir():
+            own = self._log_files()  # and dot files: what interrupted atomic writes of them left
+            foreign = sorted(p.name for p in self.log_dir.iterdir() if p.name not in own and not p.name.startswith("."))
+            if foreign:  # e.g. an artifact or a run folder given as the log dir: never written into
+                raise FileExistsError(
+                    f"{self.log_dir} holds {', '.join(foreign[:5])}{', ...' if len(foreign) > 5 else ''}, which "
+                    "sb3-vpcpm pretrain did not write; choose another log_dir (--log-dir), a new or empty folder.")
         if self.iteration == 0 and self.log_dir is not None and self._log_files():
             raise FileExistsError(
                 f"{self.log_dir} already holds {', '.join(self._log_files())} of another run; call resume() "
@@ -901,6 +909,11 @@ def pretrain_encoder(
         raise FileExistsError(f"{out} exists and is not an encoder artifact, so it is never replaced; choose "
                               "another out (--out).")
     log_path = Path(log_dir) if log_dir is not None else out.with_name(out.name + ".train")
+    resolved_out, resolved_log = out.resolve(), log_path.resolve()
+    if resolved_log == resolved_out or resolved_out in resolved_log.parents or resolved_log in resolved_out.parents:
+        raise ValueError(f"log_dir {log_path} and out {out} overlap: the log folder (checkpoints, metrics) and the "
+                         "artifact must be separate folders; leave --log-dir out (OUT.train next to OUT) or choose "
+                         "another.")
     with exclusive(log_path, "pretrain"):  # from the trainer's start to the artifact: one process at a time
         trainer = VPCPMPretrainer(data, objective, log_dir=log_path, **trainer_kwargs)
         if resume:

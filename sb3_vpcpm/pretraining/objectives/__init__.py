@@ -10,6 +10,9 @@ To add an objective, subclass :class:`Objective` and add it to :data:`OBJECTIVES
 
 from __future__ import annotations
 
+import inspect
+from typing import Any
+
 from sb3_vpcpm.pretraining.objectives.base import (
     Batch,
     BilinearSimilarity,
@@ -39,6 +42,31 @@ def get_objective_class(name: str) -> type[Objective]:
         raise ValueError(f"Unknown objective {name!r}; choose one of {sorted(OBJECTIVES)}.") from None
 
 
+def objective_options(cls: type[Objective]) -> tuple[str, ...]:
+    """The keyword options of an objective class (``-O KEY=VALUE``): its ``__init__``'s, and those its
+    ``**kwargs`` pass on to its bases', without the encoder, ``action_dim`` and ``n_classes`` the trainer gives
+    and the base's keywords it sets itself (:attr:`~sb3_vpcpm.pretraining.objectives.Objective.fixed_options`)."""
+    names: list[str] = []
+    for klass in cls.__mro__:
+        if "__init__" not in vars(klass):
+            continue
+        parameters = inspect.signature(vars(klass)["__init__"]).parameters.values()
+        names += [p.name for p in parameters if p.name not in ("self", "encoder", "action_dim", "n_classes")
+                  and p.name not in cls.fixed_options and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
+        if not any(p.kind is p.VAR_KEYWORD for p in parameters):
+            break
+    return tuple(dict.fromkeys(names))
+
+
+def check_objective_kwargs(cls: type[Objective], kwargs: dict[str, Any]) -> None:
+    """Refuse keywords the objective does not take, by name, before any work."""
+    options = objective_options(cls)
+    unknown = [key for key in kwargs if key not in options]
+    if unknown:
+        raise ValueError(f"Objective {cls.name!r} has no option {', '.join(map(repr, unknown))} (-O KEY=VALUE); "
+                         f"its options: {', '.join(options) or 'none'}.")
+
+
 __all__ = [
     "AE",
     "ATC",
@@ -56,9 +84,11 @@ __all__ = [
     "Objective",
     "PixelDecoder",
     "View",
+    "check_objective_kwargs",
     "default_pretraining_lr",
     "feature_stats",
     "get_objective_class",
     "info_nce",
     "mlp",
+    "objective_options",
 ]

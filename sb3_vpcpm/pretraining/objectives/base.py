@@ -78,6 +78,8 @@ class Objective(nn.Module):
     #: Whether batches are transitions ``(s_t, a_t, s_t+1)`` or single frames (sampled uniformly over every
     #: stored frame, the last of each episode included; the batch then has no ``"actions"``).
     needs_transitions: ClassVar[bool] = True
+    #: Keywords of a base class's ``__init__`` that this objective sets itself (so they are not its options).
+    fixed_options: ClassVar[dict[str, Any]] = {}
     #: Iterations between two EMA updates of :meth:`ema_pairs` (the authors' ``critic_target_update_freq``).
     target_update_interval: int = 1
 

@@ -195,32 +195,32 @@ class VPCPM(DynamicsObjective):
     """VPCPM: contrastive forward model conditioned on the action, plus an L1 inverse model (Algorithm 1)."""
 
     name = "vpcpm"
+    fixed_options = {"forward_loss": "contrastive", "action_conditioned": True}
 
     def __init__(self, encoder: PixelEncoder, action_dim: int, n_classes: int = 1, *,
                  inverse_loss: str = "l1", **kwargs: Any) -> None:
-        super().__init__(encoder, action_dim, n_classes, forward_loss="contrastive", inverse_loss=inverse_loss,
-                         action_conditioned=True, **kwargs)
+        super().__init__(encoder, action_dim, n_classes, inverse_loss=inverse_loss, **self.fixed_options, **kwargs)
 
 
 class CFDM(DynamicsObjective):
     """cFDM ablation (Figure 6): VPCPM's contrastive forward model alone."""
 
     name = "cfdm"
+    fixed_options = {"forward_loss": "contrastive", "inverse_loss": None, "action_conditioned": True}
 
     def __init__(self, encoder: PixelEncoder, action_dim: int, n_classes: int = 1, **kwargs: Any) -> None:
-        super().__init__(encoder, action_dim, n_classes, forward_loss="contrastive", inverse_loss=None,
-                         action_conditioned=True, **kwargs)
+        super().__init__(encoder, action_dim, n_classes, **self.fixed_options, **kwargs)
 
 
 class IDM(DynamicsObjective):
     """IDM ablation (Figure 6): VPCPM's inverse model alone (L1 by default)."""
 
     name = "idm"
+    fixed_options = {"forward_loss": None}
 
     def __init__(self, encoder: PixelEncoder, action_dim: int, n_classes: int = 1, *,
                  inverse_loss: str = "l1", **kwargs: Any) -> None:
-        super().__init__(encoder, action_dim, n_classes, forward_loss=None, inverse_loss=inverse_loss,
-                         **kwargs)
+        super().__init__(encoder, action_dim, n_classes, inverse_loss=inverse_loss, **self.fixed_options, **kwargs)
 
 
 class PM(DynamicsObjective):
@@ -230,10 +230,10 @@ class PM(DynamicsObjective):
     """
 
     name = "pm"
+    fixed_options = {"forward_loss": "mse", "inverse_loss": "mse", "action_conditioned": True}
 
     def __init__(self, encoder: PixelEncoder, action_dim: int, n_classes: int = 1, **kwargs: Any) -> None:
-        super().__init__(encoder, action_dim, n_classes, forward_loss="mse", inverse_loss="mse",
-                         action_conditioned=True, **kwargs)
+        super().__init__(encoder, action_dim, n_classes, **self.fixed_options, **kwargs)
 
 
 class ATC(DynamicsObjective):
@@ -241,7 +241,7 @@ class ATC(DynamicsObjective):
     and without the inverse model ("our implementation with the modification ...")."""
 
     name = "atc"
+    fixed_options = {"forward_loss": "contrastive", "inverse_loss": None, "action_conditioned": False}
 
     def __init__(self, encoder: PixelEncoder, action_dim: int, n_classes: int = 1, **kwargs: Any) -> None:
-        super().__init__(encoder, action_dim, n_classes, forward_loss="contrastive", inverse_loss=None,
-                         action_conditioned=False, **kwargs)
+        super().__init__(encoder, action_dim, n_classes, **self.fixed_options, **kwargs)
