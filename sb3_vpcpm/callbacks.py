@@ -35,15 +35,20 @@ def read_eval_csv(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
     """Rows of an evaluation CSV as dicts (``returns`` holds the per-episode returns)."""
     rows = []
     with open(path, newline="") as handle:
-        for row in csv.DictReader(handle):
-            returns = [float(v) for k, v in row.items() if k.startswith("return_") and v not in ("", None)]
-            rows.append({
-                "env_steps": int(row["env_steps"]),
-                "agent_steps": int(row["agent_steps"]),
-                "mean": float(row["mean"]),
-                "std": float(row["std"]),
-                "returns": returns,
-            })
+        for line, row in enumerate(csv.DictReader(handle), start=2):
+            try:
+                returns = [float(v) for k, v in row.items() if k and k.startswith("return_") and v not in ("", None)]
+                rows.append({
+                    "env_steps": int(row["env_steps"]),
+                    "agent_steps": int(row["agent_steps"]),
+                    "mean": float(row["mean"]),
+                    "std": float(row["std"]),
+                    "returns": returns,
+                })
+            except (KeyError, TypeError, ValueError) as exc:
+                what = f"no {exc} column" if isinstance(exc, KeyError) else str(exc)
+                raise ValueError(f"{path}, line {line}, is not an evaluation CSV of sb3-vpcpm train ({what}); "
+                                 "restore it from the run, or leave its folder out.") from None
     return rows
 
 

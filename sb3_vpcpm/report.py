@@ -12,6 +12,7 @@ import io
 import json
 import os
 import re
+import warnings
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -60,7 +61,14 @@ def find_runs(paths: list[str | os.PathLike[str]]) -> list[RunResult]:
         candidates = [root] if (root / "eval.csv").exists() else sorted(p.parent for p in root.rglob("eval.csv"))
         for run_dir in candidates:
             meta_path = run_dir / RUN_FILE
-            meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
+            try:
+                meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
+            except ValueError as exc:
+                raise ValueError(f"{meta_path} is not valid JSON ({exc}); restore it from the run, or leave its "
+                                 "folder out.") from None
+            if not isinstance(meta, dict):
+                raise ValueError(f"{meta_path} holds a JSON {type(meta).__name__}, not a run's record; restore it "
+                                 "from the run, or leave its folder out.")
             rows = read_eval_csv(run_dir / "eval.csv")
             if not rows:
                 continue
@@ -76,7 +84,8 @@ def find_runs(paths: list[str | os.PathLike[str]]) -> list[RunResult]:
                 meta=meta,
             ))
     if not results:
-        raise FileNotFoundError(f"No eval.csv found under {', '.join(map(str, paths))}")
+        raise FileNotFoundError(f"No evaluations under {', '.join(map(str, paths))} (an eval.csv with at least one "
+                                "row); pass run folders of sb3-vpcpm train, or folders holding them.")
     return results
 
 
@@ -253,6 +262,11 @@ def build_report(run_paths: list[str | os.PathLike[str]], out_dir: str | os.Path
     results = find_runs(run_paths)
     if at_steps is None:
         at_steps = sorted({int(max(r.env_steps.max() for r in results))})
+    last = int(max(r.env_steps.max() for r in results))
+    beyond = [step for step in at_steps if step > last]
+    if beyond:  # their rows would be dashes only
+        warnings.warn(f"No run reached {', '.join(map(str, beyond))} environment steps (the furthest evaluation is "
+                      f"at {last}); their rows are empty.", stacklevel=2)
     out_dir.mkdir(parents=True, exist_ok=True)
     table = summary_table(results, at_steps, references=references)
     shown = {ref.label for ref in _references(results, at_steps)} | {

@@ -63,8 +63,26 @@ def test_curves_and_files(runs, tmp_path):
 
 
 def test_no_runs_is_a_clear_error(tmp_path):
-    with pytest.raises(FileNotFoundError, match=r"No eval\.csv"):
+    with pytest.raises(FileNotFoundError, match=r"No evaluations under .*pass run folders of sb3-vpcpm train"):
         find_runs([tmp_path])
+
+
+@pytest.mark.parametrize(("file", "text", "message"), [
+    ("eval.csv", "garbage\n1\n", r"eval\.csv, line 2, is not an evaluation CSV of sb3-vpcpm train \(no 'env_steps'"),
+    ("eval.csv", None, r"eval\.csv, line 3, .*could not convert string to float: 'abc'"),
+    ("run.json", "{'task': 1}", r"run\.json is not valid JSON"),
+    ("run.json", "[]", r"run\.json holds a JSON list, not a run's record"),
+])
+def test_a_damaged_run_file_is_named(runs, file, text, message):
+    path = runs / "vpcpm_s1" / file
+    path.write_text(text if text is not None else path.read_text().replace(",310.0,", ",abc,"))
+    with pytest.raises(ValueError, match=message):
+        find_runs([runs])
+
+
+def test_steps_no_run_reached_are_a_warning(runs, tmp_path):
+    with pytest.warns(UserWarning, match="No run reached 50000 environment steps .*at 20000"):
+        build_report([runs], tmp_path / "report", at_steps=[20_000, 50_000])
 
 
 def test_one_seed_shows_the_std_over_its_episodes(tmp_path):

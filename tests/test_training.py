@@ -116,6 +116,11 @@ def test_zoo_config_runs(tmp_path):
     assert list(tmp_path.rglob("VPCPM-cartpole-swingup-v0.zip")), "the zoo saved the trained agent"
 
 
+def test_zoo_without_a_config_says_which_to_pass():
+    result = CliRunner().invoke(main, ["zoo", "--algo", "drq", "--env", "VPCPM/cartpole-swingup-v0"])
+    assert result.exit_code == 1 and "pass -conf zoo_configs/drq_scratch.py" in result.output, result.output
+
+
 def test_scratch_means_fine_tuned_and_a_frozen_random_encoder_is_a_labelled_control():
     import inspect
 
