@@ -528,8 +528,8 @@ def _offline_error(spec: str, repo_id: str, revision: str | None, *, evicted: bo
              else f"is not in the Hugging Face cache ({constants.HF_HUB_CACHE})")
     return FileNotFoundError(
         f"{spec} (repo {repo_id}, revision {revision or constants.DEFAULT_REVISION}) {state}, and HF_HUB_OFFLINE=1 "
-        f"forbids downloading it. Run once online: `sb3-vpcpm download {spec} --out DIR` (it fills the cache), "
-        "or unset HF_HUB_OFFLINE."
+        f"forbids downloading it. Run once online, with HF_HUB_OFFLINE unset: `sb3-vpcpm download {spec} --out DIR` "
+        "(it fills the cache for every later offline run)."
     )
 
 
