@@ -48,7 +48,7 @@ def read_eval_csv(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
             except (KeyError, TypeError, ValueError) as exc:
                 what = f"no {exc} column" if isinstance(exc, KeyError) else str(exc)
                 raise ValueError(f"{path}, line {line}, is not an evaluation CSV of sb3-vpcpm train ({what}); "
-                                 "restore it from the run, or leave its folder out.") from None
+                                 "restore it from the run.") from None
     return rows
 
 

@@ -450,6 +450,10 @@ def _check_push(path: str | os.PathLike[str], repo_id: str, revision: str | None
     if len(parts) != 2 or not all(parts) or repo_id.startswith(HUB_PREFIX) or "@" in repo_id:
         raise ValueError(f"repo_id (--repo) must be ORG/NAME, without {HUB_PREFIX!r} or @REVISION (--revision "
                          f"names the branch), got {repo_id!r}.")
+    try:  # the hub's own naming rules (characters, length), before any file is read
+        validate_repo_id(repo_id)
+    except HFValidationError as exc:
+        raise ValueError(f"repo_id (--repo) {repo_id!r} is not a valid hub repo id: {exc}") from None
     if revision is not None and (is_pinned(revision) or not revision.strip()):
         raise ValueError(f"revision must be a branch name to commit to, got {revision!r}.")
 

@@ -379,7 +379,8 @@ def run_job(job: Job, root: str, threads: int, device: str, *upstream: Any) -> d
             resume = (out / CHECKPOINT_DIR / "config.json").is_file()
             # A run killed before its first checkpoint starts again (only what the run wrote is deleted).
             overwrite = not resume and is_run_folder(out)
-            train_agent(out=out, resume=resume, overwrite=overwrite, device=device, progress_bar=False,
+            extend = bool(args.pop("extend", False)) and resume  # a spec's extend carries on runs that have begun
+            train_agent(out=out, resume=resume, overwrite=overwrite, extend=extend, device=device, progress_bar=False,
                         torch_threads=max(1, threads), **args)
         return {"run_id": job.run_id, "status": "done", "seconds": time.perf_counter() - start}
 

@@ -194,12 +194,17 @@ def _check_resumable(out: Path, record: dict[str, Any], extend: bool) -> dict[st
     return saved
 
 
+_ABSENT = object()
+
+
 def _differences(key: str, saved: Any, asked: Any) -> str:
     """``key: the run has A, now B``, for each differing entry of a dict (``settings.batch_size: ...``)."""
     if isinstance(saved, dict) and isinstance(asked, dict):
-        return "; ".join(_differences(f"{key}.{name}", saved.get(name), asked.get(name))
-                         for name in dict.fromkeys([*saved, *asked]) if saved.get(name) != asked.get(name))
-    return f"{key}: the run has {saved!r}, now {asked!r}"
+        return "; ".join(_differences(f"{key}.{name}", saved.get(name, _ABSENT), asked.get(name, _ABSENT))
+                         for name in dict.fromkeys([*saved, *asked])
+                         if saved.get(name, _ABSENT) != asked.get(name, _ABSENT))
+    return f"{key}: the run has {'no such entry' if saved is _ABSENT else repr(saved)}, now " + (
+        "no such entry" if asked is _ABSENT else repr(asked))
 
 
 def _prepare_out(out: Path, resume: bool, overwrite: bool, record: dict[str, Any], extend: bool
@@ -475,8 +480,11 @@ def train_agent(
         created = not out.exists()
         saved = _prepare_out(out, resume, overwrite, record, extend)
         checkpoint_every = checkpoint_every or max(env_steps // 10, 1)
-
-        envs = _make_envs(domain, task_name, settings, render_profile, seed, debug)
+        try:
+            envs = _make_envs(domain, task_name, settings, render_profile, seed, debug)
+        except BaseException:
+            _remove_if_never_started(out, created)
+            raise
         try:
             wall_before = 0.0
             if saved is not None:
@@ -494,9 +502,7 @@ def train_agent(
                                        dict(extra_algo, debug=debug), extra_policy, verbose)
                     agent_config(model)  # what the agent folder cannot hold fails now, not at the first checkpoint
                 except BaseException:
-                    if created:  # a run that never started leaves no empty folder behind (nothing else is touched)
-                        with contextlib.suppress(OSError):
-                            out.rmdir()
+                    _remove_if_never_started(out, created)
                     raise
                 atomic_write_text(out / RUN_FILE, json.dumps(record, indent=2))
             model.debug = debug
@@ -506,6 +512,14 @@ def train_agent(
         finally:
             envs.close()
         return model
+
+
+def _remove_if_never_started(out: Path, created: bool) -> None:
+    """A run that could not start leaves no empty folder behind: ``out`` goes if this call created it and it is
+    still empty (nothing else is ever touched)."""
+    if created:
+        with contextlib.suppress(OSError):
+            out.rmdir()
 
 
 def load_run(path: str | os.PathLike[str], device: str = "auto", *, trust_pickle: bool = False
@@ -530,8 +544,9 @@ def load_run(path: str | os.PathLike[str], device: str = "auto", *, trust_pickle
                 raise FileNotFoundError(f"No trained agent in {path} ({path / AGENT_DIR} is missing): the run has "
                                         "not finished; --resume it.")
             raise FileNotFoundError(f"No trained agent in {path}: {path / AGENT_DIR} is missing and there is no "
-                                    "checkpoint to resume (the folder keeps the run's record, e.g. a copy of its "
-                                    "run.json and eval.csv); evaluate the folder the run was trained in.")
+                                    "checkpoint to resume. A copy of a run's record (its run.json and eval.csv): "
+                                    "evaluate the folder the run was trained in; a run stopped before its first "
+                                    "checkpoint: train it again with --overwrite.")
         return load_agent(path / AGENT_DIR, device=device, optimizers=False), meta
     if not trust_pickle:
         raise ValueError(
@@ -690,16 +705,16 @@ def export_run(run: str | os.PathLike[str], out: str | os.PathLike[str], *, epis
         # checked before the evaluations, not after them (save_agent checks it again when it writes)
         referenced_artifact(out, encoder_source, referenced_encoder(model).sha256, shared=False)
     spec = meta["pixel_spec"]
+    curve = []
+    if (run / "eval.csv").is_file():  # a damaged one fails before the evaluations
+        curve = [{"env_steps": row["env_steps"], "mean": row["mean"], "std": row["std"],
+                  "episodes": len(row["returns"])} for row in read_eval_csv(run / "eval.csv")]
     reference = None
     if weights_dtype != "float32":
         reference = _returns_record(evaluate_agent(model, spec, episodes, seed)[0])
         round_weights(model, weights_dtype, **contents)
     returns, frames = evaluate_agent(model, spec, episodes, seed, record=gif)
     files = {}
-    curve = []
-    if (run / "eval.csv").is_file():
-        curve = [{"env_steps": row["env_steps"], "mean": row["mean"], "std": row["std"],
-                  "episodes": len(row["returns"])} for row in read_eval_csv(run / "eval.csv")]
     if (run / "curves.png").is_file():
         files[CURVES_NAME] = (run / "curves.png").read_bytes()
     if gif:

@@ -73,9 +73,16 @@ def register_zoo_algos() -> None:
 
 def zoo_train(args: Sequence[str]) -> None:
     """Run rl-zoo3's training (``python -m rl_zoo3.train``) with ``args``, RAD and DrQ registered."""
+    import argparse
+
     args = list(args)
-    algo = next((args[i + 1] for i, arg in enumerate(args[:-1]) if arg == "--algo"), None)
-    if algo in ZOO_ALGOS and not any(arg in ("-conf", "--conf-file") for arg in args):
+    # the two options as rl-zoo3's own parser reads them (--algo=rad, --conf abbreviated, ...)
+    parser = argparse.ArgumentParser(add_help=False)
+    parser.add_argument("--algo")
+    parser.add_argument("-conf", "--conf-file")
+    known, _ = parser.parse_known_args(args)
+    algo = known.algo
+    if algo in ZOO_ALGOS and known.conf_file is None:
         # rl-zoo3 would look for its own hyperparams/<algo>.yml, which it does not have for these
         raise ValueError(f"--algo {algo} takes its hyperparameters from this package's zoo configs: pass -conf "
                          f"zoo_configs/{algo}_scratch.py (encoder learnt from scratch) or -conf "

@@ -593,6 +593,13 @@ def test_pretrain_refuses_a_log_dir_that_is_its_out_or_another_s_folder_before_t
     assert result.exit_code == 1 and "which sb3-vpcpm pretrain did not write" in result.output, result.output
     assert {path.name: path.read_bytes() for path in artifact.iterdir()} == before  # nothing written into it
     assert not (tmp_path / "other").exists()
+    # a log folder a trainer wrote, with a file of the user's beside its logs: --overwrite starts it afresh, and
+    # keeps the file
+    logs = tmp_path / "logs"
+    pretrain_encoder(data, tmp_path / "enc", log_dir=logs, **PRETRAIN)
+    (logs / "probe.json").write_text("mine")
+    pretrain_encoder(data, tmp_path / "enc", log_dir=logs, overwrite=True, **PRETRAIN)
+    assert (logs / "probe.json").read_text() == "mine" and (logs / "checkpoint.json").is_file()
 
 
 def test_unknown_objective_options_are_refused_by_name_with_the_options(tmp_path):
@@ -615,6 +622,19 @@ def test_a_run_that_cannot_start_leaves_no_folder_and_bad_flags_are_refused(tmp_
     with pytest.raises(ValueError):
         run(tmp_path / "run", encoder=str(broken), mode="frozen")
     assert not (tmp_path / "run").exists()  # it used to leave an empty run folder
+    import sb3_vpcpm.training as training
+
+    def no_gl(*args, **kwargs):
+        raise ImportError("no OpenGL")
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(training, "_make_envs", no_gl)
+        with pytest.raises(ImportError, match="no OpenGL"):
+            run(tmp_path / "run")
+    assert not (tmp_path / "run").exists()
+    # a resume mismatch names each differing entry, one missing on a side too (never an empty list)
+    assert training._differences("settings", {"a": 1}, {"a": 1, "b": None}) == (
+        "settings.b: the run has no such entry, now None")
     with pytest.raises(ValueError, match="--extend trains a run further: pass it with --resume"):
         run(tmp_path / "run", extend=True)
     artifact = _artifact(tmp_path / "artifact")

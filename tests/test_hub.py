@@ -439,6 +439,9 @@ def test_push_refuses_a_broken_artifact(tmp_path):
     for repo in ("foo", "a/b/c", "hub:a/b", "a/b@main", "/b"):
         with pytest.raises(ValueError, match=r"repo_id \(--repo\) must be ORG/NAME, without 'hub:' or @REVISION"):
             push_encoder(good, repo, api=api)
+    for repo in ("org/bad name", "org/na..me", "org/" + "x" * 97):
+        with pytest.raises(ValueError, match="is not a valid hub repo id"):
+            push_encoder(good, repo, api=api)
     assert api.calls == []
     text = tmp_path / "notes.txt"
     text.write_text("not an artifact")

@@ -206,6 +206,24 @@ def test_every_stage_marks_itself_running_before_its_work(tmp_path, monkeypatch)
     assert seen == [str(os.getpid())]
 
 
+@pytest.mark.parametrize("checkpointed", [False, True])
+def test_a_spec_s_extend_carries_on_begun_runs_and_starts_the_others(tmp_path, monkeypatch, checkpointed):
+    import sb3_vpcpm.training as training
+
+    spec = check_spec({"tasks": ["cartpole-swingup"], "train": {"grid": {"encoder": ["scratch"]},
+                                                               "args": {**TRAIN_ARGS, "extend": True}}})
+    check_jobs(spec)
+    (job,) = plan(spec)
+    if checkpointed:
+        (tmp_path / job.run_id / "checkpoint").mkdir(parents=True)
+        (tmp_path / job.run_id / "checkpoint" / "config.json").write_text("{}")
+    calls = []
+    monkeypatch.setattr(training, "train_agent", lambda **kwargs: calls.append(kwargs))
+    run_job(job, str(tmp_path), 1, "cpu")
+    # a run with nothing to extend starts (extend=True without resume is refused by train_agent)
+    assert calls[0]["resume"] is checkpointed and calls[0]["extend"] is checkpointed
+
+
 def test_ready_encoders_need_no_pretraining(tmp_path):
     spec = load_spec(SPECS / "agents.yaml")
     jobs = plan(spec)

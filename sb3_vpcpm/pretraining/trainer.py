@@ -295,13 +295,6 @@ class VPCPMPretrainer:
             return self._train()
 
     def _train(self) -> PixelEncoder:
-        if self.iteration == 0 and self.log_dir is not None and self.log_dir.is_dir():
-            own = self._log_files()  # and dot files: what interrupted atomic writes of them left
-            foreign = sorted(p.name for p in self.log_dir.iterdir() if p.name not in own and not p.name.startswith("."))
-            if foreign:  # e.g. an artifact or a run folder given as the log dir: never written into
-                raise FileExistsError(
-                    f"{self.log_dir} holds {', '.join(foreign[:5])}{', ...' if len(foreign) > 5 else ''}, which "
-                    "sb3-vpcpm pretrain did not write; choose another log_dir (--log-dir), a new or empty folder.")
         if self.iteration == 0 and self.log_dir is not None and self._log_files():
             raise FileExistsError(
                 f"{self.log_dir} already holds {', '.join(self._log_files())} of another run; call resume() "
@@ -550,9 +543,7 @@ class VPCPMPretrainer:
         """The names in ``log_dir`` that a training run writes and that exist now."""
         if self.log_dir is None or not self.log_dir.is_dir():
             return []
-        return sorted(path.name for path in self.log_dir.iterdir()
-                      if path.name in (CHECKPOINT_NAME, METRICS_NAME, TENSORBOARD_DIR, LOG_MARKER)
-                      or (path.name.startswith("checkpoint-") and path.name.endswith(".safetensors")))
+        return sorted(path.name for path in self.log_dir.iterdir() if _is_log_file(path.name))
 
     def reset_log_dir(self) -> None:
         """Delete the checkpoint, metrics and TensorBoard files a trainer wrote in ``log_dir``, and nothing else.
@@ -877,6 +868,25 @@ class _MetricsLogger:
         self.tensorboard.close()
 
 
+def _is_log_file(name: str) -> bool:
+    """Whether ``name`` is one a trainer writes in its log folder."""
+    return name in (CHECKPOINT_NAME, METRICS_NAME, TENSORBOARD_DIR, LOG_MARKER) or (
+        name.startswith("checkpoint-") and name.endswith(".safetensors"))
+
+
+def _check_log_dir(log_dir: Path) -> None:
+    """Refuse a log folder that no trainer wrote (no marker, no checkpoint) but that holds other files: an artifact
+    or a run folder given as ``--log-dir`` is never written into. (Dot files, what interrupted atomic writes
+    leave, do not count.)"""
+    if not log_dir.is_dir() or (log_dir / LOG_MARKER).is_file() or (log_dir / CHECKPOINT_NAME).is_file():
+        return
+    foreign = sorted(p.name for p in log_dir.iterdir() if not _is_log_file(p.name) and not p.name.startswith("."))
+    if foreign:
+        raise FileExistsError(f"{log_dir} holds {', '.join(foreign[:5])}{', ...' if len(foreign) > 5 else ''}, "
+                              "which sb3-vpcpm pretrain did not write; choose another log_dir (--log-dir), a new or "
+                              "empty folder.")
+
+
 def pretrain_encoder(
     data: DataSource | Sequence[DataSource],
     out: str | os.PathLike,
@@ -915,6 +925,7 @@ def pretrain_encoder(
                          "artifact must be separate folders; leave --log-dir out (OUT.train next to OUT) or choose "
                          "another.")
     with exclusive(log_path, "pretrain"):  # from the trainer's start to the artifact: one process at a time
+        _check_log_dir(log_path)  # before the data loads, and before --overwrite resets anything
         trainer = VPCPMPretrainer(data, objective, log_dir=log_path, **trainer_kwargs)
         if resume:
             trainer.resume()
