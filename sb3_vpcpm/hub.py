@@ -96,6 +96,18 @@ def _kind(name: str | None) -> ArtifactKind | None:
     return None if name is None else KINDS[name]
 
 
+def _repo_id_problem(repo_id: object) -> str | None:
+    """What is wrong with ``repo_id`` as a hub repo id (ORG/NAME, then the hub's own naming rules), or None."""
+    parts = repo_id.split("/") if isinstance(repo_id, str) else []
+    if len(parts) != 2 or not all(parts):
+        return f"the repo is {repo_id!r}, not two names joined by one '/'"
+    try:  # characters, length
+        validate_repo_id(repo_id)
+    except HFValidationError as exc:
+        return f"{repo_id!r} is not a valid hub repo id ({exc})"
+    return None
+
+
 def parse_hub_spec(spec: str | os.PathLike[str]) -> tuple[str, str | None]:
     """Split ``"hub:ORG/NAME@REVISION"`` into ``("ORG/NAME", "REVISION")``.
 
@@ -107,12 +119,9 @@ def parse_hub_spec(spec: str | os.PathLike[str]) -> tuple[str, str | None]:
     if not text.startswith(HUB_PREFIX):
         raise ValueError(f"{text!r} is not a hub spec: {usage}.")
     repo_id, at, revision = text[len(HUB_PREFIX) :].partition("@")
-    if repo_id.count("/") != 1 or not all(repo_id.split("/")):
-        raise ValueError(f"{text!r}: the repo must be ORG/NAME, got {repo_id!r}; {usage}.")
-    try:
-        validate_repo_id(repo_id)
-    except HFValidationError as exc:
-        raise ValueError(f"{text!r}: {repo_id!r} is not a valid hub repo id ({exc}); {usage}.") from None
+    problem = _repo_id_problem(repo_id)
+    if problem is not None:
+        raise ValueError(f"{text!r}: {problem}; {usage}.")
     if at and (not _REVISION_RE.fullmatch(revision) or ".." in revision or "//" in revision
                or revision.endswith(("/", ".lock"))):
         raise ValueError(f"{text!r}: empty or malformed revision {revision!r} after '@' (letters, digits, '.', "
@@ -446,14 +455,13 @@ def push_agent(
 def _check_push(path: str | os.PathLike[str], repo_id: str, revision: str | None, what: str) -> None:
     if os.fspath(path).startswith(HUB_PREFIX):
         raise ValueError(f"{what}, got the hub spec {os.fspath(path)!r}.")
-    parts = repo_id.split("/") if isinstance(repo_id, str) else []
-    if len(parts) != 2 or not all(parts) or repo_id.startswith(HUB_PREFIX) or "@" in repo_id:
+    if isinstance(repo_id, str) and (repo_id.startswith(HUB_PREFIX) or "@" in repo_id):
+        problem: str | None = f"got {repo_id!r}"
+    else:
+        problem = _repo_id_problem(repo_id)  # before any file is read
+    if problem is not None:
         raise ValueError(f"repo_id (--repo) must be ORG/NAME, without {HUB_PREFIX!r} or @REVISION (--revision "
-                         f"names the branch), got {repo_id!r}.")
-    try:  # the hub's own naming rules (characters, length), before any file is read
-        validate_repo_id(repo_id)
-    except HFValidationError as exc:
-        raise ValueError(f"repo_id (--repo) {repo_id!r} is not a valid hub repo id: {exc}") from None
+                         f"names the branch): {problem}.")
     if revision is not None and (is_pinned(revision) or not revision.strip()):
         raise ValueError(f"revision must be a branch name to commit to, got {revision!r}.")
 
