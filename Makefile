@@ -36,7 +36,7 @@ test: $(BIN)/.installed
 lint: $(BIN)/.installed
 	$(BIN)/ruff check sb3_vpcpm tests benchmarks
 
-# Every benchmark; each prints a Markdown table (the README quotes them). Takes tens of minutes on 2 cores.
+# Every benchmark; each prints a Markdown table (docs/performance.md quotes them). Takes tens of minutes on 2 cores.
 bench: $(BIN)/.installed
 	for b in envs buffer encoder collect pretrain sac; do $(BIN)/python benchmarks/bench_$$b.py || exit 1; done
 

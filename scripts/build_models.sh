@@ -3,7 +3,9 @@
 # probe it against a random encoder, write the result into the model card and list it in models/README.md.
 #
 #   scripts/build_models.sh cartpole-swingup                  # CPU scale (the recipe of most of models/)
-#   SCALE=paper DEVICE=cuda scripts/build_models.sh cheetah-run  # the paper's scale on a GPU
+#   MODELS_DIR=runs/paper SCALE=paper DEVICE=cuda scripts/build_models.sh cheetah-run  # the paper's scale on a GPU
+#
+# An encoder that an agent in MODELS_DIR/agents references is not replaced (the agent was trained on it).
 #
 # CPU scale: 25k transitions (50k cheetah/walker) rendered with the fast profile, 2500 iterations at batch 128
 # (the shipped encoders that were rebuilt with more compute came from sweeps/encoders-cpu*.yaml: each card says).
