@@ -145,6 +145,37 @@ def test_cached_features_equal_the_uncached_frozen_features(env, buffer_size):
                 assert distance < 1e-5, "cached feature matches no crop of its stack"
 
 
+def test_a_cached_update_equals_the_uncached_one(env):
+    """The update of a frozen, feature-cached DrQ is the one its uncached twin makes from pixels (raw views, so the
+    two see the same inputs): the cache's obs and next-obs sides, K and M, dones and rewards are the right ones."""
+    kwargs = dict(freeze=True, augmentation="none", n_target_augmentations=2, n_q_augmentations=1, learning_starts=1000,
+                  extractor={"precision": "fp32"}, head_precision="fp32")
+    models = [_model(DrQ, make_dmc_env("cartpole", "swingup", image_size=24, render_profile="fast", action_repeat=8,
+                                       seed=0), cache_features=cache, n_cached_views=2, **kwargs)
+              for cache in (True, False)]
+    cached, uncached = models
+    cached.policy.load_state_dict(uncached.policy.state_dict())  # before any frame is cached: the same encoder
+    for model in models:
+        model.learn(150)  # > one episode (125 steps): the batch below straddles an episode start
+    np.testing.assert_array_equal(cached.replay_buffer.frames, uncached.replay_buffer.frames)
+    around = np.arange(112, 142)  # the transitions about the episode's end and the next one's start
+    slots = around[uncached.replay_buffer._is_sampleable(around, np.zeros(len(around), dtype=np.int64))]
+    assert len(slots) < len(around) and uncached.replay_buffer.dones[slots].any()
+    results = []
+    for model in models:
+        model.replay_buffer._draw = lambda batch_size: (slots, np.zeros(len(slots), dtype=np.int64))
+        th.manual_seed(0)
+        model.train(gradient_steps=1, batch_size=len(slots))
+        losses = {k: v for k, v in model.logger.name_to_value.items() if k.endswith("loss")}
+        results.append((losses, {k: v.clone() for k, v in model.policy.state_dict().items()}))
+    (losses, params), (expected_losses, expected_params) = results
+    assert losses.keys() == expected_losses.keys() and "train/critic_loss" in losses
+    for key in losses:
+        assert losses[key] == pytest.approx(expected_losses[key], rel=1e-5, abs=1e-6), key
+    for key, value in expected_params.items():
+        th.testing.assert_close(params[key], value, rtol=1e-5, atol=1e-6, msg=key)
+
+
 def test_cached_k_and_m_views_differ(env):
     """DrQ's K = M = 2 views of one sample are two different cached augmentations, never one twice."""
     model = _model(DrQ, env, freeze=True, cache_features=True, learning_starts=1000)

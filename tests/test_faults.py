@@ -471,31 +471,37 @@ def test_a_damaged_replay_buffer_is_refused_on_resume(tmp_path):
 
 
 def test_the_replay_buffer_loaded_is_the_one_hashed(tmp_path, monkeypatch):
-    """A buffer file replaced between its hash and its read must not load unverified: one read serves both."""
+    """A buffer file replaced between its hash and its read must not load unverified: one read serves both, so
+    damage written to the file just after the hash leaves what loads the verified contents."""
+    import hashlib
+    import types
+
     from sb3_vpcpm import agents
 
     out = tmp_path / "run"
     run(out, keep_buffer=True)
     buffer = out / "checkpoint" / "replay_buffer.safetensors"
+    original = buffer.read_bytes()
     intact = load_agent(out / "checkpoint", replay_buffer=True).replay_buffer.state_arrays()
-    real = agents.sha256_file
+    damaged = []
 
-    def hash_then_damage(path):
-        digest = real(path)
-        if Path(path).name == buffer.name:
-            data = bytearray(buffer.read_bytes())
-            data[len(data) // 2] ^= 0xFF  # in the frames (the last bytes may be a bool array's)
-            buffer.write_bytes(bytes(data))
+    def hash_then_damage(data=b"", *args, **kwargs):
+        digest = hashlib.sha256(data, *args, **kwargs)
+        if bytes(data) == original and not damaged:
+            corrupt = bytearray(original)
+            corrupt[len(corrupt) // 2] ^= 0xFF  # in the frames (the last bytes may be a bool array's)
+            buffer.write_bytes(bytes(corrupt))
+            damaged.append(True)
         return digest
 
-    monkeypatch.setattr(agents, "sha256_file", hash_then_damage)
-    try:
-        loaded = load_agent(out / "checkpoint", replay_buffer=True).replay_buffer.state_arrays()
-    except ValueError as exc:
-        assert "does not match the sha256" in str(exc)
-    else:
-        assert loaded.keys() == intact.keys()
-        assert all(np.array_equal(loaded[k], intact[k]) for k in intact), "a buffer loaded that was not the one hashed"
+    monkeypatch.setattr(agents, "hashlib", types.SimpleNamespace(sha256=hash_then_damage))
+    loaded = load_agent(out / "checkpoint", replay_buffer=True).replay_buffer.state_arrays()
+    assert damaged, "the buffer's bytes were never hashed"
+    assert loaded.keys() == intact.keys()
+    assert all(np.array_equal(loaded[k], intact[k]) for k in intact), "a buffer loaded that was not the one hashed"
+    monkeypatch.undo()
+    with pytest.raises(ValueError, match="does not match the sha256"):  # and the damage itself is caught next time
+        load_agent(out / "checkpoint", replay_buffer=True)
 
 
 def test_an_agent_folder_set_aside_by_an_interrupted_save_is_named(tmp_path):

@@ -7,14 +7,12 @@ from gymnasium import spaces
 from stable_baselines3 import SAC
 from stable_baselines3.sac.policies import CnnPolicy
 
-from sb3_vpcpm import artifacts
+from sb3_vpcpm import artifacts, buffers
 from sb3_vpcpm.artifacts import save_encoder
 from sb3_vpcpm.encoder import PixelEncoder
 from sb3_vpcpm.envs import make_dmc_env
 from sb3_vpcpm.policies import DetachedFeatures, RADSACPolicy
 from sb3_vpcpm.torch_layers import VPCPMExtractor, vpcpm_policy_kwargs
-
-buffers = pytest.importorskip("sb3_vpcpm.buffers")
 
 OBS_SPACE = spaces.Box(0, 255, (9, 48, 48), np.uint8)
 ACTION_SPACE = spaces.Box(-1, 1, (2,), np.float32)

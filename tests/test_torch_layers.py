@@ -9,17 +9,12 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3 import SAC
 
-from sb3_vpcpm import torch_layers
+from sb3_vpcpm import buffers, torch_layers
 from sb3_vpcpm.artifacts import save_encoder
 from sb3_vpcpm.augmentations import center_crop
 from sb3_vpcpm.encoder import PixelEncoder
 from sb3_vpcpm.envs import make_dmc_env
 from sb3_vpcpm.torch_layers import VPCPMExtractor, vpcpm_policy_kwargs
-
-# The RL tests below need the replay buffer of the same issue.
-buffers = pytest.importorskip("sb3_vpcpm.buffers")
-
-
 
 
 def _box(channels=9, size=48):
