@@ -220,7 +220,7 @@ def referenced_encoder(model: PixelSAC) -> EncoderReference:
 
 
 def _cast_state(state: dict[str, th.Tensor], dtype: th.dtype) -> dict[str, th.Tensor]:
-    if dtype == th.float32:  # nothing to round; finiteness is the checkpoints' own check (training._check_finite)
+    if dtype == th.float32:  # nothing to round; finiteness is the checkpoints' own check (check_finite_weights)
         return state
     cast = {k: v.detach().to(dtype) if v.is_floating_point() else v for k, v in state.items()}
     overflow = next((k for k, v in cast.items() if v.is_floating_point() and not bool(th.isfinite(v).all())), None)

@@ -352,8 +352,26 @@ class PixelSAC(SAC):
             raise ValueError(ACTING_ONLY_MESSAGE)
         return super()._setup_learn(*args, **kwargs)
 
+    def check_finite_weights(self, consequence: str) -> None:
+        """Raise :class:`TrainingDivergedError`, naming them, if any of the policy's weights are NaN/inf.
+
+        :param consequence: what it means here, continuing the message (e.g. ", so they were not saved")
+        """
+        bad = [name for name, tensor in self.policy.state_dict().items()
+               if tensor.is_floating_point() and not th.isfinite(tensor).all()]
+        if bad:
+            raise TrainingDivergedError(
+                f"The weights {', '.join(bad[:3])}{' ...' if len(bad) > 3 else ''} are NaN/inf at update "
+                f"{self._n_updates} ({self.num_timesteps} agent steps){consequence}: the last checkpoint holds "
+                "the last good ones; resume from it with a lower learning rate (--lr), or train with debug=True "
+                "(--debug) to stop at the first NaN/inf gradient.")
+
     def _sample_action(self, learning_starts: int, action_noise: Any = None, n_envs: int = 1) -> Any:
-        actions, buffer_actions = super()._sample_action(learning_starts, action_noise, n_envs)
+        try:
+            actions, buffer_actions = super()._sample_action(learning_starts, action_noise, n_envs)
+        except ValueError:  # NaN weights make torch's Normal refuse its parameters: name the cause instead
+            self.check_finite_weights(", after a finite loss gave a NaN/inf gradient")
+            raise
         if not np.isfinite(buffer_actions).all():
             raise TrainingDivergedError(f"The policy gave a NaN/inf action at {self.num_timesteps} agent steps. "
                                         f"{DIVERGED_HINT}")

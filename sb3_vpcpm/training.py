@@ -35,7 +35,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch as th
 from stable_baselines3.common.callbacks import CallbackList
 from stable_baselines3.common.vec_env import VecCheckNan, VecEnv
 
@@ -53,7 +52,7 @@ from sb3_vpcpm.agents import (
     save_agent,
     with_encoder_source,
 )
-from sb3_vpcpm.algorithms import PixelSAC, TrainingDivergedError
+from sb3_vpcpm.algorithms import PixelSAC
 from sb3_vpcpm.artifacts import ARTIFACT_FORMAT, HUB_PREFIX, read_encoder_config
 from sb3_vpcpm.callbacks import CheckpointCallback, PaperEvalCallback, ProgressCallback, read_eval_csv
 from sb3_vpcpm.envs import PixelSpec, default_camera_id, make_dmc_vec_env, parse_task
@@ -94,21 +93,9 @@ def save_checkpoint(model: PixelSAC, folder: str | os.PathLike[str], wall_time_s
         resume continues the count from: the time a killed session spent after its last checkpoint is not kept,
         as its work is not)
     """
-    _check_finite(model)
+    model.check_finite_weights(", so they were not saved")
     save_agent(model, folder, optimizers=True, replay_buffer=True,
                metadata=None if wall_time_s is None else {"wall_time_s": wall_time_s})
-
-
-def _check_finite(model: PixelSAC) -> None:
-    bad = [name for name, tensor in model.policy.state_dict().items()
-           if tensor.is_floating_point() and not th.isfinite(tensor).all()]
-    if bad:
-        raise TrainingDivergedError(
-            f"The weights {', '.join(bad[:3])}{' ...' if len(bad) > 3 else ''} are NaN/inf at update "
-            f"{model._n_updates} ({model.num_timesteps} agent steps), so they were not saved and the last checkpoint "
-            "is untouched: resume from it with a lower learning rate, or train with debug=True (--debug) to stop "
-            "at the first NaN/inf gradient."
-        )
 
 
 def encoder_label(spec: str | None) -> str:
@@ -368,7 +355,7 @@ def _finalize(model: PixelSAC, out: Path, wall: float, eval_freq: int, env_steps
     """The final agent (a pickle-free folder of its weights; an SB3 zip too with ``sb3_zip``), the checkpoint
     kept only with ``keep_buffer``, the report, and ``run.json`` with the run's wall time ``wall`` and the
     folder's size."""
-    _check_finite(model)
+    model.check_finite_weights(", so they were not saved")
     meta = json.loads((out / RUN_FILE).read_text())
     save_agent(model, out / AGENT_DIR, optimizers=False, replay_buffer=False,
                metadata={"pixel_spec": meta["pixel_spec"]})

@@ -338,6 +338,39 @@ def test_a_nan_loss_stops_training_and_keeps_the_last_checkpoint(tmp_path, monke
     assert all(th.isfinite(p).all() for p in good.policy.parameters())
 
 
+def test_debug_stops_at_an_inf_gradient_under_a_finite_loss(tmp_path, monkeypatch):
+    """A finite loss can still give an inf gradient; ``debug=True`` (--debug) stops before that optimizer step,
+    naming the parameter, where without it the step lands and the next loss is the first to show it. A debug
+    run's training env checks every step for NaN/inf (SB3's VecCheckNan)."""
+    from stable_baselines3.common.vec_env import VecCheckNan, VecEnvWrapper
+
+    clean = run(tmp_path / "clean", env_steps=80, debug=True)
+    env, wrappers = clean.env, []
+    while isinstance(env, VecEnvWrapper):
+        wrappers.append(type(env))
+        env = env.venv
+    assert VecCheckNan in wrappers
+    real = PixelSAC.critic_loss
+
+    def poisoned(self, data, target_q):
+        loss, features = real(self, data, target_q)
+        if self._n_updates >= 15:
+            loss.register_hook(lambda grad: grad * float("inf"))  # the value stays finite, the gradient does not
+        return loss, features
+
+    monkeypatch.setattr(PixelSAC, "critic_loss", poisoned)
+    out = tmp_path / "run"
+    with pytest.raises(TrainingDivergedError, match=r"critic loss gives a NaN/inf gradient for \S+ at update 15 "):
+        run(out, env_steps=320, checkpoint_every=80, debug=True)
+    good = load_agent(out / "checkpoint")
+    assert good.num_timesteps == 20 and all(th.isfinite(p).all() for p in good.policy.parameters())
+    # without it the step lands: the next action meets NaN weights (torch's Normal would refuse them unnamed)
+    with pytest.raises(TrainingDivergedError, match=r"The weights \S+ .* are NaN/inf at update 15 \(25 agent steps\), "
+                                                    "after a finite loss gave a NaN/inf gradient: the last checkpoint"):
+        run(tmp_path / "plain", env_steps=320, checkpoint_every=80)
+    assert load_agent(tmp_path / "plain" / "checkpoint").num_timesteps == 20
+
+
 # ---------------------------------------------------------------------------------------------- 8. absurd arguments
 @pytest.mark.parametrize(("args", "message"), [
     (["--seed", "-1"], "seed must be an integer in"),

@@ -82,18 +82,6 @@ def test_cli_errors(tmp_path):
     assert result.exit_code != 0 and "not a run folder" in result.output
 
 
-def test_nan_check_in_debug_mode(tmp_path):
-    from stable_baselines3.common.vec_env import VecCheckNan
-
-    env = VecCheckNan(make_dmc_vec_env("cartpole", "swingup", image_size=24, render_profile="fast"),
-                      raise_exception=True)
-    env.reset()
-    import numpy as np
-
-    with pytest.raises(ValueError, match="nan"):
-        env.step(np.array([[np.nan]], dtype=np.float32))
-
-
 def test_evaluate_cli_and_video(tmp_path):
     out = tmp_path / "run"
     train_agent("cartpole-swingup", "rad", None, "frozen", env_steps=240, out=out, eval_freq=10_000,
@@ -132,3 +120,61 @@ def test_scratch_means_fine_tuned_and_a_frozen_random_encoder_is_a_labelled_cont
     assert default_label("rad", "finetune", None) == "RAD finetune scratch"
     assert default_label("drq", "frozen", None) == "DRQ frozen random (control)"
     assert default_label("rad", "frozen", "models/cartpole-swingup") == "RAD frozen cartpole-swingup"
+
+
+def test_a_frozen_cached_checkpoint_is_the_model_and_resumes(tmp_path):
+    """The last checkpoint of a frozen, feature-cached run holds the model as it ended: weights, every optimizer
+    state, the replay buffer with its cached features; one update from it is the one the run would have made, and
+    the run extends from it on those features."""
+    import numpy as np
+    import torch as th
+    from stable_baselines3.common.logger import configure
+
+    from sb3_vpcpm.agents import load_agent
+    from sb3_vpcpm.artifacts import save_encoder
+    from sb3_vpcpm.encoder import PixelEncoder
+
+    spec = dict(domain="cartpole", task="swingup", image_size=48, frame_stack=3, action_repeat=8, camera_id=0,
+                render_profile="fast")
+    th.manual_seed(0)
+    encoder = save_encoder(PixelEncoder((9, 40, 40), features_dim=8, n_filters=4, n_layers=2), tmp_path / "enc",
+                           {"pixel_spec": spec, "objective": "vpcpm"})
+    out = tmp_path / "run"
+    common = dict(task="cartpole-swingup", algo="rad", encoder=str(encoder), mode="frozen", seed=0, out=out,
+                  eval_freq=10_000, eval_episodes=1, render_profile="fast", progress_bar=False, keep_buffer=True,
+                  algo_overrides={**SMALL, "image_size": 48, "crop_size": 40}, policy_overrides={"net_arch": [16]})
+    model = train_agent(env_steps=400, **common)
+    assert model.cache_features
+    loaded = load_agent(out / "checkpoint", replay_buffer=True)
+    assert (loaded.num_timesteps, loaded._n_updates) == (model.num_timesteps, model._n_updates) == (50, 30)
+    for key, value in model.policy.state_dict().items():
+        assert th.equal(loaded.policy.state_dict()[key], value), key
+    for name in ("actor", "critic"):
+        saved = getattr(model, name).optimizer.state_dict()
+        restored = getattr(loaded, name).optimizer.state_dict()
+        assert saved["state"].keys() == restored["state"].keys() and saved["state"]
+        for index, state in saved["state"].items():
+            for key, value in state.items():
+                assert th.equal(th.as_tensor(restored["state"][index][key]), th.as_tensor(value)), (name, key)
+    assert loaded.ent_coef_optimizer.state_dict()["state"][0]["step"] == model.ent_coef_optimizer.state_dict()[
+        "state"][0]["step"]
+    arrays, restored = model.replay_buffer.state_arrays(), loaded.replay_buffer.state_arrays()
+    assert arrays.keys() == restored.keys() and "features" in arrays
+    for key, value in arrays.items():
+        np.testing.assert_array_equal(restored[key], value, err_msg=key)
+    assert np.abs(arrays["features"]).sum() > 0, "the cache holds features, not zeros"
+    # one update from each, on one batch at one RNG state
+    steps = []
+    for agent in (model, loaded):
+        agent.set_logger(configure(None, []))
+        agent._current_progress_remaining = model._current_progress_remaining
+        agent.replay_buffer._draw = lambda batch_size: (np.arange(10, 18), np.zeros(8, dtype=np.int64))
+        th.manual_seed(1)
+        np.random.seed(1)  # noqa: NPY002 (the cached views are drawn with numpy's global RNG)
+        agent.train(gradient_steps=1, batch_size=8)
+        steps.append({k: v.clone() for k, v in agent.policy.state_dict().items()})
+    for key, value in steps[0].items():
+        assert th.equal(steps[1][key], value), key
+    resumed = train_agent(env_steps=480, resume=True, extend=True, **common)
+    assert resumed.num_timesteps == 60
+    np.testing.assert_array_equal(resumed.replay_buffer.features[:50], arrays["features"][:50])
