@@ -275,6 +275,8 @@ def test_interrupted_download_resumes_and_verifies(hub, tmp_path):
 
 
 def test_resumed_transfer_uses_ranges(hub, tmp_path):
+    """The fake hub itself: it answers the Range request huggingface_hub's resume sends (a transfer of a file over
+    its 10 MB chunk), and huggingface_hub's URLs point at it; the package's resume is the test above."""
     from huggingface_hub.file_download import hf_hub_url, http_get
 
     data = files_of(make_artifact(tmp_path / "art"))[WEIGHTS_NAME]

@@ -198,6 +198,15 @@ def test_agents_and_encoders_are_not_confused(hub, exported, tmp_path, monkeypat
     with pytest.raises(ValueError, match="is an sb3_vpcpm encoder, not an agent: load it with vpcpm_policy_kwargs"):
         load_agent("hub:org/enc@main")
     assert sb3_hub.artifact_kind("hub:org/enc@main") == "encoder"
+    # --overwrite replaces an artifact with one of its kind only: an agent may reference the encoder it would delete
+    agent_copy = sb3_hub.download(f"hub:{REPO}@main", tmp_path / "agent-copy")
+    for spec, folder, holds in ((f"hub:{REPO}@main", encoder, "an encoder, not an agent"),
+                                ("hub:org/enc@main", agent_copy, "an agent, not an encoder")):
+        before = {p.name: p.read_bytes() for p in folder.iterdir()}
+        with pytest.raises(FileExistsError, match=f"holds {holds}, so it is not replaced by {spec}"):
+            sb3_hub.download(spec, folder, overwrite=True)
+        assert {p.name: p.read_bytes() for p in folder.iterdir()} == before
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")], "no staging folder left behind"
     monkeypatch.setattr(constants, "HF_HUB_OFFLINE", True)  # offline, from the cache: still told apart
     with pytest.raises(ValueError, match="is an sb3_vpcpm encoder, not an agent"):
         load_agent("hub:org/enc@main")

@@ -294,3 +294,40 @@ def test_a_run_on_an_encoder_since_replaced_is_reported_not_skipped(local_ray, t
     assert status.startswith("failed: runs/cartpole-swingup-rad-vpcpm-frozen-s0 was trained with encoder weights")
     assert "move the finished run away" in status
     assert (run / "run.json").read_bytes() == before, "the finished run is kept as it was"
+
+
+def test_the_sweep_command_narrows_the_spec_and_exits_1_naming_failed_jobs(tmp_path, monkeypatch):
+    import sys
+
+    import yaml
+    from click.testing import CliRunner
+
+    import sb3_vpcpm.sweep
+    from sb3_vpcpm.cli import main
+
+    path = tmp_path / "spec.yaml"
+    path.write_text(yaml.safe_dump(tiny_spec()))
+    calls = []
+
+    def fake_run_sweep(spec, root, **kwargs):
+        calls.append((spec, root, kwargs))
+        return {"cartpole-swingup-rad-vpcpm-frozen-s3": "done", "cartpole-swingup-rad-vpcpm-frozen-s4": "failed: boom"}
+
+    monkeypatch.setattr(sb3_vpcpm.sweep, "run_sweep", fake_run_sweep)
+    result = CliRunner().invoke(main, ["sweep", str(path), "--task", "cartpole-swingup", "--seeds", "3,4",
+                                       "--root", str(tmp_path / "root"), "--no-report", "--max-retries", "0"])
+    assert result.exit_code == 1, result.output
+    assert "1 of 2 jobs done or already done, 1 failed" in result.output
+    assert "Error: failed: cartpole-swingup-rad-vpcpm-frozen-s4" in result.output
+    (spec, root, kwargs), = calls
+    assert spec["tasks"] == ["cartpole-swingup"] and root == str(tmp_path / "root")
+    assert sorted(job.args["seed"] for job in plan(spec) if job.stage == "train") == [3, 4]
+    assert kwargs["report"] is False and kwargs["max_retries"] == 0
+    result = CliRunner().invoke(main, ["sweep", str(path), "--seeds", "0,one"])
+    assert result.exit_code == 2 and "'0,one' is not a comma-separated list of integers" in result.output
+    result = CliRunner().invoke(main, ["sweep", str(path), "--task", "walker-walk"])
+    assert result.exit_code == 1 and "--task ['walker-walk'] is not in the spec's tasks" in result.output
+    assert len(calls) == 1, "a refused command runs nothing"
+    monkeypatch.setitem(sys.modules, "sb3_vpcpm.sweep", None)  # as without Ray installed
+    result = CliRunner().invoke(main, ["sweep", str(path)])
+    assert result.exit_code == 1 and "sb3-vpcpm sweep needs Ray: pip install 'sb3-vpcpm[sweep]'" in result.output
