@@ -49,6 +49,10 @@ DIVERGED_HINT = ("Nothing was updated with it and the last checkpoint is untouch
                  "--lr (learning_rate), or train with --debug to find the first bad gradient.")
 
 
+#: How weights become NaN/inf under finite losses (each loss is checked before its step).
+AFTER_BAD_GRADIENT = ", after a finite loss gave a NaN/inf gradient"
+
+
 class TrainingDivergedError(FloatingPointError):
     """A loss, a gradient or an action of RL training became NaN or infinite."""
 
@@ -333,6 +337,7 @@ class PixelSAC(SAC):
         before the optimizer step, so no bad update lands and the last checkpoint stays the last good state."""
         value = loss.item()
         if not np.isfinite(value):
+            self.check_finite_weights(f" (the {what} is {value}){AFTER_BAD_GRADIENT}")  # the cause, when it is so
             raise TrainingDivergedError(f"The {what} is {value} at update {self._n_updates} "
                                         f"({self.num_timesteps} agent steps). {DIVERGED_HINT}")
         if self.debug and module is not None:
@@ -352,27 +357,36 @@ class PixelSAC(SAC):
             raise ValueError(ACTING_ONLY_MESSAGE)
         return super()._setup_learn(*args, **kwargs)
 
-    def check_finite_weights(self, consequence: str) -> None:
+    def check_finite_weights(self, consequence: str = "") -> None:
         """Raise :class:`TrainingDivergedError`, naming them, if any of the policy's weights are NaN/inf.
 
         :param consequence: what it means here, continuing the message (e.g. ", so they were not saved")
         """
+        error = self._non_finite_weights(consequence)
+        if error is not None:
+            raise error
+
+    def _non_finite_weights(self, consequence: str = "") -> TrainingDivergedError | None:
         bad = [name for name, tensor in self.policy.state_dict().items()
                if tensor.is_floating_point() and not th.isfinite(tensor).all()]
-        if bad:
-            raise TrainingDivergedError(
-                f"The weights {', '.join(bad[:3])}{' ...' if len(bad) > 3 else ''} are NaN/inf at update "
-                f"{self._n_updates} ({self.num_timesteps} agent steps){consequence}: the last checkpoint holds "
-                "the last good ones; resume from it with a lower learning rate (--lr), or train with debug=True "
-                "(--debug) to stop at the first NaN/inf gradient.")
+        if not bad:
+            return None
+        return TrainingDivergedError(
+            f"The weights {', '.join(bad[:3])}{' ...' if len(bad) > 3 else ''} are NaN/inf at update "
+            f"{self._n_updates} ({self.num_timesteps} agent steps){consequence}: the last checkpoint (if one was "
+            "written) holds the last good ones; resume from it with a lower learning rate (--lr), or train with "
+            "debug=True (--debug) to stop at the first NaN/inf gradient.")
 
     def _sample_action(self, learning_starts: int, action_noise: Any = None, n_envs: int = 1) -> Any:
         try:
             actions, buffer_actions = super()._sample_action(learning_starts, action_noise, n_envs)
-        except ValueError:  # NaN weights make torch's Normal refuse its parameters: name the cause instead
-            self.check_finite_weights(", after a finite loss gave a NaN/inf gradient")
-            raise
+        except ValueError as exc:  # NaN weights make torch's Normal refuse its parameters: name the cause instead
+            error = self._non_finite_weights(AFTER_BAD_GRADIENT)
+            if error is None:
+                raise
+            raise error from exc
         if not np.isfinite(buffer_actions).all():
+            self.check_finite_weights(AFTER_BAD_GRADIENT)
             raise TrainingDivergedError(f"The policy gave a NaN/inf action at {self.num_timesteps} agent steps. "
                                         f"{DIVERGED_HINT}")
         return actions, buffer_actions

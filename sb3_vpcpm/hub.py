@@ -96,10 +96,15 @@ def _kind(name: str | None) -> ArtifactKind | None:
     return None if name is None else KINDS[name]
 
 
+def _is_org_name(repo_id: object) -> bool:
+    """Whether ``repo_id`` has the shape ORG/NAME (two non-empty names joined by one '/')."""
+    parts = repo_id.split("/") if isinstance(repo_id, str) else []
+    return len(parts) == 2 and all(parts)
+
+
 def _repo_id_problem(repo_id: object) -> str | None:
     """What is wrong with ``repo_id`` as a hub repo id (ORG/NAME, then the hub's own naming rules), or None."""
-    parts = repo_id.split("/") if isinstance(repo_id, str) else []
-    if len(parts) != 2 or not all(parts):
+    if not _is_org_name(repo_id):
         return f"the repo is {repo_id!r}, not two names joined by one '/'"
     try:  # characters, length
         validate_repo_id(repo_id)
@@ -455,13 +460,12 @@ def push_agent(
 def _check_push(path: str | os.PathLike[str], repo_id: str, revision: str | None, what: str) -> None:
     if os.fspath(path).startswith(HUB_PREFIX):
         raise ValueError(f"{what}, got the hub spec {os.fspath(path)!r}.")
-    if isinstance(repo_id, str) and (repo_id.startswith(HUB_PREFIX) or "@" in repo_id):
-        problem: str | None = f"got {repo_id!r}"
-    else:
-        problem = _repo_id_problem(repo_id)  # before any file is read
-    if problem is not None:
+    if not _is_org_name(repo_id) or repo_id.startswith(HUB_PREFIX) or "@" in repo_id:
         raise ValueError(f"repo_id (--repo) must be ORG/NAME, without {HUB_PREFIX!r} or @REVISION (--revision "
-                         f"names the branch): {problem}.")
+                         f"names the branch), got {repo_id!r}.")
+    problem = _repo_id_problem(repo_id)  # the hub's naming rules, before any file is read
+    if problem is not None:
+        raise ValueError(f"repo_id (--repo) {problem}.")
     if revision is not None and (is_pinned(revision) or not revision.strip()):
         raise ValueError(f"revision must be a branch name to commit to, got {revision!r}.")
 

@@ -147,7 +147,9 @@ def test_cached_features_equal_the_uncached_frozen_features(env, buffer_size):
 
 def test_a_cached_update_equals_the_uncached_one(env):
     """The update of a frozen, feature-cached DrQ is the one its uncached twin makes from pixels (raw views, so the
-    two see the same inputs): the cache's obs and next-obs sides, K and M, dones and rewards are the right ones."""
+    two see the same inputs): the cache's obs and next-obs sides, their slots, dones and rewards are the right ones,
+    and K = 2 next views with M = 1 (swapped, the cache has one view too few). Which cached view is drawn is
+    test_cached_k_and_m_views_differ's."""
     kwargs = dict(freeze=True, augmentation="none", n_target_augmentations=2, n_q_augmentations=1, learning_starts=1000,
                   extractor={"precision": "fp32"}, head_precision="fp32")
     models = [_model(DrQ, make_dmc_env("cartpole", "swingup", image_size=24, render_profile="fast", action_repeat=8,

@@ -1,4 +1,5 @@
-"""The two tables of commands and their Python functions (docs/pipeline.md, the CLI's docstring) name every command."""
+"""The two tables of commands and their Python functions (docs/pipeline.md, the CLI's docstring) name every command,
+each with the function its ``--help`` names."""
 
 import re
 from pathlib import Path
@@ -8,15 +9,20 @@ import sb3_vpcpm.cli as cli
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def _help_function(command: str) -> str:
+    """The first dotted sb3_vpcpm name a command's help gives, e.g. ``sb3_vpcpm.training.train_agent``."""
+    return re.search(r"sb3_vpcpm(?:\.\w+)+", cli.main.commands[command].help).group()
+
+
 def test_docs_pipeline_table_lists_every_command():
     text = (ROOT / "docs" / "pipeline.md").read_text()
-    table = text.split("## Commands and their Python functions", 1)[1].split("\n\n")[2]
-    rows = dict(re.findall(r"^\| `([a-z-]+)` \| `(sb3_vpcpm\.[\w.]+)`", table, flags=re.M))
+    section = text.split("## Commands and their Python functions", 1)[1].split("\n## ", 1)[0]
+    rows = dict(re.findall(r"^\| `([a-z-]+)` \| `(sb3_vpcpm(?:\.\w+)+)`", section, flags=re.M))
     assert sorted(rows) == sorted(cli.main.commands)
-    for command, function in rows.items():  # the function a row names is the one the command's help names
-        assert function.rsplit(".", 1)[1] in cli.main.commands[command].help, command
+    assert rows == {command: _help_function(command) for command in rows}
 
 
 def test_cli_docstring_table_lists_every_command():
-    rows = re.findall(r"^([a-z-]+) +:func:`", cli.__doc__, flags=re.M)
+    rows = dict(re.findall(r"^([a-z-]+) +:func:`(sb3_vpcpm(?:\.\w+)+)`", cli.__doc__, flags=re.M))
     assert sorted(rows) == sorted(cli.main.commands)
+    assert rows == {command: _help_function(command) for command in rows}

@@ -340,16 +340,15 @@ def test_a_nan_loss_stops_training_and_keeps_the_last_checkpoint(tmp_path, monke
 
 def test_debug_stops_at_an_inf_gradient_under_a_finite_loss(tmp_path, monkeypatch):
     """A finite loss can still give an inf gradient; ``debug=True`` (--debug) stops before that optimizer step,
-    naming the parameter, where without it the step lands and the next loss is the first to show it. A debug
-    run's training env checks every step for NaN/inf (SB3's VecCheckNan)."""
+    naming the parameter. Without it the step lands, and what meets the NaN weights first (the next action, or the
+    next loss of a frozen encoder's heads) names them. A debug run's training env raises on NaN/inf (SB3's
+    VecCheckNan)."""
     from stable_baselines3.common.vec_env import VecCheckNan, VecEnvWrapper
 
-    clean = run(tmp_path / "clean", env_steps=80, debug=True)
-    env, wrappers = clean.env, []
-    while isinstance(env, VecEnvWrapper):
-        wrappers.append(type(env))
+    env = run(tmp_path / "clean", env_steps=80, debug=True).env
+    while isinstance(env, VecEnvWrapper) and not isinstance(env, VecCheckNan):
         env = env.venv
-    assert VecCheckNan in wrappers
+    assert isinstance(env, VecCheckNan) and env.raise_exception
     real = PixelSAC.critic_loss
 
     def poisoned(self, data, target_q):
@@ -364,11 +363,28 @@ def test_debug_stops_at_an_inf_gradient_under_a_finite_loss(tmp_path, monkeypatc
         run(out, env_steps=320, checkpoint_every=80, debug=True)
     good = load_agent(out / "checkpoint")
     assert good.num_timesteps == 20 and all(th.isfinite(p).all() for p in good.policy.parameters())
-    # without it the step lands: the next action meets NaN weights (torch's Normal would refuse them unnamed)
-    with pytest.raises(TrainingDivergedError, match=r"The weights \S+ .* are NaN/inf at update 15 \(25 agent steps\), "
-                                                    "after a finite loss gave a NaN/inf gradient: the last checkpoint"):
+    # fine-tuned, the encoder the actor shares is NaN: the next action names the weights (torch's Normal would
+    # refuse them unnamed)
+    with pytest.raises(TrainingDivergedError, match=r"The weights critic\.features_extractor\.\S+ .* are NaN/inf at "
+                                                    r"update 15 \(25 agent steps\), after a finite loss gave a NaN/inf "
+                                                    "gradient: the last checkpoint"):
         run(tmp_path / "plain", env_steps=320, checkpoint_every=80)
     assert load_agent(tmp_path / "plain" / "checkpoint").num_timesteps == 20
+    # frozen, the actor still acts: the next critic loss is the first NaN, and the message names the weights too
+    with pytest.raises(TrainingDivergedError, match=r"The weights critic\.qf0\.\S+ .* are NaN/inf at update 16 "
+                                                    r"\(26 agent steps\) \(the critic loss is nan\), after a finite"):
+        run(tmp_path / "frozen", env_steps=320, checkpoint_every=80, mode="frozen")
+
+
+def test_an_action_error_with_finite_weights_is_not_called_divergence(tmp_path, monkeypatch):
+    from stable_baselines3 import SAC
+
+    def refuse(self, *args, **kwargs):
+        raise ValueError("an env-side refusal")
+
+    monkeypatch.setattr(SAC, "_sample_action", refuse)
+    with pytest.raises(ValueError, match=r"^an env-side refusal$"):
+        run(tmp_path / "run", env_steps=80)
 
 
 # ---------------------------------------------------------------------------------------------- 8. absurd arguments

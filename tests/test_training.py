@@ -149,30 +149,33 @@ def test_a_frozen_cached_checkpoint_is_the_model_and_resumes(tmp_path):
     assert (loaded.num_timesteps, loaded._n_updates) == (model.num_timesteps, model._n_updates) == (50, 30)
     for key, value in model.policy.state_dict().items():
         assert th.equal(loaded.policy.state_dict()[key], value), key
-    for name in ("actor", "critic"):
-        saved = getattr(model, name).optimizer.state_dict()
-        restored = getattr(loaded, name).optimizer.state_dict()
-        assert saved["state"].keys() == restored["state"].keys() and saved["state"]
+    for name, saved, restored in ((name, *(optimizer(agent).state_dict() for agent in (model, loaded)))
+                                   for name, optimizer in (("actor", lambda m: m.actor.optimizer),
+                                                           ("critic", lambda m: m.critic.optimizer),
+                                                           ("ent_coef", lambda m: m.ent_coef_optimizer))):
+        assert saved["state"].keys() == restored["state"].keys() and saved["state"], name
         for index, state in saved["state"].items():
-            for key, value in state.items():
+            assert state.keys() == restored["state"][index].keys(), name
+            for key, value in state.items():  # Adam's step and both moments
                 assert th.equal(th.as_tensor(restored["state"][index][key]), th.as_tensor(value)), (name, key)
-    assert loaded.ent_coef_optimizer.state_dict()["state"][0]["step"] == model.ent_coef_optimizer.state_dict()[
-        "state"][0]["step"]
+    assert th.equal(loaded.log_ent_coef, model.log_ent_coef)
     arrays, restored = model.replay_buffer.state_arrays(), loaded.replay_buffer.state_arrays()
     assert arrays.keys() == restored.keys() and "features" in arrays
     for key, value in arrays.items():
         np.testing.assert_array_equal(restored[key], value, err_msg=key)
     assert np.abs(arrays["features"]).sum() > 0, "the cache holds features, not zeros"
-    # one update from each, on one batch at one RNG state
+    # two updates from each (the critic's, then the critic's, actor's and temperature's), on one batch at one RNG
+    # state; the learning rates are constant, so the progress SB3 sets in learn() does not matter
     steps = []
     for agent in (model, loaded):
         agent.set_logger(configure(None, []))
-        agent._current_progress_remaining = model._current_progress_remaining
         agent.replay_buffer._draw = lambda batch_size: (np.arange(10, 18), np.zeros(8, dtype=np.int64))
         th.manual_seed(1)
         np.random.seed(1)  # noqa: NPY002 (the cached views are drawn with numpy's global RNG)
-        agent.train(gradient_steps=1, batch_size=8)
-        steps.append({k: v.clone() for k, v in agent.policy.state_dict().items()})
+        agent.train(gradient_steps=2, batch_size=8)
+        steps.append({"log_ent_coef": agent.log_ent_coef.detach().clone(),
+                      **{k: v.clone() for k, v in agent.policy.state_dict().items()}})
+        assert agent._n_updates == 32
     for key, value in steps[0].items():
         assert th.equal(steps[1][key], value), key
     resumed = train_agent(env_steps=480, resume=True, extend=True, **common)
