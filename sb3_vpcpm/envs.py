@@ -226,25 +226,43 @@ class DMCPixelEnv(gym.Env):
     # ------------------------------------------------------------------ rendering
     def _configure_rendering(self) -> None:
         spec = self.pixel_spec
-        self._render_kwargs: dict[str, Any] = dict(
-            height=spec.image_size, width=spec.image_size, camera_id=spec.camera_id
-        )
+        self._render_flags: dict[str, bool] = {}
+        self._camera: tuple[Any, Any] | None = None  # (physics, its dm_control Camera), made at the first render
         if spec.render_profile == "fast":
             # Must happen before the first render: the offscreen buffer is allocated with the context.
             vis = self._dmc.physics.model.vis
             vis.global_.offwidth = spec.image_size
             vis.global_.offheight = spec.image_size
             vis.quality.offsamples = 0
-            self._render_kwargs["render_flag_overrides"] = {"shadow": False, "reflection": False}
+            self._render_flags = {"shadow": False, "reflection": False}
+
+    def _render_camera(self) -> Any:
+        """One dm_control ``Camera`` for every frame (``physics.render`` builds and frees one, with its scene, each
+        call: a tenth of a step's time). A physics object replaced under the env gets a new one."""
+        physics = self._dmc.physics
+        if self._camera is None or self._camera[0] is not physics:
+            from dm_control.mujoco import Camera
+
+            self._free_camera()
+            spec = self.pixel_spec
+            self._camera = (physics, Camera(physics, height=spec.image_size, width=spec.image_size,
+                                            camera_id=spec.camera_id))
+        return self._camera[1]
+
+    def _free_camera(self) -> None:
+        if self._camera is not None:
+            self._camera[1]._scene.free()  # as physics.render does with its own
+            self._camera = None
 
     def _render_frame(self) -> np.ndarray:
         try:
-            frame = self._dmc.physics.render(**self._render_kwargs)
+            frame = self._render_camera().render(render_flag_overrides=dict(self._render_flags))
         except Exception as exc:  # the GL loaders raise a zoo of types
             if "gl" in type(exc).__module__.lower() or "context" in str(exc).lower():
                 raise RuntimeError(f"{_GL_PACKAGES}\nMUJOCO_GL={os.environ.get('MUJOCO_GL')!r}: {exc}") from exc
             raise
-        return np.ascontiguousarray(frame.transpose(2, 0, 1))
+        # a copy: the camera renders every frame into the same buffer, and frame is a view of it
+        return np.array(frame.transpose(2, 0, 1), order="C", copy=True)
 
     def _observation(self) -> np.ndarray:
         return np.concatenate(self._frames, axis=0)
@@ -294,6 +312,7 @@ class DMCPixelEnv(gym.Env):
 
     def close(self) -> None:
         if getattr(self, "_dmc", None) is not None:
+            self._free_camera()
             self._dmc.close()
             self._dmc = None
 

@@ -125,6 +125,37 @@ def test_profiles_render_differently_and_fast_is_recorded():
     assert not np.array_equal(fast.reset(seed=0)[0], paper.reset(seed=0)[0])
 
 
+@pytest.mark.parametrize("profile", ["fast", "paper"])
+@pytest.mark.parametrize(("domain", "task"), [("cartpole", "swingup"), ("walker", "walk")])
+def test_frames_are_dm_control_s_own_render_bit_for_bit(domain, task, profile):
+    """The env keeps one camera for every frame; each frame is what ``physics.render`` gives at that state, and
+    stays so in the stack (the camera reuses its buffer: a frame is a copy), through steps, an episode's end and a
+    reset."""
+    env = make_dmc_env(domain, task, seed=0, image_size=40, render_profile=profile, action_repeat=100)
+    pixel_env = env.unwrapped
+    spec = pixel_env.pixel_spec
+
+    def reference():
+        return pixel_env._dmc.physics.render(height=40, width=40, camera_id=spec.camera_id,
+                                             render_flag_overrides=dict(pixel_env._render_flags)).transpose(2, 0, 1)
+
+    obs, _ = env.reset(seed=0)
+    history = [reference()] * 3
+    np.testing.assert_array_equal(obs, np.concatenate(history))
+    camera = pixel_env._render_camera()
+    for _ in range(12):  # 10 steps end the 1000-step episode at action repeat 100
+        obs, _, _, truncated, _ = env.step(env.action_space.sample())
+        history = [*history[1:], reference()]
+        np.testing.assert_array_equal(obs, np.concatenate(history))  # the two older frames kept their pixels
+        if truncated:
+            obs, _ = env.reset()
+            history = [reference()] * 3
+            np.testing.assert_array_equal(obs, np.concatenate(history))
+    assert pixel_env._render_camera() is camera, "one camera for all of them"
+    env.close()
+    assert pixel_env._camera is None
+
+
 def test_gymnasium_make_by_id():
     env = gym.make("VPCPM/ball_in_cup-catch-v0", image_size=40, render_profile="fast")
     obs, _ = env.reset(seed=0)
