@@ -345,7 +345,7 @@ def test_debug_stops_at_an_inf_gradient_under_a_finite_loss(tmp_path, monkeypatc
     VecCheckNan)."""
     from stable_baselines3.common.vec_env import VecCheckNan, VecEnvWrapper
 
-    env = run(tmp_path / "clean", env_steps=80, debug=True).env
+    env = run(tmp_path / "clean", env_steps=96, debug=True).env
     while isinstance(env, VecEnvWrapper) and not isinstance(env, VecCheckNan):
         env = env.venv
     assert isinstance(env, VecCheckNan) and env.raise_exception
@@ -384,7 +384,7 @@ def test_an_action_error_with_finite_weights_is_not_called_divergence(tmp_path, 
 
     monkeypatch.setattr(SAC, "_sample_action", refuse)
     with pytest.raises(ValueError, match=r"^an env-side refusal$"):
-        run(tmp_path / "run", env_steps=80)
+        run(tmp_path / "run", env_steps=96)
 
 
 # ---------------------------------------------------------------------------------------------- 8. absurd arguments
