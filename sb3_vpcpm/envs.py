@@ -238,7 +238,8 @@ class DMCPixelEnv(gym.Env):
 
     def _render_camera(self) -> Any:
         """One dm_control ``Camera`` for every frame (``physics.render`` builds and frees one, with its scene, each
-        call: a tenth of a step's time). A physics object replaced under the env gets a new one."""
+        call: 60% of a fast-profile frame's render time, docs/performance.md). A physics object replaced under the
+        env gets a new one."""
         physics = self._dmc.physics
         if self._camera is None or self._camera[0] is not physics:
             from dm_control.mujoco import Camera
