@@ -47,7 +47,8 @@ INVERSE_LOSSES = ("l1", "mse")
 class DynamicsObjective(Objective):
     """Forward and/or inverse dynamics models on the encoder's latent space.
 
-    Sizes follow Section 5.1 of the paper: the action encoder is ``A -> 50 -> 50`` (ReLU between), the
+    Sizes follow Section 5.1 of the paper as docs/paper.md reads it (the inverse model has one layer more than the
+    authors' code): the action encoder is ``A -> 50 -> 50`` (ReLU between), the
     forward model maps ``concat(z_t, a_bar_t)`` through three 50-d hidden layers to ``z_hat_t+1`` (four
     linear layers, ReLU except after the last), the inverse model maps ``concat(z_t, z_t+1)`` through
     three 1024-d hidden layers (ReLU) to a tanh action.
