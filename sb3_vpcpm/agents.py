@@ -65,6 +65,7 @@ from sb3_vpcpm.algorithms import ACTING_ONLY_MESSAGE, RAD, DrQ, PixelSAC
 from sb3_vpcpm.artifacts import ARCHITECTURE_BOUNDS, HUB_PREFIX, expected_state, weights_header
 from sb3_vpcpm.artifacts import encoder_weights as artifact_weights
 from sb3_vpcpm.buffers import FeatureCacheReplayBuffer, PixelReplayBuffer
+from sb3_vpcpm.envs import pixel_spec_of
 from sb3_vpcpm.fileio import fsync_tree, fsync_write, set_aside, staging_dir, swap_in
 from sb3_vpcpm.hub import referenced_artifact
 from sb3_vpcpm.precision import resolve_device
@@ -488,12 +489,15 @@ def load_agent(path: str | os.PathLike[str], env: Any = None, *, device: str = "
     if floor > stored:
         raise ValueError(f"{folder / CONFIG_NAME} describes a network of at least {floor:,} parameters, but "
                          f"{POLICY_NAME} holds {stored:,}: refused before building it.")
+    _check_env_spec(env, config.get("pixel_spec"), folder)
     settings = AgentSettings.from_dict(config["settings"])
     extras = _from_json(config["extras"])
     kwargs = dict(settings.algo_kwargs(), **{k: v for k, v in extras.items() if k not in ("seed",)})
     if isinstance(kwargs.get("train_freq"), list):
         kwargs["train_freq"] = tuple(kwargs["train_freq"])
     kwargs["n_cached_views"] = config.get("n_cached_views") or 4
+    if not critics:  # it acts and never learns: no replay buffer of the run's size (3 GB of frames at 100k)
+        kwargs["buffer_size"] = settings.frame_stack + 1
     cls = ALGO_CLASSES[config["algo"]]
     policy_kwargs = _from_json(config["policy_kwargs"])
     if encoder_storage == "referenced":
@@ -552,11 +556,29 @@ def load_agent(path: str | os.PathLike[str], env: Any = None, *, device: str = "
     counters = config["counters"]
     model.num_timesteps, model._n_updates = int(counters["num_timesteps"]), int(counters["n_updates"])
     model._episode_num = int(counters["episode_num"])
-    if env is not None and not replay_buffer:
-        # no transitions came back: collect learning_starts fresh ones before the first update, as a new run does
-        model.learning_starts = model.num_timesteps + settings.learning_starts
+    # without the replay buffer, learn() collects learning_starts fresh transitions before the first update (counted
+    # from 0 with SB3's default reset_num_timesteps=True, from num_timesteps without): PixelSAC._setup_learn
     return to_stock_sac(model, env, device=device) if stock_sac else model
 
+
+
+def _check_env_spec(env: Any, saved: Any, folder: Path) -> None:
+    """Refuse an env that renders or steps otherwise than the one the agent was trained on (same spaces, but
+    another action repeat, camera, frame stack, image size or render profile); warn for another task."""
+    spec = pixel_spec_of(env) if env is not None else None
+    if spec is None or not isinstance(saved, dict):
+        return
+    differ = {key: (saved[key], value) for key, value in spec.to_dict().items() if key in saved and saved[key] != value}
+    if differ.keys() - {"task"}:
+        details = ", ".join(f"{key}={value!r} (trained with {trained!r})" for key, (trained, value) in differ.items())
+        task = saved.get("task") if "domain" in differ else spec.task
+        call = ", ".join(f"{key}={saved[key]!r}" for key in ("image_size", "frame_stack", "action_repeat", "camera_id",
+                                                             "render_profile") if key in saved)
+        raise ValueError(f"The env has {details}: the agent at {folder} acts on other observations or time steps. "
+                         f"Make its env with sb3_vpcpm.make_dmc_env({saved.get('domain')!r}, {task!r}, {call}).")
+    if differ:
+        warnings.warn(f"The agent at {folder} was trained on {saved.get('domain')}-{saved['task']}, the env is "
+                      f"{spec.domain}-{spec.task}: it continues on another task.", UserWarning, stacklevel=3)
 
 
 class ActingOnlySAC(SAC):
@@ -585,7 +607,9 @@ def to_stock_sac(model: PixelSAC, env: Any = None, *, device: str = "auto") -> S
     :class:`~sb3_vpcpm.buffers.PixelReplayBuffer`, and starts its optimizers afresh.
 
     :param model: a ``RAD`` or ``DrQ``
-    :param env: env to continue training on; None for acting only (then the replay buffer holds one transition)
+    :param env: env to continue training on, its first update after ``learning_starts`` fresh transitions counted
+        from the agent's ``num_timesteps`` (so continue with ``learn(..., reset_num_timesteps=False)``, which keeps
+        the counters); None for acting only (then the replay buffer holds one transition)
     :return: the ``SAC``; an :class:`ActingOnlySAC` for an agent loaded without critics
     """
     acting_only = getattr(model, "acting_only", False)
@@ -606,10 +630,15 @@ def to_stock_sac(model: PixelSAC, env: Any = None, *, device: str = "auto") -> S
                       f"{tuple(kwargs['log_std_bounds'])}: the same weights give another exploration noise.",
                       stacklevel=2)
     temperature = float(th.exp(model.log_ent_coef.detach()).item()) if model.log_ent_coef is not None else None
+    learning_starts = model.learning_starts
+    if env is not None and model.num_timesteps >= learning_starts:
+        # SB3's SAC cannot see that its new buffer is empty: its first update waits for learning_starts transitions
+        # counted from the agent's num_timesteps (learn with reset_num_timesteps=False, which keeps the counters)
+        learning_starts = model.num_timesteps + settings.learning_starts
     sac = (ActingOnlySAC if acting_only else SAC)("CnnPolicy", env, learning_rate=settings.learning_rate,
               buffer_size=settings.buffer_size if env is not None else settings.frame_stack + 1,
               replay_buffer_class=PixelReplayBuffer,
-              learning_starts=model.learning_starts, batch_size=settings.batch_size, tau=settings.tau,
+              learning_starts=learning_starts, batch_size=settings.batch_size, tau=settings.tau,
               gamma=settings.gamma, ent_coef=settings.ent_coef if temperature is None else f"auto_{temperature}",
               target_update_interval=settings.target_update_interval, target_entropy=model.target_entropy,
               policy_kwargs=policy_kwargs, device=device, seed=model.seed, _init_setup_model=False)

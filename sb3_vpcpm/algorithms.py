@@ -351,11 +351,26 @@ class PixelSAC(SAC):
     #: True for an agent loaded from a folder without critics (``load_agent`` of an ``--actor-only`` export): its
     #: critics are not the trained ones, so it acts but does not learn.
     acting_only: bool = False
+    #: True for a model resumed from a checkpoint written at the end of a rollout, before the update that follows it
+    #: (``sb3-vpcpm train --resume``): the next ``learn`` makes that update first.
+    update_pending: bool = False
 
     def _setup_learn(self, *args: Any, **kwargs: Any) -> Any:
         if self.acting_only:
             raise ValueError(ACTING_ONLY_MESSAGE)
-        return super()._setup_learn(*args, **kwargs)
+        setup = super()._setup_learn(*args, **kwargs)  # SB3 resets num_timesteps here (reset_num_timesteps=True)
+        if (self.num_timesteps >= self.learning_starts and self.replay_buffer is not None
+                and self.replay_buffer.size() == 0):
+            # an agent that has trained, with an empty buffer (loaded without its replay buffer, or given a new one,
+            # and learning on without resetting the count): collect the settings' learning_starts fresh transitions
+            # before the first update, as a new run does, instead of updating on the first one over and over
+            self.learning_starts = self.num_timesteps + self.settings.learning_starts
+        if self.update_pending:
+            self.update_pending = False
+            if self.num_timesteps > self.learning_starts:  # the update the checkpointed rollout was followed by
+                self.train(batch_size=self.batch_size, gradient_steps=self.gradient_steps if self.gradient_steps >= 0
+                           else self.train_freq.frequency * self.n_envs)
+        return setup
 
     def check_finite_weights(self, consequence: str = "") -> None:
         """Raise :class:`TrainingDivergedError`, naming them, if any of the policy's weights are NaN/inf.

@@ -276,6 +276,10 @@ def _published_line(config: Mapping[str, Any]) -> str:
 
 def _agent_use(config: Mapping[str, Any], source: str) -> str:
     sac = "RAD" if config.get("algo") == "rad" else "DrQ"
+    evaluation = config.get("evaluation") if isinstance(config.get("evaluation"), Mapping) else {}
+    recorded = isinstance(evaluation.get("episodes"), int) and isinstance(evaluation.get("env_seed"), int)
+    protocol = f" --episodes {evaluation['episodes']} --seed {evaluation['env_seed']}" if recorded else ""
+    again = "plays the evaluation above again (the same episodes)" if recorded else "measures it"
     return (
         "## Use it\n\n"
         "```python\n"
@@ -285,7 +289,7 @@ def _agent_use(config: Mapping[str, Any], source: str) -> str:
         "obs, _ = env.reset(seed=0)\n"
         "action, _ = model.predict(obs, deterministic=True)\n"
         "```\n\n"
-        f"`sb3-vpcpm evaluate {source} --episodes 10 --video episode.gif` measures it again and writes a GIF. "
+        f"`sb3-vpcpm evaluate {source}{protocol} --video episode.gif` {again} and writes a GIF. "
         + ("`load_agent(..., env=env)` continues training (the critics are included; the optimizer states and the "
            "replay buffer are not)." if agent_format.agent_has_critics(config) else
            "This folder holds the actor only: it acts, and `load_agent(..., env=env)` is refused (no critics to "

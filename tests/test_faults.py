@@ -198,6 +198,34 @@ def test_resume_accumulates_wall_time_and_checkpoints_every_tenth(tmp_path, monk
     assert meta["env_steps"] == 880 and meta["wall_time_s"] > first
 
 
+class _Killed(Exception):
+    pass
+
+
+def test_a_resumed_run_makes_the_updates_of_an_uninterrupted_one(tmp_path, monkeypatch):
+    """A checkpoint is written at the end of a rollout, before the update SB3 makes after it: the resumed run makes
+    that update first (it was lost before, one per resume)."""
+    from sb3_vpcpm import training
+
+    options = dict(checkpoint_every=80, algo_overrides={**TINY["algo_overrides"], "learning_starts": 5})
+    whole = run(tmp_path / "whole", **options)
+    assert whole._n_updates == 160 // 8 - 5
+    real = training.save_checkpoint
+
+    def save_then_die(model, folder, **kwargs):
+        real(model, folder, **kwargs)
+        raise _Killed  # the session ends right after the checkpoint at 80 env steps (10 agent steps)
+
+    monkeypatch.setattr(training, "save_checkpoint", save_then_die)
+    with pytest.raises(_Killed):
+        run(tmp_path / "run", **options)
+    assert read_agent_config(tmp_path / "run" / "checkpoint")["update_pending"] is True
+    assert load_agent(tmp_path / "run" / "checkpoint")._n_updates == 10 - 5 - 1, "the update after it is not in"
+    monkeypatch.setattr(training, "save_checkpoint", real)
+    resumed = run(tmp_path / "run", resume=True, **options)
+    assert (resumed.num_timesteps, resumed._n_updates) == (whole.num_timesteps, whole._n_updates)
+
+
 # ---------------------------------------------------------------------------------------------- 5. crashes, disks
 KILL_DURING_FINAL_SAVE = """
 import os, signal, sys

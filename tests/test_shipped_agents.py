@@ -113,18 +113,19 @@ REPLAYED_EPISODES = 3
 
 def check_replays(config: dict[str, Any], model: Any) -> None:
     """The shipped weights give the returns the config records: the first episodes of its evaluation protocol
-    (deterministic, one env seeded with its seed) played again, their mean within noise of the recorded one (the
-    same machine gives the same returns; another CPU or encoder precision may drift within the noise)."""
+    (deterministic, one env seeded with its seed) played again, each within 1% (+1) of its recorded return. They
+    are the same to the second decimal on the CPU that exported them and on another (an AMD EPYC without AMX,
+    2026-12-21); a mean within noise would not do: reacher-easy's episodes are 0 or about 1000, so its noise
+    spans every possible mean."""
     from sb3_vpcpm.training import evaluate_agent
 
     evaluation = config["evaluation"]
     n = min(REPLAYED_EPISODES, evaluation["episodes"])
     replayed, _ = evaluate_agent(model, config["pixel_spec"], n, evaluation["env_seed"])
     recorded = evaluation["returns"][:n]
-    noise = 3 * math.sqrt(2 / n) * evaluation["std"] + 0.05 * abs(float(np.mean(recorded))) + 1.0
-    assert abs(float(np.mean(replayed)) - float(np.mean(recorded))) <= noise, (
+    assert all(abs(a - b) <= 0.01 * abs(b) + 1.0 for a, b in zip(replayed, recorded, strict=True)), (
         f"the weights return {[round(r, 1) for r in replayed]} on the first {n} episodes of the recorded "
-        f"evaluation, which recorded {[round(r, 1) for r in recorded]}: more than the noise ({noise:.1f})")
+        f"evaluation, which recorded {[round(r, 1) for r in recorded]}")
 
 
 def check_agent_folder(folder: Path) -> dict[str, Any]:

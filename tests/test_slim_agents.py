@@ -107,6 +107,7 @@ def test_a_slim_agent_holds_the_actor_alone_and_acts_like_the_full_one(full, sli
     assert (slim / POLICY_NAME).stat().st_size < 0.3 * (full / POLICY_NAME).stat().st_size
     agent, reference_agent = load_agent(slim), load_agent(full)
     assert agent.acting_only and not reference_agent.acting_only
+    assert agent.replay_buffer.buffer_size <= SPEC["frame_stack"] + 1, "acting only: no buffer of the run's size"
     # the encoder is the artifact's, bit for bit; the actor is the full agent's rounded to float16
     encoder = agent.policy.critic.features_extractor.encoder.state_dict()
     assert all(th.equal(v, reference_agent.policy.critic.features_extractor.encoder.state_dict()[k])
@@ -171,6 +172,42 @@ def test_a_referenced_encoder_with_critics_continues_training(models, tmp_path):
     model.learn(model.num_timesteps + 24, reset_num_timesteps=False)
     assert model._n_updates > json.loads((out / "config.json").read_text())["counters"]["n_updates"]
     env.close()
+
+
+@pytest.mark.parametrize("reset", [True, False], ids=["sb3-default-reset", "keep-count"])
+@pytest.mark.parametrize("env_at_load", [True, False], ids=["env-at-load", "set-env"])
+def test_an_agent_without_its_buffer_warms_up_then_updates(full, reset, env_at_load):
+    """SB3's default learn() (which resets num_timesteps) and learn(reset_num_timesteps=False) of an agent loaded
+    without its replay buffer, the env given to load_agent or to set_env: both collect learning_starts fresh
+    transitions, then update, as a new run does."""
+    env = make_dmc_env("cartpole", "swingup", image_size=48, render_profile="fast", action_repeat=8)
+    model = load_agent(full, env=env) if env_at_load else load_agent(full)
+    if not env_at_load:
+        model.set_env(env)
+    before, warmup = model._n_updates, model.settings.learning_starts
+    assert model.num_timesteps > warmup, "the agent has trained past its warm-up"
+    model.learn(warmup, reset_num_timesteps=reset)
+    assert model._n_updates == before, "no update before learning_starts fresh transitions"
+    model.learn(4, reset_num_timesteps=False)
+    assert model._n_updates > before, "updates once they are in"
+    env.close()
+
+
+@pytest.mark.parametrize(("change", "match"), [
+    (dict(action_repeat=4), r"action_repeat=4 \(trained with 8\)"),
+    (dict(render_profile="paper"), r"render_profile='paper' \(trained with 'fast'\)"),
+])
+def test_an_env_that_steps_or_renders_otherwise_is_refused(full, change, match):
+    options = dict(image_size=48, render_profile="fast", action_repeat=8) | change
+    env = make_dmc_env("cartpole", "swingup", **options)
+    with pytest.raises(ValueError, match=match) as error:
+        load_agent(full, env=env)
+    assert "make_dmc_env('cartpole', 'swingup', image_size=48, frame_stack=3, action_repeat=8" in str(error.value)
+    env.close()
+    other_task = make_dmc_env("cartpole", "balance", image_size=48, render_profile="fast", action_repeat=8)
+    with pytest.warns(UserWarning, match="trained on cartpole-swingup, the env is cartpole-balance"):
+        load_agent(full, env=other_task)
+    other_task.close()
 
 
 def test_the_referenced_artifact_is_checked(models, slim, tmp_path):
