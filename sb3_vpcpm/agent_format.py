@@ -142,6 +142,25 @@ def agent_encoder_reference(config: Mapping[str, Any]) -> Mapping[str, Any]:
     return found if isinstance(found, Mapping) else {}
 
 
+def config_bytes(config: Mapping[str, Any]) -> bytes:
+    """``config.json``'s bytes, as every writer of an agent folder writes them."""
+    return (json.dumps(config, indent=2, allow_nan=False) + "\n").encode()
+
+
+def with_encoder_source(value: Any, source: str, *, keep_hub_specs: bool = False) -> Any:
+    """``value`` (a config's JSON policy kwargs) with every encoder reference's source set to ``source`` (with
+    ``keep_hub_specs``, only the references to local folders, which mean nothing on another machine)."""
+    if isinstance(value, list):
+        return [with_encoder_source(v, source, keep_hub_specs=keep_hub_specs) for v in value]
+    if isinstance(value, dict):
+        if set(value) == {"encoder_reference"}:
+            if keep_hub_specs and str(value["encoder_reference"]["source"]).startswith(HUB_PREFIX):
+                return value
+            return {"encoder_reference": {**value["encoder_reference"], "source": source}}
+        return {k: with_encoder_source(v, source, keep_hub_specs=keep_hub_specs) for k, v in value.items()}
+    return value
+
+
 def agent_file(folder: Path, name: str) -> Path:
     """``folder / name`` if it is a regular file within the size of :data:`MAX_BYTES` (links are followed only
     when they stay in the folder or, for a hub cache snapshot, in its repo's blobs)."""

@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import hashlib
 import itertools
-import json
 import math
 import os
 import shutil
@@ -55,11 +54,13 @@ from sb3_vpcpm.agent_format import (
     agent_file,
     agent_has_critics,
     agent_weights_dtype,
+    config_bytes,
     format_version,
     is_agent_folder,
     is_hub_snapshot,
     is_plain_file_name,
     parse_agent_config,
+    with_encoder_source,
 )
 from sb3_vpcpm.algorithms import ACTING_ONLY_MESSAGE, RAD, DrQ, PixelSAC
 from sb3_vpcpm.artifacts import ARCHITECTURE_BOUNDS, HUB_PREFIX, expected_state, weights_header
@@ -329,7 +330,7 @@ def save_agent(model: PixelSAC, path: str | os.PathLike[str], *, optimizers: boo
             arrays = model.replay_buffer.state_arrays()
             fsync_write(staging / BUFFER_NAME, save_numpy(arrays, metadata={"format": "sb3_vpcpm.agent.buffer"}))
         config["files"] = {p.name: sha256_file(p) for p in sorted(staging.iterdir())}
-        fsync_write(staging / CONFIG_NAME, (json.dumps(config, indent=2, allow_nan=False) + "\n").encode())
+        fsync_write(staging / CONFIG_NAME, config_bytes(config))
         if card is not None:
             fsync_write(staging / MODEL_CARD_NAME, card(config).encode())
         fsync_tree(staging)
@@ -423,20 +424,6 @@ def check_replaceable(path: Path) -> None:
     if path.exists() and any(path.iterdir()) and not is_agent_folder(path):
         raise FileExistsError(f"{path} exists and is not an agent folder (an encoder artifact, a run?), so it is not "
                               "replaced; choose another path.")
-
-
-def with_encoder_source(value: Any, source: str, *, keep_hub_specs: bool = False) -> Any:
-    """``value`` (a config's JSON policy kwargs) with every encoder reference's source set to ``source`` (with
-    ``keep_hub_specs``, only the references to local folders, which mean nothing on another machine)."""
-    if isinstance(value, list):
-        return [with_encoder_source(v, source, keep_hub_specs=keep_hub_specs) for v in value]
-    if isinstance(value, dict):
-        if set(value) == {"encoder_reference"}:
-            if keep_hub_specs and str(value["encoder_reference"]["source"]).startswith(HUB_PREFIX):
-                return value
-            return {"encoder_reference": {**value["encoder_reference"], "source": source}}
-        return {k: with_encoder_source(v, source, keep_hub_specs=keep_hub_specs) for k, v in value.items()}
-    return value
 
 
 def _local_encoder(policy_kwargs: dict[str, Any], folder: Path, from_hub: bool) -> dict[str, Any]:

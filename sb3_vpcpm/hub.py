@@ -402,6 +402,7 @@ def push_agent(
     revision: str | None = None,
     private: bool = False,
     commit_message: str | None = None,
+    encoder_source: str | None = None,
     token: str | None = None,
     api: HfApi | None = None,
 ) -> str:
@@ -417,6 +418,9 @@ def push_agent(
     :param revision: branch to commit to (created from ``main`` if missing); default ``main``
     :param private: create the repo private (an existing repo keeps its visibility)
     :param commit_message: default ``"Upload sb3-vpcpm agent (<algo>, <task>)"``
+    :param encoder_source: for a folder that references its frozen encoder by a local folder (those in
+        ``models/agents/`` do): the pinned hub spec ``hub:ORG/NAME@COMMIT`` of that encoder, pushed before; its
+        weights are checked against the sha256 the agent was trained with, and the pushed ``config.json`` names it
     :param token: hub token with write access; default the saved login or ``HF_TOKEN``
     :param api: the ``HfApi`` to use (default ``HfApi(token=token)``)
     :return: the commit sha; load it pinned with ``load_agent("hub:<repo_id>@<sha>")``
@@ -435,9 +439,25 @@ def push_agent(
     if not isinstance(config.get("evaluation"), dict):
         raise ValueError(f"{folder / CONFIG_NAME} records no evaluation, so it is not a shared agent folder (a run's "
                          "own agent/ folder?): write one with `sb3-vpcpm export RUN --out DIR` and push that.")
-    source = str(agent_format.agent_encoder_reference(config).get("source", ""))
+    reference = agent_format.agent_encoder_reference(config)
+    source = str(reference.get("source", ""))
+    if encoder_source is not None:
+        if agent_format.agent_encoder_weights(config) != "referenced":
+            raise ValueError(f"{folder} stores its encoder: encoder_source (--encoder-source) names the artifact of "
+                             "an agent that references its encoder; push this one without it.")
+        referenced_artifact(folder, encoder_source, str(reference.get("sha256")), shared=True,
+                            fix="give the encoder's pinned hub spec (push it first: `sb3-vpcpm push ENCODER --repo "
+                                "ORG/NAME` prints it).")
+        config = {**config, "policy_kwargs": agent_format.with_encoder_source(config["policy_kwargs"], encoder_source)}
+        if isinstance(config.get("encoder"), dict):
+            config["encoder"] = {**config["encoder"], "spec": encoder_source}
+        config_bytes = agent_format.config_bytes(config)
+        source = encoder_source
     if agent_format.agent_encoder_weights(config) == "referenced":
-        check_encoder_source(source, str(folder), shared=True)
+        check_encoder_source(source, str(folder), shared=True,
+                             fix=None if encoder_source is not None else "push the encoder first and pass its pinned "
+                             "hub spec as encoder_source (`sb3-vpcpm push AGENT --repo ORG/NAME --encoder-source "
+                             "hub:ORG/ENCODER@COMMIT`), or export the agent with the encoder stored.")
     elif os.path.isabs(os.path.expanduser(source)):
         raise ValueError(f"{folder / CONFIG_NAME} names its encoder by the local path {source!r}, which means nothing "
                          "on other machines: write the folder with `sb3-vpcpm export RUN --out DIR` (it records the "

@@ -39,7 +39,7 @@ from stable_baselines3.common.callbacks import CallbackList
 from stable_baselines3.common.vec_env import VecCheckNan, VecEnv
 
 from sb3_vpcpm import hub
-from sb3_vpcpm.agent_format import CONFIG_NAME, CURVES_NAME, EPISODE_NAME
+from sb3_vpcpm.agent_format import CONFIG_NAME, CURVES_NAME, EPISODE_NAME, with_encoder_source
 from sb3_vpcpm.agents import (
     ALGO_CLASSES,
     agent_config,
@@ -50,7 +50,6 @@ from sb3_vpcpm.agents import (
     referenced_encoder,
     round_weights,
     save_agent,
-    with_encoder_source,
 )
 from sb3_vpcpm.algorithms import PixelSAC
 from sb3_vpcpm.artifacts import ARTIFACT_FORMAT, HUB_PREFIX, read_encoder_config

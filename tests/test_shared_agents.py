@@ -442,7 +442,7 @@ def test_push_accepts_a_file_of_the_folder_and_refuses_specs_and_incomplete_agen
 
 
 def test_exported_configs_carry_no_local_paths():
-    from sb3_vpcpm.agents import with_encoder_source
+    from sb3_vpcpm.agent_format import with_encoder_source
 
     kwargs = {"net_arch": [16], "features_extractor_kwargs": {
         "encoder": {"encoder_reference": {"source": "/home/me/models/cartpole-swingup", "sha256": "a" * 64}}}}

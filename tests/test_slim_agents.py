@@ -289,6 +289,45 @@ def test_the_hub_takes_a_slim_agent_with_a_hub_encoder_only(hub, models, full, s
     assert load_agent(spec).acting_only, "offline after download"
 
 
+def test_a_models_folder_agent_is_pushed_with_its_encoder_pushed_before(hub, models, full, slim, tmp_path,
+                                                                       monkeypatch):
+    """An agent as models/agents/ ships it (its encoder a folder beside it) goes to the hub with --encoder-source,
+    the pinned spec of that encoder pushed before: checked against the sha256 it was trained with."""
+    root, _ = models
+    real = sb3_hub.HfApi
+
+    class Recording(RecordingHfApi):  # commits land in the fake hub; reads go to it through the real client
+        def __getattr__(self, name):
+            return getattr(real(), name)
+
+    monkeypatch.setattr(sb3_hub, "HfApi", lambda **kwargs: Recording(hub))
+    before = (slim / "config.json").read_bytes()
+    commit = push_encoder(root / "cartpole-swingup", "org/models-encoder", api=RecordingHfApi(hub))
+    runner = CliRunner()
+    result = runner.invoke(main, ["push", str(slim), "--repo", "org/models-agent"])
+    assert result.exit_code != 0 and "--encoder-source hub:ORG/ENCODER@COMMIT" in result.output, result.output
+    other = push_encoder(_encoder(tmp_path / "other", seed=3), "org/other-encoder", api=RecordingHfApi(hub))
+    result = runner.invoke(main, ["push", str(slim), "--repo", "org/models-agent", "--encoder-source",
+                                  f"hub:org/other-encoder@{other}"])
+    assert result.exit_code != 0 and "not the" in result.output and "trained with" in result.output, result.output
+    result = runner.invoke(main, ["push", str(root / "cartpole-swingup"), "--repo", "org/x", "--encoder-source",
+                                  f"hub:org/models-encoder@{commit}"])
+    assert result.exit_code != 0 and "--encoder-source is for agent folders" in result.output, result.output
+    result = runner.invoke(main, ["push", str(slim), "--repo", "org/models-agent", "--encoder-source",
+                                  f"hub:org/models-encoder@{commit}"])
+    assert result.exit_code == 0, result.output
+    assert (slim / "config.json").read_bytes() == before, "the local folder is left as it was"
+    spec = f"hub:org/models-agent@{hub.repos['org/models-agent']['refs']['main']}"
+    monkeypatch.setattr(constants, "HF_HUB_CACHE", str(tmp_path / "cache"))
+    remote = load_agent(spec)
+    config = json.loads((sb3_hub.resolve(spec, kind="agent") / "config.json").read_text())
+    assert config["encoder"]["spec"] == f"hub:org/models-encoder@{commit}"
+    for a, b in zip(_actions(remote), _actions(load_agent(slim))):
+        assert a == pytest.approx(b, abs=1e-6)
+    with pytest.raises(ValueError, match="stores its encoder"):
+        push_agent(full, "org/full", encoder_source=f"hub:org/models-encoder@{commit}", api=RecordingHfApi(hub))
+
+
 def test_actor_only_with_the_encoder_stored(models, full, tmp_path):
     root, run = models
     out = export_run(run, tmp_path / "actor", episodes=1, gif=False, critics=False)
@@ -319,7 +358,7 @@ def test_the_promotion_sees_what_a_real_export_references(models, slim):
 
 
 def test_a_given_encoder_source_replaces_hub_specs_too():
-    from sb3_vpcpm.agents import with_encoder_source
+    from sb3_vpcpm.agent_format import with_encoder_source
 
     kwargs = {"encoder": {"encoder_reference": {"source": "hub:org/enc@" + "b" * 40, "sha256": "a" * 64}}}
     assert with_encoder_source(kwargs, "../../enc") == {

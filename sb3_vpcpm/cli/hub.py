@@ -13,8 +13,12 @@ from sb3_vpcpm.cli._common import user_errors
 @click.option("--revision", default=None, help="Branch to commit to (created if missing).  [default: main]")
 @click.option("--private", is_flag=True, help="Create the repo private.")
 @click.option("--message", "commit_message", default=None, help="Commit message.")
+@click.option("--encoder-source", default=None, metavar="hub:ORG/NAME@COMMIT",
+              help="An agent that references its encoder by a local folder (models/agents/ do): that encoder, pushed "
+                   "before, which the pushed config.json names instead (its sha256 is checked).")
 @user_errors
-def push_command(path: str, repo_id: str, revision: str | None, private: bool, commit_message: str | None) -> None:
+def push_command(path: str, repo_id: str, revision: str | None, private: bool, commit_message: str | None,
+                 encoder_source: str | None) -> None:
     """Upload the encoder artifact or shared agent folder (`sb3-vpcpm export`) at PATH to the Hugging Face hub,
     with a model card rendered from its config.json (sb3_vpcpm.hub.push_encoder / push_agent)."""
     from pathlib import Path
@@ -29,8 +33,14 @@ def push_command(path: str, repo_id: str, revision: str | None, private: bool, c
     except FileNotFoundError as exc:
         raise click.BadParameter(f"{path} is not an encoder artifact or an agent folder (or one of their files): "
                                  f"{exc}", param_hint="PATH") from None
-    push = push_agent if agent else push_encoder
-    sha = push(folder, repo_id, revision=revision, private=private, commit_message=commit_message)
+    if agent:
+        sha = push_agent(folder, repo_id, revision=revision, private=private, commit_message=commit_message,
+                         encoder_source=encoder_source)
+    elif encoder_source is not None:
+        raise click.BadParameter(f"{path} is an encoder artifact: --encoder-source is for agent folders.",
+                                 param_hint="--encoder-source")
+    else:
+        sha = push_encoder(folder, repo_id, revision=revision, private=private, commit_message=commit_message)
     click.echo(f"Pushed {path} to {endpoint()}/{repo_id} (commit {sha}).")
     call = "load_agent" if agent else "vpcpm_policy_kwargs"
     click.echo(f"Use it pinned: {call}(\"{HUB_PREFIX}{repo_id}@{sha}\")")
