@@ -206,7 +206,9 @@ def _agent_summary(config: Mapping[str, Any], source: str) -> str:
     steps = training.get("env_steps")
     rows.append(("Training", f"{_thousands(steps)} environment steps, seed {training.get('seed')}"
                  + (f", {duration(training['wall_time_s'])} wall time" if isinstance(
-                     training.get("wall_time_s"), (int, float)) else "")))
+                     training.get("wall_time_s"), (int, float)) else "")
+                 # what the recorded time leaves out, where it is known to (a session before checkpoints kept it)
+                 + (f" ({training['wall_time_note']})" if isinstance(training.get("wall_time_note"), str) else "")))
     rows.append(("License", "MIT"))
     return (
         f"# {agent_title(config)}\n\n"

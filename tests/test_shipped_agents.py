@@ -186,6 +186,16 @@ def test_the_checks_pass_on_an_exported_agent(agent, no_unpickling):
     check_agent_folder(agent)
 
 
+def test_the_card_gives_what_the_wall_time_leaves_out(agent):
+    from sb3_vpcpm.cards import agent_card_text
+
+    config = json.loads((agent / CONFIG_NAME).read_text())
+    assert "wall time (" not in agent_card_text(config, "x")
+    config["training"]["wall_time_note"] = "the first session uncounted"
+    card = agent_card_text(config, "x")
+    assert re.search(r"seed 1, \S+ (min|s|h) wall time \(the first session uncounted\) \|", card)
+
+
 def test_the_no_unpickling_guard_fires(agent, tmp_path, request):
     from sb3_vpcpm import RAD
 
