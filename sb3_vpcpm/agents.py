@@ -539,12 +539,14 @@ def load_agent(path: str | os.PathLike[str], env: Any = None, *, device: str = "
         model.replay_buffer.load_state_arrays({k: np.asarray(v) for k, v in arrays.items()})
         if model.cache_features:
             model._attach_cache()
+        # a training checkpoint, written before the gradient steps that followed its rollout: the next learn makes them
+        model.pending_gradient_steps = int(config.get("pending_gradient_steps") or 0)
     model.acting_only = not critics
     counters = config["counters"]
     model.num_timesteps, model._n_updates = int(counters["num_timesteps"]), int(counters["n_updates"])
     model._episode_num = int(counters["episode_num"])
-    # without the replay buffer, learn() collects learning_starts fresh transitions before the first update (counted
-    # from 0 with SB3's default reset_num_timesteps=True, from num_timesteps without): PixelSAC._setup_learn
+    # without the replay buffer, learn() collects learning_starts fresh transitions before the first update
+    # (PixelSAC._setup_learn, with SB3's default reset_num_timesteps=True or without)
     return to_stock_sac(model, env, device=device) if stock_sac else model
 
 
@@ -596,7 +598,8 @@ def to_stock_sac(model: PixelSAC, env: Any = None, *, device: str = "auto") -> S
     :param model: a ``RAD`` or ``DrQ``
     :param env: env to continue training on, its first update after ``learning_starts`` fresh transitions counted
         from the agent's ``num_timesteps`` (so continue with ``learn(..., reset_num_timesteps=False)``, which keeps
-        the counters); None for acting only (then the replay buffer holds one transition)
+        the counters); None for acting only (then the replay buffer holds one transition; an env given later with
+        ``set_env`` trains with an empty buffer, SB3's own rules, so set ``learning_starts`` first)
     :return: the ``SAC``; an :class:`ActingOnlySAC` for an agent loaded without critics
     """
     acting_only = getattr(model, "acting_only", False)

@@ -351,26 +351,56 @@ class PixelSAC(SAC):
     #: True for an agent loaded from a folder without critics (``load_agent`` of an ``--actor-only`` export): its
     #: critics are not the trained ones, so it acts but does not learn.
     acting_only: bool = False
-    #: True for a model resumed from a checkpoint written at the end of a rollout, before the update that follows it
-    #: (``sb3-vpcpm train --resume``): the next ``learn`` makes that update first.
-    update_pending: bool = False
+    #: Gradient steps that a training checkpoint was written before (at the end of a rollout, ahead of SB3's update
+    #: after it): a model loaded from one with its replay buffer (``sb3-vpcpm train --resume``) makes them at the
+    #: start of its next ``learn``, so that a resumed run makes the updates of an uninterrupted one.
+    pending_gradient_steps: int = 0
+    #: The ``learning_starts`` that :meth:`_warm_up` set (None when it set none): replaced by the next warm-up.
+    _warm_up_starts: int | None = None
 
     def _setup_learn(self, *args: Any, **kwargs: Any) -> Any:
         if self.acting_only:
             raise ValueError(ACTING_ONLY_MESSAGE)
         setup = super()._setup_learn(*args, **kwargs)  # SB3 resets num_timesteps here (reset_num_timesteps=True)
-        if (self.num_timesteps >= self.learning_starts and self.replay_buffer is not None
-                and self.replay_buffer.size() == 0):
-            # an agent that has trained, with an empty buffer (loaded without its replay buffer, or given a new one,
-            # and learning on without resetting the count): collect the settings' learning_starts fresh transitions
-            # before the first update, as a new run does, instead of updating on the first one over and over
-            self.learning_starts = self.num_timesteps + self.settings.learning_starts
-        if self.update_pending:
-            self.update_pending = False
-            if self.num_timesteps > self.learning_starts:  # the update the checkpointed rollout was followed by
-                self.train(batch_size=self.batch_size, gradient_steps=self.gradient_steps if self.gradient_steps >= 0
-                           else self.train_freq.frequency * self.n_envs)
+        self._warm_up()
+        self._make_pending_gradient_steps()
         return setup
+
+    def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
+        """SB3's ``set_env``; an env whose frames or time steps are not those of the agent's settings (same
+        spaces, another ``action_repeat``, say) is refused, naming the env to make."""
+        spec = pixel_spec_of(env)
+        if spec is not None:
+            wanted = self.settings.env_kwargs()
+            differ = {key: getattr(spec, key) for key, value in wanted.items() if getattr(spec, key) != value}
+            if differ:
+                raise ValueError(
+                    "The env has " + ", ".join(f"{key}={value!r}" for key, value in differ.items()) + ", this agent "
+                    f"acts at {', '.join(f'{key}={value!r}' for key, value in wanted.items())}: make its env with "
+                    f"sb3_vpcpm.make_dmc_env({spec.domain!r}, {spec.task!r}, "
+                    + ", ".join(f"{key}={value!r}" for key, value in wanted.items()) + ").")
+        super().set_env(env, force_reset=force_reset)
+
+    def _warm_up(self) -> None:
+        """Updates start once the replay buffer holds the settings' ``learning_starts`` transitions, whatever
+        ``num_timesteps`` is: an agent loaded without its buffer (or given a new one) collects that many fresh
+        ones first, as a new run does, instead of updating on its first transition over and over, and after SB3's
+        default ``reset_num_timesteps=True`` as well as without it. A ``learning_starts`` set by hand is kept
+        where it waits longer."""
+        if self.replay_buffer is None:
+            return
+        wanted = self.settings.learning_starts
+        current = wanted if self.learning_starts == self._warm_up_starts else self.learning_starts
+        missing = wanted - self.replay_buffer.size()
+        starts = max(current, self.num_timesteps + missing) if missing > 0 else current
+        self.learning_starts, self._warm_up_starts = starts, (starts if starts != current else None)
+
+    def _make_pending_gradient_steps(self) -> None:
+        """The gradient steps of :attr:`pending_gradient_steps`, at the progress of the rollout they followed."""
+        steps, self.pending_gradient_steps = self.pending_gradient_steps, 0
+        if steps > 0:
+            self._update_current_progress_remaining(self.num_timesteps, self._total_timesteps)
+            self.train(batch_size=self.batch_size, gradient_steps=steps)
 
     def check_finite_weights(self, consequence: str = "") -> None:
         """Raise :class:`TrainingDivergedError`, naming them, if any of the policy's weights are NaN/inf.

@@ -202,12 +202,14 @@ class CheckpointCallback(BaseCallback):
     :param folder: where the checkpoint goes
     :param every: environment steps between checkpoints
     :param action_repeat: action repeat of the training env
-    :param save: ``save(model, folder)``, which must leave the previous checkpoint intact if it fails
+    :param save: ``save(model, folder, pending)``, which must leave the previous checkpoint intact if it fails;
+        ``pending`` is the number of gradient steps SB3 makes right after this rollout (0 before
+        ``learning_starts``), which the checkpoint does not hold yet
     :param last: environment steps at which the run ends: no checkpoint there (the run's end saves what it keeps)
     """
 
     def __init__(self, folder: str | os.PathLike[str], every: int, action_repeat: int,
-                 save: Callable[[Any, Path], None], last: int | None = None) -> None:
+                 save: Callable[[Any, Path, int], None], last: int | None = None) -> None:
         super().__init__()
         if every < 1:
             raise ValueError(f"every must be >= 1 environment step, got {every}")
@@ -221,9 +223,17 @@ class CheckpointCallback(BaseCallback):
     def _on_step(self) -> bool:
         return True
 
+    def _pending_gradient_steps(self) -> int:
+        """The gradient steps ``OffPolicyAlgorithm.learn`` makes right after the rollout now ending."""
+        model = self.model
+        if not (model.num_timesteps > 0 and model.num_timesteps > model.learning_starts):
+            return 0
+        collected = int(self.locals.get("num_collected_steps", 1)) * self.training_env.num_envs
+        return max(int(model.gradient_steps if model.gradient_steps >= 0 else collected), 0)
+
     def _on_rollout_end(self) -> None:
         env_steps = self.model.num_timesteps * self.action_repeat
         if env_steps >= self._next:
             if self.last is None or env_steps < self.last:
-                self.save(self.model, self.folder)
+                self.save(self.model, self.folder, self._pending_gradient_steps())
             self._next = (env_steps // self.every + 1) * self.every

@@ -281,6 +281,8 @@ def _agent_use(config: Mapping[str, Any], source: str) -> str:
     evaluation = config.get("evaluation") if isinstance(config.get("evaluation"), Mapping) else {}
     recorded = isinstance(evaluation.get("episodes"), int) and isinstance(evaluation.get("env_seed"), int)
     protocol = f" --episodes {evaluation['episodes']} --seed {evaluation['env_seed']}" if recorded else ""
+    if recorded and isinstance(evaluation.get("device"), str):  # auto would pick a GPU where there is one
+        protocol += f" --device {evaluation['device'].split(':')[0]}"
     again = "plays the evaluation above again (the same episodes)" if recorded else "measures it"
     return (
         "## Use it\n\n"

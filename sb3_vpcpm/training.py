@@ -83,7 +83,7 @@ MAX_SEED = 2**32 - EVAL_SEED_OFFSET - 1  # numpy seeds are < 2**32
 
 
 def save_checkpoint(model: PixelSAC, folder: str | os.PathLike[str], wall_time_s: float | None = None,
-                    update_pending: bool = False) -> None:
+                    pending_gradient_steps: int = 0) -> None:
     """The model, its optimizers and the filled part of its replay buffer, without pickle
     (:func:`sb3_vpcpm.agents.save_agent`): written next to ``folder``, fsynced, swapped in. Weights that are not
     finite are refused (:class:`~sb3_vpcpm.algorithms.TrainingDivergedError`), so the previous checkpoint stays
@@ -92,14 +92,15 @@ def save_checkpoint(model: PixelSAC, folder: str | os.PathLike[str], wall_time_s
     :param wall_time_s: the run's training time up to this checkpoint (recorded in its ``config.json``, where a
         resume continues the count from: the time a killed session spent after its last checkpoint is not kept,
         as its work is not)
-    :param update_pending: saved at the end of a rollout, before the update SB3 makes after it: the resumed
-        model makes that update first (:attr:`~sb3_vpcpm.algorithms.PixelSAC.update_pending`), so a resumed run
-        makes the updates of an uninterrupted one
+    :param pending_gradient_steps: saved at the end of a rollout, before the gradient steps SB3 makes after it:
+        their number, which the model loaded from it makes first
+        (:attr:`~sb3_vpcpm.algorithms.PixelSAC.pending_gradient_steps`), so a resumed run makes the updates of an
+        uninterrupted one
     """
     model.check_finite_weights(", so they were not saved")
-    metadata = {} if wall_time_s is None else {"wall_time_s": wall_time_s}
-    if update_pending:
-        metadata["update_pending"] = True
+    metadata: dict[str, Any] = {} if wall_time_s is None else {"wall_time_s": wall_time_s}
+    if pending_gradient_steps:
+        metadata["pending_gradient_steps"] = int(pending_gradient_steps)
     save_agent(model, folder, optimizers=True, replay_buffer=True, metadata=metadata or None)
 
 
@@ -285,7 +286,6 @@ def resume_seed(seed: int | None, num_timesteps: int) -> int:
 
 def _resumed_model(envs: _Envs, out: Path, device: str) -> PixelSAC:
     model = load_agent(out / CHECKPOINT_DIR, envs.train, device=device, replay_buffer=True)
-    model.update_pending = bool(read_agent_config(out / CHECKPOINT_DIR).get("update_pending", False))
     # load_agent seeded everything (RNGs, action space, env) with the run's seed, as at its start: a resumed run
     # would replay the first episodes' initial states and draws. Seed from (seed, steps done) instead.
     model.set_random_seed(resume_seed(model.seed, model.num_timesteps))
@@ -328,10 +328,9 @@ def _learn(model: PixelSAC, envs: _Envs, out: Path, env_steps: int, resuming: bo
     from, plus this session's), which each checkpoint records."""
     action_repeat = envs.train.get_attr("pixel_spec")[0].action_repeat
 
-    def save(model: PixelSAC, folder: Path) -> None:
-        # at the end of a rollout: SB3 updates after it when num_timesteps > learning_starts (OffPolicyAlgorithm.learn)
+    def save(model: PixelSAC, folder: Path, pending: int) -> None:
         save_checkpoint(model, folder, wall_time_s=wall_before + time.perf_counter() - start,
-                        update_pending=model.num_timesteps > model.learning_starts)
+                        pending_gradient_steps=pending)
 
     callbacks = [
         PaperEvalCallback(envs.eval, out / "eval.csv", eval_freq=eval_freq, n_eval_episodes=eval_episodes,

@@ -202,14 +202,16 @@ class _Killed(Exception):
     pass
 
 
-def test_a_resumed_run_makes_the_updates_of_an_uninterrupted_one(tmp_path, monkeypatch):
-    """A checkpoint is written at the end of a rollout, before the update SB3 makes after it: the resumed run makes
-    that update first (it was lost before, one per resume)."""
+@pytest.mark.parametrize("gradient_steps", [1, 2])
+def test_a_resumed_run_makes_the_updates_of_an_uninterrupted_one(tmp_path, monkeypatch, gradient_steps):
+    """A checkpoint is written at the end of a rollout, before the gradient steps SB3 makes after it: the resumed
+    run makes them first (one update was lost before, per resume)."""
     from sb3_vpcpm import training
 
-    options = dict(checkpoint_every=80, algo_overrides={**TINY["algo_overrides"], "learning_starts": 5})
+    options = dict(checkpoint_every=80, algo_overrides={**TINY["algo_overrides"], "learning_starts": 5,
+                                                        "gradient_steps": gradient_steps})
     whole = run(tmp_path / "whole", **options)
-    assert whole._n_updates == 160 // 8 - 5
+    assert whole._n_updates == (160 // 8 - 5) * gradient_steps
     real = training.save_checkpoint
 
     def save_then_die(model, folder, **kwargs):
@@ -219,8 +221,9 @@ def test_a_resumed_run_makes_the_updates_of_an_uninterrupted_one(tmp_path, monke
     monkeypatch.setattr(training, "save_checkpoint", save_then_die)
     with pytest.raises(_Killed):
         run(tmp_path / "run", **options)
-    assert read_agent_config(tmp_path / "run" / "checkpoint")["update_pending"] is True
-    assert load_agent(tmp_path / "run" / "checkpoint")._n_updates == 10 - 5 - 1, "the update after it is not in"
+    assert read_agent_config(tmp_path / "run" / "checkpoint")["pending_gradient_steps"] == gradient_steps
+    assert load_agent(tmp_path / "run" / "checkpoint")._n_updates == (10 - 5 - 1) * gradient_steps, (
+        "the update after it is not in")
     monkeypatch.setattr(training, "save_checkpoint", real)
     resumed = run(tmp_path / "run", resume=True, **options)
     assert (resumed.num_timesteps, resumed._n_updates) == (whole.num_timesteps, whole._n_updates)

@@ -190,6 +190,10 @@ def test_an_agent_without_its_buffer_warms_up_then_updates(full, reset, env_at_l
     assert model._n_updates == before, "no update before learning_starts fresh transitions"
     model.learn(4, reset_num_timesteps=False)
     assert model._n_updates > before, "updates once they are in"
+    # SB3's default reset with the buffer warm: the old count does not hold the next updates back
+    before = model._n_updates
+    model.learn(warmup + 4)
+    assert model._n_updates > before
     env.close()
 
 
@@ -203,6 +207,12 @@ def test_an_env_that_steps_or_renders_otherwise_is_refused(full, change, match):
     with pytest.raises(ValueError, match=match) as error:
         load_agent(full, env=env)
     assert "make_dmc_env('cartpole', 'swingup', image_size=48, frame_stack=3, action_repeat=8" in str(error.value)
+    env.close()
+    acting = load_agent(full)  # set_env checks the agent's settings: image size, frame stack, action repeat
+    env = make_dmc_env("cartpole", "swingup", image_size=48, render_profile="fast", action_repeat=4)
+    with pytest.raises(ValueError, match=r"action_repeat=4, this agent acts at image_size=48, action_repeat=8, "
+                                         r"frame_stack=3: make its env with sb3_vpcpm.make_dmc_env\("):
+        acting.set_env(env)
     env.close()
     other_task = make_dmc_env("cartpole", "balance", image_size=48, render_profile="fast", action_repeat=8)
     with pytest.warns(UserWarning, match="trained on cartpole-swingup, the env is cartpole-balance"):
