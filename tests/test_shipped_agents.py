@@ -114,7 +114,7 @@ REPLAYED_EPISODES = 3
 def check_replays(config: dict[str, Any], model: Any) -> None:
     """The shipped weights give the returns the config records: the first episodes of its evaluation protocol
     (deterministic, one env seeded with its seed) played again, each within 1% (+1) of its recorded return. They
-    are the same to the second decimal on the CPU that exported them and on another (an AMD EPYC without AMX,
+    are the same to the second decimal on the machines that exported them and on a fresh one (an AMD EPYC,
     2026-12-21); a mean within noise would not do: reacher-easy's episodes are 0 or about 1000, so its noise
     spans every possible mean."""
     from sb3_vpcpm.training import evaluate_agent
