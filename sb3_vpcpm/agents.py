@@ -66,7 +66,7 @@ from sb3_vpcpm.algorithms import ACTING_ONLY_MESSAGE, RAD, DrQ, PixelSAC
 from sb3_vpcpm.artifacts import ARCHITECTURE_BOUNDS, HUB_PREFIX, expected_state, weights_header
 from sb3_vpcpm.artifacts import encoder_weights as artifact_weights
 from sb3_vpcpm.buffers import FeatureCacheReplayBuffer, PixelReplayBuffer
-from sb3_vpcpm.envs import pixel_spec_of
+from sb3_vpcpm.envs import check_env_spec
 from sb3_vpcpm.fileio import fsync_tree, fsync_write, set_aside, staging_dir, swap_in
 from sb3_vpcpm.hub import referenced_artifact
 from sb3_vpcpm.precision import resolve_device
@@ -476,7 +476,8 @@ def load_agent(path: str | os.PathLike[str], env: Any = None, *, device: str = "
     if floor > stored:
         raise ValueError(f"{folder / CONFIG_NAME} describes a network of at least {floor:,} parameters, but "
                          f"{POLICY_NAME} holds {stored:,}: refused before building it.")
-    _check_env_spec(env, config.get("pixel_spec"), folder)
+    if isinstance(config.get("pixel_spec"), dict):
+        check_env_spec(env, config["pixel_spec"], f"the agent at {folder}")
     settings = AgentSettings.from_dict(config["settings"])
     extras = _from_json(config["extras"])
     kwargs = dict(settings.algo_kwargs(), **{k: v for k, v in extras.items() if k not in ("seed",)})
@@ -549,25 +550,6 @@ def load_agent(path: str | os.PathLike[str], env: Any = None, *, device: str = "
     # (PixelSAC._setup_learn, with SB3's default reset_num_timesteps=True or without)
     return to_stock_sac(model, env, device=device) if stock_sac else model
 
-
-
-def _check_env_spec(env: Any, saved: Any, folder: Path) -> None:
-    """Refuse an env that renders or steps otherwise than the one the agent was trained on (same spaces, but
-    another action repeat, camera, frame stack, image size or render profile); warn for another task."""
-    spec = pixel_spec_of(env) if env is not None else None
-    if spec is None or not isinstance(saved, dict):
-        return
-    differ = {key: (saved[key], value) for key, value in spec.to_dict().items() if key in saved and saved[key] != value}
-    if differ.keys() - {"task"}:
-        details = ", ".join(f"{key}={value!r} (trained with {trained!r})" for key, (trained, value) in differ.items())
-        task = saved.get("task") if "domain" in differ else spec.task
-        call = ", ".join(f"{key}={saved[key]!r}" for key in ("image_size", "frame_stack", "action_repeat", "camera_id",
-                                                             "render_profile") if key in saved)
-        raise ValueError(f"The env has {details}: the agent at {folder} acts on other observations or time steps. "
-                         f"Make its env with sb3_vpcpm.make_dmc_env({saved.get('domain')!r}, {task!r}, {call}).")
-    if differ:
-        warnings.warn(f"The agent at {folder} was trained on {saved.get('domain')}-{saved['task']}, the env is "
-                      f"{spec.domain}-{spec.task}: it continues on another task.", UserWarning, stacklevel=3)
 
 
 class ActingOnlySAC(SAC):

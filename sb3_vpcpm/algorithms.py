@@ -39,7 +39,7 @@ from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from sb3_vpcpm.artifacts import check_encoder_compatibility
 from sb3_vpcpm.augmentations import random_crop, random_shift
 from sb3_vpcpm.buffers import FeatureCacheReplayBuffer, PixelReplayBuffer
-from sb3_vpcpm.envs import pixel_spec_of
+from sb3_vpcpm.envs import check_env_spec, pixel_spec_of
 from sb3_vpcpm.policies import RADSACPolicy
 from sb3_vpcpm.precision import autocast_context, resolve_precision, run_encoder
 from sb3_vpcpm.settings import AgentSettings, paper_settings
@@ -368,17 +368,9 @@ class PixelSAC(SAC):
 
     def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
         """SB3's ``set_env``; an env whose frames or time steps are not those of the agent's settings (same
-        spaces, another ``action_repeat``, say) is refused, naming the env to make."""
-        spec = pixel_spec_of(env)
-        if spec is not None:
-            wanted = self.settings.env_kwargs()
-            differ = {key: getattr(spec, key) for key, value in wanted.items() if getattr(spec, key) != value}
-            if differ:
-                raise ValueError(
-                    "The env has " + ", ".join(f"{key}={value!r}" for key, value in differ.items()) + ", this agent "
-                    f"acts at {', '.join(f'{key}={value!r}' for key, value in wanted.items())}: make its env with "
-                    f"sb3_vpcpm.make_dmc_env({spec.domain!r}, {spec.task!r}, "
-                    + ", ".join(f"{key}={value!r}" for key, value in wanted.items()) + ").")
+        spaces, another ``action_repeat``, say) is refused, naming the env to make
+        (:func:`~sb3_vpcpm.envs.check_env_spec`)."""
+        check_env_spec(env, self.settings.env_kwargs(), "this agent")
         super().set_env(env, force_reset=force_reset)
 
     def _warm_up(self) -> None:

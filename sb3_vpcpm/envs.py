@@ -12,6 +12,7 @@ import ctypes.util
 import os
 import warnings
 from collections import deque
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -128,6 +129,35 @@ def pixel_spec_of(env: Any) -> PixelSpec | None:
     else:
         spec = getattr(getattr(env, "unwrapped", env), "pixel_spec", None)
     return spec if isinstance(spec, PixelSpec) else None
+
+
+def check_env_spec(env: Any, wanted: Mapping[str, Any], what: str) -> None:
+    """Refuse an env that renders or steps otherwise than ``wanted`` (a :class:`PixelSpec`'s fields, all or some):
+    the same spaces, but another action repeat, image size, frame stack, camera or render profile. Another task
+    (or domain) only warns: it may be meant. Envs without a pixel spec are not checked.
+
+    :param env: the env (gymnasium or SB3 ``VecEnv``)
+    :param wanted: the fields to match, e.g. an agent's recorded ``pixel_spec``
+    :param what: what wants them, for the message (e.g. "the agent at models/agents/...")
+    :raises ValueError: naming the fields that differ and the ``make_dmc_env(...)`` call that makes the right env
+    """
+    spec = pixel_spec_of(env) if env is not None else None
+    if spec is None:
+        return
+    differ = {key: value for key, value in spec.to_dict().items() if key in wanted and wanted[key] != value}
+    if differ.keys() - {"domain", "task"}:
+        domain, task = wanted.get("domain", spec.domain), wanted.get("task", spec.task)
+        options = ", ".join(f"{key}={wanted[key]!r}" for key in ("image_size", "frame_stack", "action_repeat",
+                                                                 "camera_id", "render_profile") if key in wanted)
+        raise ValueError(
+            "The env has " + ", ".join(f"{key}={value!r} ({what} has {wanted[key]!r})" for key, value in differ.items()
+                                       if key not in ("domain", "task"))
+            + f": it renders or steps otherwise. Make the env with sb3_vpcpm.make_dmc_env({domain!r}, {task!r}, "
+            f"{options}).")
+    if differ:
+        warnings.warn(f"{what[:1].upper()}{what[1:]} was trained on {wanted.get('domain', spec.domain)}-"
+                      f"{wanted.get('task', spec.task)}, the env is {spec.domain}-{spec.task}: it continues on another "
+                      "task.", UserWarning, stacklevel=3)
 
 
 def select_gl_backend() -> None:

@@ -198,8 +198,8 @@ def test_an_agent_without_its_buffer_warms_up_then_updates(full, reset, env_at_l
 
 
 @pytest.mark.parametrize(("change", "match"), [
-    (dict(action_repeat=4), r"action_repeat=4 \(trained with 8\)"),
-    (dict(render_profile="paper"), r"render_profile='paper' \(trained with 'fast'\)"),
+    (dict(action_repeat=4), r"action_repeat=4 \(the agent at .* has 8\)"),
+    (dict(render_profile="paper"), r"render_profile='paper' \(the agent at .* has 'fast'\)"),
 ])
 def test_an_env_that_steps_or_renders_otherwise_is_refused(full, change, match):
     options = dict(image_size=48, render_profile="fast", action_repeat=8) | change
@@ -210,8 +210,9 @@ def test_an_env_that_steps_or_renders_otherwise_is_refused(full, change, match):
     env.close()
     acting = load_agent(full)  # set_env checks the agent's settings: image size, frame stack, action repeat
     env = make_dmc_env("cartpole", "swingup", image_size=48, render_profile="fast", action_repeat=4)
-    with pytest.raises(ValueError, match=r"action_repeat=4, this agent acts at image_size=48, action_repeat=8, "
-                                         r"frame_stack=3: make its env with sb3_vpcpm.make_dmc_env\("):
+    with pytest.raises(ValueError, match=r"action_repeat=4 \(this agent has 8\): it renders or steps otherwise. "
+                                         r"Make the env with sb3_vpcpm.make_dmc_env\('cartpole', 'swingup', "
+                                         r"image_size=48, frame_stack=3, action_repeat=8\)"):
         acting.set_env(env)
     env.close()
     other_task = make_dmc_env("cartpole", "balance", image_size=48, render_profile="fast", action_repeat=8)
