@@ -580,8 +580,8 @@ def to_stock_sac(model: PixelSAC, env: Any = None, *, device: str = "auto") -> S
     :param model: a ``RAD`` or ``DrQ``
     :param env: env to continue training on, its first update after ``learning_starts`` fresh transitions counted
         from the agent's ``num_timesteps`` (so continue with ``learn(..., reset_num_timesteps=False)``, which keeps
-        the counters); None for acting only (then the replay buffer holds one transition; an env given later with
-        ``set_env`` trains with an empty buffer, SB3's own rules, so set ``learning_starts`` first)
+        the counters); None for acting only (then its replay buffer has ``frame_stack + 1`` slots: to continue
+        training, pass the env here rather than to ``set_env`` later)
     :return: the ``SAC``; an :class:`ActingOnlySAC` for an agent loaded without critics
     """
     acting_only = getattr(model, "acting_only", False)
