@@ -453,11 +453,11 @@ def push_agent(
             config["encoder"] = {**config["encoder"], "spec": encoder_source}
         config_bytes = agent_format.config_bytes(config)
         source = encoder_source
-    if agent_format.agent_encoder_weights(config) == "referenced":
+    elif agent_format.agent_encoder_weights(config) == "referenced":  # referenced_artifact checked a given source
         check_encoder_source(source, str(folder), shared=True,
-                             fix=None if encoder_source is not None else "push the encoder first and pass its pinned "
-                             "hub spec as encoder_source (`sb3-vpcpm push AGENT --repo ORG/NAME --encoder-source "
-                             "hub:ORG/ENCODER@COMMIT`), or export the agent with the encoder stored.")
+                             fix="push the encoder first and pass its pinned hub spec as encoder_source (`sb3-vpcpm "
+                             "push AGENT --repo ORG/NAME --encoder-source hub:ORG/ENCODER@COMMIT`), or export the "
+                             "agent with the encoder stored.")
     elif os.path.isabs(os.path.expanduser(source)):
         raise ValueError(f"{folder / CONFIG_NAME} names its encoder by the local path {source!r}, which means nothing "
                          "on other machines: write the folder with `sb3-vpcpm export RUN --out DIR` (it records the "
