@@ -578,10 +578,11 @@ def to_stock_sac(model: PixelSAC, env: Any = None, *, device: str = "auto") -> S
     :class:`~sb3_vpcpm.buffers.PixelReplayBuffer`, and starts its optimizers afresh.
 
     :param model: a ``RAD`` or ``DrQ``
-    :param env: env to continue training on, its first update after ``learning_starts`` fresh transitions counted
-        from the agent's ``num_timesteps`` (so continue with ``learn(..., reset_num_timesteps=False)``, which keeps
-        the counters); None for acting only (then its replay buffer has ``frame_stack + 1`` slots: to continue
-        training, pass the env here rather than to ``set_env`` later)
+    :param env: env to continue training on, here or later with SB3's ``set_env`` (None); either way the SAC
+        trains on a replay buffer of the run's ``buffer_size`` (as SB3's ``SAC.load`` without env builds one), its
+        first update after ``learning_starts`` fresh transitions counted from the agent's ``num_timesteps`` (so
+        continue with ``learn(..., reset_num_timesteps=False)``, which keeps the counters). An agent without
+        critics gets a buffer of ``frame_stack + 1`` slots: it acts only
     :return: the ``SAC``; an :class:`ActingOnlySAC` for an agent loaded without critics
     """
     acting_only = getattr(model, "acting_only", False)
@@ -603,12 +604,13 @@ def to_stock_sac(model: PixelSAC, env: Any = None, *, device: str = "auto") -> S
                       stacklevel=2)
     temperature = float(th.exp(model.log_ent_coef.detach()).item()) if model.log_ent_coef is not None else None
     learning_starts = model.learning_starts
-    if env is not None and model.num_timesteps >= learning_starts:
+    if not acting_only and model.num_timesteps >= learning_starts:
         # SB3's SAC cannot see that its new buffer is empty: its first update waits for learning_starts transitions
-        # counted from the agent's num_timesteps (learn with reset_num_timesteps=False, which keeps the counters)
+        # counted from the agent's num_timesteps (learn with reset_num_timesteps=False, which keeps the counters),
+        # whether its env is given here or to set_env later
         learning_starts = model.num_timesteps + settings.learning_starts
     sac = (ActingOnlySAC if acting_only else SAC)("CnnPolicy", env, learning_rate=settings.learning_rate,
-              buffer_size=settings.buffer_size if env is not None else settings.frame_stack + 1,
+              buffer_size=settings.frame_stack + 1 if acting_only else settings.buffer_size,
               replay_buffer_class=PixelReplayBuffer,
               learning_starts=learning_starts, batch_size=settings.batch_size, tau=settings.tau,
               gamma=settings.gamma, ent_coef=settings.ent_coef if temperature is None else f"auto_{temperature}",

@@ -270,7 +270,7 @@ def test_a_stock_sac_from_a_shared_agent_acts_like_it_and_trains(exported):
     assert float(sac.log_ent_coef.detach().exp()) == pytest.approx(float(rad.log_ent_coef.detach().exp()), rel=1e-5)
     group = sac.ent_coef_optimizer.param_groups[0]
     assert group["lr"] == rad.settings.ent_coef_lr and group["betas"] == tuple(rad.settings.ent_coef_betas)
-    assert sac.replay_buffer.buffer_size <= 4, "acting only: no replay buffer of the run's size"
+    assert sac.replay_buffer.buffer_size == rad.settings.buffer_size, "it trains given an env, now or by set_env"
     _same_mean_actions(rad, sac)
     env = make_dmc_vec_env("cartpole", "swingup", image_size=48, render_profile="fast", seed=0)
     with pytest.warns(UserWarning, match="clamps the log-std"):

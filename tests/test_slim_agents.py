@@ -197,6 +197,30 @@ def test_an_agent_without_its_buffer_warms_up_then_updates(full, reset, env_at_l
     env.close()
 
 
+@pytest.mark.parametrize("env_at_load", [True, False], ids=["env-at-load", "set-env"])
+def test_a_stock_sac_trains_on_a_buffer_of_the_runs_size_with_its_env_given_at_load_or_later(full, env_at_load):
+    """SB3's own SAC of an agent with critics, the env given to load_agent or later to SB3's set_env: it trains on a
+    replay buffer of the run's size (SB3's SAC.load without env builds one too), its first update after
+    learning_starts fresh transitions counted from the agent's num_timesteps."""
+    env = make_dmc_env("cartpole", "swingup", image_size=48, render_profile="fast", action_repeat=8)
+    settings = load_agent(full).settings
+    if env_at_load:
+        with pytest.warns(UserWarning, match="clamps the log-std"):
+            sac = load_agent(full, env=env, stock_sac=True)
+    else:
+        sac = load_agent(full, stock_sac=True)
+        sac.set_env(env)
+    assert sac.replay_buffer.buffer_size == settings.buffer_size, "not a ring of one transition's frames"
+    before = sac._n_updates
+    assert sac.num_timesteps > settings.learning_starts, "the agent has trained past its warm-up"
+    sac.learn(settings.learning_starts, reset_num_timesteps=False)
+    assert sac._n_updates == before, "no update before learning_starts fresh transitions"
+    sac.learn(4, reset_num_timesteps=False)
+    assert sac._n_updates > before, "updates once they are in"
+    assert sac.replay_buffer.size() == settings.learning_starts + 4
+    env.close()
+
+
 @pytest.mark.parametrize(("change", "match"), [
     (dict(action_repeat=4), r"action_repeat=4 \(the agent at .* has 8\)"),
     (dict(render_profile="paper"), r"render_profile='paper' \(the agent at .* has 'fast'\)"),
