@@ -447,7 +447,8 @@ def load_agent(path: str | os.PathLike[str], env: Any = None, *, device: str = "
 
     :param path: the agent folder, or ``"hub:ORG/NAME@REVISION"`` (downloaded into the Hugging Face cache and
         verified, see :func:`sb3_vpcpm.hub.resolve`)
-    :param env: env to continue training on (its spaces must be the saved ones); None for acting only
+    :param env: env to continue training on (its spaces must be the saved ones); None to act, or to give one
+        later with ``set_env``
     :param device: torch device
     :param optimizers: restore the optimizers' states when saved
     :param replay_buffer: restore the replay buffer (it must have been saved)
@@ -484,8 +485,8 @@ def load_agent(path: str | os.PathLike[str], env: Any = None, *, device: str = "
     if isinstance(kwargs.get("train_freq"), list):
         kwargs["train_freq"] = tuple(kwargs["train_freq"])
     kwargs["n_cached_views"] = config.get("n_cached_views") or 4
-    if not critics:  # it acts and never learns: no replay buffer of the run's size (3 GB of frames at 100k)
-        kwargs["buffer_size"] = settings.frame_stack + 1
+    if not critics or stock_sac:  # it acts and never learns, or to_stock_sac gives the SAC its own buffer: no
+        kwargs["buffer_size"] = settings.frame_stack + 1  # replay buffer of the run's size (3 GB of frames at 100k)
     cls = ALGO_CLASSES[config["algo"]]
     policy_kwargs = _from_json(config["policy_kwargs"])
     if encoder_storage == "referenced":
@@ -578,11 +579,14 @@ def to_stock_sac(model: PixelSAC, env: Any = None, *, device: str = "auto") -> S
     :class:`~sb3_vpcpm.buffers.PixelReplayBuffer`, and starts its optimizers afresh.
 
     :param model: a ``RAD`` or ``DrQ``
-    :param env: env to continue training on, here or later with SB3's ``set_env`` (None); either way the SAC
-        trains on a replay buffer of the run's ``buffer_size`` (as SB3's ``SAC.load`` without env builds one), its
-        first update after ``learning_starts`` fresh transitions counted from the agent's ``num_timesteps`` (so
-        continue with ``learn(..., reset_num_timesteps=False)``, which keeps the counters). An agent without
-        critics gets a buffer of ``frame_stack + 1`` slots: it acts only
+    :param env: env to continue training on, refused if it renders or steps otherwise than the agent's settings
+        (:func:`~sb3_vpcpm.envs.check_env_spec`); None to act, or to give one env later with SB3's ``set_env``
+        (which checks its spaces only). Either way the SAC has a replay buffer of the run's ``buffer_size`` (as
+        SB3's ``SAC.load`` without env builds one; an agent without critics gets ``frame_stack + 1`` slots: it
+        acts only), and its first update comes after ``learning_starts`` fresh transitions counted from the
+        agent's ``num_timesteps``: continue with ``learn(..., reset_num_timesteps=False)``, which keeps the
+        counters (SB3's default ``reset_num_timesteps=True`` counts from 0, so it would act at random for the
+        agent's whole ``num_timesteps`` first)
     :return: the ``SAC``; an :class:`ActingOnlySAC` for an agent loaded without critics
     """
     acting_only = getattr(model, "acting_only", False)
@@ -590,6 +594,7 @@ def to_stock_sac(model: PixelSAC, env: Any = None, *, device: str = "auto") -> S
         raise ValueError("This agent was loaded from a folder without critics (exported with --actor-only): a stock "
                          "SAC of it acts (env=None) but does not train; continue from an agent folder with critics.")
     settings = model.settings
+    check_env_spec(env, settings.env_kwargs(), "this agent")
     kwargs = dict(model.policy_kwargs)
     extractor = model.policy.critic.features_extractor
     kwargs.setdefault("features_extractor_class", type(extractor))
@@ -603,12 +608,10 @@ def to_stock_sac(model: PixelSAC, env: Any = None, *, device: str = "auto") -> S
                       f"{tuple(kwargs['log_std_bounds'])}: the same weights give another exploration noise.",
                       stacklevel=2)
     temperature = float(th.exp(model.log_ent_coef.detach()).item()) if model.log_ent_coef is not None else None
-    learning_starts = model.learning_starts
-    if not acting_only and model.num_timesteps >= learning_starts:
-        # SB3's SAC cannot see that its new buffer is empty: its first update waits for learning_starts transitions
-        # counted from the agent's num_timesteps (learn with reset_num_timesteps=False, which keeps the counters),
-        # whether its env is given here or to set_env later
-        learning_starts = model.num_timesteps + settings.learning_starts
+    # SB3's SAC cannot see that its new buffer is empty: its first update waits for learning_starts transitions
+    # counted from the agent's num_timesteps (learn with reset_num_timesteps=False, which keeps the counters),
+    # whether its env is given here or to set_env later
+    learning_starts = model.learning_starts if acting_only else model.num_timesteps + settings.learning_starts
     sac = (ActingOnlySAC if acting_only else SAC)("CnnPolicy", env, learning_rate=settings.learning_rate,
               buffer_size=settings.frame_stack + 1 if acting_only else settings.buffer_size,
               replay_buffer_class=PixelReplayBuffer,

@@ -148,6 +148,7 @@ def test_a_slim_agent_refuses_to_train(models, full, slim):
         assert a == pytest.approx(b, abs=1e-6)
     sac = to_stock_sac(agent)
     assert isinstance(sac, ActingOnlySAC)
+    assert sac.replay_buffer.buffer_size == agent.settings.frame_stack + 1, "it acts only: no buffer of the run's size"
     assert sac.predict(_obs(), deterministic=True)[0] == pytest.approx(
         agent.predict(_obs(), deterministic=True)[0], abs=1e-5)
     # its critics are random: SB3's learn and zip would pass them for trained ones
@@ -218,6 +219,26 @@ def test_a_stock_sac_trains_on_a_buffer_of_the_runs_size_with_its_env_given_at_l
     sac.learn(4, reset_num_timesteps=False)
     assert sac._n_updates > before, "updates once they are in"
     assert sac.replay_buffer.size() == settings.learning_starts + 4
+    env.close()
+
+
+def test_a_stock_sac_refuses_an_env_that_steps_otherwise(full):
+    agent = load_agent(full)
+    env = make_dmc_env("cartpole", "swingup", image_size=48, render_profile="fast", action_repeat=4)
+    with pytest.raises(ValueError, match=r"action_repeat=4 \(this agent has 8\)"):
+        to_stock_sac(agent, env)
+    env.close()
+
+
+def test_a_stock_sac_of_an_agent_before_its_warm_up_waits_for_learning_starts_fresh_transitions(full):
+    agent = load_agent(full)
+    agent.num_timesteps = agent.settings.learning_starts // 2  # saved before its first update: its buffer stays behind
+    env = make_dmc_env("cartpole", "swingup", image_size=48, render_profile="fast", action_repeat=8)
+    with pytest.warns(UserWarning, match="clamps the log-std"):
+        sac = to_stock_sac(agent, env)
+    before = sac._n_updates
+    sac.learn(agent.settings.learning_starts, reset_num_timesteps=False)
+    assert sac._n_updates == before, "no update before learning_starts fresh transitions"
     env.close()
 
 
