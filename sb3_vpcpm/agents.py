@@ -82,7 +82,7 @@ from sb3_vpcpm.serialization import (
     weights_torch_dtype,
 )
 from sb3_vpcpm.settings import AgentSettings
-from sb3_vpcpm.torch_layers import EncoderReference, VPCPMExtractor
+from sb3_vpcpm.torch_layers import EncoderReference, VPCPMExtractor, freeze_mode
 from sb3_vpcpm.version import __version__
 
 ALGO_CLASSES: dict[str, type[PixelSAC]] = {"rad": RAD, "drq": DrQ}
@@ -161,8 +161,7 @@ def agent_config(model: PixelSAC) -> dict[str, Any]:
         "algo": _algo_name(model),
         "settings": model.settings.to_dict(),
         "extras": {name: _json_value(_extra(model, name), name) for name in _EXTRAS},
-        "n_cached_views": getattr(model.replay_buffer, "n_views", None),
-        "policy_kwargs": _json_value(model.policy_kwargs, "policy_kwargs"),
+        "policy_kwargs": _json_value(_policy_kwargs_record(model.policy_kwargs), "policy_kwargs"),
         "observation_space": box_to_json(model.observation_space),
         "action_space": box_to_json(model.action_space),
         "counters": {"num_timesteps": int(model.num_timesteps), "n_updates": int(model._n_updates),
@@ -172,18 +171,45 @@ def agent_config(model: PixelSAC) -> dict[str, Any]:
     }
 
 
+def _policy_kwargs_record(policy_kwargs: dict[str, Any]) -> dict[str, Any]:
+    """The policy kwargs as an agent folder records them: ``freeze`` by name (``"convs"``/``"all"``/false), so that
+    a ``true`` can only come from a writer older than 0.3, where it meant the whole encoder (:func:`upgrade_policy_kwargs`)."""
+    extractor = policy_kwargs.get("features_extractor_kwargs")
+    if isinstance(extractor, dict) and "freeze" in extractor:
+        policy_kwargs = {**policy_kwargs, "features_extractor_kwargs": {**extractor,
+                                                                          "freeze": freeze_mode(extractor["freeze"])}}
+    return policy_kwargs
+
+
+def upgrade_policy_kwargs(policy_kwargs: dict[str, Any]) -> dict[str, Any]:
+    """The policy kwargs of an agent folder, read as they were meant. A folder written before sb3_vpcpm 0.3 records
+    no ``actor_projection``: its actor reads the critic's whole encoder output, and its ``freeze: true`` fixed the
+    whole encoder (now ``"all"``), so it loads and acts exactly as it was trained."""
+    if "actor_projection" in policy_kwargs:
+        return policy_kwargs
+    upgraded = {**policy_kwargs, "actor_projection": False}
+    extractor = policy_kwargs.get("features_extractor_kwargs")
+    if isinstance(extractor, dict) and extractor.get("freeze") is True:
+        upgraded["features_extractor_kwargs"] = {**extractor, "freeze": "all"}
+    return upgraded
+
+
 #: Keys of ``config.json`` that :func:`save_agent` writes itself (``metadata`` may not set them).
 _OWN_KEYS = ("format", "format_version", "weights_dtype", "files", "optimizers", "critics", "encoder_weights")
 
 
-def is_stored(key: str, critics: bool = True, encoder_weights: str = "stored") -> bool:
+def is_stored(key: str, critics: bool = True, encoder_weights: str = "stored", legacy: bool = False) -> bool:
     """Whether an agent folder's ``policy.safetensors`` holds the policy state dict's ``key``: the one rule that
-    saving, rounding and loading follow. Without critics the folder keeps the actor and the critic's encoder (the
-    RAD actor reads it); a referenced encoder leaves out every extractor's encoder weights."""
-    if encoder_weights == "referenced" and ".features_extractor.encoder." in key:
+    saving, rounding and loading follow. Without critics the folder keeps the actor and the critic's conv layers
+    (the actor reads them); a referenced encoder leaves out every extractor's frozen conv layers, which are the
+    artifact's (the projections train, so they are stored). ``legacy``: the actor has no projection of its own and
+    reads the critic's whole encoder (agents of sb3_vpcpm < 0.3, and ``freeze="all"``): without critics the folder
+    keeps the critic's whole extractor, and a referenced encoder, frozen whole, leaves out the whole encoder."""
+    frozen_part = ".features_extractor.encoder." if legacy else ".features_extractor.encoder.convs."
+    if encoder_weights == "referenced" and frozen_part in key:
         return False
-    if not critics and (key.startswith("critic_target.") or
-                        (key.startswith("critic.") and not key.startswith("critic.features_extractor."))):
+    kept = "critic.features_extractor." if legacy else "critic.features_extractor.encoder.convs."
+    if not critics and (key.startswith("critic_target.") or (key.startswith("critic.") and not key.startswith(kept))):
         return False
     return True
 
@@ -197,28 +223,43 @@ def _check_contents(critics: bool, encoder_weights: str) -> None:
 
 def referenced_encoder(model: PixelSAC) -> EncoderReference:
     """The encoder artifact an agent folder of ``model`` may reference instead of storing its encoder: the
-    critic's and target critic's extractors must be frozen, built from one artifact, and hold its weights
-    unchanged (the sha256 of their ``encoder.safetensors`` bytes is the artifact's); raises ``ValueError``
-    otherwise."""
+    critic's and target critic's extractors must have frozen convs, be built from one artifact, and hold its conv
+    weights unchanged (an extractor frozen whole, its whole encoder: the sha256 of its ``encoder.safetensors``
+    bytes is the artifact's); raises ``ValueError`` otherwise."""
     found = None
     for extractor in (model.policy.critic.features_extractor, model.policy.critic_target.features_extractor):
         reference = getattr(extractor, "encoder_reference", None)
         if not isinstance(extractor, VPCPMExtractor) or not extractor.freeze or \
                 not isinstance(reference, EncoderReference):
-            raise ValueError("A referenced encoder (encoder_source=..., `export --encoder-source`) leaves out a frozen "
-                             "pretrained encoder, but this agent's encoder is trained or not built from an artifact: "
-                             "store it in the agent (drop --encoder-source; encoder_weights='stored').")
-        # the artifact's bytes in float32 or, for a float16 artifact (loaded as float32, so exactly), float16
-        digests = [hashlib.sha256(artifact_weights(extractor.encoder, dtype)).hexdigest()
-                   for dtype in (th.float32, th.float16)]
-        digest = digests[0]
-        if reference.sha256 not in digests or (found is not None and reference != found):
-            raise ValueError(f"The agent's frozen encoder is not the artifact {reference.source} it references "
-                             f"(weights sha256 {digest}, the artifact's {reference.sha256}): save it with "
-                             "encoder_weights='stored'.")
+            raise ValueError("A referenced encoder (encoder_source=..., `export --encoder-source`) leaves out frozen "
+                             "pretrained conv layers, but this agent's encoder is trained or not built from an "
+                             "artifact: store it in the agent (drop --encoder-source; encoder_weights='stored').")
+        if found is not None and reference != found:
+            raise ValueError(f"The agent's critic and target critic reference two artifacts ({found.source}, "
+                             f"{reference.source}): save it with encoder_weights='stored'.")
+        if extractor.freeze == "all" or not model.policy.has_actor_projection:
+            # the artifact's bytes in float32 or, for a float16 artifact (loaded as float32, so exactly), float16
+            digests = [hashlib.sha256(artifact_weights(extractor.encoder, dtype)).hexdigest()
+                       for dtype in (th.float32, th.float16)]
+            same = reference.sha256 in digests
+        else:
+            artifact = _artifact_state(reference)
+            same = artifact is not None and all(
+                th.equal(tensor.detach().cpu(), artifact[f"convs.{name}"].to(tensor.dtype))
+                for name, tensor in extractor.encoder.convs.state_dict().items())
+        if not same:
+            raise ValueError(f"The agent's frozen conv layers are not those of the artifact {reference.source} it "
+                             f"references (weights sha256 {reference.sha256}): save it with encoder_weights='stored'.")
         found = reference
     assert found is not None
     return found
+
+
+def _artifact_state(reference: EncoderReference) -> dict[str, th.Tensor] | None:
+    """The encoder state dict of the artifact a reference names, read where this machine has it (verified)."""
+    from sb3_vpcpm.torch_layers import _restored_weights
+
+    return _restored_weights(reference)[0]
 
 
 def _cast_state(state: dict[str, th.Tensor], dtype: th.dtype) -> dict[str, th.Tensor]:
@@ -248,7 +289,8 @@ def round_weights(model: PixelSAC, weights_dtype: str, *, critics: bool = True,
     if isinstance(buffer, FeatureCacheReplayBuffer) and buffer.size() > 0:
         raise ValueError(f"The replay buffer caches {buffer.size()} transitions' features of the encoder as it is: "
                          "round the weights of an agent loaded for acting (load_agent without an env) instead.")
-    stored = {k: v for k, v in model.policy.state_dict().items() if is_stored(k, critics, encoder_weights)}
+    legacy = not model.policy.has_actor_projection
+    stored = {k: v for k, v in model.policy.state_dict().items() if is_stored(k, critics, encoder_weights, legacy)}
     model.policy.load_state_dict(_cast_state(stored, dtype), strict=False)
     return model
 
@@ -317,7 +359,8 @@ def save_agent(model: PixelSAC, path: str | os.PathLike[str], *, optimizers: boo
     if reserved or not all(is_plain_file_name(name) for name in files or {}):
         raise ValueError(f"files may not name {sorted(reserved) or 'paths or hidden files'}: save_agent writes "
                          "those itself; pass plain file names.")
-    state = {k: v for k, v in model.policy.state_dict().items() if is_stored(k, critics, encoder_weights)}
+    legacy = not model.policy.has_actor_projection
+    state = {k: v for k, v in model.policy.state_dict().items() if is_stored(k, critics, encoder_weights, legacy)}
     contents = {POLICY_NAME: tensors_to_bytes(_cast_state(state, dtype), "sb3_vpcpm.agent.policy"), **(files or {})}
     if optimizers:
         tensors, config["optimizers"] = _tensors(model)
@@ -484,11 +527,10 @@ def load_agent(path: str | os.PathLike[str], env: Any = None, *, device: str = "
     kwargs = dict(settings.algo_kwargs(), **{k: v for k, v in extras.items() if k not in ("seed",)})
     if isinstance(kwargs.get("train_freq"), list):
         kwargs["train_freq"] = tuple(kwargs["train_freq"])
-    kwargs["n_cached_views"] = config.get("n_cached_views") or 4
     if not critics or stock_sac:  # it acts and never learns, or to_stock_sac gives the SAC its own buffer: no
         kwargs["buffer_size"] = settings.frame_stack + 1  # replay buffer of the run's size (3 GB of frames at 100k)
     cls = ALGO_CLASSES[config["algo"]]
-    policy_kwargs = _from_json(config["policy_kwargs"])
+    policy_kwargs = upgrade_policy_kwargs(_from_json(config["policy_kwargs"]))
     if encoder_storage == "referenced":
         # a folder of the Hugging Face cache is someone else's, however it is named
         from_hub = os.fspath(path).startswith(HUB_PREFIX) or is_hub_snapshot(folder.absolute())
@@ -506,7 +548,8 @@ def load_agent(path: str | os.PathLike[str], env: Any = None, *, device: str = "
     if critics and encoder_storage == "stored":
         model.policy.load_state_dict(weights, strict=True)  # float16 weights are copied into the float32 tensors
     else:
-        expected = {key for key in model.policy.state_dict() if is_stored(key, critics, encoder_storage)}
+        legacy = not model.policy.has_actor_projection
+        expected = {key for key in model.policy.state_dict() if is_stored(key, critics, encoder_storage, legacy)}
         missing, unexpected = sorted(expected - set(weights)), sorted(set(weights) - expected)
         if missing or unexpected:
             raise ValueError(f"{policy_path} does not hold what its {CONFIG_NAME} describes (missing {missing[:3]}, "
@@ -570,8 +613,8 @@ class ActingOnlySAC(SAC):
 def to_stock_sac(model: PixelSAC, env: Any = None, *, device: str = "auto") -> SAC:
     """The same agent as SB3's own ``SAC("CnnPolicy")`` with its features extractor (the design card's path).
 
-    Carried over: every weight (the actor gets its own copy of the critic's encoder, SB3's
-    ``share_features_extractor=False``), the number of critics, the optimizer class, the encoder precision, the
+    Carried over: every weight (the actor gets its own encoder, SB3's ``share_features_extractor=False``: a copy of
+    the critic's conv layers and the actor's own projection), the number of critics, the optimizer class, the encoder precision, the
     learned temperature and its optimizer's settings, the target entropy, the counters; so its deterministic
     actions are the agent's. What is RAD/DrQ's own is not: SB3 clamps the log-std to [-20, 2] where RAD rescales a
     tanh to its ``log_std_bounds`` (another stochastic policy from the same weights), updates the actor every
@@ -626,9 +669,17 @@ def to_stock_sac(model: PixelSAC, env: Any = None, *, device: str = "auto") -> S
         sac.ent_coef_optimizer = th.optim.Adam([sac.log_ent_coef], lr=settings.ent_coef_lr,
                                                betas=tuple(settings.ent_coef_betas))
     source = model.policy.state_dict()
-    prefix = "actor.features_extractor."  # the RAD actor reads the critic's encoder; SB3's has its own copy
-    mapping = {key: "critic.features_extractor." + key[len(prefix):] if key.startswith(prefix) else key
-               for key in sac.policy.state_dict()}
+    sac_keys = list(sac.policy.state_dict())
+    if model.policy.has_actor_projection:
+        # SB3's actor has its own encoder: the critic's conv layers (RAD's, shared) and the actor's own projection
+        convs, head = "actor.features_extractor.encoder.convs.", "actor.features_extractor.encoder.head."
+        mapping = {key: "critic.features_extractor.encoder.convs." + key[len(convs):] if key.startswith(convs) else
+                   "actor.features_extractor.head." + key[len(head):] if key.startswith(head) else key
+                   for key in sac_keys}
+    else:
+        prefix = "actor.features_extractor."  # the RAD actor reads the critic's whole encoder; SB3's has a copy
+        mapping = {key: "critic.features_extractor." + key[len(prefix):] if key.startswith(prefix) else key
+                   for key in sac_keys}
     unused = sorted(set(source) - set(mapping.values()))
     missing = sorted(name for name in mapping.values() if name not in source)
     if unused or missing:

@@ -3,9 +3,10 @@
 :class:`PixelSAC` subclasses SB3's ``SAC`` and overrides ``train`` only, to do what SAC-from-pixels
 needs and stock SAC does not:
 
-- the encoder is shared by actor and critic and trained by the critic loss only
-  (:class:`~sb3_vpcpm.policies.RADSACPolicy`); each sampled observation goes through the conv encoder
-  once for the critic (with gradient), and the actor reuses those features detached;
+- the conv layers are shared by actor and critic and trained by the critic loss only; each network projects
+  them with its own Linear, LayerNorm and tanh (:class:`~sb3_vpcpm.policies.RADSACPolicy`), and a frozen
+  encoder freezes the convs only, as RAD/CURL's ``detach_encoder`` does; each sampled observation goes through
+  the conv layers once for the critic (with gradient), and the actor reuses their output detached;
 - the actor and temperature are updated every ``actor_update_interval`` gradient steps, the target
   critic every ``target_update_interval`` (Q heads with ``tau``, encoder with the policy's
   ``encoder_tau``);
@@ -17,7 +18,9 @@ needs and stock SAC does not:
   layers in bf16, output layers, losses and optimizer state in fp32);
 - the actor loss evaluates Q without computing gradients for the critic's weights (SB3 computes them and
   throws them away);
-- a frozen encoder with ``cache_features=True`` on the replay buffer skips the conv net in updates.
+- frozen conv layers with ``cache_features=True`` skip the conv net in updates: the replay buffer caches the conv map
+  of each stored stack, uncropped, and every sample takes the window of a fresh random crop from it, exactly
+  (:class:`~sb3_vpcpm.buffers.FeatureCacheReplayBuffer`).
 
 :class:`RAD` and :class:`DrQ` take the paper's settings (Table 1 of the paper, :mod:`sb3_vpcpm.settings`)
 for the env's domain.
@@ -40,7 +43,7 @@ from sb3_vpcpm.artifacts import check_encoder_compatibility
 from sb3_vpcpm.augmentations import random_crop, random_shift
 from sb3_vpcpm.buffers import FeatureCacheReplayBuffer, PixelReplayBuffer
 from sb3_vpcpm.envs import check_env_spec, pixel_spec_of
-from sb3_vpcpm.policies import RADSACPolicy
+from sb3_vpcpm.policies import ActorProjection, RADSACPolicy
 from sb3_vpcpm.precision import autocast_context, resolve_precision, run_encoder
 from sb3_vpcpm.settings import AgentSettings, paper_settings
 from sb3_vpcpm.torch_layers import VPCPMExtractor
@@ -89,9 +92,10 @@ class PixelSAC(SAC):
     :param head_precision: ``"fp32"``, ``"bf16"`` (the hidden layers of the actor and Q heads under bf16
         autocast; their output layers, the losses and the optimizers stay fp32) or ``"auto"`` (bf16 where the
         hardware runs it natively). With cached features the heads are nearly all that is left of an update.
-    :param cache_features: frozen encoders only: cache features of ``n_cached_views`` augmentations of every
-        stored stack in a :class:`~sb3_vpcpm.buffers.FeatureCacheReplayBuffer`, so updates skip the conv net
-    :param n_cached_views: augmentations cached per stack
+    :param cache_features: frozen encoders only: cache the conv map of every stored stack, uncropped, in a
+        :class:`~sb3_vpcpm.buffers.FeatureCacheReplayBuffer`, so updates skip the conv net; each sample's crop
+        (RAD) or shift (DrQ) is drawn afresh, at an even pixel offset (81 of RAD's 289 crops, 25 of DrQ's 81
+        shifts), and its conv features are exactly that crop's
     :param debug: also check every gradient for NaN/inf (losses and actions are always checked)
     """
 
@@ -128,7 +132,6 @@ class PixelSAC(SAC):
         encoder_precision: str | None = None,
         head_precision: str = "fp32",
         cache_features: bool = False,
-        n_cached_views: int = 4,
         debug: bool = False,
         policy_kwargs: dict[str, Any] | None = None,
         verbose: int = 0,
@@ -152,7 +155,7 @@ class PixelSAC(SAC):
             **{key: value for key, value in given.items() if value is not None})
         #: The effective settings: the paper's (Table 1) for the env's domain, with every explicit argument applied.
         self.settings = settings
-        policy_kwargs = {**settings.policy_kwargs(), **policy_kwargs}
+        policy_kwargs = {**settings.policy_kwargs(), "actor_projection": True, **policy_kwargs}
         if settings.actor_update_interval < 1 or settings.n_target_augmentations < 1 or settings.n_q_augmentations < 1:
             raise ValueError("actor_update_interval, n_target_augmentations and n_q_augmentations must be >= 1")
         if settings.augmentation not in AUGMENTATIONS:
@@ -182,7 +185,6 @@ class PixelSAC(SAC):
             if not issubclass(replay_buffer_class, FeatureCacheReplayBuffer):
                 raise ValueError("cache_features=True needs replay_buffer_class=FeatureCacheReplayBuffer "
                                  f"(or None), got {replay_buffer_class.__name__}.")
-            buffer_kwargs.setdefault("n_views", n_cached_views)
         buffer_kwargs.setdefault("augmentation", None)
         super().__init__(
             policy,
@@ -227,8 +229,9 @@ class PixelSAC(SAC):
                 extractor.to(memory_format=th.channels_last)
         self._check_encoder_fit()
         if self.cache_features:
-            if not getattr(self.critic.features_extractor, "freeze", False):
-                raise ValueError("cache_features=True needs a frozen encoder: pass "
+            extractor = self.critic.features_extractor
+            if not isinstance(extractor, VPCPMExtractor) or not extractor.freeze:
+                raise ValueError("cache_features=True needs a VPCPM encoder with frozen convs: pass "
                                  "policy_kwargs=vpcpm_policy_kwargs(..., freeze=True), or cache_features=False.")
             self._attach_cache()
 
@@ -267,14 +270,10 @@ class PixelSAC(SAC):
 
     def _attach_cache(self) -> None:
         assert isinstance(self.replay_buffer, FeatureCacheReplayBuffer)
-        self.replay_buffer.attach_encoder(self._cached_views, self.critic.features_extractor.features_dim)
-
-    def _cached_views(self, stacks: th.Tensor) -> th.Tensor:
-        """Features of ``n_views`` augmentations of stored stacks (for the frozen-encoder cache)."""
-        n_views = self.replay_buffer.n_views  # type: ignore[union-attr]
-        # One encoder call for all views: each repeated stack gets its own random augmentation.
-        views = self._augment(stacks.repeat_interleave(n_views, dim=0))
-        return self._encode(self.critic.features_extractor, views).view(len(stacks), n_views, -1)
+        extractor = self.critic.features_extractor
+        self.replay_buffer.attach_encoder(extractor.conv_map, n_filters=extractor.encoder.n_filters,
+                                          n_layers=extractor.encoder.n_layers, augmentation=self.augmentation,
+                                          crop_size=self.crop_size, pad=self.pad)
 
     def load_replay_buffer(self, path: Any, truncate_last_traj: bool = True) -> None:
         super().load_replay_buffer(path, truncate_last_traj=truncate_last_traj)
@@ -282,13 +281,34 @@ class PixelSAC(SAC):
             self._attach_cache()
 
     # ------------------------------------------------------------------ encoder passes
-    def _encode(self, extractor: th.nn.Module, observations: th.Tensor) -> th.Tensor:
-        """Features of uint8 observations: one /255, then the precision policy (channels_last, bf16 autocast, fp32
-        features out: :func:`~sb3_vpcpm.precision.run_encoder`, inside a ``VPCPMExtractor``)."""
+    def _conv(self, extractor: th.nn.Module, observations: th.Tensor) -> th.Tensor:
+        """Flattened conv features of uint8 observations: one /255, then the precision policy (channels_last, bf16
+        autocast, fp32 out: :func:`~sb3_vpcpm.precision.run_encoder`, inside a ``VPCPMExtractor``). Another
+        extractor has no conv/projection split: its whole output counts as its conv features."""
         obs = preprocess_obs(observations, self.observation_space, normalize_images=self.policy.normalize_images)
         if isinstance(extractor, VPCPMExtractor):
-            return extractor(obs)
+            return extractor.conv_features(obs)
         return run_encoder(extractor, obs, self._bf16)
+
+    @staticmethod
+    def _project(extractor: th.nn.Module, conv_features: th.Tensor) -> th.Tensor:
+        """An extractor's projection (Linear, LayerNorm, tanh) of its conv features."""
+        if isinstance(extractor, VPCPMExtractor):
+            return extractor.project(conv_features)
+        return conv_features
+
+    def _actor_features(self, conv_features: th.Tensor) -> th.Tensor:
+        """The actor's features of the shared convs' (detached) output: its own projection (RAD/CURL's), or the
+        critic's, detached, for an actor without one (:class:`~sb3_vpcpm.policies.DetachedFeatures`)."""
+        actor_extractor = self.actor.features_extractor
+        if isinstance(actor_extractor, ActorProjection):
+            return actor_extractor.project(conv_features)
+        with th.no_grad():
+            return self._project(self.critic.features_extractor, conv_features)
+
+    def _encode(self, extractor: th.nn.Module, observations: th.Tensor) -> th.Tensor:
+        """Features of uint8 observations: the conv layers, then the extractor's projection."""
+        return self._project(extractor, self._conv(extractor, observations))
 
     def _augment(self, observations: th.Tensor) -> th.Tensor:
         """A fresh augmentation of raw uint8 frames, one random offset per sample."""
@@ -362,6 +382,9 @@ class PixelSAC(SAC):
         if self.acting_only:
             raise ValueError(ACTING_ONLY_MESSAGE)
         setup = super()._setup_learn(*args, **kwargs)  # SB3 resets num_timesteps here (reset_num_timesteps=True)
+        if self.cache_features and isinstance(self.replay_buffer, FeatureCacheReplayBuffer):
+            # the observations this learn() stores, checked against the memory available before it starts
+            self.replay_buffer.check_memory(int(setup[0]) - self.num_timesteps)
         self._warm_up()
         self._make_pending_gradient_steps()
         return setup
@@ -435,7 +458,7 @@ class PixelSAC(SAC):
         metrics: dict[str, list[float]] = {k: [] for k in ("critic_loss", "actor_loss", "ent_coef", "ent_coef_loss")}
         for _ in range(gradient_steps):
             if self.cache_features:
-                data = self.replay_buffer.sample_features(  # type: ignore[union-attr]
+                data = self.replay_buffer.sample_conv_features(  # type: ignore[union-attr]
                     batch_size, self.n_q_augmentations, self.n_target_augmentations, env=self._vec_normalize_env
                 )
             else:
@@ -446,21 +469,22 @@ class PixelSAC(SAC):
             if values:
                 self.logger.record(f"train/{key}", float(np.mean(values)))
 
-    def _next_features(self, data: Any, view: int) -> tuple[th.Tensor, th.Tensor]:
-        """Online and target features of one augmented view of the next observations."""
-        if self.cache_features:  # frozen: online and target encoders are the same weights
-            return data.next_features[view], data.next_features[view]
+    def _next_conv_features(self, data: Any, view: int) -> tuple[th.Tensor, th.Tensor]:
+        """Conv features of one augmented view of the next observations: the online convs' (the actor reads them)
+        and the target's."""
+        if self.cache_features:  # frozen: online and target convs are the same weights
+            return data.next_conv_features[view], data.next_conv_features[view]
         next_obs = self._augment(data.next_observations)
-        online = self._encode(self.critic.features_extractor, next_obs)
+        online = self._conv(self.critic.features_extractor, next_obs)
         if getattr(self.critic.features_extractor, "freeze", False):
-            return online, online  # a frozen target encoder holds the same weights: one pass is enough
-        return online, self._encode(self.critic_target.features_extractor, next_obs)
+            return online, online  # frozen target convs hold the same weights: one pass is enough
+        return online, self._conv(self.critic_target.features_extractor, next_obs)
 
-    def _features(self, data: Any, view: int) -> th.Tensor:
-        """Critic features (with gradient unless frozen) of one augmented view of the observations."""
+    def _conv_features(self, data: Any, view: int) -> th.Tensor:
+        """Critic conv features (with gradient unless frozen) of one augmented view of the observations."""
         if self.cache_features:
-            return data.features[view]
-        return self._encode(self.critic.features_extractor, self._augment(data.observations))
+            return data.conv_features[view]
+        return self._conv(self.critic.features_extractor, self._augment(data.observations))
 
     def target_q_values(self, data: Any, ent_coef: th.Tensor) -> th.Tensor:
         """Soft TD target, averaged over ``n_target_augmentations`` views of the next observations (DrQ's K)."""
@@ -468,9 +492,10 @@ class PixelSAC(SAC):
         targets = []
         with th.no_grad():
             for view in range(self.n_target_augmentations):
-                online_next, target_next = self._next_features(data, view)
-                next_actions, next_log_prob = self._action_log_prob(online_next)
-                next_q = self._q_values(self.critic_target, target_next, next_actions).min(dim=1, keepdim=True)[0]
+                online_next, target_next = self._next_conv_features(data, view)
+                next_actions, next_log_prob = self._action_log_prob(self._actor_features(online_next))
+                target_features = self._project(self.critic_target.features_extractor, target_next)
+                next_q = self._q_values(self.critic_target, target_features, next_actions).min(dim=1, keepdim=True)[0]
                 next_q = next_q - ent_coef * next_log_prob.reshape(-1, 1)
                 targets.append(data.rewards + (1 - data.dones) * discounts * next_q)
         return th.stack(targets).mean(dim=0)
@@ -478,31 +503,36 @@ class PixelSAC(SAC):
     def critic_loss(self, data: Any, target_q: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """Q loss averaged over ``n_q_augmentations`` views of the observations (DrQ's M).
 
-        :return: the loss and the features of the first view (the actor reuses them, detached)
+        :return: the loss and the conv features of the first view (the actor update reuses them, detached)
         """
-        loss, first_features = th.zeros((), device=self.device), None
+        loss, first_conv = th.zeros((), device=self.device), None
         for view in range(self.n_q_augmentations):
-            features = self._features(data, view)
-            first_features = features if first_features is None else first_features
+            conv_features = self._conv_features(data, view)
+            first_conv = conv_features if first_conv is None else first_conv
+            features = self._project(self.critic.features_extractor, conv_features)
             current_q = self._q_values(self.critic, features, data.actions)
             loss = loss + 0.5 * sum(F.mse_loss(current_q[:, i : i + 1], target_q) for i in range(current_q.shape[1]))
-        return loss / self.n_q_augmentations, first_features
+        return loss / self.n_q_augmentations, first_conv
 
     def _train_step(self, data: Any, metrics: dict[str, list[float]]) -> None:
         self._n_updates += 1
         ent_coef = th.exp(self.log_ent_coef.detach()) if self.log_ent_coef is not None else self.ent_coef_tensor
-        critic_loss, features = self.critic_loss(data, self.target_q_values(data, ent_coef))
+        critic_loss, conv_features = self.critic_loss(data, self.target_q_values(data, ent_coef))
         self.critic.optimizer.zero_grad()
         critic_loss.backward()
         metrics["critic_loss"].append(self._checked("critic loss", critic_loss, self.critic))
         self.critic.optimizer.step()
 
         if self._n_updates % self.actor_update_interval == 0:
-            # The critic's features of this batch, detached: the actor never trains the encoder.
-            features = features.detach()
-            actions_pi, log_prob = self._action_log_prob(features)
+            # The critic pass's conv features of this batch, detached: the actor loss never trains the convs. The
+            # actor projects them with its own weights; Q sees the critic's projection after its step (RAD/CURL's
+            # critic(obs, pi, detach_encoder=True)).
+            conv_features = conv_features.detach()
+            actions_pi, log_prob = self._action_log_prob(self._actor_features(conv_features))
             log_prob = log_prob.reshape(-1, 1)
-            min_q = self._actor_q_values(features, actions_pi).min(dim=1, keepdim=True)[0]
+            with th.no_grad():
+                critic_features = self._project(self.critic.features_extractor, conv_features)
+            min_q = self._actor_q_values(critic_features, actions_pi).min(dim=1, keepdim=True)[0]
             actor_loss = (ent_coef * log_prob - min_q).mean()
             self.actor.optimizer.zero_grad()
             actor_loss.backward()

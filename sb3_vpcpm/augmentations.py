@@ -55,6 +55,15 @@ def center_crop(images: th.Tensor, size: int) -> th.Tensor:
     return images[..., top : top + size, left : left + size]
 
 
+def replicate_pad(images: th.Tensor, pad: int) -> th.Tensor:
+    """The images replicate-padded by ``pad`` pixels on each side (DrQ's padding; uint8 stays uint8)."""
+    _check_batch(images, "replicate_pad")
+    height, width = images.shape[-2:]
+    rows = (th.arange(height + 2 * pad, device=images.device) - pad).clamp_(0, height - 1)
+    cols = (th.arange(width + 2 * pad, device=images.device) - pad).clamp_(0, width - 1)
+    return images[:, :, rows[:, None], cols[None, :]]
+
+
 def random_shift(images: th.Tensor, pad: int = 4, generator: th.Generator | None = None) -> th.Tensor:
     """DrQ's random shift: replicate-pad by ``pad`` pixels, then crop back to the input size.
 

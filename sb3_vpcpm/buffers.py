@@ -22,7 +22,8 @@ from stable_baselines3.common.preprocessing import is_image_space, is_image_spac
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from stable_baselines3.common.vec_env import VecNormalize
 
-from sb3_vpcpm.augmentations import random_crop, random_shift
+from sb3_vpcpm.augmentations import random_crop, random_shift, replicate_pad
+from sb3_vpcpm.encoder import conv_map_size
 from sb3_vpcpm.torch_layers import VPCPMExtractor, register_caching_encoder
 
 try:
@@ -35,6 +36,21 @@ def _physical_memory() -> int | None:
         return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
     except (AttributeError, OSError, ValueError):
         return None
+
+
+def available_memory() -> int | None:
+    """Bytes of memory available to a new allocation now (psutil's ``available``, else Linux's MemAvailable), or None
+    where neither tells."""
+    if psutil is not None:
+        return int(psutil.virtual_memory().available)
+    try:
+        with open("/proc/meminfo") as handle:
+            for line in handle:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
 
 
 #: Valid values of ``augmentation``: RAD's random crop, DrQ's random shift, or raw frames.
@@ -427,158 +443,237 @@ class PixelReplayBuffer(ReplayBuffer):
         return images.contiguous()
 
 
-class CachedFeatureSamples(NamedTuple):
-    """Samples of :class:`FeatureCacheReplayBuffer`: encoder features instead of pixels.
+class CachedConvSamples(NamedTuple):
+    """Samples of :class:`FeatureCacheReplayBuffer`: windows of cached conv maps instead of pixels.
 
-    ``features`` is ``(n_views, batch, features_dim)`` for the observations and ``next_features`` the same for
-    the next observations; each view picks one of the cached augmentations independently per sample.
+    ``conv_features`` is ``(n_views, batch, n_flatten)`` for the observations, ``next_conv_features`` the same for
+    the next observations, in the cache's dtype: the flattened conv map of each view's random crop (RAD) or shift
+    (DrQ), an even pixel offset drawn independently per view, per side and per sample.
     """
 
-    features: th.Tensor
+    conv_features: th.Tensor
     actions: th.Tensor
-    next_features: th.Tensor
+    next_conv_features: th.Tensor
     dones: th.Tensor
     rewards: th.Tensor
     discounts: th.Tensor | None = None
 
 
+#: How the conv-map cache stores its maps: bf16 (half the memory; its rounding, about 3 significant digits) or
+#: float32 (the encoder's fp32 output exactly).
+CACHE_DTYPES = {"bfloat16": th.bfloat16, "float32": th.float32}
+
+
 class FeatureCacheReplayBuffer(PixelReplayBuffer):
-    """A :class:`PixelReplayBuffer` that also caches a frozen encoder's features of every stored stack.
+    """A :class:`PixelReplayBuffer` that also caches the frozen conv layers' map of every stored stack, uncropped.
 
-    With a frozen encoder, features depend only on the stack and its augmentation, so they are computed
-    once, when a frame is stored, for ``n_views`` augmentations of the stack ending at that frame
-    (:meth:`attach_encoder` gives the function that augments and encodes). Updates then sample features
-    (:meth:`sample_features`) and never run the conv net: the cost of an update no longer depends on the
-    image size. The obs of a transition is the stack ending at the frame before its ``next_obs`` frame,
-    which is always stored in the same episode, so both sides come from the cache.
+    The paper's encoder has valid 3x3 convolutions, stride 2 for the first and 1 after: the conv map of a crop at an
+    even pixel offset ``(2i, 2j)`` is the conv map of the whole frame cropped at ``(i, j)``. So with frozen conv
+    layers the map of each stored stack is computed once, when its frame is stored, for the whole frame (RAD's
+    100-px render: a 43x43 map; DrQ's frame replicate-padded by 4 to 92 px: 39x39), and every sample takes the
+    window of a fresh random crop from it (35x35 for 84-px crops): exactly the conv features of that crop, for RAD's
+    81 even offsets out of its 289 (DrQ: 25 of 81 shifts). What follows the convs (each network's projection:
+    Linear, LayerNorm, tanh) runs in the update, so it trains, as in RAD/CURL's ``detach_encoder``.
 
-    The frames are kept (pixel sampling still works, e.g. for an uncached comparison); the cache adds
-    ``n_views * features_dim * 4`` bytes per frame (800 B for 4 views of 50 features, against 21 KB of
-    frame at 84x84).
+    Memory per stored observation: ``n_filters x map x map`` in ``cache_dtype`` (32 x 43 x 43 bf16 = 118 KB for RAD,
+    97 KB for DrQ), beside the 30 KB of its 100-px frame. It is allocated for the whole ``buffer_size`` but the
+    pages are only taken as observations are stored: RAD checks the observations a run will store against the
+    memory available before it starts (:meth:`check_memory`). Checkpoints do not save the maps: they are a
+    function of the frames and the frozen weights, and are computed again when a buffer is loaded.
 
     Two ways to use it:
 
-    - ``RAD`` / ``DrQ`` with ``cache_features=True`` attach their frozen encoder and augmentation, and sample
-      with :meth:`sample_features` (K/M views);
+    - ``RAD`` / ``DrQ`` with ``cache_features=True`` attach their frozen conv layers and augmentation, and sample
+      with :meth:`sample_conv_features` (K/M views);
     - SB3's own ``SAC`` with ``replay_buffer_kwargs=dict(encoder=ARTIFACT, augmentation="crop", image_size=84)``:
-      the buffer loads the frozen encoder itself, caches ``n_views`` augmentations (its ``augmentation``) of
-      every stack, and :meth:`sample` returns one cached view per transition in place of the pixels, which a
-      frozen :class:`~sb3_vpcpm.torch_layers.VPCPMExtractor` of the same artifact takes as they are (acting
-      still works from pixels). The features are returned times 255: SB3's image preprocessing divides by 255.
+      the buffer loads the frozen encoder itself and :meth:`sample` returns, in place of the pixels, the flattened
+      conv window of a random crop of each observation, which a frozen :class:`~sb3_vpcpm.torch_layers.VPCPMExtractor`
+      of the same artifact projects with its own Linear and LayerNorm (acting still works from pixels). They are
+      returned times 255: SB3's image preprocessing divides by 255.
 
-    :param n_views: augmentations cached per stack
     :param encoder: with SB3's ``SAC``: the frozen encoder's artifact (folder or ``hub:`` spec, the one given to
         ``vpcpm_policy_kwargs(..., freeze=True)``)
     :param precision: precision of that encoder's passes (see :class:`~sb3_vpcpm.torch_layers.VPCPMExtractor`)
+    :param cache_dtype: ``"bfloat16"`` (default) or ``"float32"`` (twice the memory; the fp32 maps exactly)
     :param kwargs: the arguments of :class:`PixelReplayBuffer`
     """
 
-    def __init__(self, *args: Any, n_views: int = 4, encoder: Any = None, precision: str = "auto",
+    def __init__(self, *args: Any, encoder: Any = None, precision: str = "auto", cache_dtype: str = "bfloat16",
                  **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
-        if n_views < 1:
-            raise ValueError(f"n_views must be >= 1, got {n_views}")
-        self.n_views = n_views
-        self.features: np.ndarray | None = None  # allocated by attach_encoder, once features_dim is known
-        self._encode_fn: Callable[[th.Tensor], th.Tensor] | None = None
+        if cache_dtype not in CACHE_DTYPES:
+            raise ValueError(f"cache_dtype must be one of {list(CACHE_DTYPES)}, got {cache_dtype!r}.")
+        self.cache_dtype = cache_dtype
+        self.conv_maps: th.Tensor | None = None  # allocated by attach_encoder, once the map's shape is known
+        self._conv_fn: Callable[[th.Tensor], th.Tensor] | None = None
+        self._source: tuple[str, int] = ("none", 0)  # how stored stacks become the cached images: crop / shift(pad)
+        self.map_size = self.window_size = self.max_offset = 0
         self.extractor: VPCPMExtractor | None = None
         if encoder is not None:
             self.extractor = VPCPMExtractor(self.observation_space, encoder=encoder, freeze=True,
                                             precision=precision).to(self.device)
             register_caching_encoder(self.extractor)
-            self.attach_encoder(self._encoded_views, self.extractor.features_dim)
+            augmentation = "none" if self.augmentation is None else self.augmentation
+            self.attach_encoder(self.extractor.conv_map, n_filters=self.extractor.encoder.n_filters,
+                                n_layers=self.extractor.encoder.n_layers, augmentation=augmentation,
+                                crop_size=self.extractor.image_size, pad=self.pad)
 
-    def _encoded_views(self, stacks: th.Tensor) -> th.Tensor:
-        """Features of ``n_views`` augmentations (this buffer's) of uint8 stacks, by its own frozen encoder."""
-        views = self._augment(stacks.repeat_interleave(self.n_views, dim=0))
-        features = self.extractor(views.float().div_(255))  # type: ignore[misc]
-        return features.view(len(stacks), self.n_views, -1)
+    # ------------------------------------------------------------------ the cache
+    @property
+    def bytes_per_observation(self) -> int:
+        """Bytes of the conv-map cache per stored observation (0 before :meth:`attach_encoder`)."""
+        if self.conv_maps is None:
+            return 0
+        return int(np.prod(self.conv_maps.shape[2:])) * self.conv_maps.element_size()
 
-    def attach_encoder(self, encode_fn: Callable[[th.Tensor], th.Tensor], features_dim: int) -> None:
-        """Set the function mapping uint8 stacks ``(N, C, H, W)`` to features ``(N, n_views, features_dim)``.
+    def check_memory(self, n_observations: int) -> None:
+        """Refuse, in one line naming a ``buffer_size`` that fits, when storing ``n_observations`` more observations
+        (their frames and conv maps) needs more memory than is available now."""
+        available = available_memory()
+        if available is None or self.conv_maps is None:
+            return
+        stored = int(np.minimum(self.writes, self.buffer_size).sum())
+        new = int(min(n_observations, self.buffer_size * self.n_envs - stored))
+        per = self.bytes_per_observation + int(np.prod(self.frame_shape))
+        if new > 0 and new * per > available:
+            fits = max(int(0.9 * available) // per + stored, self.frame_stack + 1)
+            raise MemoryError(
+                f"The conv-map cache stores {self.bytes_per_observation / 1e3:.0f} KB per observation and its frame "
+                f"{int(np.prod(self.frame_shape)) / 1e3:.0f} KB: {new} more observations need {new * per / 1e9:.1f} GB, "
+                f"more than the {available / 1e9:.1f} GB available; use buffer_size={fits} (or fewer), or "
+                "cache_features=False.")
 
-        Cached features of a loaded buffer are kept when ``features_dim`` matches.
+    def attach_encoder(self, conv_fn: Callable[[th.Tensor], th.Tensor], *, n_filters: int, n_layers: int,
+                       augmentation: str | None, crop_size: int = DEFAULT_CROP_SIZE, pad: int = 4) -> None:
+        """Set the frozen conv layers that fill the cache, and the augmentation its samples draw.
+
+        :param conv_fn: maps uint8 images ``(N, C, S, S)`` to their conv maps ``(N, n_filters, m, m)``
+        :param n_filters: filters of the last conv layer
+        :param n_layers: conv layers (3x3, stride 2 then 1)
+        :param augmentation: ``"crop"`` (RAD: windows of ``crop_size``-px crops of the stored frames), ``"shift"``
+            (DrQ: windows of the frames replicate-padded by ``pad``, back to their size) or ``"none"``/None
+        :param crop_size: crop size of ``"crop"``
+        :param pad: padding of ``"shift"``
+
+        A buffer that already holds transitions (loaded from a checkpoint) has its maps computed here.
         """
-        shape = (self.buffer_size, self.n_envs, self.n_views, features_dim)
-        if self.features is None or self.features.shape != shape:
-            if self.features is not None and self.writes.any():
-                raise ValueError(f"This buffer caches {self.features.shape[-1]} features per view, the encoder "
-                                 f"gives {features_dim}: it was filled by another encoder.")
-            self.features = np.zeros(shape, dtype=np.float32)
-        self._encode_fn = encode_fn
+        size = self.frame_shape[1]
+        if augmentation == "crop":
+            self._source, source, out = ("crop", 0), size, crop_size
+        elif augmentation == "shift":
+            self._source, source, out = ("shift", pad), size + 2 * pad, size
+        elif augmentation in ("none", None):
+            self._source, source, out = ("none", 0), size, size
+        else:
+            raise ValueError(f"Unknown augmentation {augmentation!r}; valid: crop, shift, none.")
+        self.map_size, self.window_size = conv_map_size(source, n_layers), conv_map_size(out, n_layers)
+        if self.window_size < 1 or out > source:
+            raise ValueError(f"Cannot cache conv maps of {out}-px views of {source}-px frames with {n_layers} layers.")
+        # even pixel offsets 0, 2, ..., up to the largest crop offset: 2 * max_offset <= source - out
+        self.max_offset = min((source - out) // 2, self.map_size - self.window_size)
+        shape = (self.buffer_size, self.n_envs, n_filters, self.map_size, self.map_size)
+        dtype = CACHE_DTYPES[self.cache_dtype]
+        if self.conv_maps is None or tuple(self.conv_maps.shape) != shape or self.conv_maps.dtype != dtype:
+            try:  # pages are taken as observations are stored
+                self.conv_maps = th.empty(shape, dtype=dtype)
+            except RuntimeError as exc:
+                per = int(np.prod(shape[2:])) * th.empty((), dtype=dtype).element_size()
+                raise MemoryError(
+                    f"The conv-map cache of buffer_size={self.buffer_size * self.n_envs} ({per / 1e3:.0f} KB per "
+                    f"observation, {self.buffer_size * self.n_envs * per / 1e9:.1f} GB) cannot be allocated on this "
+                    "machine: lower buffer_size, or use cache_features=False.") from exc
+        self._conv_fn = conv_fn
+        self._fill(*self._written())
 
-    def state_arrays(self) -> dict[str, np.ndarray]:
-        arrays = super().state_arrays()
-        if self.features is not None:
-            arrays["features"] = np.ascontiguousarray(self.features[:len(arrays["frames"])])
-        return arrays
+    def _written(self) -> tuple[np.ndarray, np.ndarray]:
+        """Slots and envs of every stored frame."""
+        filled = np.minimum(self.writes, self.buffer_size)
+        envs = np.concatenate([np.full(int(n), e, dtype=np.int64) for e, n in enumerate(filled)])
+        slots = np.concatenate([np.arange(int(n), dtype=np.int64) for n in filled])
+        return slots, envs
 
+    def _source_images(self, stacks: th.Tensor) -> th.Tensor:
+        kind, pad = self._source
+        return replicate_pad(stacks, pad) if kind == "shift" and pad > 0 else stacks
+
+    def _fill(self, slots: np.ndarray, envs: np.ndarray, chunk: int = 256) -> None:
+        """Compute and store the conv maps of the stacks ending at these stored frames."""
+        assert self._conv_fn is not None and self.conv_maps is not None
+        for start in range(0, len(slots), chunk):
+            part_slots, part_envs = slots[start:start + chunk], envs[start:start + chunk]
+            # The stack ending at each frame is the "next_obs" side of _stacks (clamped at episode starts).
+            stacks = self._stacks(part_slots, part_envs)[1].to(self.device)
+            with th.no_grad():
+                maps = self._conv_fn(self._source_images(stacks))
+            self.conv_maps[th.from_numpy(part_slots), th.from_numpy(part_envs)] = maps.to("cpu", self.conv_maps.dtype)
+
+    def conv_windows(self, slots: np.ndarray, envs: np.ndarray, n_views: int) -> th.Tensor:
+        """``(n_views, len(slots), n_flatten)``: the flattened conv window of a random augmentation of each stored
+        stack, an even pixel offset drawn per view and per sample (exactly the conv features of that crop)."""
+        assert self.conv_maps is not None
+        count, w = len(slots), self.window_size
+        high = self.max_offset + 1
+        top = th.from_numpy(np.random.randint(0, high, size=(n_views, count)))  # noqa: NPY002
+        left = th.from_numpy(np.random.randint(0, high, size=(n_views, count)))  # noqa: NPY002
+        windows = self.conv_maps.unfold(3, w, 1).unfold(4, w, 1)  # (N, E, C, m-w+1, m-w+1, w, w): a view
+        slot_index = th.from_numpy(slots).expand(n_views, count)
+        env_index = th.from_numpy(envs).expand(n_views, count)
+        # advanced indices around the channel slice: (n_views, count) first, then (C, w, w)
+        picked = windows[slot_index, env_index, :, top, left]
+        return picked.reshape(n_views, count, -1).to(self.device)
+
+    # ------------------------------------------------------------------ saving
     def load_state_arrays(self, arrays: dict[str, np.ndarray]) -> None:
         arrays = dict(arrays)
-        features = arrays.pop("features", None)
+        arrays.pop("features", None)  # the feature cache of sb3_vpcpm < 0.3: the maps are computed again instead
         super().load_state_arrays(arrays)
-        if features is not None:
-            self.features = np.zeros((self.buffer_size, *features.shape[1:]), dtype=np.float32)
-            self.features[:len(features)] = features
+        if self._conv_fn is not None:
+            self._fill(*self._written())
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
-        state["_encode_fn"] = None  # a closure over the model: re-attached after loading
+        state["_conv_fn"] = None  # a closure over the model: re-attached after loading
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update(state)
         if self.extractor is not None:
-            self._encode_fn = self._encoded_views
+            self._conv_fn = self.extractor.conv_map
             register_caching_encoder(self.extractor)
 
-    def sample(self, batch_size: int, env: VecNormalize | None = None) -> ReplayBufferSamples:
-        """Pixels (see :class:`PixelReplayBuffer`); with ``encoder``, one cached view of each side instead,
-        times 255 (see the class docstring)."""
-        if self.extractor is None:
-            return super().sample(batch_size, env=env)
-        samples = self.sample_features(batch_size, 1, 1, env=env)
-        return ReplayBufferSamples(observations=samples.features[0] * 255, actions=samples.actions,
-                                   next_observations=samples.next_features[0] * 255, dones=samples.dones,
-                                   rewards=samples.rewards)
-
+    # ------------------------------------------------------------------ writing and sampling
     def add(self, obs, next_obs, action, reward, done, infos) -> None:  # type: ignore[override]
-        if self._encode_fn is None:
+        if self._conv_fn is None:
             raise RuntimeError("FeatureCacheReplayBuffer.add() before attach_encoder(): the algorithm attaches "
-                               "its frozen encoder in _setup_model and after load_replay_buffer.")
+                               "its frozen conv layers in _setup_model and after load_replay_buffer.")
         before = self.writes.copy()
         super().add(obs, next_obs, action, reward, done, infos)
-        envs = np.concatenate([np.full(int(n), e) for e, n in enumerate(self.writes - before)])
-        absolute = np.concatenate([np.arange(b, a) for b, a in zip(before, self.writes)])
-        slots = absolute % self.buffer_size
-        # The stack ending at each new frame is the "next_obs" side of _stacks (clamped at episode starts).
-        stacks = self._stacks(slots, envs)[1].to(self.device)
-        with th.no_grad():
-            features = self._encode_fn(stacks)
-        self.features[slots, envs] = features.float().cpu().numpy()
+        envs = np.concatenate([np.full(int(n), e, dtype=np.int64) for e, n in enumerate(self.writes - before)])
+        absolute = np.concatenate([np.arange(b, a, dtype=np.int64) for b, a in zip(before, self.writes)])
+        self._fill(absolute % self.buffer_size, envs)
 
-    def sample_features(self, batch_size: int, n_obs_views: int = 1, n_next_views: int = 1,
-                        env: VecNormalize | None = None) -> CachedFeatureSamples:
-        """Sample transitions as cached features: ``n_obs_views`` (DrQ's M) and ``n_next_views`` (K) different
-        cached augmentations of each sample's observation and next observation."""
-        if max(n_obs_views, n_next_views) > self.n_views:
-            raise ValueError(f"{max(n_obs_views, n_next_views)} views per sample asked for, but the cache holds "
-                             f"{self.n_views}; raise n_views (n_cached_views) to at least that.")
+    def sample(self, batch_size: int, env: VecNormalize | None = None) -> ReplayBufferSamples:
+        """Pixels (see :class:`PixelReplayBuffer`); with ``encoder``, one cached conv window of each side instead,
+        flattened and times 255 (see the class docstring)."""
+        if self.extractor is None:
+            return super().sample(batch_size, env=env)
+        samples = self.sample_conv_features(batch_size, 1, 1, env=env)
+        return ReplayBufferSamples(observations=samples.conv_features[0].float() * 255, actions=samples.actions,
+                                   next_observations=samples.next_conv_features[0].float() * 255,
+                                   dones=samples.dones, rewards=samples.rewards)
+
+    def sample_conv_features(self, batch_size: int, n_obs_views: int = 1, n_next_views: int = 1,
+                             env: VecNormalize | None = None) -> CachedConvSamples:
+        """Sample transitions as conv windows: ``n_obs_views`` (DrQ's M) and ``n_next_views`` (K) random
+        augmentations of each sample's observation and next observation, each drawn independently."""
         slots, envs = self._draw(batch_size)
-        obs_slots = (slots - 1) % self.buffer_size
-
-        def pick(slot_index: np.ndarray, n: int) -> th.Tensor:
-            # n different cached views per sample (drawn without replacement, as n fresh augmentations would
-            # almost surely differ): the rank of n uniform draws is a random n-permutation of the views.
-            views = np.random.random((batch_size, self.n_views)).argsort(axis=1)[:, :n].T  # noqa: NPY002
-            return self.to_torch(self.features[slot_index[None, :], envs[None, :], views])
-
+        obs_slots = (slots - 1) % self.buffer_size  # the obs stack ends at the frame before next_obs's, same episode
         dones = self.dones[slots, envs] * (1 - self.timeouts[slots, envs])
         rewards = self._normalize_reward(self.rewards[slots, envs].reshape(-1, 1), env)
-        return CachedFeatureSamples(
-            features=pick(obs_slots, n_obs_views),
+        return CachedConvSamples(
+            conv_features=self.conv_windows(obs_slots, envs, n_obs_views),
             actions=self.to_torch(self.actions[slots, envs]),
-            next_features=pick(slots, n_next_views),
+            next_conv_features=self.conv_windows(slots, envs, n_next_views),
             dones=self.to_torch(dones.reshape(-1, 1)),
             rewards=self.to_torch(rewards),
         )

@@ -48,6 +48,16 @@ def _as_shape(observation_space_or_shape: Any) -> tuple[int, int, int]:
     return channels, height, width
 
 
+def conv_map_size(image_size: int, n_layers: int) -> int:
+    """Side of the conv map that :class:`PixelEncoder`'s ``n_layers`` convolutions give an ``image_size``-px image.
+
+    The convolutions are valid (no padding), 3x3, stride 2 then 1: a crop of the image at an even pixel offset
+    ``(2i, 2j)`` has the conv map of the whole image cropped at ``(i, j)``, which is what makes a cache of whole-frame
+    maps exact for crops (:class:`sb3_vpcpm.buffers.FeatureCacheReplayBuffer`).
+    """
+    return (int(image_size) - 3) // 2 + 1 - 2 * (int(n_layers) - 1)
+
+
 class PixelEncoder(nn.Module):
     """The paper's pixel encoder: ``n_layers`` 3x3 convolutions with ``n_filters`` filters (stride 2 for the
     first, 1 after, ReLU after each), flatten, Linear to ``features_dim``, LayerNorm, tanh.
@@ -105,6 +115,11 @@ class PixelEncoder(nn.Module):
             nn.Linear(self.n_flatten, features_dim), nn.LayerNorm(features_dim), nn.Tanh()
         )
         self.apply(weight_init)
+
+    def conv_map_size(self, image_size: int) -> int:
+        """Side of the conv map of ``image_size``-px images (43 for 100 px, 35 for 84 px with the paper's 4 layers):
+        valid 3x3 convolutions, stride 2 for the first and 1 after."""
+        return conv_map_size(image_size, self.n_layers)
 
     def forward_conv(self, observations: th.Tensor) -> th.Tensor:
         """Flattened conv features ``(B, n_flatten)`` of images in [0, 1]."""

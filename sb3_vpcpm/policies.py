@@ -1,10 +1,12 @@
-"""RAD/CURL-style SAC policy: one conv encoder shared by actor and critic, trained by the critic loss only.
+"""RAD/CURL-style SAC policy: conv layers shared by actor and critic, trained by the critic loss only; each network
+projects their output with its own Linear, LayerNorm and tanh.
 
 Importing this module registers the policy by name: ``SAC("RADSACPolicy", env, ...)``.
 """
 
 from __future__ import annotations
 
+import copy
 from typing import Any
 
 import torch as th
@@ -42,6 +44,39 @@ class DetachedFeatures(nn.Module):
     def forward(self, observations: th.Tensor) -> th.Tensor:
         with th.no_grad():
             return self.extractor(observations)
+
+
+class ActorProjection(nn.Module):
+    """The actor's features in RAD/CURL: the critic's conv layers, detached (the actor loss never reaches them), then
+    a projection of the actor's own (Linear, LayerNorm, tanh), trained by the actor loss.
+
+    RAD/CURL and the authors' code give the actor an encoder whose conv weights are tied to the critic's
+    (``copy_conv_weights_from``) and call it with ``detach=True``, which detaches after the convs. Here the conv
+    layers stay the critic's alone (kept outside ``nn.Module``'s registry, as in :class:`DetachedFeatures`); the
+    projection starts as a copy of the critic's (the pretrained encoder's).
+
+    :param extractor: the critic's :class:`~sb3_vpcpm.torch_layers.VPCPMExtractor`
+    """
+
+    def __init__(self, extractor: VPCPMExtractor) -> None:
+        super().__init__()
+        self.__dict__["extractor"] = extractor
+        self.head = copy.deepcopy(extractor.encoder.head)
+        for param in self.head.parameters():
+            param.requires_grad_(True)
+
+    @property
+    def features_dim(self) -> int:
+        return self.extractor.features_dim
+
+    def project(self, conv_features: th.Tensor) -> th.Tensor:
+        """The actor's features of (detached) flattened conv features."""
+        return self.extractor.project(conv_features, self.head)
+
+    def forward(self, observations: th.Tensor) -> th.Tensor:
+        with th.no_grad():
+            conv_features = self.extractor.conv_features(observations)
+        return self.project(conv_features)
 
 
 class RADCritic(ContinuousCritic):
@@ -121,20 +156,26 @@ class RADActor(Actor):
 
 
 class RADSACPolicy(SACPolicy):
-    """SAC policy with RAD's encoder sharing (Laskin et al. 2020; CURL's code).
+    """SAC policy with RAD's encoder sharing (Laskin et al. 2020; CURL's and the VPCPM authors' code).
 
-    One conv encoder, owned by the critic, is shared with the actor. The critic loss trains it (it is in
-    the critic optimizer); the actor sees detached features through :class:`DetachedFeatures` (its
-    optimizer and ``state_dict`` exclude the encoder), and the actor loss's Q evaluation detaches it too
-    (:class:`RADCritic`). ``critic_target`` has its own copy. This is the reverse of SB3's
-    ``share_features_extractor=True``, where the actor loss trains the shared extractor.
+    The conv layers, owned by the critic's encoder, are shared with the actor. The critic loss trains them (they
+    are in the critic optimizer) unless they are frozen; the actor reads them detached and projects their output
+    with its own Linear, LayerNorm and tanh (:class:`ActorProjection`), which the actor loss trains. The critic's
+    projection trains under the critic loss, frozen convs or not (RAD/CURL's ``detach_encoder``); the actor loss's
+    Q evaluation detaches the critic's encoder (:class:`RADCritic`). ``critic_target`` has its own copy. This is
+    the reverse of SB3's ``share_features_extractor=True``, where the actor loss trains the shared extractor.
+
+    With ``actor_projection=False`` (agents of sb3_vpcpm < 0.3), or an encoder frozen whole (``freeze="all"``), or
+    an extractor other than :class:`~sb3_vpcpm.torch_layers.VPCPMExtractor`, the actor reads the critic's whole
+    encoder output instead, detached (:class:`DetachedFeatures`).
 
     Targets: :meth:`soft_update_targets` applies ``tau`` to the Q heads and ``encoder_tau`` to the
-    encoder (RAD: 0.01 and 0.05). SB3's stock ``SAC.train`` does not call it: its own polyak update
-    applies ``tau`` to every critic parameter, encoder included; algorithms of this package call
-    :meth:`soft_update_targets` instead.
+    encoder's trained weights (RAD: 0.01 and 0.05; the projection alone when the convs are frozen). SB3's stock
+    ``SAC.train`` does not call it: its own polyak update applies ``tau`` to every critic parameter, encoder
+    included; algorithms of this package call :meth:`soft_update_targets` instead.
 
     :param encoder_tau: soft update coefficient of the target encoder (default RAD's, 0.05)
+    :param actor_projection: give the actor its own projection of the shared convs (RAD/CURL's; default)
     :param log_std_bounds: see :class:`RADActor`; default the paper's ``(-10, 2)``, None for SB3's clamp
     :param net_arch: hidden layers of actor and critic; default ``[1024, 1024]`` (the paper's)
     :param features_extractor_class: default :class:`~sb3_vpcpm.torch_layers.VPCPMExtractor`
@@ -160,6 +201,7 @@ class RADSACPolicy(SACPolicy):
         share_features_extractor: bool = False,
         encoder_tau: float = ENCODER_TAU["rad"],
         log_std_bounds: tuple[float, float] | None = LOG_STD_BOUNDS,
+        actor_projection: bool = True,
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
         **kwargs: Any,
@@ -172,8 +214,9 @@ class RADSACPolicy(SACPolicy):
             )
         if not 0.0 <= encoder_tau <= 1.0:
             raise ValueError(f"encoder_tau must be in [0, 1], got {encoder_tau}")
-        # make_actor runs inside SACPolicy.__init__ and needs it.
+        # make_actor and _build run inside SACPolicy.__init__ and need them.
         self.log_std_bounds = None if log_std_bounds is None else tuple(log_std_bounds)
+        self.actor_projection = bool(actor_projection)
         super().__init__(
             observation_space,
             action_space,
@@ -190,7 +233,7 @@ class RADSACPolicy(SACPolicy):
 
     def _build(self, lr_schedule: Schedule) -> None:
         self.critic = self.make_critic()
-        self.actor = self.make_actor(features_extractor=DetachedFeatures(self.critic.features_extractor))
+        self.actor = self.make_actor(features_extractor=self._actor_features(self.critic.features_extractor))
         # RAD's and DrQ's init (``weight_init``): orthogonal weights, zero biases in every Linear of the heads.
         # The encoder keeps its own (PixelEncoder's, the same for Linear layers, or the artifact's weights).
         for head in (*self.critic.q_networks, self.actor.latent_pi, self.actor.mu, self.actor.log_std):
@@ -209,6 +252,16 @@ class RADSACPolicy(SACPolicy):
             **self.optimizer_kwargs,
         )
         self.critic_target.set_training_mode(False)
+
+    def _actor_features(self, extractor: BaseFeaturesExtractor) -> nn.Module:
+        if self.actor_projection and isinstance(extractor, VPCPMExtractor) and extractor.freeze != "all":
+            return ActorProjection(extractor)
+        return DetachedFeatures(extractor)
+
+    @property
+    def has_actor_projection(self) -> bool:
+        """Whether the actor projects the shared convs with its own weights (:class:`ActorProjection`)."""
+        return isinstance(self.actor.features_extractor, ActorProjection)
 
     def make_actor(self, features_extractor: BaseFeaturesExtractor | None = None) -> RADActor:
         actor_kwargs = self._update_features_extractor(self.actor_kwargs, features_extractor)
@@ -232,8 +285,8 @@ class RADSACPolicy(SACPolicy):
     def soft_update_targets(self, tau: float) -> None:
         """Polyak-average the target critic: Q heads with ``tau``, the encoder with ``encoder_tau``.
 
-        A frozen encoder has no parameters (see :class:`~sb3_vpcpm.torch_layers.VPCPMExtractor`), so its
-        target stays bit-identical.
+        Frozen weights are buffers, not parameters (see :class:`~sb3_vpcpm.torch_layers.VPCPMExtractor`), so the
+        target's frozen convs stay bit-identical; a frozen encoder's projection still trains and is averaged.
 
         :param tau: soft update coefficient of the Q heads (RAD: 0.01)
         """
@@ -244,7 +297,8 @@ class RADSACPolicy(SACPolicy):
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
-        data.update(encoder_tau=self.encoder_tau, log_std_bounds=self.log_std_bounds)
+        data.update(encoder_tau=self.encoder_tau, log_std_bounds=self.log_std_bounds,
+                    actor_projection=self.actor_projection)
         return data
 
 

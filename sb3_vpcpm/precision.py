@@ -9,16 +9,31 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import os
 from collections.abc import Callable
 
 import torch as th
 
 PRECISIONS = ("auto", "fp32", "bf16")
+#: Environment variable that overrides what :func:`cpu_has_native_bf16` finds: ``0`` treats this CPU as one without
+#: native bf16 (``"auto"`` then resolves to fp32 on it, as on an AVX2-only CPU), ``1`` as one with it. Test suites
+#: set it to ``0`` so that a machine with bf16 runs the fp32 paths other users' machines run.
+NATIVE_BF16_ENV = "SB3_VPCPM_NATIVE_BF16"
+
+
+def cpu_has_native_bf16() -> bool:
+    """Whether this CPU executes bf16 matmuls/convolutions natively (AVX512-BF16 or AMX), unless
+    ``$SB3_VPCPM_NATIVE_BF16`` says otherwise (see :data:`NATIVE_BF16_ENV`)."""
+    override = os.environ.get(NATIVE_BF16_ENV, "").strip()
+    if override in ("0", "1"):
+        return override == "1"
+    if override:
+        raise ValueError(f"{NATIVE_BF16_ENV}={override!r}: set it to 0 (no native bf16) or 1, or unset it.")
+    return _cpuinfo_has_bf16()
 
 
 @functools.cache
-def cpu_has_native_bf16() -> bool:
-    """Whether this CPU executes bf16 matmuls/convolutions natively (AVX512-BF16 or AMX)."""
+def _cpuinfo_has_bf16() -> bool:
     try:
         with open("/proc/cpuinfo") as handle:
             flags = handle.read()

@@ -26,7 +26,7 @@ from sb3_vpcpm.artifacts import CONFIG_NAME, HUB_PREFIX, WEIGHTS_NAME, check_enc
 from sb3_vpcpm.augmentations import center_crop
 from sb3_vpcpm.encoder import PixelEncoder
 from sb3_vpcpm.hub import local_encoder_path, pin_spec, resolve_encoder_path
-from sb3_vpcpm.precision import PRECISIONS, resolve_precision, run_encoder
+from sb3_vpcpm.precision import PRECISIONS, autocast_context, resolve_precision, run_encoder
 
 #: Output size of the paper's encoder.
 DEFAULT_FEATURES_DIM = 50
@@ -135,6 +135,24 @@ def _parameters_to_buffers(module: nn.Module) -> None:
             submodule.register_buffer(name, param.detach().requires_grad_(False), persistent=True)
 
 
+#: Values of ``freeze``: False (everything trains), True or ``"convs"`` (the conv layers are fixed, the projection
+#: (Linear, LayerNorm, tanh) trains: RAD/CURL's ``detach_encoder``), ``"all"`` (the whole encoder is fixed: a
+#: linear-probe-style experiment, and what ``freeze=True`` meant before sb3_vpcpm 0.3).
+FREEZE_MODES = (False, True, "convs", "all")
+
+
+def freeze_mode(freeze: bool | str) -> bool | str:
+    """``False``, ``"convs"`` or ``"all"`` for a ``freeze`` of :data:`FREEZE_MODES` (True is ``"convs"``)."""
+    if freeze is False or freeze is None:
+        return False
+    if freeze is True or freeze == "convs":
+        return "convs"
+    if freeze == "all":
+        return "all"
+    raise ValueError(f"freeze must be one of {list(FREEZE_MODES)}, got {freeze!r}: True (or 'convs') fixes the conv "
+                     "layers and trains the projection, 'all' fixes the whole encoder, False trains it.")
+
+
 class VPCPMExtractor(BaseFeaturesExtractor):
     """SB3 features extractor around a :class:`~sb3_vpcpm.encoder.PixelEncoder`, pretrained or random.
 
@@ -147,14 +165,22 @@ class VPCPMExtractor(BaseFeaturesExtractor):
     machine, unchanged; without it, the extractor refuses to run until a state dict is loaded (``SAC.load``
     loads the saved one right away).
 
+    ``forward(x)`` is ``project(conv_features(x))``: the conv layers, then the projection (Linear, LayerNorm, tanh).
+    The split is RAD/CURL's: their ``encoder(obs, detach=True)`` detaches after the convs, and a frozen encoder
+    (``detach_encoder``) keeps training its projection. SB3's ``SAC("CnnPolicy")`` gives actor and critic separate
+    extractors (``share_features_extractor=False``), so with ``freeze=True`` each trains its own projection on the
+    same fixed convs.
+
     :param observation_space: image observation space ``(C, H, W)``, uint8 (SB3 scales it to [0, 1])
     :param features_dim: output size (default: the artifact's, else 50, the paper's)
     :param encoder: an :class:`EncoderReference` (what :func:`vpcpm_policy_kwargs` passes), an artifact folder
         or hub spec, or None for a randomly initialised encoder
-    :param freeze: keep the encoder weights fixed: no gradients, ``th.no_grad()`` forward, always eval
-        mode. Frozen weights become buffers (``requires_grad=False``; still in the ``state_dict`` under the
-        same names), so no optimizer and no polyak update sees them: SB3's target update
-        ``(1 - tau) * x + tau * x`` would otherwise move a frozen target encoder by rounding.
+    :param freeze: False (the whole encoder trains), True or ``"convs"`` (the conv layers are fixed: no gradients,
+        ``th.no_grad()`` forward; the projection trains, as in RAD/CURL's frozen mode), or ``"all"`` (the projection
+        is fixed too, for linear-probe-style experiments; ``freeze=True`` of sb3_vpcpm < 0.3). Fixed weights become
+        buffers (``requires_grad=False``; still in the ``state_dict`` under the same names), so no optimizer and no
+        polyak update sees them: SB3's target update ``(1 - tau) * x + tau * x`` would otherwise move a frozen
+        target encoder by rounding.
     :param image_size: size the encoder sees (default: the artifact's, or the observation size)
     :param n_filters: conv filters (default: the artifact's, else 32)
     :param n_layers: conv layers (default: the artifact's, else 4)
@@ -167,7 +193,7 @@ class VPCPMExtractor(BaseFeaturesExtractor):
         observation_space: spaces.Box,
         features_dim: int | None = None,
         encoder: EncoderReference | str | os.PathLike[str] | None = None,
-        freeze: bool = False,
+        freeze: bool | str = False,
         image_size: int | None = None,
         n_filters: int | None = None,
         n_layers: int | None = None,
@@ -179,6 +205,7 @@ class VPCPMExtractor(BaseFeaturesExtractor):
                 f"VPCPMExtractor needs (C, H, W) image observations, got shape {obs_shape}; "
                 "use a pixel env such as sb3_vpcpm.make_dmc_env."
             )
+        freeze = freeze_mode(freeze)
         weights, config, awaiting_weights = None, None, False
         if isinstance(encoder, EncoderReference) and encoder.from_saved_model:
             weights, config = _restored_weights(encoder)
@@ -215,6 +242,7 @@ class VPCPMExtractor(BaseFeaturesExtractor):
         #: The artifact's config when its weights were read here (None for a random encoder, or a restored one
         #: whose artifact this machine lacks).
         self.artifact_config = config
+        #: False, ``"convs"`` or ``"all"`` (see :data:`FREEZE_MODES`): truthy when the conv layers are fixed.
         self.freeze = freeze
         self._weights_key: tuple[tuple[tuple[int, int], ...], str] | None = None
         self.encoder = PixelEncoder(**architecture)
@@ -230,7 +258,7 @@ class VPCPMExtractor(BaseFeaturesExtractor):
         self._bf16: dict[th.device, bool] = {}  # precision resolved per device, once
         self.encoder.to(memory_format=th.channels_last)  # oneDNN's and cuDNN's fast layout for these convolutions
         if freeze:
-            _parameters_to_buffers(self.encoder)
+            _parameters_to_buffers(self.encoder if freeze == "all" else self.encoder.convs)
             self.encoder.eval()
 
     def train(self, mode: bool = True) -> VPCPMExtractor:
@@ -252,28 +280,46 @@ class VPCPMExtractor(BaseFeaturesExtractor):
             self._awaiting_weights = False
 
     def weights_key(self) -> str:
-        """A digest of the encoder's weights: extractors with equal frozen weights (the actor's, the critic's and
+        """A digest of the conv layers' weights: extractors with equal frozen convs (the actor's, the critic's and
         the target critic's copies of one artifact) share encoded batches through :data:`_MEMO`. Computed again
         whenever a weight tensor was replaced or changed in place (its storage or version counter moved)."""
-        stamp = tuple((t.data_ptr(), t._version) for t in self.encoder.state_dict(keep_vars=True).values())
+        convs = self.encoder.convs
+        stamp = tuple((t.data_ptr(), t._version) for t in convs.state_dict(keep_vars=True).values())
         if self._weights_key is None or self._weights_key[0] != stamp:
             digest = hashlib.sha1()
-            for name, tensor in sorted(self.encoder.state_dict().items()):
+            for name, tensor in sorted(convs.state_dict().items()):
                 digest.update(name.encode())
                 digest.update(tensor.detach().to("cpu").contiguous().numpy().tobytes())
             self._weights_key = (stamp, digest.hexdigest())
         return self._weights_key[1]
 
-    def encode(self, observations: th.Tensor) -> th.Tensor:
-        """The encoder under the package's precision policy (:mod:`sb3_vpcpm.precision`): channels_last memory on
-        CPU and under bf16, bf16 autocast where the hardware runs it natively (``precision="auto"``), fp32
-        output. Inputs are images in [0, 1] of the encoder's size."""
-        bf16 = self._bf16.get(observations.device)
+    def uses_bf16(self, device: th.device) -> bool:
+        """Whether this extractor's passes on ``device`` run under bf16 autocast (its precision, resolved once)."""
+        bf16 = self._bf16.get(device)
         if bf16 is None:
-            bf16 = self._bf16[observations.device] = resolve_precision(self.precision, observations.device) == "bf16"
-        return run_encoder(self.encoder, observations, bf16)
+            bf16 = self._bf16[device] = resolve_precision(self.precision, device) == "bf16"
+        return bf16
 
-    def forward(self, observations: th.Tensor) -> th.Tensor:
+    def encode(self, observations: th.Tensor) -> th.Tensor:
+        """The whole encoder under the package's precision policy (:mod:`sb3_vpcpm.precision`): channels_last memory
+        on CPU and under bf16, bf16 autocast where the hardware runs it natively (``precision="auto"``), fp32
+        output. Inputs are images in [0, 1] of the encoder's size."""
+        return self.project(self._convs(observations))
+
+    def _convs(self, observations: th.Tensor) -> th.Tensor:
+        return run_encoder(self.encoder.forward_conv, observations, self.uses_bf16(observations.device))
+
+    def conv_map(self, images: th.Tensor) -> th.Tensor:
+        """The conv map ``(N, n_filters, m, m)`` of uint8 images of any size (at least the encoder's), fp32, under
+        this extractor's precision and ``th.no_grad()``: what :class:`~sb3_vpcpm.buffers.FeatureCacheReplayBuffer`
+        caches for whole frames."""
+        with th.no_grad():
+            return run_encoder(self.encoder.convs, images.float().div_(255), self.uses_bf16(images.device))
+
+    def conv_features(self, observations: th.Tensor) -> th.Tensor:
+        """Flattened conv features ``(B, n_flatten)``, fp32, of images in [0, 1] (center-cropped to the encoder's
+        size); frozen convs run under ``th.no_grad()`` and share their passes (:data:`_MEMO`). A 2-D input is taken
+        as conv features that a :class:`~sb3_vpcpm.buffers.FeatureCacheReplayBuffer` cached (see :meth:`_cached`)."""
         if self._awaiting_weights:
             raise RuntimeError(
                 f"This extractor was rebuilt from pickled policy kwargs, and the encoder {self.encoder_reference} "
@@ -284,32 +330,43 @@ class VPCPMExtractor(BaseFeaturesExtractor):
             return self._cached(observations)
         observations = self.crop(observations)
         if not self.freeze:
-            return self.encode(observations)
+            return self._convs(observations)
         key = (self.weights_key(), self.precision, observations.device)
         features = _MEMO.get(key, observations)
         if features is None:
             with th.no_grad():
-                features = self.encode(observations)
+                features = self._convs(observations)
             _MEMO.put(key, observations, features)
         return features
 
-    def _cached(self, features: th.Tensor) -> th.Tensor:
-        """Features of a :class:`~sb3_vpcpm.buffers.FeatureCacheReplayBuffer` in stock SAC: it returns them times
-        255, which SB3's image preprocessing divides away."""
-        if features.shape[1] != self.features_dim or not self.freeze:
-            raise ValueError(f"VPCPMExtractor got {tuple(features.shape)} features: cached features need a frozen "
-                             f"encoder with features_dim={features.shape[1]}.")
+    def project(self, conv_features: th.Tensor, head: nn.Module | None = None) -> th.Tensor:
+        """Features in [-1, 1], fp32: ``head`` (default this encoder's projection: Linear, LayerNorm, tanh) of
+        flattened conv features, under this extractor's precision (``th.no_grad()`` with ``freeze="all"``)."""
+        head = self.encoder.head if head is None else head
+        bf16 = self.uses_bf16(conv_features.device)
+        if not bf16 and conv_features.dtype != th.float32:
+            conv_features = conv_features.float()  # a bf16 cache on a CPU that computes in fp32
+        with th.set_grad_enabled(th.is_grad_enabled() and (self.freeze != "all" or head is not self.encoder.head)):
+            with autocast_context(conv_features.device, bf16):
+                return head(conv_features).float()
+
+    def forward(self, observations: th.Tensor) -> th.Tensor:
+        return self.project(self.conv_features(observations))
+
+    def _cached(self, conv_features: th.Tensor) -> th.Tensor:
+        """Conv features of a :class:`~sb3_vpcpm.buffers.FeatureCacheReplayBuffer` in stock SAC: it returns them
+        times 255, which SB3's image preprocessing divides away."""
+        if conv_features.shape[1] != self.encoder.n_flatten or not self.freeze:
+            raise ValueError(f"VPCPMExtractor got {tuple(conv_features.shape)} inputs: cached conv features need an "
+                             f"encoder with frozen convs (freeze=True) and {self.encoder.n_flatten} of them.")
         key = self.weights_key()
         if not any(e.precision == self.precision and e.weights_key() == key for e in list(_CACHING_ENCODERS)):
             raise ValueError(
-                "VPCPMExtractor got cached features, but no FeatureCacheReplayBuffer(encoder=...) of this process "
-                f"encodes with this policy's weights at precision={self.precision!r}: give the buffer the policy's "
-                "encoder (the same artifact, freeze=True) and the same precision."
+                "VPCPMExtractor got cached conv features, but no FeatureCacheReplayBuffer(encoder=...) of this process "
+                f"encodes with this policy's conv weights at precision={self.precision!r}: give the buffer the "
+                "policy's encoder (the same artifact, freeze=True) and the same precision."
             )
-        if features.abs().max() > 1.0 + 1e-3:
-            raise ValueError("Cached features arrived unscaled: keep SB3's normalize_images=True (the default) with "
-                             "FeatureCacheReplayBuffer(encoder=...).")
-        return features
+        return conv_features
 
 
 class _EncodedBatches:
@@ -373,7 +430,7 @@ _FUSED_ADAM_ON_CPU = tuple(int(part) for part in th.__version__.split("+")[0].sp
 
 def vpcpm_policy_kwargs(
     encoder: str | os.PathLike[str] | None = None,
-    freeze: bool = False,
+    freeze: bool | str = False,
     features_dim: int | None = None,
     **policy_kwargs: Any,
 ) -> dict[str, Any]:
@@ -384,7 +441,9 @@ def vpcpm_policy_kwargs(
     the kwargs hold an :class:`EncoderReference` and the encoder's architecture, a few lines in all.
 
     :param encoder: artifact folder or spec (``"hub:ORG/NAME@REV"``), or None for a random encoder
-    :param freeze: keep the encoder fixed (see :class:`VPCPMExtractor`)
+    :param freeze: True (or ``"convs"``): fixed conv layers, each network's projection (Linear, LayerNorm, tanh)
+        trained, as RAD/CURL's frozen mode does; ``"all"``: the whole encoder fixed (linear-probe style); False: it
+        all trains (see :class:`VPCPMExtractor`)
     :param features_dim: output size of the encoder; default the artifact's, or 50 without one
     :param policy_kwargs: other policy kwargs, passed through (``net_arch`` defaults to the paper's
         ``[1024, 1024]``; Adam is fused unless ``optimizer_kwargs`` say otherwise); ``features_extractor_kwargs``
@@ -394,10 +453,10 @@ def vpcpm_policy_kwargs(
     With SB3's ``"CnnPolicy"``, actor and critic get separate encoders (SB3's ``share_features_extractor=False``),
     each trained by its own loss when fine-tuned: that is kept, because sharing one (``share_features_extractor=
     True``) makes SB3 train it with the actor loss only, the reverse of RAD's (``RADSACPolicy``: the critic loss
-    trains the shared encoder). Frozen, the choice changes nothing: the copies hold the same weights and each
-    batch is encoded once (:class:`VPCPMExtractor`).
+    trains the shared encoder). Frozen (``freeze=True``), actor and critic each train their own projection on the
+    same fixed convs, which encode each batch once (:class:`VPCPMExtractor`), as in RAD/CURL.
     """
-    extractor_kwargs: dict[str, Any] = {"encoder": None, "freeze": freeze}
+    extractor_kwargs: dict[str, Any] = {"encoder": None, "freeze": freeze_mode(freeze)}
     if encoder is not None:
         reference, config = encoder_reference(encoder)
         architecture = config["architecture"]

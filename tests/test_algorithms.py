@@ -51,9 +51,11 @@ def test_learns_and_updates_on_schedule(env, cls, freeze):
     actor_before = [p.clone() for p in model.actor.parameters()]
     model.learn(60)
     assert model._n_updates == 60 - 20
-    changed = [not th.equal(before[k], v) for k, v in encoder.state_dict().items()]
-    assert (not any(changed)) if freeze else all(changed)
-    assert any(not th.equal(a, b) for a, b in zip(actor_before, model.actor.parameters()))
+    changed = {k: not th.equal(before[k], v) for k, v in encoder.state_dict().items()}
+    convs = [v for k, v in changed.items() if k.startswith("convs.")]
+    assert (not any(convs)) if freeze else all(convs)
+    assert all(v for k, v in changed.items() if k.startswith("head.0."))  # the projection trains, frozen or not
+    assert all(not th.equal(a, b) for a, b in zip(actor_before, model.actor.parameters()))
     assert isinstance(model.replay_buffer, FeatureCacheReplayBuffer) == freeze
 
 
@@ -85,7 +87,7 @@ def test_drq_target_is_the_mean_over_k_augmentations(env, monkeypatch):
     expected = []
     with th.no_grad():
         for view in views:
-            online = model._encode(model.critic.features_extractor, view)
+            online = model._actor_features(model._conv(model.critic.features_extractor, view))
             target_features = model._encode(model.critic_target.features_extractor, view)
             actions, log_prob = model.actor.action_log_prob_from_features(online)
             q = model._q_values(model.critic_target, target_features, actions).min(dim=1, keepdim=True)[0]
@@ -109,40 +111,7 @@ def test_drq_q_loss_is_the_mean_over_m_augmentations(env, monkeypatch):
         q = model._q_values(model.critic, model._encode(model.critic.features_extractor, view), data.actions)
         per_view.append(0.5 * ((q[:, :1] - target) ** 2).mean() + 0.5 * ((q[:, 1:] - target) ** 2).mean())
     th.testing.assert_close(loss, (per_view[0] + per_view[1]) / 2)
-    th.testing.assert_close(first, model._encode(model.critic.features_extractor, views[0]))
-
-
-@pytest.mark.parametrize("buffer_size", [400, 60])
-def test_cached_features_equal_the_uncached_frozen_features(env, buffer_size):
-    """Each cached view is the frozen encoder applied to one RAD crop of the very stack it stands for, also after
-    the ring has wrapped (buffer_size 60 < 150 steps: the cache of overwritten slots is the new frames')."""
-    model = _model(RAD, env, freeze=True, cache_features=True, crop_size=20, extractor={"image_size": 20},
-                   learning_starts=1000, buffer_size=buffer_size)
-    model.learn(150)  # > one episode (125 steps): covers an episode start
-    buffer = model.replay_buffer
-    assert (buffer.writes > buffer.buffer_size).all() == (buffer_size == 60)
-    slots, envs = buffer._draw(16)
-    obs, next_obs = buffer._stacks(slots, envs)
-    samples = buffer.sample_features(16)
-    assert samples.features.shape == (1, 16, 8)
-
-    def all_crops(stacks):  # every 20x20 window of 24x24 stacks: 25 candidates per sample
-        offsets = [(t, left) for t in range(5) for left in range(5)]
-        feats = []
-        for top, left in offsets:
-            crops = crop_at(stacks, th.full((len(stacks),), top), th.full((len(stacks),), left), 20)
-            feats.append(model._encode(model.critic.features_extractor, crops))
-        return th.stack(feats, dim=1)  # (B, 25, D)
-
-    with th.no_grad():
-        candidates_obs, candidates_next = all_crops(obs), all_crops(next_obs)
-    cache = th.from_numpy(buffer.features)
-    for i, (slot, env_idx) in enumerate(zip(slots, envs)):
-        for view in range(buffer.n_views):
-            for stored, candidates in ((cache[(slot - 1) % buffer.buffer_size, env_idx, view], candidates_obs[i]),
-                                       (cache[slot, env_idx, view], candidates_next[i])):
-                distance = (candidates - stored).abs().max(dim=1).values.min()
-                assert distance < 1e-5, "cached feature matches no crop of its stack"
+    th.testing.assert_close(first, model._conv(model.critic.features_extractor, views[0]))
 
 
 def test_a_cached_update_equals_the_uncached_one(env):
@@ -153,7 +122,8 @@ def test_a_cached_update_equals_the_uncached_one(env):
     kwargs = dict(freeze=True, augmentation="none", n_target_augmentations=2, n_q_augmentations=1, learning_starts=1000,
                   extractor={"precision": "fp32"}, head_precision="fp32")
     models = [_model(DrQ, make_dmc_env("cartpole", "swingup", image_size=24, render_profile="fast", action_repeat=8,
-                                       seed=0), cache_features=cache, n_cached_views=2, **kwargs)
+                                       seed=0), cache_features=cache,
+                     replay_buffer_kwargs={"cache_dtype": "float32"} if cache else None, **kwargs)
               for cache in (True, False)]
     cached, uncached = models
     cached.policy.load_state_dict(uncached.policy.state_dict())  # before any frame is cached: the same encoder
@@ -178,24 +148,6 @@ def test_a_cached_update_equals_the_uncached_one(env):
         th.testing.assert_close(params[key], value, rtol=1e-5, atol=1e-6, msg=key)
 
 
-def test_cached_k_and_m_views_differ(env):
-    """DrQ's K = M = 2 views of one sample are two different cached augmentations, never one twice."""
-    model = _model(DrQ, env, freeze=True, cache_features=True, learning_starts=1000)
-    model.learn(40)
-    buffer = model.replay_buffer
-    buffer.features[:] = np.arange(buffer.n_views, dtype=np.float32)[None, None, :, None]  # feature = view index
-    for _ in range(20):
-        samples = buffer.sample_features(64, n_obs_views=2, n_next_views=2)
-        for side in (samples.features, samples.next_features):
-            assert side.shape == (2, 64, 8)
-            assert (side[0, :, 0] != side[1, :, 0]).all()
-    samples = buffer.sample_features(4000, 1, 1)
-    counts = np.bincount(samples.features[0, :, 0].numpy().astype(int), minlength=buffer.n_views)
-    assert counts.min() > 800, "every cached view is drawn, uniformly"
-    with pytest.raises(ValueError, match="raise n_views"):
-        buffer.sample_features(4, n_obs_views=buffer.n_views + 1)
-
-
 def test_cache_needs_a_frozen_encoder(env):
     with pytest.raises(ValueError, match="frozen"):
         _model(RAD, env, freeze=False, cache_features=True, crop_size=16, extractor={"image_size": 16})
@@ -208,7 +160,9 @@ def test_save_load_keeps_the_cache_working(env, tmp_path):
     model.save_replay_buffer(tmp_path / "buffer.pkl")
     loaded = DrQ.load(tmp_path / "model.zip", env=env)
     loaded.load_replay_buffer(tmp_path / "buffer.pkl")
-    np.testing.assert_array_equal(loaded.replay_buffer.features, model.replay_buffer.features)
+    filled = int(model.replay_buffer.writes.max())
+    th.testing.assert_close(loaded.replay_buffer.conv_maps[:filled], model.replay_buffer.conv_maps[:filled],
+                            rtol=0, atol=0)
     obs, _ = env.reset(seed=3)
     np.testing.assert_allclose(loaded.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
     loaded.learn(10, reset_num_timesteps=False)
@@ -219,14 +173,15 @@ def test_actor_loss_skips_critic_weight_gradients_and_keeps_the_actor_gradient(e
     model = _model(RAD, env, freeze=True, cache_features=True, crop_size=16, extractor={"image_size": 16},
                    learning_starts=1000)
     model.learn(30)
-    features = model.replay_buffer.sample_features(8).features[0]
+    conv = model.replay_buffer.sample_conv_features(8).conv_features[0]
+    features = model._project(model.critic.features_extractor, conv).detach()
     critic_params = [p for q_net in model.critic.q_networks for p in q_net.parameters()]
 
     def actor_grads(q_fn):
         model.actor.optimizer.zero_grad()
         model.critic.optimizer.zero_grad(set_to_none=True)
         th.manual_seed(0)
-        actions, log_prob = model._action_log_prob(features)
+        actions, log_prob = model._action_log_prob(model._actor_features(conv))
         loss = (0.1 * log_prob.reshape(-1, 1) - q_fn(features, actions).min(dim=1, keepdim=True)[0]).mean()
         loss.backward()
         return [p.grad.clone() for p in model.actor.parameters()], [p.grad for p in critic_params]
@@ -245,8 +200,9 @@ def test_bf16_heads_are_close_to_fp32_and_keep_fp32_outputs(env):
                    learning_starts=20, head_precision="bf16")
     assert model._heads_bf16
     model.learn(40)  # trains with bf16 heads
-    samples = model.replay_buffer.sample_features(8)
-    features, actions = samples.features[0], samples.actions
+    samples = model.replay_buffer.sample_conv_features(8)
+    features = model._project(model.critic.features_extractor, samples.conv_features[0])
+    actions = samples.actions
     bf16 = model._q_values(model.critic, features, actions)
     model._heads_bf16 = False
     fp32 = model._q_values(model.critic, features, actions)

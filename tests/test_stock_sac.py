@@ -50,8 +50,8 @@ def test_frozen_stock_sac_encodes_each_batch_once_and_gives_the_same_update(arti
     for model in (reference, shared):
         model.learn(40)
     calls = []
-    real = PixelEncoder.forward
-    monkeypatch.setattr(PixelEncoder, "forward", lambda self, x: calls.append(len(x)) or real(self, x))
+    real = PixelEncoder.forward_conv
+    monkeypatch.setattr(PixelEncoder, "forward_conv", lambda self, x: calls.append(len(x)) or real(self, x))
     losses, params = _one_update(shared, slots)
     assert calls == [16, 16], f"SB3's five encoder calls of an update became two: {calls}"
     calls.clear()
@@ -66,13 +66,15 @@ def test_frozen_stock_sac_encodes_each_batch_once_and_gives_the_same_update(arti
 def test_cached_stock_sac_equals_the_uncached_update_on_one_crop(artifact):
     slots = np.arange(5, 21)
     uncached = _sac(artifact)
-    cached = _sac(artifact, FeatureCacheReplayBuffer, encoder=artifact, n_views=1, precision="fp32")
+    cached = _sac(artifact, FeatureCacheReplayBuffer, encoder=artifact, precision="fp32",
+                  cache_dtype="float32")
     for model in (uncached, cached):
         model.learn(40)
     np.testing.assert_array_equal(cached.replay_buffer.frames[:41], uncached.replay_buffer.frames[:41])
     cached.policy.load_state_dict(uncached.policy.state_dict())  # the same heads (the buffer's encoder drew RNG)
     samples = cached.replay_buffer.sample(4)
-    assert samples.observations.shape == (4, 8)  # features in place of pixels
+    n_flatten = cached.critic.features_extractor.encoder.n_flatten
+    assert samples.observations.shape == (4, n_flatten)  # conv features in place of pixels
     losses, params = _one_update(cached, slots)
     expected_losses, expected_params = _one_update(uncached, slots)
     assert losses.keys() == expected_losses.keys() and losses
@@ -84,13 +86,20 @@ def test_cached_stock_sac_equals_the_uncached_update_on_one_crop(artifact):
     assert cached.predict(obs, deterministic=True)[0].shape == (1,), "acting still works from pixels"
 
 
-def test_a_cached_buffer_refuses_unscaled_features(artifact):
-    model = _sac(artifact, FeatureCacheReplayBuffer, encoder=artifact, precision="fp32")
-    model.learn(30)
-    features = model.replay_buffer.sample(4).observations  # times 255, as SB3's preprocessing expects
-    with pytest.raises(ValueError, match="normalize_images=True"):
-        model.critic.features_extractor(features)
-    assert model.critic.features_extractor(features / 255).shape == (4, 8)
+def test_design_card_frozen_trains_each_projection_on_fixed_convs(artifact):
+    """SAC("CnnPolicy") with vpcpm_policy_kwargs(freeze=True): actor and critic each train their own projection (SB3
+    gives them separate extractors), the conv layers stay the artifact's, the target's projection follows by tau."""
+    model = _sac(artifact)
+    extractors = {name: getattr(model.policy, name).features_extractor for name in ("actor", "critic")}
+    model.learn(40)  # no update yet (learning_starts)
+    before = {name: {k: v.clone() for k, v in e.encoder.state_dict().items()} for name, e in extractors.items()}
+    model.train(gradient_steps=2, batch_size=16)
+    for name, extractor in extractors.items():
+        after = extractor.encoder.state_dict()
+        assert all(th.equal(before[name][k], v) for k, v in after.items() if k.startswith("convs.")), name
+        assert not th.equal(before[name]["head.0.weight"], after["head.0.weight"]), name
+    assert not th.equal(model.policy.actor.features_extractor.encoder.head[0].weight,
+                        model.policy.critic.features_extractor.encoder.head[0].weight)
 
 
 def test_a_cached_buffer_refuses_a_policy_with_other_weights(tmp_path):
@@ -104,5 +113,5 @@ def test_a_cached_buffer_refuses_a_policy_with_other_weights(tmp_path):
                                           (c, {"encoder": c, "precision": "bf16"})):
         model = _sac(policy_encoder, FeatureCacheReplayBuffer, **buffer_kwargs)
         model.learn(30)
-        with pytest.raises(ValueError, match="encodes with this policy's weights"):
+        with pytest.raises(ValueError, match="encodes with this policy's conv weights"):
             model.train(gradient_steps=1, batch_size=8)
