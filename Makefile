@@ -9,7 +9,7 @@ TORCH_INDEX ?=
 BIN := $(VENV)/bin
 export MUJOCO_GL ?= egl
 
-.PHONY: demo test lint bench clean
+.PHONY: demo test test-no-bf16 lint bench clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -32,6 +32,13 @@ demo: $(BIN)/.installed
 test: $(BIN)/.installed
 	$(BIN)/ruff check sb3_vpcpm tests benchmarks
 	$(BIN)/python -m pytest -q -n 2 tests
+
+# The tests whose numbers depend on the encoder's precision, with bf16 resolution forced off (what a CPU without
+# native bf16 resolves "auto" to), so that a machine with bf16 cannot hide what fails without it.
+PRECISION_TESTS ?= tests/test_shipped_agents.py tests/test_torch_layers.py tests/test_algorithms.py \
+	tests/test_conv_cache.py tests/test_frozen_semantics.py tests/test_stock_sac.py tests/test_slim_agents.py
+test-no-bf16: $(BIN)/.installed
+	SB3_VPCPM_NATIVE_BF16=0 $(BIN)/python -m pytest -q -n 2 $(PRECISION_TESTS)
 
 lint: $(BIN)/.installed
 	$(BIN)/ruff check sb3_vpcpm tests benchmarks

@@ -12,13 +12,14 @@
    batch_size=512)``, one actor/target cycle of RAD (SB3's SAC updates its actor every step), sampling
    and augmentation included. Rows: SB3's stock ``SAC("CnnPolicy")`` (NatureCNN, its ReplayBuffer), the
    same with our encoder (``vpcpm_policy_kwargs``, SB3's train loop: where the speed-up comes from), RAD
-   and DrQ fine-tuned, RAD frozen without and with the feature cache, DrQ frozen cached.
+   and DrQ fine-tuned, RAD frozen (convs) without and with the conv-map cache, sb3_vpcpm 0.2's frozen cached
+   update (the whole encoder fixed, 4 crops' features cached) beside it, DrQ frozen cached.
 2. ``run``: environment steps per second (action repeat counted) of short training runs on the real
    ``cartpole-swingup`` at 100x100, ``render_profile="fast"``, built like ``train_agent`` does (the paper's
    hyperparameters, batch 512), without evaluation: random steps until ``learning_starts``, then one update
    per agent step.
 3. ``memory``: bytes of a 100k-transition buffer: PixelReplayBuffer's arrays against SB3 ReplayBuffer's
-   (scaled from a small instance's array shapes, not allocated), and the feature cache on top.
+   (scaled from a small instance's array shapes, not allocated), and the conv-map cache on top.
 
 The CPU may be shared: every row records the 1-minute load average while it was measured; compare rows of
 one run only. When other jobs keep the cores busy, pass ``--threads 1``: torch's OpenMP threads spin-wait on
@@ -51,7 +52,7 @@ from stable_baselines3.common.torch_layers import NatureCNN
 
 from sb3_vpcpm.algorithms import RAD, DrQ, PixelSAC
 from sb3_vpcpm.artifacts import save_encoder
-from sb3_vpcpm.buffers import FeatureCacheReplayBuffer, PixelReplayBuffer
+from sb3_vpcpm.buffers import CachedConvSamples, FeatureCacheReplayBuffer, PixelReplayBuffer
 from sb3_vpcpm.encoder import PixelEncoder
 from sb3_vpcpm.precision import resolve_precision
 from sb3_vpcpm.settings import paper_settings
@@ -114,6 +115,44 @@ def extractor_precision(model: SAC) -> str:
         return "bf16" if resolve_precision(extractor.precision, model.device) == "bf16" else "fp32"
     return "bf16" if getattr(model, "_bf16", False) else "fp32"
 
+class LegacyCachedRAD(RAD):
+    """The update of sb3_vpcpm 0.2's frozen cached RAD, for comparison: the whole encoder fixed (``freeze="all"``),
+    features of 4 crops per stored stack cached (50 floats each), one drawn per sample; the update is the heads'
+    alone (the actor reads the critic's features). The cache is a table of random features of that shape."""
+
+    def _setup_model(self) -> None:
+        super()._setup_model()
+        self._table = th.randn(self.buffer_size, 4, self.critic.features_extractor.features_dim).tanh()
+
+    def train(self, gradient_steps: int, batch_size: int = 64) -> None:
+        self.policy.set_training_mode(True)
+        metrics: dict[str, list[float]] = {k: [] for k in ("critic_loss", "actor_loss", "ent_coef", "ent_coef_loss")}
+        for _ in range(gradient_steps):
+            rows = th.randint(0, len(self._table), (2, batch_size))
+            views = th.randint(0, 4, (2, batch_size))
+            features = self._table[rows, views]
+            actions = th.rand(batch_size, self.action_space.shape[0])
+            data = CachedConvSamples(conv_features=features[:1], actions=actions, next_conv_features=features[1:],
+                                     dones=th.zeros(batch_size, 1), rewards=th.randn(batch_size, 1))
+            self._train_step(data, metrics)
+
+    @staticmethod
+    def _project(extractor: th.nn.Module, conv_features: th.Tensor) -> th.Tensor:
+        return conv_features  # the cached features are the whole encoder's output
+
+    def _actor_features(self, conv_features: th.Tensor) -> th.Tensor:
+        return conv_features
+
+
+def legacy_cached(env: Callable[[], gym.Env], n: int, args: argparse.Namespace) -> SAC:
+    model = LegacyCachedRAD("RADSACPolicy", env(), device=args.device, seed=0, buffer_size=n,
+                            batch_size=args.batch_size, learning_starts=10**9,
+                            policy_kwargs=vpcpm_policy_kwargs(None, freeze="all",
+                                                              features_extractor_kwargs={"image_size": CROP}))
+    model.cache_features = True  # its train() samples the table
+    return model
+
+
 def update_configs(args: argparse.Namespace) -> list[tuple[str, str, Callable[[], SAC]]]:
     """(key, label, builder) of each configuration, at batch 512, with a buffer of ``args.transitions``."""
     device, n = args.device, args.transitions
@@ -162,12 +201,15 @@ def update_configs(args: argparse.Namespace) -> list[tuple[str, str, Callable[[]
         ("rad_bf16", "RAD fine-tune, bf16 heads",
          lambda: ours(RAD, "rad", env100, freeze=False, cache=False, heads="bf16")),
         ("drq", "DrQ fine-tune (shift, K=M=2)", lambda: ours(DrQ, "drq", env84, freeze=False, cache=False)),
-        ("frozen", "RAD frozen, uncached", lambda: ours(RAD, "rad", env100, freeze=True, cache=False)),
-        ("cached", "RAD frozen, feature cache", lambda: ours(RAD, "rad", env100, freeze=True, cache=True)),
-        ("cached_bf16", "RAD frozen, feature cache, bf16 heads",
+        ("frozen", "RAD frozen (convs), uncached", lambda: ours(RAD, "rad", env100, freeze=True, cache=False)),
+        ("cached", "RAD frozen (convs), conv-map cache", lambda: ours(RAD, "rad", env100, freeze=True, cache=True)),
+        ("cached_legacy", "RAD frozen whole, 4 cached crops' features (sb3_vpcpm 0.2's update)",
+         lambda: legacy_cached(env100, n, args)),
+        ("cached_bf16", "RAD frozen (convs), conv-map cache, bf16 heads",
          lambda: ours(RAD, "rad", env100, freeze=True, cache=True, heads="bf16")),
-        ("drq_cached", "DrQ frozen, feature cache", lambda: ours(DrQ, "drq", env84, freeze=True, cache=True)),
-        ("drq_cached_bf16", "DrQ frozen, feature cache, bf16 heads",
+        ("drq_cached", "DrQ frozen (convs), conv-map cache",
+         lambda: ours(DrQ, "drq", env84, freeze=True, cache=True)),
+        ("drq_cached_bf16", "DrQ frozen (convs), conv-map cache, bf16 heads",
          lambda: ours(DrQ, "drq", env84, freeze=True, cache=True, heads="bf16")),
     ]
 
@@ -211,7 +253,7 @@ def updates_tables(results: dict[str, dict[str, Any]], args: argparse.Namespace)
               ("stock", "rad", "> 1 (ours faster)"), ("stock", "drq", "> 1 (ours faster)"),
               ("stock_finetune", "drq", "same encoder"),
               ("rad", "cached", ">= 20x"), ("rad_bf16", "cached_bf16", ">= 20x, both bf16 heads"),
-              ("rad", "cached_bf16", ">= 20x"), ("frozen", "cached", ""),
+              ("rad", "cached_bf16", ">= 20x"), ("frozen", "cached", ">= 5x"), ("cached", "cached_legacy", "<= 2x"),
               ("drq", "drq_cached", ">= 20x"), ("drq", "drq_cached_bf16", ">= 20x"),
               ("stock_cached", "cached", "<= 2x"), ("stock_frozen", "frozen", "<= 1.5x"),
               ("stock_finetune", "rad", "<= 2.5x"), ("stock_finetune_shared", "rad", "")]
@@ -269,7 +311,7 @@ def training_run(label: str, agent_steps: int, learning_starts: int, freeze: boo
 
 
 def run_table(args: argparse.Namespace) -> list[str]:
-    runs = [training_run("RAD frozen, feature cache", args.frozen_steps, args.frozen_learning_starts, True, args),
+    runs = [training_run("RAD frozen, conv-map cache", args.frozen_steps, args.frozen_learning_starts, True, args),
             training_run("RAD fine-tune", args.finetune_steps, args.finetune_learning_starts, False, args)]
     rows = ["| run (cartpole-swingup 100px fast, repeat 8, batch 512) | agent steps (random) | env steps | wall (s) "
             "| env steps/s: random phase | env steps/s: training phase | ms per agent step while training "
@@ -294,18 +336,20 @@ def sb3_bytes(size: int, capacity: int, action_dim: int, optimize_memory_usage: 
 def memory_table(args: argparse.Namespace) -> list[str]:
     capacity, gb = 100_000, 1e9
     rows = ["| 100k transitions | SB3 ReplayBuffer (GB) | SB3, optimize_memory_usage (GB) | PixelReplayBuffer (GB) "
-            "| feature cache on top (GB) | conv maps instead, fp32 (GB) |", "|---|---|---|---|---|---|"]
+            "| conv-map cache on top (GB) |", "|---|---|---|---|---|"]
     for size in (100, 84):
         env = RandomPixelEnv(size, args.action_dim)
         # np.zeros maps pages lazily: building the 100k buffer costs no physical memory until it is written.
         pixel = PixelReplayBuffer(capacity, env.observation_space, env.action_space, device="cpu")
-        cached = FeatureCacheReplayBuffer(capacity, env.observation_space, env.action_space, device="cpu",
-                                          n_views=4)
-        cached.attach_encoder(lambda stacks: stacks, features_dim=50)
-        conv = 32 * 35 * 35 * 4 * capacity  # the alternative cache: the frozen encoder's last conv map per frame
+        cached = FeatureCacheReplayBuffer(capacity, env.observation_space, env.action_space, device="cpu")
+        # RAD caches the 100-px frame's map (crops of 84), DrQ the 84-px frame padded by 4 (th.empty: no pages taken)
+        cached.attach_encoder(lambda stacks: stacks, n_filters=32, n_layers=4,
+                              augmentation="crop" if size == 100 else "shift", crop_size=CROP, pad=4)
+        per = cached.bytes_per_observation
         rows.append(f"| 9x{size}x{size} uint8 | {sb3_bytes(size, capacity, args.action_dim, False) / gb:.2f} "
                     f"| {sb3_bytes(size, capacity, args.action_dim, True) / gb:.2f} | {pixel.nbytes / gb:.2f} "
-                    f"| {cached.features.nbytes / gb:.3f} (4 views x 50 fp32) | {conv / gb:.1f} |")
+                    f"| {per * capacity / gb:.1f} ({per / 1e3:.0f} KB an observation: 32x{cached.map_size}x"
+                    f"{cached.map_size} bf16) |")
         del pixel, cached
     return rows
 

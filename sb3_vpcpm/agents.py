@@ -173,7 +173,8 @@ def agent_config(model: PixelSAC) -> dict[str, Any]:
 
 def _policy_kwargs_record(policy_kwargs: dict[str, Any]) -> dict[str, Any]:
     """The policy kwargs as an agent folder records them: ``freeze`` by name (``"convs"``/``"all"``/false), so that
-    a ``true`` can only come from a writer older than 0.3, where it meant the whole encoder (:func:`upgrade_policy_kwargs`)."""
+    a ``true`` can only come from a writer older than 0.3, where it meant the whole encoder
+    (:func:`upgrade_policy_kwargs`)."""
     extractor = policy_kwargs.get("features_extractor_kwargs")
     if isinstance(extractor, dict) and "freeze" in extractor:
         policy_kwargs = {**policy_kwargs, "features_extractor_kwargs": {**extractor,
@@ -614,11 +615,11 @@ def to_stock_sac(model: PixelSAC, env: Any = None, *, device: str = "auto") -> S
     """The same agent as SB3's own ``SAC("CnnPolicy")`` with its features extractor (the design card's path).
 
     Carried over: every weight (the actor gets its own encoder, SB3's ``share_features_extractor=False``: a copy of
-    the critic's conv layers and the actor's own projection), the number of critics, the optimizer class, the encoder precision, the
-    learned temperature and its optimizer's settings, the target entropy, the counters; so its deterministic
-    actions are the agent's. What is RAD/DrQ's own is not: SB3 clamps the log-std to [-20, 2] where RAD rescales a
-    tanh to its ``log_std_bounds`` (another stochastic policy from the same weights), updates the actor every
-    step and soft-updates the whole critic with ``tau``, trains on SB3-style unaugmented batches from a
+    the critic's conv layers and the actor's own projection), the number of critics, the optimizer class, the
+    encoder precision, the learned temperature and its optimizer's settings, the target entropy, the counters; so its
+    deterministic actions are the agent's. What is RAD/DrQ's own is not: SB3 clamps the log-std to [-20, 2] where
+    RAD rescales a tanh to its ``log_std_bounds`` (another stochastic policy from the same weights), updates the
+    actor every step and soft-updates the whole critic with ``tau``, trains on SB3-style unaugmented batches from a
     :class:`~sb3_vpcpm.buffers.PixelReplayBuffer`, and starts its optimizers afresh.
 
     :param model: a ``RAD`` or ``DrQ``

@@ -44,7 +44,7 @@ from sb3_vpcpm.augmentations import random_crop, random_shift
 from sb3_vpcpm.buffers import FeatureCacheReplayBuffer, PixelReplayBuffer
 from sb3_vpcpm.envs import check_env_spec, pixel_spec_of
 from sb3_vpcpm.policies import ActorProjection, RADSACPolicy
-from sb3_vpcpm.precision import autocast_context, resolve_precision, run_encoder
+from sb3_vpcpm.precision import autocast_context, cpu_has_native_bf16, resolve_precision, run_encoder
 from sb3_vpcpm.settings import AgentSettings, paper_settings
 from sb3_vpcpm.torch_layers import VPCPMExtractor
 
@@ -222,6 +222,10 @@ class PixelSAC(SAC):
             self.ent_coef_optimizer = th.optim.Adam([self.log_ent_coef], lr=self.ent_coef_lr, betas=self.ent_coef_betas)
         self._bf16 = resolve_precision(self.encoder_precision, self.device) == "bf16"
         self._heads_bf16 = resolve_precision(self.head_precision, self.device) == "bf16"
+        if self._heads_bf16 and self.device.type == "cpu" and not cpu_has_native_bf16():
+            warnings.warn("head_precision='bf16' on a CPU without native bf16 (AVX512-BF16 or AMX): it is emulated, "
+                          "about 20x slower than fp32 at batch 512; use head_precision='auto' (fp32 here).",
+                          UserWarning, stacklevel=2)
         for extractor in (self.policy.critic.features_extractor, self.policy.critic_target.features_extractor):
             if isinstance(extractor, VPCPMExtractor):
                 extractor.precision, extractor._bf16 = self.encoder_precision, {}

@@ -537,11 +537,11 @@ class FeatureCacheReplayBuffer(PixelReplayBuffer):
         per = self.bytes_per_observation + int(np.prod(self.frame_shape))
         if new > 0 and new * per > available:
             fits = max(int(0.9 * available) // per + stored, self.frame_stack + 1)
+            frame = int(np.prod(self.frame_shape))
             raise MemoryError(
                 f"The conv-map cache stores {self.bytes_per_observation / 1e3:.0f} KB per observation and its frame "
-                f"{int(np.prod(self.frame_shape)) / 1e3:.0f} KB: {new} more observations need {new * per / 1e9:.1f} GB, "
-                f"more than the {available / 1e9:.1f} GB available; use buffer_size={fits} (or fewer), or "
-                "cache_features=False.")
+                f"{frame / 1e3:.0f} KB: {new} more observations need {new * per / 1e9:.1f} GB, more than the "
+                f"{available / 1e9:.1f} GB available; use buffer_size={fits} (or fewer), or cache_features=False.")
 
     def attach_encoder(self, conv_fn: Callable[[th.Tensor], th.Tensor], *, n_filters: int, n_layers: int,
                        augmentation: str | None, crop_size: int = DEFAULT_CROP_SIZE, pad: int = 4) -> None:

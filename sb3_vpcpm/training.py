@@ -60,7 +60,7 @@ from sb3_vpcpm.precision import resolve_device
 from sb3_vpcpm.report import RUN_FILE, build_report
 from sb3_vpcpm.serialization import weights_torch_dtype
 from sb3_vpcpm.settings import ALGOS, AgentSettings, paper_settings
-from sb3_vpcpm.torch_layers import vpcpm_policy_kwargs
+from sb3_vpcpm.torch_layers import VPCPMExtractor, vpcpm_policy_kwargs
 from sb3_vpcpm.version import __version__
 
 logger = logging.getLogger("sb3_vpcpm")
@@ -498,6 +498,9 @@ def train_agent(
                 except BaseException:
                     _remove_if_never_started(out, created)
                     raise
+                # what "auto" resolved to on this machine (bf16 where the CPU or GPU runs it natively)
+                record["precision"] = {"encoder": "bf16" if model._bf16 else "fp32",
+                                       "heads": "bf16" if model._heads_bf16 else "fp32"}
                 atomic_write_text(out / RUN_FILE, json.dumps(record, indent=2))
             model.debug = debug
             wall = _learn(model, envs, out, env_steps, saved is not None, eval_freq, eval_episodes, checkpoint_every,
@@ -582,6 +585,68 @@ def _config_format(path: Path) -> Any:
     except (OSError, ValueError, RecursionError):
         return None
     return record.get("format") if isinstance(record, dict) else None
+
+
+#: Observations of the action check an export records (:func:`fp32_records`).
+ACTION_CHECK_STEPS = 8
+
+
+def action_check_observations(pixel_spec: dict[str, Any], actions: list[list[float]], seed: int) -> list[np.ndarray]:
+    """The observations of an action check: one env built from ``pixel_spec``, reset with ``seed``, then stepped with
+    the recorded ``actions`` (open loop, so that every machine sees the same observations)."""
+    env = make_dmc_vec_env(pixel_spec["domain"], pixel_spec["task"], n_envs=1, seed=seed,
+                           **{k: pixel_spec[k] for k in ("image_size", "frame_stack", "action_repeat", "camera_id",
+                                                         "render_profile")})
+    try:
+        observations = [env.reset()]
+        for action in actions[:-1]:
+            observations.append(env.step(np.asarray([action], dtype=np.float32))[0])
+    finally:
+        env.close()
+    return observations
+
+
+@contextlib.contextmanager
+def fp32_encoder(model: Any) -> Any:
+    """A context in which the encoders of ``model`` (a RAD/DrQ or SB3 SAC) compute in fp32, whatever their
+    precision."""
+    extractors = [m for m in model.policy.modules() if isinstance(m, VPCPMExtractor)]
+    saved = [(e.precision, dict(e._bf16)) for e in extractors]
+    for extractor in extractors:
+        extractor.precision, extractor._bf16 = "fp32", {}
+    try:
+        yield
+    finally:
+        for extractor, (precision, resolved) in zip(extractors, saved, strict=True):
+            extractor.precision, extractor._bf16 = precision, resolved
+
+
+def fp32_records(model: PixelSAC, pixel_spec: dict[str, Any], episodes: int, seed: int,
+                 returns: list[float] | None = None) -> dict[str, Any]:
+    """What any CPU reproduces of an agent: ``evaluation_fp32``, the evaluation protocol with the encoder in fp32
+    (bf16 rounds otherwise on each kind of CPU, and is emulated on one without it), and ``action_check``, the
+    deterministic actions of :data:`ACTION_CHECK_STEPS` observations (:func:`action_check_observations`) in fp32.
+
+    :param returns: the evaluation's returns when it already ran in fp32 (not run again)
+    """
+    with fp32_encoder(model):
+        if returns is None or model._bf16:
+            returns = evaluate_agent(model, pixel_spec, episodes, seed)[0]
+        env = make_dmc_vec_env(pixel_spec["domain"], pixel_spec["task"], n_envs=1, seed=seed,
+                               **{k: pixel_spec[k] for k in ("image_size", "frame_stack", "action_repeat", "camera_id",
+                                                             "render_profile")})
+        actions = []
+        try:
+            obs = env.reset()
+            for _ in range(ACTION_CHECK_STEPS):
+                action, _ = model.predict(obs, deterministic=True)
+                actions.append([float(a) for a in np.asarray(action, dtype=np.float64).reshape(-1)])
+                obs = env.step(action)[0]
+        finally:
+            env.close()
+    return {"evaluation_fp32": {"episodes": episodes, "env_seed": seed, "encoder_precision": "fp32",
+                                **_returns_record(returns)},
+            "action_check": {"env_seed": seed, "encoder_precision": "fp32", "actions": actions}}
 
 
 def evaluate_agent(model: PixelSAC, pixel_spec: dict[str, Any], episodes: int = 10, seed: int = 12345,
@@ -708,6 +773,7 @@ def export_run(run: str | os.PathLike[str], out: str | os.PathLike[str], *, epis
         reference = _returns_record(evaluate_agent(model, spec, episodes, seed)[0])
         round_weights(model, weights_dtype, **contents)
     returns, frames = evaluate_agent(model, spec, episodes, seed, record=gif)
+    reproducible = fp32_records(model, spec, episodes, seed, returns)
     files = {}
     if (run / "curves.png").is_file():
         files[CURVES_NAME] = (run / "curves.png").read_bytes()
@@ -736,6 +802,7 @@ def export_run(run: str | os.PathLike[str], out: str | os.PathLike[str], *, epis
         "evaluation": {"episodes": episodes, "deterministic": True, "env_seed": seed, **_returns_record(returns),
                        "device": str(model.device), "encoder_precision": "bf16" if model._bf16 else "fp32",
                        "mujoco_gl": os.environ.get("MUJOCO_GL"), "versions": _versions()},
+        **reproducible,
         "curve": curve,
     }
     if reference is not None:

@@ -4,7 +4,6 @@ import pytest
 import torch as th
 
 from sb3_vpcpm import RAD, DrQ, FeatureCacheReplayBuffer, PixelReplayBuffer, make_dmc_env, vpcpm_policy_kwargs
-from sb3_vpcpm.augmentations import crop_at
 
 TINY_ENCODER = {"n_filters": 4, "n_layers": 2}
 

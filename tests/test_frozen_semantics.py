@@ -39,7 +39,8 @@ def _changed(before, module):
 def test_frozen_fixes_the_convs_and_trains_both_projections(env, cls, cache):
     kwargs = {"crop_size": 20} if cls is RAD else {}
     model = _model(cls, env, True, cache_features=cache, **kwargs)
-    critic_encoder, target_encoder = model.critic.features_extractor.encoder, model.critic_target.features_extractor.encoder
+    critic_encoder = model.critic.features_extractor.encoder
+    target_encoder = model.critic_target.features_extractor.encoder
     assert isinstance(model.actor.features_extractor, ActorProjection)
     actor_head = model.actor.features_extractor.head
     th.testing.assert_close(_state(actor_head), _state(critic_encoder.head))  # starts as the encoder's projection
@@ -111,7 +112,8 @@ def test_agent_folders_keep_the_actor_projection_and_older_ones_load_as_they_wer
         th.testing.assert_close(_state(loaded.actor.features_extractor.head),
                                 _state(model.actor.features_extractor.head))
         obs, _ = env.reset(seed=2)
-        np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
+        expected = model.predict(obs, deterministic=True)[0]
+        np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], expected)
     sac = to_stock_sac(model)
     np.testing.assert_allclose(sac.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0],
                                rtol=1e-5, atol=1e-6)

@@ -107,25 +107,41 @@ def check_card(folder: Path, config: dict[str, Any]) -> None:
             f"{reference['mean']:.1f} as trained, more than the noise ({noise:.1f})")
 
 
-#: Episodes of the recorded evaluation that the checks play again (its first ones: the same env seed).
-REPLAYED_EPISODES = 3
+#: How far a replayed deterministic action may be from the recorded one (actions live in [-1, 1]): fp32 on two x86-64
+#: CPUs agrees to about 1e-5; software rendering of another Mesa build may move a pixel value.
+ACTION_TOLERANCE = 0.02
+
+
+def check_actions(config: dict[str, Any], model: Any) -> None:
+    """The shipped weights give the recorded deterministic actions on the recorded observations, encoder in fp32."""
+    from sb3_vpcpm.training import action_check_observations, fp32_encoder
+
+    check = config.get("action_check")
+    assert isinstance(check, dict) and check.get("actions"), "no action_check recorded: export the agent again"
+    observations = action_check_observations(config["pixel_spec"], check["actions"], check["env_seed"])
+    with fp32_encoder(model):
+        actions = np.concatenate([model.predict(obs, deterministic=True)[0] for obs in observations])
+    worst = float(np.abs(actions - np.asarray(check["actions"])).max())
+    assert worst <= ACTION_TOLERANCE, f"the weights act {worst:.4f} away from the recorded actions"
 
 
 def check_replays(config: dict[str, Any], model: Any) -> None:
-    """The shipped weights give the returns the config records: the first episodes of its evaluation protocol
-    (deterministic, one env seeded with its seed) played again, each within 1% (+1) of its recorded return. They
-    are the same to the second decimal on the machines that exported them and on a fresh one (an AMD EPYC,
-    2026-12-21); a mean within noise would not do: reacher-easy's episodes are 0 or about 1000, so its noise
-    spans every possible mean."""
-    from sb3_vpcpm.training import evaluate_agent
+    """The shipped weights give the returns the config records, as statistics over the whole fp32 evaluation played
+    again: its mean within three standard errors of the two means (or 1% + 1 of the return). Episode by episode does
+    not hold across CPUs: episodes are chaotic, and a rounding difference in one action grows into another episode
+    (ball_in_cup-catch's third episode: 887 on one CPU, 713 on another). bf16 evaluations are not replayed: they round
+    differently on each kind of CPU."""
+    from sb3_vpcpm.training import evaluate_agent, fp32_encoder
 
-    evaluation = config["evaluation"]
-    n = min(REPLAYED_EPISODES, evaluation["episodes"])
-    replayed, _ = evaluate_agent(model, config["pixel_spec"], n, evaluation["env_seed"])
-    recorded = evaluation["returns"][:n]
-    assert all(abs(a - b) <= 0.01 * abs(b) + 1.0 for a, b in zip(replayed, recorded, strict=True)), (
-        f"the weights return {[round(r, 1) for r in replayed]} on the first {n} episodes of the recorded "
-        f"evaluation, which recorded {[round(r, 1) for r in recorded]}")
+    recorded = config.get("evaluation_fp32")
+    assert isinstance(recorded, dict), "no evaluation_fp32 recorded: export the agent again"
+    n = recorded["episodes"]
+    with fp32_encoder(model):
+        replayed, _ = evaluate_agent(model, config["pixel_spec"], n, recorded["env_seed"])
+    noise = max(3 * math.sqrt((np.var(replayed) + recorded["std"] ** 2) / n), 0.01 * abs(recorded["mean"]) + 1.0)
+    assert abs(float(np.mean(replayed)) - recorded["mean"]) <= noise, (
+        f"the weights return {np.mean(replayed):.1f} ± {np.std(replayed):.1f} over the {n} episodes of the fp32 "
+        f"evaluation replayed, which recorded {recorded['mean']:.1f} ± {recorded['std']:.1f}")
 
 
 def check_agent_folder(folder: Path) -> dict[str, Any]:
@@ -134,6 +150,7 @@ def check_agent_folder(folder: Path) -> dict[str, Any]:
     model = load_agent(folder, device="cpu")
     check_acts(folder, config, model)
     check_card(folder, config)
+    check_actions(config, model)
     check_replays(config, model)
     return config
 
@@ -223,7 +240,7 @@ def _other_returns(folder: Path) -> None:
 
     config = json.loads((folder / CONFIG_NAME).read_text())
     far = _far(config)
-    for key in ("evaluation", "evaluation_float32"):
+    for key in ("evaluation", "evaluation_float32", "evaluation_fp32"):
         config[key] = {**config[key], "mean": config[key]["mean"] + far,
                        "returns": [r + far for r in config[key]["returns"]]}
     (folder / CONFIG_NAME).write_text(json.dumps(config))
@@ -240,7 +257,10 @@ BROKEN = {
         **c["evaluation"], "mean": c["evaluation"]["mean"] + _far(c),
         "returns": [r + _far(c) for r in c["evaluation"]["returns"]]}), "more than the noise"),
     "float16 without the float32 evaluation": (_edit("evaluation_float32", None), "without the float32 evaluation"),
-    "returns not the weights'": (_other_returns, "on the first 2 episodes of the recorded evaluation"),
+    "returns not the weights'": (_other_returns, "episodes of the fp32 evaluation replayed"),
+    "actions not the weights'": (_edit("action_check", lambda c: {
+        **c["action_check"], "actions": [[a + 0.5 if a < 0.5 else a - 0.5 for a in step]
+                                         for step in c["action_check"]["actions"]]}), "away from the recorded actions"),
 }
 
 
