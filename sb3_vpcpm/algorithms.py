@@ -463,8 +463,8 @@ class PixelSAC(SAC):
         for _ in range(gradient_steps):
             if self.cache_features:
                 data = self.replay_buffer.sample_conv_features(  # type: ignore[union-attr]
-                    batch_size, self.n_q_augmentations, self.n_target_augmentations, env=self._vec_normalize_env
-                )
+                    batch_size, self.n_q_augmentations, self.n_target_augmentations, env=self._vec_normalize_env,
+                    dtype=th.bfloat16 if self.critic.features_extractor.uses_bf16(self.device) else th.float32)
             else:
                 data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
             self._train_step(data, metrics)

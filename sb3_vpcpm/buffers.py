@@ -607,20 +607,24 @@ class FeatureCacheReplayBuffer(PixelReplayBuffer):
                 maps = self._conv_fn(self._source_images(stacks))
             self.conv_maps[th.from_numpy(part_slots), th.from_numpy(part_envs)] = maps.to("cpu", self.conv_maps.dtype)
 
-    def conv_windows(self, slots: np.ndarray, envs: np.ndarray, n_views: int) -> th.Tensor:
+    def conv_windows(self, slots: np.ndarray, envs: np.ndarray, n_views: int,
+                     dtype: th.dtype | None = None) -> th.Tensor:
         """``(n_views, len(slots), n_flatten)``: the flattened conv window of a random augmentation of each stored
-        stack, an even pixel offset drawn per view and per sample (exactly the conv features of that crop)."""
+        stack, an even pixel offset drawn per view and per sample (exactly the conv features of that crop), in
+        ``dtype`` (default the cache's; converted while copied)."""
         assert self.conv_maps is not None
         count, w = len(slots), self.window_size
         high = self.max_offset + 1
-        top = th.from_numpy(np.random.randint(0, high, size=(n_views, count)))  # noqa: NPY002
-        left = th.from_numpy(np.random.randint(0, high, size=(n_views, count)))  # noqa: NPY002
-        windows = self.conv_maps.unfold(3, w, 1).unfold(4, w, 1)  # (N, E, C, m-w+1, m-w+1, w, w): a view
-        slot_index = th.from_numpy(slots).expand(n_views, count)
-        env_index = th.from_numpy(envs).expand(n_views, count)
-        # advanced indices around the channel slice: (n_views, count) first, then (C, w, w)
-        picked = windows[slot_index, env_index, :, top, left]
-        return picked.reshape(n_views, count, -1).to(self.device)
+        top = np.random.randint(0, high, size=(n_views, count)).tolist()  # noqa: NPY002
+        left = np.random.randint(0, high, size=(n_views, count)).tolist()  # noqa: NPY002
+        maps = self.conv_maps
+        out = th.empty((n_views, count, *maps.shape[2:3], w, w), dtype=maps.dtype if dtype is None else dtype)
+        # One strided copy per window: 1.4-2x faster than one advanced-indexing gather of them all (an unfold view
+        # indexed by (slot, env, top, left)), and the dtype conversion rides along.
+        for view in range(n_views):
+            for i, (slot, env, y, x) in enumerate(zip(slots.tolist(), envs.tolist(), top[view], left[view])):
+                out[view, i].copy_(maps[slot, env, :, y:y + w, x:x + w])
+        return out.view(n_views, count, -1).to(self.device)
 
     # ------------------------------------------------------------------ saving
     def load_state_arrays(self, arrays: dict[str, np.ndarray]) -> None:
@@ -657,23 +661,24 @@ class FeatureCacheReplayBuffer(PixelReplayBuffer):
         flattened and times 255 (see the class docstring)."""
         if self.extractor is None:
             return super().sample(batch_size, env=env)
-        samples = self.sample_conv_features(batch_size, 1, 1, env=env)
-        return ReplayBufferSamples(observations=samples.conv_features[0].float() * 255, actions=samples.actions,
-                                   next_observations=samples.next_conv_features[0].float() * 255,
+        samples = self.sample_conv_features(batch_size, 1, 1, env=env, dtype=th.float32)
+        return ReplayBufferSamples(observations=samples.conv_features[0] * 255, actions=samples.actions,
+                                   next_observations=samples.next_conv_features[0] * 255,
                                    dones=samples.dones, rewards=samples.rewards)
 
     def sample_conv_features(self, batch_size: int, n_obs_views: int = 1, n_next_views: int = 1,
-                             env: VecNormalize | None = None) -> CachedConvSamples:
+                             env: VecNormalize | None = None, dtype: th.dtype | None = None) -> CachedConvSamples:
         """Sample transitions as conv windows: ``n_obs_views`` (DrQ's M) and ``n_next_views`` (K) random
-        augmentations of each sample's observation and next observation, each drawn independently."""
+        augmentations of each sample's observation and next observation, each drawn independently, in ``dtype``
+        (default the cache's)."""
         slots, envs = self._draw(batch_size)
         obs_slots = (slots - 1) % self.buffer_size  # the obs stack ends at the frame before next_obs's, same episode
         dones = self.dones[slots, envs] * (1 - self.timeouts[slots, envs])
         rewards = self._normalize_reward(self.rewards[slots, envs].reshape(-1, 1), env)
         return CachedConvSamples(
-            conv_features=self.conv_windows(obs_slots, envs, n_obs_views),
+            conv_features=self.conv_windows(obs_slots, envs, n_obs_views, dtype),
             actions=self.to_torch(self.actions[slots, envs]),
-            next_conv_features=self.conv_windows(slots, envs, n_next_views),
+            next_conv_features=self.conv_windows(slots, envs, n_next_views, dtype),
             dones=self.to_torch(dones.reshape(-1, 1)),
             rewards=self.to_torch(rewards),
         )

@@ -245,8 +245,8 @@ def _agent_results(config: Mapping[str, Any], source: str) -> str:
         fp32 = config.get("evaluation_fp32")
         if isinstance(fp32, Mapping) and isinstance(fp32.get("mean"), (int, float)) and \
                 evaluation.get("encoder_precision") != "fp32":
-            parts.append(f"With the encoder in fp32, what any x86-64 CPU reproduces (bf16 rounds otherwise on each kind "
-                         f"of CPU, and is emulated on one without it), the same episodes: {fp32['mean']:.1f} ± "
+            parts.append(f"With the encoder in fp32, what any x86-64 CPU reproduces (bf16 rounds otherwise on each "
+                         f"kind of CPU, and is emulated on one without it), the same episodes: {fp32['mean']:.1f} ± "
                          f"{fp32.get('std', 0.0):.1f}.")
     if curve:
         rows = [f"| {_thousands(row['env_steps'])} | {row['mean']:.1f} ± {row['std']:.1f} | {row.get('episodes')} |"
