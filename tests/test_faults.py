@@ -401,8 +401,9 @@ def test_debug_stops_at_an_inf_gradient_under_a_finite_loss(tmp_path, monkeypatc
                                                     "gradient: the last checkpoint"):
         run(tmp_path / "plain", env_steps=320, checkpoint_every=80)
     assert load_agent(tmp_path / "plain" / "checkpoint").num_timesteps == 20
-    # frozen, the actor still acts: the next critic loss is the first NaN, and the message names the weights too
-    with pytest.raises(TrainingDivergedError, match=r"The weights critic\.qf0\.\S+ .* are NaN/inf at update 16 "
+    # frozen convs, the actor (its own projection) still acts: the next critic loss is the first NaN, and the message
+    # names the weights too (the critic's projection first: it trains, frozen convs or not)
+    with pytest.raises(TrainingDivergedError, match=r"The weights critic\.\S+ .* are NaN/inf at update 16 "
                                                     r"\(26 agent steps\) \(the critic loss is nan\), after a finite"):
         run(tmp_path / "frozen", env_steps=320, checkpoint_every=80, mode="frozen")
 

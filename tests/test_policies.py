@@ -11,7 +11,7 @@ from sb3_vpcpm import artifacts, buffers
 from sb3_vpcpm.artifacts import save_encoder
 from sb3_vpcpm.encoder import PixelEncoder
 from sb3_vpcpm.envs import make_dmc_env
-from sb3_vpcpm.policies import DetachedFeatures, RADSACPolicy
+from sb3_vpcpm.policies import ActorProjection, RADSACPolicy
 from sb3_vpcpm.torch_layers import VPCPMExtractor, vpcpm_policy_kwargs
 
 OBS_SPACE = spaces.Box(0, 255, (9, 48, 48), np.uint8)
@@ -47,12 +47,14 @@ def test_one_encoder_owned_by_the_critic():
     policy = _policy()
     encoder = policy.critic.features_extractor
     assert isinstance(encoder, VPCPMExtractor) and policy.encoder is encoder
-    assert isinstance(policy.actor.features_extractor, DetachedFeatures)
+    # RAD/CURL's: the critic's convs, the actor's own projection (Linear and LayerNorm: 4 tensors)
+    assert isinstance(policy.actor.features_extractor, ActorProjection)
     assert policy.actor.features_extractor.extractor is encoder
     encoder_ids = _ids(encoder.parameters())
     assert len(encoder_ids) == 12
     assert not encoder_ids & _ids(policy.actor.parameters())
-    assert not any("features_extractor" in k for k in policy.actor.state_dict())
+    assert sorted(k for k in policy.actor.state_dict() if "features_extractor" in k) == [
+        f"features_extractor.head.{i}.{p}" for i in (0, 1) for p in ("bias", "weight")]
     # Optimizers: the critic's trains the encoder, the actor's does not.
     actor_opt = _ids(p for g in policy.actor.optimizer.param_groups for p in g["params"])
     critic_opt = _ids(p for g in policy.critic.optimizer.param_groups for p in g["params"])
@@ -65,7 +67,7 @@ def test_one_encoder_owned_by_the_critic():
         assert th.equal(value, _encoder_tensors(target)[key])
     keys = policy.state_dict().keys()
     assert sum(k.startswith("critic.features_extractor.encoder.") for k in keys) == 12
-    assert not any(k.startswith("actor.features_extractor") for k in keys)
+    assert sum(k.startswith("actor.features_extractor.head.") for k in keys) == 4
 
 
 def test_gradient_flow():
@@ -192,15 +194,19 @@ def test_rad_trains_on_crops_and_survives_save_load(tmp_path, monkeypatch):
         assert th.equal(value, trained[key]), key
 
 
-def test_frozen_rad_keeps_the_encoder(tmp_path):
+@pytest.mark.parametrize("freeze", [True, "all"])
+def test_frozen_rad_keeps_the_encoder(tmp_path, freeze):
+    """Frozen: the artifact's convs bit for bit (and its projection too with freeze='all'), after updates and a
+    soft update."""
     encoder, path = _artifact(tmp_path / "enc")
     env = make_dmc_env("cartpole", "swingup", image_size=48, render_profile="fast", seed=1)
-    model = _rad(env, vpcpm_policy_kwargs(path, freeze=True, net_arch=[16]))
+    model = _rad(env, vpcpm_policy_kwargs(path, freeze=freeze, net_arch=[16]))
     model.learn(60)
     model.policy.soft_update_targets(0.5)
     for extractor in (model.policy.encoder, model.policy.critic_target.features_extractor):
         for key, value in encoder.state_dict().items():
-            assert th.equal(_encoder_tensors(extractor)[key], value), key
+            if key.startswith("convs.") or freeze == "all":
+                assert th.equal(_encoder_tensors(extractor)[key], value), key
 
 
 def test_adam_is_fused_unless_the_caller_chose():

@@ -49,19 +49,34 @@ def encode(extractor, uint8):
     return extractor(uint8.float() / 255)
 
 
+def conv_features(critic_extractor, uint8):
+    return critic_extractor.encoder.convs(uint8.float() / 255).flatten(1).detach()
+
+
+def actor_encode(actor, critic_extractor, uint8):
+    """RAD/CURL's ``actor(obs, detach_encoder=True)``: the (tied) critic convs, detached, then the actor's own
+    Linear, LayerNorm and tanh."""
+    return actor.features_extractor.head(conv_features(critic_extractor, uint8))
+
+
 def reference_update(policy, log_alpha, optimizers, data, obs_views, next_views, noises, settings, update):
     """One update by the equations: the TD target averaged over K next views, the Q loss over M views, the
-    actor and temperature every 2 updates (on the first view's features, detached), then Polyak averaging."""
+    actor and temperature every 2 updates (the actor's own projection of the first view's convs, detached; Q by the
+    critic after its step, its encoder detached: ``critic(obs, pi, detach_encoder=True)``), then Polyak averaging."""
     critic, target, actor = policy.critic, policy.critic_target, policy.actor
     alpha = log_alpha.exp().detach()
     with th.no_grad():
         targets = []
         for view, noise in zip(next_views, noises[: len(next_views)]):
-            next_action, next_log_pi = squashed_gaussian(actor, encode(critic.features_extractor, view), noise)
+            next_action, next_log_pi = squashed_gaussian(actor, actor_encode(actor, critic.features_extractor, view),
+                                                         noise)
             next_q = th.min(*q_values(target, encode(target.features_extractor, view), next_action))
             targets.append(data.rewards + settings["gamma"] * (1 - data.dones) * (next_q - alpha * next_log_pi))
         y = th.stack(targets).mean(0)
     features = [encode(critic.features_extractor, view) for view in obs_views]
+    # the package's one documented departure (docs/paper.md, "One encoder pass"): the actor update reuses the critic
+    # pass's conv output, from before the critic step, where RAD/CURL run the convs again
+    convs = conv_features(critic.features_extractor, obs_views[0])
     # SAC's J_Q = E[1/2 (Q(s, a) - y)^2] per Q network, averaged over DrQ's M augmentations
     critic_loss = sum(0.5 * F.mse_loss(q, y) for f in features for q in q_values(critic, f, data.actions))
     critic_loss = critic_loss / len(obs_views)
@@ -70,10 +85,12 @@ def reference_update(policy, log_alpha, optimizers, data, obs_views, next_views,
     optimizers["critic"].step()
     losses = {"critic": critic_loss.item()}
     if update % 2 == 0:
-        detached = features[0].detach()
-        action, log_pi = squashed_gaussian(actor, detached, noises[len(next_views)])
-        # the critic is not trained by the actor loss: evaluate Q with its current weights
-        q = th.min(*q_values(critic, detached, action))
+        action, log_pi = squashed_gaussian(actor, actor.features_extractor.head(convs), noises[len(next_views)])
+        # the critic is not trained by the actor loss: evaluate Q with its current weights (its projection after its
+        # step)
+        with th.no_grad():
+            critic_features = critic.features_extractor.encoder.head(convs)
+        q = th.min(*q_values(critic, critic_features, action))
         actor_loss = (alpha * log_pi - q).mean()
         optimizers["actor"].zero_grad()
         actor_loss.backward()

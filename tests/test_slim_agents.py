@@ -108,10 +108,12 @@ def test_a_slim_agent_holds_the_actor_alone_and_acts_like_the_full_one(full, sli
     agent, reference_agent = load_agent(slim), load_agent(full)
     assert agent.acting_only and not reference_agent.acting_only
     assert agent.replay_buffer.buffer_size <= SPEC["frame_stack"] + 1, "acting only: no buffer of the run's size"
-    # the encoder is the artifact's, bit for bit; the actor is the full agent's rounded to float16
-    encoder = agent.policy.critic.features_extractor.encoder.state_dict()
-    assert all(th.equal(v, reference_agent.policy.critic.features_extractor.encoder.state_dict()[k])
-               for k, v in encoder.items())
+    # the conv layers are the artifact's, bit for bit (the critic's projection is not stored: the actor has its
+    # own); the actor, its projection included, is the full agent's rounded to float16
+    convs = agent.policy.critic.features_extractor.encoder.convs.state_dict()
+    assert all(th.equal(v, reference_agent.policy.critic.features_extractor.encoder.convs.state_dict()[k])
+               for k, v in convs.items())
+    assert any(k.startswith("actor.features_extractor.head.") for k in stored)
     actor, original = agent.policy.actor.state_dict(), reference_agent.policy.actor.state_dict()
     assert all(th.equal(actor[k], original[k].half().float()) for k in actor if actor[k].is_floating_point())
     for a, b in zip(_actions(agent), _actions(reference_agent)):
@@ -167,7 +169,9 @@ def test_a_referenced_encoder_with_critics_continues_training(models, tmp_path):
     root, run = models
     out = root / "agents" / "with-critics"
     export_run(run, out, episodes=1, gif=False, encoder_source="../../cartpole-swingup")
-    assert not any(".encoder." in k for k in weights_header(out / POLICY_NAME))
+    header = weights_header(out / POLICY_NAME)
+    assert not any(".encoder.convs." in k for k in header)  # the artifact's, referenced
+    assert any("critic_target.features_extractor.encoder.head." in k for k in header)  # trained: stored
     env = make_dmc_env("cartpole", "swingup", image_size=48, render_profile="fast")
     model = load_agent(out, env=env)
     model.learn(model.num_timesteps + 24, reset_num_timesteps=False)

@@ -194,14 +194,19 @@ def test_extractor_refuses_a_changed_artifact(tmp_path):
 
 
 def test_frozen_extractor():
+    """freeze=True fixes the convs (buffers), the projection stays trainable; freeze='all' fixes everything."""
     extractor = VPCPMExtractor(_box(), image_size=40, freeze=True)
     trainable = VPCPMExtractor(_box(), image_size=40)
-    assert list(extractor.parameters()) == []
-    assert all(not t.requires_grad for t in extractor.state_dict().values())
+    assert [name for name, _ in extractor.named_parameters()] == [
+        "encoder.head.0.weight", "encoder.head.0.bias", "encoder.head.1.weight", "encoder.head.1.bias"]
+    assert all(not t.requires_grad for k, t in extractor.state_dict(keep_vars=True).items() if "convs" in k)
     assert extractor.state_dict().keys() == trainable.state_dict().keys()
     extractor.train()
     assert extractor.training and not extractor.encoder.training
-    assert not extractor(th.rand(2, 9, 48, 48)).requires_grad
+    assert extractor(th.rand(2, 9, 48, 48)).requires_grad  # through the projection only
+    assert not extractor.conv_features(th.rand(2, 9, 48, 48)).requires_grad
+    whole = VPCPMExtractor(_box(), image_size=40, freeze="all")
+    assert list(whole.parameters()) == [] and not whole(th.rand(2, 9, 48, 48)).requires_grad
     extractor.load_state_dict(trainable.state_dict())
     _assert_same(_encoder_tensors(extractor), _encoder_tensors(trainable))
 
@@ -216,7 +221,7 @@ def test_policy_kwargs(tmp_path):
     reference = extractor_kwargs["encoder"]
     config = json.loads((path / "config.json").read_text())
     assert reference.source == str(path.resolve()) and reference.sha256 == config["weights_sha256"]
-    assert extractor_kwargs == {"encoder": reference, "freeze": True, "features_dim": 16, "image_size": 40,
+    assert extractor_kwargs == {"encoder": reference, "freeze": "convs", "features_dim": 16, "image_size": 40,
                                 "n_filters": 32, "n_layers": 4}
     assert len(repr(kwargs)) < 400, "a reference and the architecture, not the artifact's config"
     assert vpcpm_policy_kwargs(path, features_dim=16, net_arch=[8])["net_arch"] == [8]
@@ -312,10 +317,11 @@ def test_freeze_keeps_every_encoder_bit_identical(tmp_path):
     model = _sac(env, vpcpm_policy_kwargs(path, freeze=True, net_arch=[16]), crop=40)
     heads_before = {k: v.clone() for k, v in model.critic.state_dict().items() if k.startswith("qf")}
     model.learn(70)
-    expected = _encoder_tensors(encoder)
+    expected = {k: v for k, v in _encoder_tensors(encoder).items() if k.startswith("convs.")}
     for name, extractor in _extractors(model).items():
         assert not extractor.encoder.training, name
-        _assert_same(_encoder_tensors(extractor.encoder), expected)
+        _assert_same({k: v for k, v in _encoder_tensors(extractor.encoder).items() if k.startswith("convs.")},
+                     expected)
     heads_after = model.critic.state_dict()
     assert any(not th.equal(v, heads_after[k]) for k, v in heads_before.items())  # the critic did learn
 
@@ -345,13 +351,14 @@ def test_the_extractor_runs_under_the_precision_policy(monkeypatch):
 
 
 def test_frozen_extractors_encode_each_batch_once(artifact, monkeypatch):
-    """The actor's, critic's and target's copies of one frozen artifact share the encoded batches."""
+    """The actor's, critic's and target's copies of one frozen artifact share the encoded batches (the conv passes;
+    each projects them with its own weights)."""
     _, path = artifact
     kwargs = vpcpm_policy_kwargs(path, freeze=True)["features_extractor_kwargs"]
     extractors = [VPCPMExtractor(_box(), **kwargs) for _ in range(3)]
     calls = []
-    real = PixelEncoder.forward
-    monkeypatch.setattr(PixelEncoder, "forward", lambda self, x: calls.append(len(x)) or real(self, x))
+    real = PixelEncoder.forward_conv
+    monkeypatch.setattr(PixelEncoder, "forward_conv", lambda self, x: calls.append(len(x)) or real(self, x))
     obs, next_obs = th.rand(8, 9, 48, 48), th.rand(8, 9, 48, 48)
     outputs = [extractor(batch.clone()) for batch in (obs, next_obs, obs, next_obs) for extractor in extractors]
     assert calls == [8, 8], "two distinct batches: two encoder passes"

@@ -160,10 +160,13 @@ def test_a_frozen_cached_checkpoint_is_the_model_and_resumes(tmp_path):
                 assert th.equal(th.as_tensor(restored["state"][index][key]), th.as_tensor(value)), (name, key)
     assert th.equal(loaded.log_ent_coef, model.log_ent_coef)
     arrays, restored = model.replay_buffer.state_arrays(), loaded.replay_buffer.state_arrays()
-    assert arrays.keys() == restored.keys() and "features" in arrays
+    assert arrays.keys() == restored.keys() and "conv_maps" not in arrays  # computed again from the frames
     for key, value in arrays.items():
         np.testing.assert_array_equal(restored[key], value, err_msg=key)
-    assert np.abs(arrays["features"]).sum() > 0, "the cache holds features, not zeros"
+    maps = model.replay_buffer.conv_maps[:50].float()
+    assert maps.abs().sum() > 0, "the cache holds conv maps, not zeros"
+    # bf16 maps of fp32 convs computed in other batches: equal to bf16 rounding
+    th.testing.assert_close(loaded.replay_buffer.conv_maps[:50].float(), maps, rtol=2 ** -7, atol=1e-5)
     # two updates from each (the critic's, then the critic's, actor's and temperature's), on one batch at one RNG
     # state; the learning rates are constant, so the progress SB3 sets in learn() does not matter
     steps = []
@@ -177,7 +180,7 @@ def test_a_frozen_cached_checkpoint_is_the_model_and_resumes(tmp_path):
                       **{k: v.clone() for k, v in agent.policy.state_dict().items()}})
         assert agent._n_updates == 32
     for key, value in steps[0].items():
-        assert th.equal(steps[1][key], value), key
+        th.testing.assert_close(steps[1][key], value, rtol=1e-4, atol=1e-5, msg=key)
     resumed = train_agent(env_steps=480, resume=True, extend=True, **common)
     assert resumed.num_timesteps == 60
-    np.testing.assert_array_equal(resumed.replay_buffer.features[:50], arrays["features"][:50])
+    th.testing.assert_close(resumed.replay_buffer.conv_maps[:50].float(), maps, rtol=2 ** -7, atol=1e-5)
