@@ -587,6 +587,13 @@ def _config_format(path: Path) -> Any:
     return record.get("format") if isinstance(record, dict) else None
 
 
+def _evaluation_env(pixel_spec: dict[str, Any], seed: int) -> VecEnv:
+    """One env built from ``pixel_spec``, seeded with ``seed``: what evaluations and action checks play on."""
+    return make_dmc_vec_env(pixel_spec["domain"], pixel_spec["task"], n_envs=1, seed=seed,
+                            **{k: pixel_spec[k] for k in ("image_size", "frame_stack", "action_repeat", "camera_id",
+                                                          "render_profile")})
+
+
 #: Observations of the action check an export records (:func:`fp32_records`).
 ACTION_CHECK_STEPS = 8
 
@@ -594,9 +601,7 @@ ACTION_CHECK_STEPS = 8
 def action_check_observations(pixel_spec: dict[str, Any], actions: list[list[float]], seed: int) -> list[np.ndarray]:
     """The observations of an action check: one env built from ``pixel_spec``, reset with ``seed``, then stepped with
     the recorded ``actions`` (open loop, so that every machine sees the same observations)."""
-    env = make_dmc_vec_env(pixel_spec["domain"], pixel_spec["task"], n_envs=1, seed=seed,
-                           **{k: pixel_spec[k] for k in ("image_size", "frame_stack", "action_repeat", "camera_id",
-                                                         "render_profile")})
+    env = _evaluation_env(pixel_spec, seed)
     try:
         observations = [env.reset()]
         for action in actions[:-1]:
@@ -632,9 +637,7 @@ def fp32_records(model: PixelSAC, pixel_spec: dict[str, Any], episodes: int, see
     with fp32_encoder(model):
         if returns is None or model._bf16:
             returns = evaluate_agent(model, pixel_spec, episodes, seed)[0]
-        env = make_dmc_vec_env(pixel_spec["domain"], pixel_spec["task"], n_envs=1, seed=seed,
-                               **{k: pixel_spec[k] for k in ("image_size", "frame_stack", "action_repeat", "camera_id",
-                                                             "render_profile")})
+        env = _evaluation_env(pixel_spec, seed)
         actions = []
         try:
             obs = env.reset()
@@ -657,9 +660,7 @@ def evaluate_agent(model: PixelSAC, pixel_spec: dict[str, Any], episodes: int = 
     :param record: also return the first episode's frames (the newest frame of each observation)
     :return: the episode returns, and the frames (T, H, W, 3) uint8 or None
     """
-    env = make_dmc_vec_env(pixel_spec["domain"], pixel_spec["task"], n_envs=1, seed=seed,
-                           **{k: pixel_spec[k] for k in ("image_size", "frame_stack", "action_repeat", "camera_id",
-                                                         "render_profile")})
+    env = _evaluation_env(pixel_spec, seed)
     returns, frames = [], []
     try:
         for episode in range(episodes):
