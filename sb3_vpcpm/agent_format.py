@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from sb3_vpcpm.artifacts import HUB_PREFIX
+from sb3_vpcpm.fileio import declared_format, resolved
 from sb3_vpcpm.serialization import parse_versioned_json, sha256_file, weights_torch_dtype
 
 AGENT_FORMAT = "sb3_vpcpm-agent"
@@ -93,11 +94,7 @@ def is_hub_snapshot(folder: Path) -> bool:
 def is_agent_folder(folder: Path) -> bool:
     """Whether ``folder`` holds an agent folder's ``config.json`` (its format, not yet its contents, checked):
     what :func:`sb3_vpcpm.agents.save_agent` may replace."""
-    try:
-        record = json.loads((folder / CONFIG_NAME).read_bytes())
-    except (OSError, ValueError, RecursionError):
-        return False
-    return isinstance(record, dict) and record.get("format") == AGENT_FORMAT
+    return declared_format(folder / CONFIG_NAME) == AGENT_FORMAT
 
 
 def referencing_agents(agents: Path, target: Path) -> list[Path]:
@@ -166,7 +163,7 @@ def agent_file(folder: Path, name: str) -> Path:
     when they stay in the folder or, for a hub cache snapshot, in its repo's blobs)."""
     path = folder / name
     try:
-        target = path.resolve(strict=True)
+        target = resolved(path, strict=True)
         info = os.stat(target)
     except FileNotFoundError:
         raise FileNotFoundError(f"{path} is missing.") from None

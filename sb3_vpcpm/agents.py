@@ -27,6 +27,8 @@ import hashlib
 import itertools
 import math
 import os
+import re
+import reprlib
 import shutil
 import warnings
 from collections.abc import Callable
@@ -90,6 +92,7 @@ ALGO_CLASSES: dict[str, type[PixelSAC]] = {"rad": RAD, "drq": DrQ}
 _CLASSES: dict[str, type] = {"VPCPMExtractor": VPCPMExtractor, "NatureCNN": NatureCNN, "Adam": th.optim.Adam,
                              "AdamW": th.optim.AdamW}
 #: Algorithm attributes that are not settings, saved so that the agent continues exactly as it was.
+_SHA256_RE = re.compile(r"[0-9a-f]{64}")
 _EXTRAS = ("encoder_precision", "head_precision", "cache_features", "target_entropy", "train_freq",
            "gradient_steps", "seed")
 
@@ -161,7 +164,7 @@ def agent_config(model: PixelSAC) -> dict[str, Any]:
         "algo": _algo_name(model),
         "settings": model.settings.to_dict(),
         "extras": {name: _json_value(_extra(model, name), name) for name in _EXTRAS},
-        "policy_kwargs": _json_value(_policy_kwargs_record(model.policy_kwargs), "policy_kwargs"),
+        "policy_kwargs": _json_value(_policy_kwargs_record(model), "policy_kwargs"),
         "observation_space": box_to_json(model.observation_space),
         "action_space": box_to_json(model.action_space),
         "counters": {"num_timesteps": int(model.num_timesteps), "n_updates": int(model._n_updates),
@@ -171,15 +174,23 @@ def agent_config(model: PixelSAC) -> dict[str, Any]:
     }
 
 
-def _policy_kwargs_record(policy_kwargs: dict[str, Any]) -> dict[str, Any]:
+def _policy_kwargs_record(model: PixelSAC) -> dict[str, Any]:
     """The policy kwargs as an agent folder records them: ``freeze`` by name (``"convs"``/``"all"``/false), so that
     a ``true`` can only come from a writer older than 0.3, where it meant the whole encoder
-    (:func:`upgrade_policy_kwargs`)."""
+    (:func:`upgrade_policy_kwargs`); an encoder given by its spec (a folder, a hub spec) as the reference to the
+    weights it was read from (source and sha256), so that loading the folder never fetches an encoder by name."""
+    policy_kwargs = model.policy_kwargs
     extractor = policy_kwargs.get("features_extractor_kwargs")
-    if isinstance(extractor, dict) and "freeze" in extractor:
-        policy_kwargs = {**policy_kwargs, "features_extractor_kwargs": {**extractor,
-                                                                          "freeze": freeze_mode(extractor["freeze"])}}
-    return policy_kwargs
+    if not isinstance(extractor, dict):
+        return policy_kwargs
+    extractor = dict(extractor)
+    if "freeze" in extractor:
+        extractor["freeze"] = freeze_mode(extractor["freeze"])
+    reference = getattr(model.critic.features_extractor, "encoder_reference", None)
+    if extractor.get("encoder") is not None and not isinstance(extractor["encoder"], EncoderReference) and \
+            isinstance(reference, EncoderReference):
+        extractor["encoder"] = reference
+    return {**policy_kwargs, "features_extractor_kwargs": extractor}
 
 
 def upgrade_policy_kwargs(policy_kwargs: dict[str, Any]) -> dict[str, Any]:
@@ -402,7 +413,125 @@ def read_agent_config(path: str | os.PathLike[str]) -> dict[str, Any]:
     if not isinstance(config.get("extras"), dict) or unknown:
         raise ValueError(f"{config_path}: extras may have {list(_EXTRAS)} only, got "
                          f"{unknown or config.get('extras')!r}.")
+    _check_record(config, config_path, shared=is_hub_snapshot(Path(path).absolute()))
     return config
+
+
+#: The counters an agent folder records, each a count.
+_COUNTERS = ("num_timesteps", "n_updates", "episode_num")
+#: Largest count a folder may record (a float64 holds every integer up to it exactly).
+_MAX_COUNT = 2**53
+#: Policy kwargs the package's own policy takes (SB3's SACPolicy's and RADSACPolicy's), of which a config may name
+#: these only; ``activation_fn`` is a class outside :data:`_CLASSES`, so no config holds it.
+_POLICY_KWARGS = ("net_arch", "features_extractor_class", "features_extractor_kwargs", "share_features_extractor",
+                  "encoder_tau", "log_std_bounds", "actor_projection", "optimizer_class", "optimizer_kwargs",
+                  "n_critics", "use_sde", "log_std_init", "use_expln", "clip_mean", "normalize_images")
+#: Integer architecture kwargs of an extractor, with their bounds (:data:`ARCHITECTURE_BOUNDS`' where it has one).
+_EXTRACTOR_INTS = ("features_dim", "n_filters", "n_layers", "image_size")
+_MAX_IMAGE_SIZE = ARCHITECTURE_BOUNDS["observation_shape"][1][1]
+
+
+#: Largest action vector an agent folder may describe (dm_control's largest, the dog's, has 38).
+MAX_ACTION_DIM = 256
+
+
+def observation_shape_problem(shape: Any) -> str | None:
+    """What is wrong with an agent's observation shape (channels, height, width within
+    :data:`ARCHITECTURE_BOUNDS`), None if nothing."""
+    (low_c, high_c), (low_s, high_s) = ARCHITECTURE_BOUNDS["observation_shape"]
+    if isinstance(shape, list) and len(shape) == 3 and all(isinstance(n, int) and not isinstance(n, bool)
+                                                           for n in shape) and \
+            low_c <= shape[0] <= high_c and low_s <= shape[1] <= high_s and low_s <= shape[2] <= high_s:
+        return None
+    return f"shape {_short(shape)} is outside [{low_c}, {high_c}] x [{low_s}, {high_s}]^2"
+
+
+def action_shape_problem(shape: Any) -> str | None:
+    """What is wrong with an agent's action shape (one axis of at most :data:`MAX_ACTION_DIM`), None if nothing."""
+    if isinstance(shape, list) and len(shape) == 1 and isinstance(shape[0], int) and \
+            not isinstance(shape[0], bool) and 1 <= shape[0] <= MAX_ACTION_DIM:
+        return None
+    return f"shape {_short(shape)} is not one axis of 1 to {MAX_ACTION_DIM} actions"
+
+
+def _is_count(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and 0 <= value <= _MAX_COUNT
+
+
+def _is_finite_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _check_record(config: dict[str, Any], source: Path, shared: bool) -> None:
+    """What a folder someone else wrote must hold besides its envelope (:func:`parse_agent_config`), checked
+    before anything is built: settings, counters, the temperature, the spaces' shapes and the policy kwargs, each
+    refused in one line naming it.
+
+    :param shared: whether the folder is someone else's (from the hub): its encoder is a reference (source and
+        sha256) only; a folder of this machine may also name a local artifact folder (sb3_vpcpm < 0.3 saved the
+        encoder spec a model was built with), never a hub spec, which would fetch whatever it names now
+    """
+    AgentSettings.from_dict(config.get("settings"), f"{source}: settings")
+    counters = config.get("counters")
+    if not isinstance(counters, dict) or set(counters) != set(_COUNTERS) or \
+            not all(_is_count(value) for value in counters.values()):
+        raise ValueError(f"{source}: counters must be exactly {list(_COUNTERS)}, each an integer in [0, 2^53], got "
+                         f"{_short(counters)}: save the agent again with save_agent.")
+    if config.get("log_ent_coef") is not None and not _is_finite_number(config["log_ent_coef"]):
+        raise ValueError(f"{source}: log_ent_coef must be a finite number, got {config['log_ent_coef']!r} (a "
+                         "diverged run?): load an earlier checkpoint of the run.")
+    for name, check in (("observation_space", observation_shape_problem), ("action_space", action_shape_problem)):
+        record = config.get(name)
+        problem = check(record.get("shape") if isinstance(record, dict) else None)
+        if problem:
+            raise ValueError(f"{source}: {name} {problem}: refused before building anything.")
+    policy = config.get("policy_kwargs")
+    if not isinstance(policy, dict) or set(policy) - set(_POLICY_KWARGS):
+        unknown = sorted(set(policy) - set(_POLICY_KWARGS)) if isinstance(policy, dict) else policy
+        raise ValueError(f"{source}: policy_kwargs may have {list(_POLICY_KWARGS)}, got {_short(unknown)}.")
+    n_critics = policy.get("n_critics", 2)
+    if not isinstance(n_critics, int) or isinstance(n_critics, bool) or not 1 <= n_critics <= 16:
+        raise ValueError(f"{source}: n_critics must be an integer in [1, 16], got {n_critics!r}.")
+    extractor = policy.get("features_extractor_kwargs") or {}
+    extractor_class = (policy.get("features_extractor_class") or {}).get("class", "VPCPMExtractor") \
+        if isinstance(policy.get("features_extractor_class", {}), dict) else None
+    if isinstance(extractor_class, str) and extractor_class not in _CLASSES:
+        raise ValueError(f"An agent config names the class {_short(extractor_class)}; only {sorted(_CLASSES)} are "
+                         "loaded.")
+    if not isinstance(extractor, dict) or extractor_class not in ("VPCPMExtractor", "NatureCNN"):
+        raise ValueError(f"{source}: features_extractor_class must be VPCPMExtractor or NatureCNN and "
+                         f"features_extractor_kwargs a mapping, got {_short(policy.get('features_extractor_class'))}"
+                         f" and {_short(extractor)}.")
+    import inspect
+
+    takes = set(inspect.signature(_CLASSES[extractor_class].__init__).parameters) - {"self", "observation_space"}
+    if set(extractor) - takes:
+        raise ValueError(f"{source}: features_extractor_kwargs has {sorted(set(extractor) - takes)}, which "
+                         f"{extractor_class} does not take; it takes {sorted(takes)}.")
+    for name in _EXTRACTOR_INTS:
+        value = extractor.get(name)
+        low, high = ARCHITECTURE_BOUNDS.get(name, (1, _MAX_IMAGE_SIZE))
+        if value is not None and (not isinstance(value, int) or isinstance(value, bool) or not low <= value <= high):
+            raise ValueError(f"{source}: features_extractor_kwargs.{name} must be an integer in [{low}, {high}], got "
+                             f"{value!r}.")
+    encoder = extractor.get("encoder")
+    reference = encoder.get("encoder_reference") if isinstance(encoder, dict) and set(encoder) == {
+        "encoder_reference"} else None
+    local = isinstance(encoder, str) and not shared and not encoder.startswith(HUB_PREFIX)
+    referenced = isinstance(reference, dict) and set(reference) == {"source", "sha256"} and \
+        isinstance(reference["source"], str) and isinstance(reference["sha256"], str) and \
+        _SHA256_RE.fullmatch(reference["sha256"]) is not None
+    if encoder is not None and not local and not referenced:
+        raise ValueError(f"{source}: features_extractor_kwargs.encoder must be null or an encoder reference "
+                         '({"encoder_reference": {"source": ..., "sha256": ...}}, what save_agent writes), got '
+                         f"{_short(encoder)}: an agent folder never names an encoder to fetch.")
+
+
+def _short(value: Any, limit: int = 120) -> str:
+    """``repr(value)``, cut to ``limit`` characters (for messages about what someone else wrote)."""
+    short = reprlib.Repr()  # keywords only from Python 3.12
+    short.maxstring = short.maxother = limit
+    return short.repr(value)[:limit]
 
 
 def _parameter_floor(config: dict[str, Any], observation_space: Any, action_space: Any, source: Path,
@@ -411,11 +540,9 @@ def _parameter_floor(config: dict[str, Any], observation_space: Any, action_spac
     the meta device, the heads' weight matrices by arithmetic); bounds are refused in one line."""
     policy = config["policy_kwargs"]
     shape = tuple(observation_space.shape)
-    (low_c, high_c), (low_s, high_s) = ARCHITECTURE_BOUNDS["observation_shape"]
-    if len(shape) != 3 or not (low_c <= shape[0] <= high_c and low_s <= shape[1] <= high_s and
-                               low_s <= shape[2] <= high_s):
-        raise ValueError(f"{source}: observation_space shape {shape} is outside [{low_c}, {high_c}] x [{low_s}, "
-                         f"{high_s}]^2: refused.")
+    problem = observation_shape_problem(list(shape))
+    if problem:
+        raise ValueError(f"{source}: observation_space {problem}: refused.")
     arch = policy.get("net_arch", [256, 256])
     n_critics = policy.get("n_critics", 2)
     if not (isinstance(arch, list) and len(arch) <= 16 and all(isinstance(w, int) and 1 <= w <= 8192 for w in arch)
@@ -447,6 +574,17 @@ def _parameter_floor(config: dict[str, Any], observation_space: Any, action_spac
     # critic and target encoders (the critic's alone without critics, none referenced); the actor; critics, targets
     encoders = 0 if encoder_weights == "referenced" else 2 if critics else 1
     return encoders * encoder + mlp + (n_critics * 2 * mlp if critics else 0)
+
+
+def _load_weights(model: PixelSAC, weights: dict[str, th.Tensor], path: Path, strict: bool) -> None:
+    """The policy's state dict from ``path``'s tensors; tensors that do not fit the network the config describes
+    (a shape, a missing or an extra key) are refused in one line."""
+    try:
+        model.policy.load_state_dict(weights, strict=strict)
+    except RuntimeError as exc:
+        details = " ".join(str(exc).split()).removeprefix("Error(s) in loading state_dict for RADSACPolicy: ")
+        raise ValueError(f"{path} does not fit the network its {CONFIG_NAME} describes ({details[:300]}): download "
+                         "or export the agent again.") from None
 
 
 def _check_stored_dtype(header: dict[str, Any], name: str, path: Path) -> None:
@@ -547,7 +685,7 @@ def load_agent(path: str | os.PathLike[str], env: Any = None, *, device: str = "
     model._setup_model()
     weights = tensors_from_file(policy_path, "sb3_vpcpm.agent.policy", sha[POLICY_NAME])
     if critics and encoder_storage == "stored":
-        model.policy.load_state_dict(weights, strict=True)  # float16 weights are copied into the float32 tensors
+        _load_weights(model, weights, policy_path, strict=True)  # float16 weights are copied into float32 tensors
     else:
         legacy = not model.policy.has_actor_projection
         expected = {key for key in model.policy.state_dict() if is_stored(key, critics, encoder_storage, legacy)}
@@ -555,19 +693,23 @@ def load_agent(path: str | os.PathLike[str], env: Any = None, *, device: str = "
         if missing or unexpected:
             raise ValueError(f"{policy_path} does not hold what its {CONFIG_NAME} describes (missing {missing[:3]}, "
                              f"unexpected {unexpected[:3]}): download or export the agent again.")
-        model.policy.load_state_dict(weights, strict=False)
+        _load_weights(model, weights, policy_path, strict=False)
         if encoder_storage == "referenced" and any(
                 getattr(m, "_awaiting_weights", False) for m in model.policy.modules()):
             raise ValueError(f"The encoder artifact that {folder} references, checked a moment ago, could not be "
                              "read by the extractor (was it replaced meanwhile?): load the agent again.")
     tensors: dict[str, th.Tensor] = {}
     if optimizers and OPTIMIZERS_NAME in sha:
+        if not isinstance(config.get("optimizers"), dict):
+            raise ValueError(f"{folder / CONFIG_NAME}: optimizers must map actor, critic and ent_coef to their "
+                             f"records, got {_short(config.get('optimizers'))}: save the agent again.")
         tensors = tensors_from_file(agent_file(folder, OPTIMIZERS_NAME), "sb3_vpcpm.agent.optimizers",
                                     sha[OPTIMIZERS_NAME])
         for name, optimizer in (("actor", model.actor.optimizer), ("critic", model.critic.optimizer),
                                 ("ent_coef", model.ent_coef_optimizer)):
             if optimizer is not None and name in config["optimizers"]:
-                load_optimizer_state(optimizer, tensors, config["optimizers"][name], name)
+                load_optimizer_state(optimizer, tensors, config["optimizers"][name], name,
+                                     f"{folder / CONFIG_NAME}: optimizers.{name}")
     if model.log_ent_coef is not None and config.get("log_ent_coef") is not None:
         with th.no_grad():
             model.log_ent_coef.fill_(float(config["log_ent_coef"]))

@@ -36,9 +36,10 @@ from safetensors.torch import save as save_safetensors
 from sb3_vpcpm.encoder import PixelEncoder
 from sb3_vpcpm.fileio import fsync_dir as _fsync_dir
 from sb3_vpcpm.fileio import fsync_write as _fsync_write
+from sb3_vpcpm.fileio import resolved
 from sb3_vpcpm.fileio import staging_dir as _staging_dir
 from sb3_vpcpm.fileio import swap_in as _swap_in
-from sb3_vpcpm.serialization import SAFETENSORS_CODES, WEIGHTS_DTYPES, weights_torch_dtype
+from sb3_vpcpm.serialization import SAFETENSORS_CODES, WEIGHTS_DTYPES, refuse_non_finite, weights_torch_dtype
 from sb3_vpcpm.version import __version__
 
 WEIGHTS_NAME = "encoder.safetensors"
@@ -221,7 +222,7 @@ def artifact_file(folder: Path, name: str, max_bytes: int | None = None) -> Path
     if not os.path.lexists(path):
         raise FileNotFoundError(f"{path} is missing: the folder is not a complete encoder artifact; re-create or "
                                 "re-download it.")
-    target = path.resolve()
+    target = resolved(path)
     if path.is_symlink():
         allowed = [folder.resolve()]
         if folder.parent.name == "snapshots":
@@ -300,6 +301,18 @@ def expected_state(architecture: Mapping[str, Any], source: str) -> dict[str, tu
     return shapes
 
 
+def _is_tensor_entry(entry: Any) -> bool:
+    """Whether a safetensors header entry is what the format says: ``{"dtype": str, "shape": [int, ...],
+    "data_offsets": [int, int]}``."""
+    def counts(values: Any) -> bool:
+        return isinstance(values, list) and all(isinstance(n, int) and not isinstance(n, bool) and n >= 0
+                                                for n in values)
+
+    return (isinstance(entry, dict) and set(entry) == {"dtype", "shape", "data_offsets"} and
+            isinstance(entry["dtype"], str) and counts(entry["shape"]) and counts(entry["data_offsets"]) and
+            len(entry["data_offsets"]) == 2)
+
+
 def weights_header(weights_path: Path) -> dict[str, Any]:
     """The safetensors header (JSON) of a weights file, read without the tensors (bounded in size); shared with
     the agent folders (:mod:`sb3_vpcpm.agents`)."""
@@ -312,6 +325,11 @@ def weights_header(weights_path: Path) -> dict[str, Any]:
                 header = json.loads(file.read(size))
             except (UnicodeDecodeError, ValueError, RecursionError):
                 header = None
+    if isinstance(header, dict) and not all(_is_tensor_entry(entry) for key, entry in header.items()
+                                            if key != "__metadata__"):
+        raise ValueError(f"{weights_path} is not a valid safetensors file (a tensor entry of its header is not "
+                         "a dtype name, a shape of sizes and two data offsets). Re-create the file (save_encoder, "
+                         "save_agent) or re-download it.")
     if not isinstance(header, dict):
         hint = ""
         if prefix[:4] == b"PK\x03\x04" or prefix[:1] == b"\x80":
@@ -394,9 +412,7 @@ def load_encoder(path: str | os.PathLike[str]) -> tuple[PixelEncoder, dict[str, 
             f"{weights_path} has sha256 {digest} but {CONFIG_NAME} records {config['weights_sha256']}: "
             "the file is corrupted or was replaced. Re-download or re-create the artifact."
         )
-    bad = sorted(key for key, tensor in tensors.items() if not th.isfinite(tensor).all())
-    if bad:
-        raise ValueError(f"{weights_path} holds NaN or infinite weights ({', '.join(bad)}): refused.")
+    refuse_non_finite(tensors, weights_path)
     encoder = PixelEncoder(**config["architecture"])
     encoder.load_state_dict({key: tensor.float() for key, tensor in tensors.items()}, strict=True)
     return encoder, config

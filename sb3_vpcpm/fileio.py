@@ -8,10 +8,13 @@ renamed into place, and the folder is fsynced so the rename itself survives a cr
 from __future__ import annotations
 
 import contextlib
+import errno
+import hashlib
 import json
 import os
 import shutil
 import socket
+import stat
 import tempfile
 import uuid
 from collections.abc import Callable, Iterator
@@ -25,6 +28,57 @@ TEMP_SUFFIX = ".tmp"
 # mkstemp creates files readable by their owner only; written files should get the usual permissions.
 _UMASK = os.umask(0o022)
 os.umask(_UMASK)
+
+
+#: Largest JSON record (``run.json``, a ``config.json``, a manifest) read whole: the package's own are a few KB.
+MAX_RECORD_BYTES = 1 << 20
+
+
+def read_record(path: str | os.PathLike[str], limit: int = MAX_RECORD_BYTES) -> Any:
+    """The JSON value of the record at ``path``, its size checked before it is read (a ``ValueError`` for more
+    than ``limit`` bytes, a file that is not a regular one, or JSON that does not parse; ``OSError`` as opening
+    it raises). At most ``limit + 1`` bytes are ever read, even from a file that grows meanwhile."""
+    path = Path(path)
+    # O_NONBLOCK: opening a FIFO for reading would otherwise wait for a writer
+    with open(os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0)), "rb") as file:
+        info = os.fstat(file.fileno())
+        if not stat.S_ISREG(info.st_mode):
+            raise ValueError(f"{path} is not a regular file: refused.")
+        if info.st_size > limit:
+            raise ValueError(f"{path} is {info.st_size:,} bytes, more than the {limit:,} a record may have: refused.")
+        raw = file.read(limit + 1)
+    if len(raw) > limit:
+        raise ValueError(f"{path} is more than the {limit:,} bytes a record may have: refused.")
+    try:
+        return json.loads(raw)
+    except RecursionError:
+        raise ValueError(f"{path} is nested deeper than a record is read: refused.") from None
+    except (UnicodeDecodeError, ValueError) as exc:
+        raise ValueError(f"{path} is not valid JSON ({str(exc)[:200]}).") from None
+
+
+def declared_format(path: str | os.PathLike[str]) -> Any:
+    """The ``"format"`` the JSON record at ``path`` declares (bounded as :func:`read_record` reads), None for
+    anything else: a missing, unreadable, oversized or malformed file. How a folder is recognised as one this
+    package wrote (a run, an agent, an artifact) before anything in it is replaced or read."""
+    try:
+        record = read_record(path)
+    except (OSError, ValueError):
+        return None
+    return record.get("format") if isinstance(record, dict) else None
+
+
+def resolved(path: str | os.PathLike[str], *, strict: bool = False) -> Path:
+    """``Path(path).resolve(strict=strict)``, a symlink loop refused as a ``ValueError`` naming it (Python raises
+    ``RuntimeError`` for one before 3.13, ``OSError`` after)."""
+    try:
+        return Path(path).resolve(strict=strict)
+    except RuntimeError:
+        raise ValueError(f"{path} is a symlink loop: refused.") from None
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise ValueError(f"{path} is a symlink loop: refused.") from None
+        raise
 
 
 def fsync_dir(folder: str | os.PathLike[str]) -> None:
@@ -70,6 +124,42 @@ def fsync_tree(folder: str | os.PathLike[str]) -> None:
         fsync_dir(root)
 
 
+def _owner() -> str:
+    """This process in a staging folder's name: a hash of the host name, and the pid."""
+    return f"{hashlib.sha256(socket.gethostname().encode()).hexdigest()[:8]}-{os.getpid()}"
+
+
+_OWNER = _owner()
+os.register_at_fork(after_in_child=lambda: globals().update(_OWNER=_owner()))
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
+def stale_leftovers(path: str | os.PathLike[str]) -> list[Path]:
+    """The folders that writers of ``path`` killed mid-write left next to it, which no one will finish: staging
+    folders (:func:`staging_dir`) of a process of this host that is gone, and, once ``path`` is in place, the
+    previous folders :func:`swap_in` set aside (``.NAME.old-*``; while ``path`` is missing they are what a crash
+    between its two renames left, and are kept for recovery). Another host's, or a live process's, are kept."""
+    path = Path(path)
+    host = _OWNER.split("-")[0]
+    found = []
+    for leftover in path.parent.glob(f".{path.name}.tmp-*"):
+        parts = leftover.name.removeprefix(f".{path.name}.tmp-").split("-")
+        if len(parts) == 3 and parts[0] == host and parts[1].isdigit() and not _alive(int(parts[1])):
+            found.append(leftover)
+    if path.exists():
+        found.extend(set_aside(path))
+    return found
+
+
 def staging_dir(path: str | os.PathLike[str]) -> Path:
     """A fresh hidden folder next to ``path`` to build its replacement in (then :func:`swap_in`).
 
@@ -78,8 +168,10 @@ def staging_dir(path: str | os.PathLike[str]) -> Path:
     another user must be able to read the folder."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    for leftover in stale_leftovers(path):  # what a killed writer of this path left
+        shutil.rmtree(leftover, ignore_errors=True)
     while True:
-        staging = path.parent / f".{path.name}.tmp-{uuid.uuid4().hex[:12]}"
+        staging = path.parent / f".{path.name}.tmp-{_OWNER}-{uuid.uuid4().hex[:12]}"
         try:
             os.mkdir(staging, 0o777)
         except FileExistsError:
@@ -135,7 +227,8 @@ def exclusive(folder: str | os.PathLike[str], job: str) -> Iterator[None]:
     metrics and files. The lock is an OS file lock (``filelock``, flock on Linux) on :func:`lock_path`, which the
     system drops when its process ends however it ends, so a killed job leaves nothing to clean up (on a local
     disk; an NFS server keeps a dead client's lock until its lease ends, about 90 s). It is re-entrant within a
-    thread (a job's steps take it again); the holder's pid, host and job are written in the lock file.
+    thread (a job's steps take it again); the holder's pid, host and job are written in the lock file, which goes
+    when the job's last hold ends.
 
     :param folder: the folder the job writes
     :param job: the job's name, for another's message (``"collect"``, ``"pretrain"``, ``"train"``)
@@ -157,6 +250,12 @@ def exclusive(folder: str | os.PathLike[str], job: str) -> Iterator[None]:
     try:
         yield
     finally:
+        if lock.lock_counter == 1:
+            # The last hold ends: the lock file goes, unlinked while still locked, so that a finished job leaves
+            # nothing behind. A contender that opened it before is not let in on the unlinked file: filelock
+            # retries on the path when the file it locked has no links left.
+            with contextlib.suppress(OSError):
+                path.unlink()
         lock.release()
 
 

@@ -9,7 +9,6 @@ mean evaluation return and the table reports mean ± std over seeds (the paper's
 from __future__ import annotations
 
 import io
-import json
 import os
 import re
 import warnings
@@ -21,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from sb3_vpcpm.callbacks import read_eval_csv
-from sb3_vpcpm.fileio import atomic_write_bytes, atomic_write_text
+from sb3_vpcpm.fileio import atomic_write_bytes, atomic_write_text, read_record
 from sb3_vpcpm.published import ALGOS, REFERENCES, Reference, references_for
 
 
@@ -62,7 +61,7 @@ def find_runs(paths: list[str | os.PathLike[str]]) -> list[RunResult]:
         for run_dir in candidates:
             meta_path = run_dir / RUN_FILE
             try:
-                meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
+                meta = read_record(meta_path) if meta_path.exists() else {}
             except ValueError as exc:
                 raise ValueError(f"{meta_path} is not valid JSON ({exc}); restore it from the run, or leave its "
                                  "folder out.") from None

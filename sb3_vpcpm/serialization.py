@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 from pathlib import Path
 from typing import Any
@@ -52,9 +53,55 @@ def optimizer_state(optimizer: th.optim.Optimizer, prefix: str) -> tuple[dict[st
     return tensors, record
 
 
-def load_optimizer_state(optimizer: th.optim.Optimizer, tensors: dict[str, th.Tensor], record: dict[str, Any],
-                         prefix: str) -> None:
-    """Restore what :func:`optimizer_state` saved; moments take their parameter's device and memory format."""
+def _optimizer_record_problem(optimizer: th.optim.Optimizer, record: Any) -> str | None:
+    """What is wrong with a record of :func:`optimizer_state` for ``optimizer`` (its param groups and their
+    hyperparameters, the indices with state, their scalars), None if nothing."""
+    if not isinstance(record, dict) or set(record) != {"param_groups", "scalars", "indices"}:
+        return "it must have exactly param_groups, scalars and indices"
+    groups, ours = record["param_groups"], optimizer.state_dict()["param_groups"]
+    if not isinstance(groups, list) or len(groups) != len(ours):
+        return f"param_groups must be a list of {len(ours)} groups"
+    for group, own in zip(groups, ours):
+        if not isinstance(group, dict) or "params" not in group:
+            return "a param group must be a mapping with its params"
+        for key, value in group.items():
+            # a key of another torch release's optimizer: torch keeps it, so it may only be a plain value
+            expected = own.get(key, value if value is None or isinstance(value, bool) else 0.0)
+            if key == "params":
+                if value != expected:
+                    return f"param group params must be {expected}"
+            elif isinstance(expected, bool) or expected is None:
+                if not (value is None or isinstance(value, bool)):
+                    return f"{key} must be true, false or null, got {str(value)[:40]}"
+            elif isinstance(expected, (int, float)):
+                if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
+                    return f"{key} must be a finite number, got {str(value)[:40]}"
+            elif isinstance(expected, (tuple, list)):
+                if not isinstance(value, list) or len(value) != len(expected) or not all(
+                        isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value):
+                    return f"{key} must be {len(expected)} finite numbers, got {str(value)[:40]}"
+    indices, scalars = record["indices"], record["scalars"]
+    n_params = sum(len(group["params"]) for group in ours)
+    if not isinstance(indices, list) or not all(isinstance(i, int) and not isinstance(i, bool) and 0 <= i < n_params
+                                                for i in indices):
+        return f"indices must be parameter indices in [0, {n_params})"
+    if not isinstance(scalars, dict) or not all(
+            isinstance(entry, dict) and all(isinstance(v, (int, float)) and not isinstance(v, bool) and
+                                            math.isfinite(v) for v in entry.values()) for entry in scalars.values()):
+        return "scalars must map parameter indices to finite numbers"
+    return None
+
+
+def load_optimizer_state(optimizer: th.optim.Optimizer, tensors: dict[str, th.Tensor], record: Any,
+                         prefix: str, source: str = "optimizer record") -> None:
+    """Restore what :func:`optimizer_state` saved; moments take their parameter's device and memory format.
+
+    :param source: where the record comes from, for the message refusing a malformed one (a ``ValueError``)
+    """
+    problem = _optimizer_record_problem(optimizer, record)
+    if problem:
+        raise ValueError(f"{source} is malformed ({problem}): save the agent again, or load it with "
+                         "optimizers=False.")
     state: dict[int, dict[str, Any]] = {}
     for index in record["indices"]:
         entry = dict(record["scalars"].get(str(index), {}))
@@ -84,6 +131,10 @@ def box_to_json(space: spaces.Space) -> dict[str, Any]:
             "high": bound(space.high)}
 
 
+#: Largest number of elements a space read from a file may have (a 9 x 512 x 512 image has 2.4 million).
+MAX_SPACE_ELEMENTS = 1 << 22
+
+
 def box_from_json(record: Any, what: str) -> spaces.Box:
     """The Box of :func:`box_to_json`, checked (``what`` names it in errors)."""
     if not isinstance(record, dict) or record.get("type") != "Box" or record.get("dtype") not in _SPACE_DTYPES:
@@ -92,9 +143,27 @@ def box_from_json(record: Any, what: str) -> spaces.Box:
     if not isinstance(shape, list) or not 1 <= len(shape) <= 3 or not all(
             isinstance(n, int) and 0 < n <= 4096 for n in shape):
         raise ValueError(f"{what}: shape must be 1 to 3 sizes in 1..4096, got {shape!r}")
+    if math.prod(shape) > MAX_SPACE_ELEMENTS:
+        raise ValueError(f"{what}: shape {shape} has more than {MAX_SPACE_ELEMENTS:,} elements: refused.")
     dtype = np.dtype(record["dtype"])
     low, high = (np.broadcast_to(np.asarray(record[k], dtype=dtype), tuple(shape)) for k in ("low", "high"))
     return spaces.Box(low, high, tuple(shape), dtype)
+
+
+#: Deepest nesting of the JSON records this package reads (its own are at most 6 deep): deeper ones are refused
+#: before any code walks them.
+MAX_JSON_DEPTH = 32
+
+
+def json_depth(value: Any) -> int:
+    """How deeply ``value`` (parsed JSON) nests lists and objects, found without recursion."""
+    deepest, stack = 0, [(value, 1)]
+    while stack:
+        item, depth = stack.pop()
+        if isinstance(item, (dict, list)):
+            deepest = max(deepest, depth)
+            stack.extend((child, depth + 1) for child in (item.values() if isinstance(item, dict) else item))
+    return deepest
 
 
 def parse_versioned_json(raw: bytes, source: Path, fmt: str, version: int | tuple[int, ...], fix: str,
@@ -107,8 +176,13 @@ def parse_versioned_json(raw: bytes, source: Path, fmt: str, version: int | tupl
 
     try:
         record = json.loads(raw)
-    except (UnicodeDecodeError, ValueError, RecursionError) as exc:
+    except RecursionError:
+        raise error(f"{source} is nested deeper than JSON is read here; {fix}.") from None
+    except (UnicodeDecodeError, ValueError) as exc:
         raise error(f"{source} is not valid JSON ({type(exc).__name__}: {str(exc)[:200]}); {fix}.") from None
+    if json_depth(record) > MAX_JSON_DEPTH:
+        raise error(f"{source} is nested more than {MAX_JSON_DEPTH} levels deep, which no file of this package "
+                    f"is; {fix}.")
     if not isinstance(record, dict) or record.get("format") != fmt:
         found = record.get("format") if isinstance(record, dict) else type(record).__name__
         raise error(f"{source} is not an {fmt} file (format {found!r}); {fix}.")
@@ -148,4 +222,13 @@ def tensors_from_file(path: Path, fmt: str, expected_sha256: str | None = None) 
         raise ValueError(f"{path} is not a valid safetensors file ({type(exc).__name__}: {exc}).") from None
     if metadata.get("format") != fmt:
         raise ValueError(f"{path} has format {metadata.get('format')!r}, expected {fmt!r}.")
+    refuse_non_finite(tensors, path)
     return tensors
+
+
+def refuse_non_finite(tensors: dict[str, th.Tensor], path: str | os.PathLike[str]) -> None:
+    """The rule for every tensor file this package reads: a NaN or an infinity in a floating-point tensor (a
+    diverged run, a damaged or forged file) is refused, naming the tensors, rather than loaded to fail later."""
+    bad = sorted(key for key, tensor in tensors.items() if tensor.is_floating_point() and not th.isfinite(tensor).all())
+    if bad:
+        raise ValueError(f"{path} holds NaN or infinite weights ({', '.join(bad[:5])}): refused.")

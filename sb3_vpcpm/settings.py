@@ -159,9 +159,18 @@ class AgentSettings:
                 for key, value in dataclasses.asdict(self).items()}
 
     @classmethod
-    def from_dict(cls, record: dict[str, Any]) -> AgentSettings:
-        """Rebuild settings from :meth:`to_dict`."""
-        return cls(**record)
+    def from_dict(cls, record: Any, source: str = "settings") -> AgentSettings:
+        """Rebuild settings from :meth:`to_dict`: every setting, none other (a ``ValueError`` naming ``source``
+        and the keys otherwise)."""
+        names = [field.name for field in dataclasses.fields(cls)]
+        if not isinstance(record, dict) or set(record) != set(names):
+            found = set(record) if isinstance(record, dict) else set()
+            raise ValueError(f"{source} must have exactly the settings {names}; missing "
+                             f"{sorted(set(names) - found)}, unknown {sorted(map(str, found - set(names)))[:5]}.")
+        try:
+            return cls(**record)
+        except TypeError as exc:  # e.g. a number where a tuple goes
+            raise ValueError(f"{source}: {exc}") from None
 
 
 def paper_settings(domain: str | None, algo: str) -> AgentSettings:

@@ -18,6 +18,10 @@ A spec without a ``train`` section builds encoders only (collect -> pretrain -> 
 objective). With ``encoders: models/{task}`` (a folder or ``hub:ORG/NAME@REV`` template), the pretrained arms train on
 those ready encoders and the sweep has no collect, pretrain or probe jobs (the off-the-shelf agents' spec).
 
+A spec is checked before Ray starts (:func:`check_spec`, :func:`check_size`, :func:`check_jobs`): a typo, a name
+that would be a path outside ROOT, a seed that is not one, or a grid of more than :data:`MAX_JOBS` jobs fails at once,
+in one line naming the value.
+
 Each job is the package's own job (``collect_dataset``, ``pretrain_encoder``, ``probe_encoder``,
 ``train_agent``) writing to ``ROOT/<run-id>``: ``data/<task>``, ``encoders/<task>-<objective>``,
 ``probes/<task>-<objective>.json``, ``runs/<task>-<algo>-<encoder>-<mode>-s<seed>``. A train job on a
@@ -39,12 +43,18 @@ import contextlib
 import dataclasses
 import itertools
 import json
+import math
+import numbers
 import os
+import re
+import reprlib
 import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
+
+from sb3_vpcpm.fileio import read_record
 
 STAGES = ("collect", "pretrain", "probe", "train")
 #: Job arguments that name another job's output (relative to the sweep's root): a job waits for each of them.
@@ -64,6 +74,23 @@ SWEEP_ARGS = {
 }
 #: How long a finished sweep waits between two refreshes of the progress table.
 REFRESH_S = 1.0
+#: The most jobs a sweep plans (:func:`count_jobs`) unless told otherwise (``run_sweep(max_jobs=...)``,
+#: ``sb3-vpcpm sweep --max-jobs``): a mistyped grid is refused before it is planned, let alone submitted.
+MAX_JOBS = 10_000
+#: A name that becomes part of a path under ROOT (a task, transfer target, objective, algorithm, mode, the sweep's
+#: ``name``): one folder name, never ``..``, an absolute path or a path with ``/``.
+NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
+NAME_RULE = ("names become folders under ROOT, so they are ASCII letters, digits, '_', '-' and '.', start with a "
+             "letter or digit and have at most 64 characters")
+#: Seeds are numpy's (``np.random.seed`` takes 0 to 2**32 - 1); a bool, float or date is not one.
+SEED_RANGE = (0, 2**32 - 1)
+SEED_RULE = "integers from 0 to 2**32 - 1"
+#: How much of a value from the spec an error message shows at most (a spec may be hostile: a YAML alias bomb
+#: expands to gigabytes).
+SHOWN_CHARS = 200
+#: Largest spec file read (the shipped ones are under 3 KB).
+MAX_SPEC_BYTES = 1 << 20
+_ALIASES = "sweep specs do not use YAML anchors/aliases (&/*); write the values out"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,26 +104,52 @@ class Job:
     resources: dict[str, float] = dataclasses.field(default_factory=dict)
 
 
+class _AliasError(ValueError):
+    """A YAML anchor or alias in a sweep spec."""
+
+
+def _spec_loader() -> type:
+    """``yaml.SafeLoader`` without anchors and aliases: nested aliases (a "billion laughs") expand a few hundred
+    bytes into gigabytes, and a spec has no need of them."""
+    import yaml
+
+    class SpecLoader(yaml.SafeLoader):
+        def compose_node(self, parent: Any, index: Any) -> Any:
+            event = self.peek_event()
+            if isinstance(event, yaml.AliasEvent) or getattr(event, "anchor", None) is not None:
+                mark = event.start_mark
+                raise _AliasError(f"{_ALIASES} (line {mark.line + 1}, column {mark.column + 1}).")
+            return super().compose_node(parent, index)
+
+    return SpecLoader
+
+
 def load_spec(path: str | os.PathLike[str]) -> dict[str, Any]:
-    """Read a sweep spec (``.yaml``/``.yml`` with ``yaml.safe_load``, or ``.toml``) and check its keys."""
+    """Read a sweep spec (``.yaml``/``.yml`` with a ``yaml.SafeLoader`` that refuses anchors and aliases, or
+    ``.toml``) and check it (:func:`check_spec`)."""
     path = Path(path)
+    if path.is_file() and path.stat().st_size > MAX_SPEC_BYTES:
+        raise ValueError(f"{path} is {path.stat().st_size:,} bytes, more than the {MAX_SPEC_BYTES:,} a sweep spec may "
+                         "have.")
     text = path.read_text()
     if path.suffix in (".yaml", ".yml"):
         import yaml
 
         try:
-            spec = yaml.safe_load(text)
-        except yaml.YAMLError as exc:
+            spec = yaml.load(text, Loader=_spec_loader())  # a SafeLoader
+        except _AliasError as exc:
+            raise ValueError(f"{path}: {exc}") from None
+        except (yaml.YAMLError, ValueError) as exc:  # ValueError: a value YAML cannot build, such as 2001-13-45
             raise ValueError(f"{path} is not valid YAML: {' '.join(str(exc).split())}") from None
     elif path.suffix == ".toml":
         import tomllib
 
         try:
             spec = tomllib.loads(text)
-        except tomllib.TOMLDecodeError as exc:
+        except ValueError as exc:  # tomllib.TOMLDecodeError, or a value it cannot build
             raise ValueError(f"{path} is not valid TOML: {exc}") from None
     else:
-        raise ValueError(f"{path}: a sweep spec is .yaml, .yml or .toml, got {path.suffix!r}.")
+        raise ValueError(f"{path}: a sweep spec is .yaml, .yml or .toml, got {_show(path.suffix)}.")
     return check_spec(spec, str(path))
 
 
@@ -119,77 +172,170 @@ def _stage_function(stage: str) -> Callable[..., Any]:
     return train_agent
 
 
+_REPR = reprlib.Repr()
+_REPR.maxlevel, _REPR.maxlist, _REPR.maxtuple, _REPR.maxdict = 3, 8, 8, 8
+_REPR.maxset = _REPR.maxfrozenset = _REPR.maxdeque = _REPR.maxarray = 8
+_REPR.maxstring, _REPR.maxother, _REPR.maxlong = 100, 100, 40
+
+
+def _show(value: Any) -> str:
+    """A value from the spec as an error message shows it: its repr, cut short (nested lists to a few levels and
+    items, strings to 100 characters, all to :data:`SHOWN_CHARS`), so that a hostile spec cannot make the message
+    itself the work (the shared lists of a YAML alias bomb repr to gigabytes)."""
+    try:
+        text = _REPR.repr(value)
+    except Exception:  # an int of more digits than Python prints, an object whose repr fails
+        text = f"<a {type(value).__name__}>"
+    return text if len(text) <= SHOWN_CHARS else text[: SHOWN_CHARS - 3] + "..."
+
+
+def _keys(keys: Any) -> str:
+    """Mapping keys (of any types a YAML key may have) for a message, sorted and cut short (the first hundred)."""
+    return _show(sorted(itertools.islice(keys, 100), key=_show))
+
+
+def _is_name(value: Any) -> bool:
+    return isinstance(value, str) and NAME.fullmatch(value) is not None
+
+
+def _is_seed(value: Any) -> bool:
+    return (isinstance(value, numbers.Integral) and not isinstance(value, bool)
+            and SEED_RANGE[0] <= value <= SEED_RANGE[1])
+
+
+def _check_name(value: Any, where: str, what: str, source: str) -> None:
+    """Refuse a value that is not a plain name (:data:`NAME`), saying where it is and what it should be."""
+    if not _is_name(value):
+        raise ValueError(f"{source}: {where} {_show(value)} is not {what}; {NAME_RULE}.")
+
+
+def _seed_error(seed: Any, where: str) -> ValueError:
+    kind = "" if type(seed) is int else f" (a {type(seed).__name__})"
+    return ValueError(f"{where} values are {SEED_RULE} (numpy's seeds), got {_show(seed)}{kind}.")
+
+
 def check_jobs(spec: dict[str, Any], source: str = "spec") -> None:
-    """What :func:`check_spec` leaves to the jobs, checked before any job starts: the task names, the grid's
-    algorithms and modes, and each stage's ``args`` against the keywords of the function it calls (their values
-    each job checks as it starts)."""
+    """What :func:`check_spec` leaves to the package (it imports the jobs' modules), checked before any job starts:
+    the task and transfer names (:func:`sb3_vpcpm.envs.parse_task`), the objectives (registered in
+    :data:`sb3_vpcpm.pretraining.objectives.OBJECTIVES`), the grid's algorithms and modes, and each stage's
+    ``args`` against the keywords of the function it calls (their values each job checks as it starts)."""
     import inspect
 
     from sb3_vpcpm.envs import parse_task
+    from sb3_vpcpm.pretraining.objectives import OBJECTIVES
     from sb3_vpcpm.settings import ALGOS
     from sb3_vpcpm.training import MODES
 
-    for task in {*spec["tasks"], *itertools.chain.from_iterable((spec.get("transfer") or {}).values())}:
+    for task in dict.fromkeys([*spec["tasks"], *itertools.chain.from_iterable((spec.get("transfer") or {}).values())]):
         try:
             parse_task(task)
         except ValueError as exc:
             raise ValueError(f"{source}: {exc}") from None
+    for objective in spec.get("objectives") or ["vpcpm"]:
+        if objective not in OBJECTIVES:
+            raise ValueError(f"{source}: objectives entry {_show(objective)} is not a registered pretraining "
+                             f"objective; they are {', '.join(OBJECTIVES)}.")
     for grid in _grids(spec):
         for key, valid in (("algo", ALGOS), ("mode", MODES)):
-            if set(grid[key]) - set(valid):
-                raise ValueError(f"{source}: train.grid.{key} values are {', '.join(valid)}, got {grid[key]!r}.")
+            bad = [value for value in grid[key] if value not in valid]
+            if bad:
+                raise ValueError(f"{source}: train.grid.{key} values are {', '.join(valid)}, got {_show(bad)}.")
     for stage in STAGES:
         args = (spec.get(stage) or {}).get("args") or {}
         if not isinstance(args, dict):
-            raise ValueError(f"{source}: {stage}.args is a mapping of keyword arguments, got {args!r}.")
+            raise ValueError(f"{source}: {stage}.args is a mapping of keyword arguments, got {_show(args)}.")
         function = _stage_function(stage)
         takes = sorted(set(inspect.signature(function).parameters) - SWEEP_ARGS[stage] - {"self"})
-        unknown = sorted(set(args) - set(takes))
+        unknown = set(args) - set(takes)
         if unknown:
-            raise ValueError(f"{source}: {stage}.args has {unknown}, which {function.__name__} does not take or the "
-                             f"sweep sets itself; it takes {takes}.")
+            raise ValueError(f"{source}: {stage}.args has {_keys(unknown)}, which {function.__name__} does not take "
+                             f"or the sweep sets itself; it takes {takes}.")
 
 
 def check_spec(spec: Any, source: str = "spec") -> dict[str, Any]:
-    """Refuse unknown keys and malformed values, naming them."""
+    """Refuse unknown keys and malformed values, naming them (at most :data:`SHOWN_CHARS` of each), before anything
+    is planned: every name that becomes part of a path under ROOT (tasks, transfer sources and targets, objectives,
+    the grid's algorithms and modes, ``name``) is a plain name (:data:`NAME`), the seeds are integers from 0 to
+    2**32 - 1 (not bools, floats or dates), and a transfer source is one of the spec's tasks.
+
+    :param spec: the spec, as :func:`load_spec` reads it
+    :param source: what the messages call it (the spec's file)
+    :return: the spec
+    :raises ValueError: in one line, naming the bad key or value and what is expected
+    """
     if not isinstance(spec, dict):
-        raise ValueError(f"{source} must be a mapping of {sorted(SPEC_KEYS)}.")
-    unknown = sorted(set(spec) - SPEC_KEYS)
+        raise ValueError(f"{source} must be a mapping of {sorted(SPEC_KEYS)}, got {_show(spec)}.")
+    unknown = set(spec) - SPEC_KEYS
     if unknown:
-        raise ValueError(f"{source}: unknown keys {unknown}; a spec has {sorted(SPEC_KEYS)}.")
-    if not spec.get("tasks") or not isinstance(spec["tasks"], list):
-        raise ValueError(f"{source}: 'tasks' must be a non-empty list of DOMAIN-TASK names.")
+        raise ValueError(f"{source}: unknown keys {_keys(unknown)}; a spec has {sorted(SPEC_KEYS)}.")
+    if spec.get("name") is not None:
+        _check_name(spec["name"], "name", "a plain name (the default root is runs/sweeps/NAME)", source)
+    if spec.get("root") is not None and not (isinstance(spec["root"], str) and spec["root"]):
+        raise ValueError(f"{source}: 'root' is a folder (a local path or a shared filesystem), got "
+                         f"{_show(spec['root'])}.")
+    tasks = spec.get("tasks")
+    if not tasks or not isinstance(tasks, list):
+        raise ValueError(f"{source}: 'tasks' must be a non-empty list of DOMAIN-TASK names, got {_show(tasks)}.")
+    for task in tasks:
+        _check_name(task, "tasks entry", "a DOMAIN-TASK name such as cartpole-swingup", source)
+    objectives = spec.get("objectives")
+    if objectives is not None and not isinstance(objectives, list):
+        raise ValueError(f"{source}: 'objectives' is a list of pretraining objectives such as [vpcpm], got "
+                         f"{_show(objectives)}.")
+    for objective in objectives or []:
+        _check_name(objective, "objectives entry", "the name of a pretraining objective such as vpcpm", source)
     for stage in STAGES:
         section = spec.get(stage) or {}
-        if not isinstance(section, dict) or set(section) - STAGE_KEYS:
-            raise ValueError(f"{source}: '{stage}' may have {sorted(STAGE_KEYS)}, got {section!r}.")
+        if not isinstance(section, dict):
+            raise ValueError(f"{source}: '{stage}' is a mapping with {sorted(STAGE_KEYS)}, got {_show(section)}.")
+        if set(section) - STAGE_KEYS:
+            raise ValueError(f"{source}: '{stage}' has unknown keys {_keys(set(section) - STAGE_KEYS)}; it may have "
+                             f"{sorted(STAGE_KEYS)}.")
         resources = section.get("resources") or {}
-        if set(resources) - RESOURCE_KEYS or not all(isinstance(v, (int, float)) and v >= 0
-                                                     for v in resources.values()):
-            raise ValueError(f"{source}: {stage}.resources may have num_cpus and num_gpus (numbers, fractions "
-                             f"allowed), got {resources!r}.")
+        if not isinstance(resources, dict) or set(resources) - RESOURCE_KEYS or not all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= 0
+                for v in resources.values()):
+            raise ValueError(f"{source}: {stage}.resources may have num_cpus and num_gpus (non-negative numbers, "
+                             f"fractions allowed), got {_show(resources)}.")
         if section.get("grid") and stage != "train":
             raise ValueError(f"{source}: only 'train' has a grid (the others run once per task or objective).")
     for grid in _grids(spec):
-        if set(grid) - set(TRAIN_GRID) or not all(isinstance(v, list) and v for v in grid.values()):
-            raise ValueError(f"{source}: train.grid has lists of {sorted(TRAIN_GRID)} (or is a list of such "
-                             f"grids), got {grid!r}.")
-        for encoder in grid.get("encoder", []):
+        if not isinstance(grid, dict) or set(grid) - set(TRAIN_GRID) or not all(isinstance(v, list) and v
+                                                                                for v in grid.values()):
+            raise ValueError(f"{source}: train.grid has non-empty lists of {sorted(TRAIN_GRID)} (or is a list of "
+                             f"such grids), got {_show(grid)}.")
+        for key in ("algo", "mode"):
+            for value in grid[key]:
+                _check_name(value, f"train.grid.{key} value", f"a{'n algorithm' if key == 'algo' else ' mode'}", source)
+        for encoder in grid["encoder"]:
             if encoder not in ("scratch", "pretrained"):
                 raise ValueError(f"{source}: train.grid.encoder values are 'scratch' or 'pretrained', got "
-                                 f"{encoder!r}.")
+                                 f"{_show(encoder)}.")
+        for seed in grid["seed"]:
+            if not _is_seed(seed):
+                raise ValueError(f"{source}: {_seed_error(seed, 'train.grid.seed')}")
     transfer = spec.get("transfer") or {}
-    if not isinstance(transfer, dict) or not all(isinstance(v, list) for v in transfer.values()):
-        raise ValueError(f"{source}: 'transfer' maps a pretraining task to the tasks its encoder trains on.")
+    if not isinstance(transfer, dict) or not all(isinstance(v, list) and v for v in transfer.values()):
+        raise ValueError(f"{source}: 'transfer' maps a pretraining task to the non-empty list of tasks its encoder "
+                         f"trains on, got {_show(transfer)}.")
+    for origin, targets in transfer.items():
+        _check_name(origin, "transfer source", "a DOMAIN-TASK name such as cartpole-swingup", source)
+        if origin not in tasks:
+            raise ValueError(f"{source}: transfer source {_show(origin)} is not one of the spec's tasks "
+                             f"{_show(tasks)}; add it to 'tasks' (its encoder is pretrained there) or remove it.")
+        for target in targets:
+            _check_name(target, f"transfer target (of {origin})", "a DOMAIN-TASK name such as cartpole-balance",
+                        source)
     encoders = spec.get("encoders")
     if encoders is not None:
         if not isinstance(encoders, str) or "{task}" not in encoders:
             raise ValueError(f"{source}: 'encoders' is a folder or hub spec template with {{task}}, e.g. "
-                             f"'models/{{task}}', got {encoders!r}.")
+                             f"'models/{{task}}', got {_show(encoders)}.")
         try:
             encoders.format(task="x")
         except (KeyError, IndexError, ValueError):
-            raise ValueError(f"{source}: 'encoders' may hold {{task}} and no other braces, got {encoders!r}.") from None
+            raise ValueError(f"{source}: 'encoders' may hold {{task}} and no other braces, got "
+                             f"{_show(encoders)}.") from None
         if len(spec.get("objectives") or ["vpcpm"]) != 1 or any(spec.get(stage) for stage in STAGES[:3]):
             raise ValueError(f"{source}: with 'encoders' (ready encoders) a spec has one objective (the label its "
                              "runs get) and no collect, pretrain or probe sections.")
@@ -200,13 +346,25 @@ def check_spec(spec: Any, source: str = "spec") -> dict[str, Any]:
 
 
 def narrow(spec: dict[str, Any], tasks: list[str] | None = None, seeds: list[int] | None = None) -> dict[str, Any]:
-    """The spec for some of its tasks and other seeds (``sb3-vpcpm sweep --task ... --seeds ...``)."""
+    """The spec for some of its tasks and other seeds (``sb3-vpcpm sweep --task ... --seeds ...``).
+
+    :param spec: a checked spec
+    :param tasks: keep only these of its tasks (and their ``transfer`` entries); None or empty keeps all
+    :param seeds: train these seeds instead of the grid's (integers from 0 to 2**32 - 1)
+    """
     spec = dict(spec)
     if tasks:
-        unknown = sorted(set(tasks) - set(spec["tasks"]))
+        unknown = [task for task in dict.fromkeys(tasks) if task not in spec["tasks"]]
         if unknown:
-            raise ValueError(f"--task {unknown} is not in the spec's tasks {spec['tasks']}.")
+            raise ValueError(f"--task {_show(sorted(unknown, key=str))} is not in the spec's tasks "
+                             f"{_show(spec['tasks'])}.")
         spec["tasks"] = [task for task in spec["tasks"] if task in tasks]
+        if spec.get("transfer"):  # a transfer source is one of the tasks: the others' transfers go with them
+            spec["transfer"] = {origin: targets for origin, targets in spec["transfer"].items()
+                                if origin in spec["tasks"]}
+    for seed in seeds or []:
+        if not _is_seed(seed):
+            raise _seed_error(seed, "--seeds")
     if seeds and "train" in spec:
         train = dict(spec.get("train") or {})
         train["grid"] = [{**grid, "seed": list(seeds)} for grid in _grids(spec)]
@@ -223,8 +381,50 @@ def _grids(spec: dict[str, Any]) -> list[dict[str, Any]]:
     return [{**TRAIN_GRID, **g} if isinstance(g, dict) else g for g in (grid if isinstance(grid, list) else [grid])]
 
 
-def plan(spec: dict[str, Any]) -> list[Job]:
-    """Every job of a spec, upstream jobs first."""
+def count_jobs(spec: dict[str, Any]) -> int:
+    """How many jobs :func:`plan` makes of a checked spec, counted from the grid's sizes without planning them.
+
+    Per task: a collect job and a pretrain and a probe job per objective when encoders are built; per target (the
+    task, or its ``transfer`` targets), a train run per value of each grid's algo x mode x seed, times the
+    objectives for ``encoder: pretrained`` and once for ``scratch``. A run that two overlapping grids, or a task
+    and a transfer target, both reach is planned once but counted each time, so the count bounds the plan (and is
+    exact for a spec without such overlaps, such as the shipped ones)."""
+    objectives = len(dict.fromkeys(spec.get("objectives") or ["vpcpm"]))
+    grids = {tuple(tuple(dict.fromkeys(grid[key])) for key in TRAIN_GRID): None for grid in _grids(spec)}
+    pretrained = not grids or any("pretrained" in encoders for _, encoders, _, _ in grids)
+    per_target = sum(len(algos) * len(modes) * len(seeds) * sum(objectives if e == "pretrained" else 1
+                                                                for e in encoders)
+                     for algos, encoders, modes, seeds in grids)
+    transfer = spec.get("transfer") or {}
+    encoder_jobs = 1 + 2 * objectives if pretrained and not spec.get("encoders") else 0
+    return sum(encoder_jobs + len(dict.fromkeys(transfer.get(task, [task]))) * per_target
+               for task in dict.fromkeys(spec["tasks"]))
+
+
+def check_size(spec: dict[str, Any], max_jobs: int | None = MAX_JOBS, source: str = "spec") -> int:
+    """Refuse a checked spec that plans more than ``max_jobs`` jobs (:func:`count_jobs`), before it is planned.
+
+    :param spec: a checked spec
+    :param max_jobs: the limit (default :data:`MAX_JOBS`); None for none
+    :param source: what the message calls the spec
+    :return: the count
+    """
+    count = count_jobs(spec)
+    if max_jobs is not None and count > max_jobs:
+        raise ValueError(f"{source} plans up to {count} jobs, more than the limit of {max_jobs}: narrow it "
+                         "(fewer tasks, objectives or grid values; --task, --seeds) or, if it is meant, raise the "
+                         "limit (--max-jobs N, run_sweep(max_jobs=N)).")
+    return count
+
+
+def plan(spec: dict[str, Any], max_jobs: int | None = MAX_JOBS) -> list[Job]:
+    """Every job of a checked spec (:func:`check_spec`), upstream jobs first.
+
+    :param spec: the spec
+    :param max_jobs: refuse a spec of more jobs than this (counted before planning, :func:`check_size`); None for
+        no limit
+    """
+    check_size(spec, max_jobs)
     sections = {stage: spec.get(stage) or {} for stage in STAGES}
     objectives = spec.get("objectives") or ["vpcpm"]
     grids = _grids(spec)
@@ -244,8 +444,8 @@ def plan(spec: dict[str, Any]) -> list[Job]:
         made = Job(stage, run_id, merged, needs, dict(sections[stage].get("resources") or {}))
         if run_id in planned:  # the same run reached twice (a scratch run on a task that is also a transfer target)
             if planned[run_id] != made:
-                raise ValueError(f"The spec plans {run_id} twice, as different jobs ({planned[run_id].args} and "
-                                 f"{made.args}); give its tasks and transfer targets distinct names.")
+                raise ValueError(f"The spec plans {run_id} twice, as different jobs ({_show(planned[run_id].args)} "
+                                 f"and {_show(made.args)}); give its tasks and transfer targets distinct names.")
             return made
         planned[run_id] = made
         jobs.append(made)
@@ -286,6 +486,19 @@ def _ready_encoder(template: str, task: str) -> str:
     return name if name.startswith("hub:") else str(Path(name).absolute())
 
 
+def check_inside(root: Path, jobs: list[Job]) -> None:
+    """Refuse a plan with a job whose folder (or file) is not inside ``root``: :func:`check_spec` lets only plain
+    names into run ids, and this is the defence in depth, before anything is written or submitted. The paths are
+    compared as written (normalised, not resolved): a link that the user put inside ROOT is theirs to follow."""
+    top = Path(os.path.normpath(root))
+    for job in jobs:
+        out = Path(os.path.normpath(top / job.run_id))
+        if top not in out.parents:
+            raise ValueError(f"The sweep plans {job.stage} job {_show(job.run_id)} outside its root {top}; refusing "
+                             "the sweep before anything is submitted (its run ids are paths under ROOT: check the "
+                             "spec's names).")
+
+
 # ---------------------------------------------------------------------------------------------- one job
 def pid_file(root: Path, job: Job) -> Path:
     """Where a running job records its worker's process id (the live table's "running"; for whoever must stop
@@ -297,9 +510,11 @@ def is_done(job: Job, root: Path) -> bool:
     """Whether a job's output is complete (then starting the sweep again skips it)."""
     out = root / job.run_id
     if job.stage == "collect":
+        from sb3_vpcpm.pretraining.dataset import MAX_MANIFEST_BYTES
+
         try:
-            return json.loads((out / "manifest.json").read_text()).get("status") == "complete"
-        except (OSError, ValueError):
+            return read_record(out / "manifest.json", MAX_MANIFEST_BYTES).get("status") == "complete"
+        except (OSError, ValueError, AttributeError):
             return False
     if job.stage == "pretrain":
         return (out / "config.json").is_file()
@@ -321,9 +536,9 @@ def stale_reason(job: Job, root: Path) -> str | None:
         return None
     folder = Path(encoder) if Path(encoder).is_absolute() else root / encoder
     try:
-        recorded = json.loads((root / job.run_id / RUN_FILE).read_text()).get("encoder_weights_sha256")
+        recorded = read_record(root / job.run_id / RUN_FILE).get("encoder_weights_sha256")
         current = read_encoder_config(folder)["weights_sha256"]
-    except (OSError, ValueError, KeyError):
+    except (OSError, ValueError, KeyError, AttributeError):
         return None  # nothing to compare: the run's own checks decide when it resumes
     if recorded is None or recorded == current:
         return None
@@ -388,7 +603,7 @@ def run_job(job: Job, root: str, threads: int, device: str, *upstream: Any) -> d
 # ---------------------------------------------------------------------------------------------- the sweep
 def run_sweep(spec: dict[str, Any], root: str | os.PathLike[str] | None = None, *, address: str | None = None,
               max_retries: int = 3, report: bool = True, on_update: Callable[[dict[str, str]], None] | None = None,
-              ) -> dict[str, str]:
+              max_jobs: int | None = MAX_JOBS) -> dict[str, str]:
     """Run every job of a spec on Ray; return each run id's final status (``done``, ``skipped``, ``failed: ...``).
 
     :param spec: the spec (see :func:`load_spec`)
@@ -398,12 +613,18 @@ def run_sweep(spec: dict[str, Any], root: str | os.PathLike[str] | None = None, 
     :param max_retries: retries of a job whose worker or node died
     :param report: at the end, write ``ROOT/report`` (``sb3-vpcpm report`` over ``ROOT/runs``) and the probes' table
     :param on_update: called with the statuses whenever one changes (default: a live table on stderr)
+    :param max_jobs: refuse a spec of more jobs than this (default :data:`MAX_JOBS`; None for no limit)
+    :raises ValueError: before Ray starts and before anything is written, for a spec :func:`check_spec`,
+        :func:`check_size` or :func:`check_jobs` refuses, or a plan with a job outside ROOT
     """
     import ray
 
-    check_jobs(check_spec(spec))  # a typo fails here, not in a job after hours of the jobs before it
-    jobs = plan(spec)
+    check_spec(spec)
+    check_size(spec, max_jobs)  # counted from the grid, before it is planned (a million seeds are refused at once)
+    check_jobs(spec)  # a typo fails here, not in a job after hours of the jobs before it
+    jobs = plan(spec, max_jobs=None)  # its size checked above
     root = Path(root or spec.get("root") or f"runs/sweeps/{spec.get('name', 'sweep')}").absolute()
+    check_inside(root, jobs)
     root.mkdir(parents=True, exist_ok=True)
     if not ray.is_initialized():
         ray.init(address=address, include_dashboard=False, log_to_driver=False)
@@ -518,7 +739,7 @@ def write_report(root: Path) -> Path | None:
     if probes:
         rows = ["| encoder | probe R^2 (mean) | random encoder |", "|---|---|---|"]
         for path in probes:
-            record = json.loads(path.read_text())
+            record = read_record(path)
             random = record.get("random_r2_mean")
             rows.append(f"| {path.stem} | {record['r2_mean']:.3f} | {'–' if random is None else f'{random:.3f}'} |")
         atomic_write_text(out / "probes.md", "# Probes\n\n" + "\n".join(rows) + "\n")

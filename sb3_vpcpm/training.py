@@ -55,7 +55,16 @@ from sb3_vpcpm.algorithms import PixelSAC
 from sb3_vpcpm.artifacts import ARTIFACT_FORMAT, HUB_PREFIX, read_encoder_config
 from sb3_vpcpm.callbacks import CheckpointCallback, PaperEvalCallback, ProgressCallback, read_eval_csv
 from sb3_vpcpm.envs import PixelSpec, default_camera_id, make_dmc_vec_env, parse_task
-from sb3_vpcpm.fileio import atomic_write_bytes, atomic_write_text, exclusive, recover_swapped, remove, write_leftovers
+from sb3_vpcpm.fileio import (
+    atomic_write_bytes,
+    atomic_write_text,
+    declared_format,
+    exclusive,
+    read_record,
+    recover_swapped,
+    remove,
+    write_leftovers,
+)
 from sb3_vpcpm.precision import resolve_device
 from sb3_vpcpm.report import RUN_FILE, build_report
 from sb3_vpcpm.serialization import weights_torch_dtype
@@ -130,10 +139,7 @@ class _Envs:
 
 def is_run_folder(path: Path) -> bool:
     """Whether ``path`` holds a ``run.json`` that ``sb3-vpcpm train`` wrote."""
-    try:
-        return json.loads((path / RUN_FILE).read_text()).get("format") == RUN_FORMAT
-    except (OSError, ValueError, AttributeError):
-        return False
+    return declared_format(path / RUN_FILE) == RUN_FORMAT
 
 
 def clear_run_folder(out: Path) -> None:
@@ -168,7 +174,7 @@ def _check_resumable(out: Path, record: dict[str, Any], extend: bool) -> dict[st
     # (the rest of what interrupted writes left is deleted once the run is known to be this one).
     if recover_swapped(out / CHECKPOINT_DIR, _checkpoint_steps):
         logger.warning("%s: put back the checkpoint an interrupted save had set aside.", out / CHECKPOINT_DIR)
-    saved = json.loads((out / RUN_FILE).read_text())
+    saved = read_record(out / RUN_FILE)
     asked = json.loads(json.dumps({key: record.get(key) for key in RESUMED_KEYS}))
     differ = [key for key in RESUMED_KEYS if saved.get(key) != asked[key]]
     if differ:
@@ -363,7 +369,7 @@ def _finalize(model: PixelSAC, out: Path, wall: float, eval_freq: int, env_steps
     kept only with ``keep_buffer``, the report, and ``run.json`` with the run's wall time ``wall`` and the
     folder's size."""
     model.check_finite_weights(", so they were not saved")
-    meta = json.loads((out / RUN_FILE).read_text())
+    meta = read_record(out / RUN_FILE)
     save_agent(model, out / AGENT_DIR, optimizers=False, replay_buffer=False,
                metadata={"pixel_spec": meta["pixel_spec"]})
     if sb3_zip:
@@ -532,7 +538,7 @@ def load_run(path: str | os.PathLike[str], device: str = "auto", *, trust_pickle
     if not is_run_folder(run_dir):
         raise FileNotFoundError(f"{run_dir} is not a run folder of `sb3-vpcpm train` (it has no {RUN_FILE} written by "
                                 "it); pass the --out folder of a training run.")
-    meta = json.loads(meta_path.read_text())
+    meta = read_record(meta_path)
     if meta.get("algo") not in ALGO_CLASSES:
         raise ValueError(f"{meta_path}: algo must be one of {sorted(ALGO_CLASSES)}, got {meta.get('algo')!r}.")
     if path.is_dir():
@@ -567,7 +573,7 @@ def load_trained(target: str | os.PathLike[str], device: str = "auto", *, trust_
         return model, meta["pixel_spec"]
     if not name.startswith(HUB_PREFIX) and not (folder / CONFIG_NAME).is_file():
         raise FileNotFoundError(f"{name} is not a run folder, an agent folder or a hub:ORG/NAME@REV spec.")
-    if not name.startswith(HUB_PREFIX) and _config_format(folder / CONFIG_NAME) == ARTIFACT_FORMAT:
+    if not name.startswith(HUB_PREFIX) and declared_format(folder / CONFIG_NAME) == ARTIFACT_FORMAT:
         raise ValueError(f"{name} is an encoder artifact, not an agent: train an agent on it (`sb3-vpcpm train "
                          f"--encoder {name} ...`), or pass a run folder, an agent folder or hub:ORG/NAME@REV.")
     folder = hub.resolve(name, kind="agent") if name.startswith(HUB_PREFIX) else folder
@@ -576,15 +582,6 @@ def load_trained(target: str | os.PathLike[str], device: str = "auto", *, trust_
         raise ValueError(f"{folder / CONFIG_NAME} records no pixel_spec, so its env cannot be built: evaluate the run "
                          "folder it came from, or write a shared folder with `sb3-vpcpm export RUN`.")
     return load_agent(folder, device=device, optimizers=False), config["pixel_spec"]
-
-
-def _config_format(path: Path) -> Any:
-    """The ``"format"`` a JSON file declares, None for anything else."""
-    try:
-        record = json.loads(path.read_bytes())
-    except (OSError, ValueError, RecursionError):
-        return None
-    return record.get("format") if isinstance(record, dict) else None
 
 
 def _evaluation_env(pixel_spec: dict[str, Any], seed: int) -> VecEnv:

@@ -63,3 +63,18 @@ def no_unpickling(monkeypatch):
     monkeypatch.setattr(pickle, "Unpickler", RefusedUnpickler)
     monkeypatch.setattr(th, "load", refuse)
     yield
+
+
+#: A RAD run small enough for a test (48-px frames cropped to 40, a 4-filter 2-layer encoder, a 16-wide head).
+TINY_RUN = dict(algo_overrides={"batch_size": 8, "buffer_size": 500, "learning_starts": 10, "image_size": 48,
+                                "crop_size": 40},
+                policy_overrides={"net_arch": [16], "features_extractor_kwargs": {"n_filters": 4, "n_layers": 2}})
+
+
+def tiny_run(out, **kwargs):
+    """A finished 160-step fine-tuned RAD run on cartpole-swingup in ``out`` (evaluated every 80 steps)."""
+    from sb3_vpcpm.training import train_agent
+
+    train_agent("cartpole-swingup", "rad", None, "finetune", env_steps=160, seed=3, out=out, eval_freq=80,
+                eval_episodes=1, render_profile="fast", progress_bar=False, **TINY_RUN, **kwargs)
+    return out

@@ -20,25 +20,19 @@ from sb3_vpcpm.agents import load_agent, save_agent
 from sb3_vpcpm.cli import main
 from sb3_vpcpm.hub import load_encoder, push_agent, resolve
 from sb3_vpcpm.serialization import sha256_file
-from sb3_vpcpm.training import evaluate_run, export_run, train_agent
+from sb3_vpcpm.training import evaluate_run, export_run
 
 try:  # hub: the loopback fake hub fixture
+    from conftest import tiny_run
     from test_hub import RecordingHfApi, hub, make_artifact
 except ImportError:  # tests/ imported as a package
+    from tests.conftest import tiny_run
     from tests.test_hub import RecordingHfApi, hub, make_artifact  # noqa: F401
 
 REPO = "org/agent"
-TINY = dict(algo_overrides={"batch_size": 8, "buffer_size": 500, "learning_starts": 10, "image_size": 48,
-                            "crop_size": 40},
-            policy_overrides={"net_arch": [16], "features_extractor_kwargs": {"n_filters": 4, "n_layers": 2}})
-
-
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
-    out = tmp_path_factory.mktemp("run") / "run"
-    train_agent("cartpole-swingup", "rad", None, "finetune", env_steps=160, seed=3, out=out, eval_freq=80,
-                eval_episodes=1, render_profile="fast", progress_bar=False, **TINY)
-    return out
+    return tiny_run(tmp_path_factory.mktemp("run") / "run")
 
 
 @pytest.fixture(scope="module")

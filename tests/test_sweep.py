@@ -86,11 +86,15 @@ def test_a_killed_worker_is_retried_and_its_run_resumes(local_ray, tmp_path):
 
 
 def test_a_failing_run_is_reported_and_the_others_finish(local_ray, tmp_path):
+    # (a negative seed no longer reaches a job: check_spec refuses it) a folder that is not a run's fails its job
     spec = check_spec({"tasks": ["cartpole-swingup"],
-                       "train": {"grid": {"encoder": ["scratch"], "seed": [0, -1]}, "args": TRAIN_ARGS}})
+                       "train": {"grid": {"encoder": ["scratch"], "seed": [0, 1]}, "args": TRAIN_ARGS}})
+    good, bad = "runs/cartpole-swingup-rad-scratch-finetune-s0", "runs/cartpole-swingup-rad-scratch-finetune-s1"
+    (tmp_path / bad).mkdir(parents=True)
+    (tmp_path / bad / "notes.txt").write_text("not a run")
     status = run_sweep(spec, tmp_path, on_update=lambda s: None)
-    good, bad = "runs/cartpole-swingup-rad-scratch-finetune-s0", "runs/cartpole-swingup-rad-scratch-finetune-s-1"
-    assert status[good] == "done" and status[bad].startswith("failed: ") and "seed must be" in status[bad]
+    assert status[good] == "done" and status[bad].startswith("failed: ") and "is not a run folder" in status[bad]
+    assert (tmp_path / bad / "notes.txt").read_text() == "not a run"
 
 
 @pytest.mark.parametrize("path", sorted(SPECS.glob("*.yaml")), ids=lambda p: p.stem)

@@ -17,21 +17,26 @@ from sb3_vpcpm.cli._common import user_errors
               help="Retries of a job whose worker or node died (it resumes from its checkpoint).")
 @click.option("--no-report", is_flag=True, help="Do not write ROOT/report at the end.")
 @click.option("--task", "tasks", multiple=True, help="Only these of the spec's tasks (repeatable).")
-@click.option("--seeds", default=None, help="Train these seeds instead of the spec's, e.g. 0,1.")
+@click.option("--seeds", default=None, help="Train these seeds instead of the spec's, e.g. 0,1 (0 to 2**32 - 1).")
+@click.option("--max-jobs", type=click.IntRange(min=1), default=None,
+              help="Refuse a sweep of more jobs than this, before it is planned  [default: sb3_vpcpm.sweep.MAX_JOBS, "
+                   "see docs/sweeps.md]")
 @user_errors
 def sweep_command(spec: str, root: str | None, address: str | None, max_retries: int, no_report: bool,
-                  tasks: tuple[str, ...], seeds: str | None) -> None:
+                  tasks: tuple[str, ...], seeds: str | None, max_jobs: int | None) -> None:
     """Run the sweep SPEC (YAML or TOML) on Ray; finished runs are skipped (sb3_vpcpm.sweep.run_sweep)."""
     try:
-        from sb3_vpcpm.sweep import load_spec, narrow, run_sweep
+        from sb3_vpcpm.sweep import MAX_JOBS, load_spec, narrow, run_sweep
     except ImportError as exc:
         raise click.ClickException(f"sb3-vpcpm sweep needs Ray: pip install 'sb3-vpcpm[sweep]' ({exc})") from exc
     try:
         seed_list = [int(seed) for seed in seeds.split(",")] if seeds else None
     except ValueError:
-        raise click.BadParameter(f"{seeds!r} is not a comma-separated list of integers", param_hint="--seeds") from None
+        shown = repr(seeds if len(seeds) <= 100 else seeds[:100] + "...")  # --seeds may be long
+        raise click.BadParameter(f"{shown} is not a comma-separated list of integers", param_hint="--seeds") from None
     chosen = narrow(load_spec(spec), list(tasks), seed_list)
-    status = run_sweep(chosen, root, address=address, max_retries=max_retries, report=not no_report)
+    status = run_sweep(chosen, root, address=address, max_retries=max_retries, report=not no_report,
+                       max_jobs=MAX_JOBS if max_jobs is None else max_jobs)
     failed = {run_id: state for run_id, state in status.items() if state.startswith("failed")}
     done = sum(state in ("done", "skipped") for state in status.values())
     click.echo(f"{done} of {len(status)} jobs done or already done, {len(failed)} failed")

@@ -38,6 +38,8 @@ from sb3_vpcpm.version import __version__
 FORMAT = "sb3_vpcpm-dataset"
 FORMAT_VERSION = 1
 MANIFEST_NAME = "manifest.json"
+#: Largest manifest read whole (one entry per episode file: far more episodes than any collection here writes).
+MAX_MANIFEST_BYTES = 64 << 20
 #: Arrays of an episode file, their dtype and their length relative to the episode length ``T``.
 EPISODE_ARRAYS: dict[str, tuple[np.dtype, int]] = {
     "frames": (np.dtype(np.uint8), 1),
@@ -228,6 +230,9 @@ def read_manifest(path: str | os.PathLike) -> tuple[dict[str, Any], bytes]:
         hint = "" if path.exists() else " (the folder does not exist)"
         raise DatasetError(f"No {MANIFEST_NAME} in {manifest_path.parent}{hint}: not a dataset. "
                            "Create one with `sb3-vpcpm collect --task DOMAIN-TASK --out FOLDER`.")
+    if manifest_path.stat().st_size > MAX_MANIFEST_BYTES:
+        raise DatasetError(f"{manifest_path} is {manifest_path.stat().st_size:,} bytes, more than the "
+                           f"{MAX_MANIFEST_BYTES:,} a manifest may have: not a dataset this package wrote.")
     raw = manifest_path.read_bytes()
     manifest = parse_versioned_json(raw, manifest_path, FORMAT, FORMAT_VERSION, "re-collect the dataset",
                                     DatasetError)

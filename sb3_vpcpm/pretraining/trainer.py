@@ -42,7 +42,7 @@ from safetensors.torch import save as save_safetensors
 from sb3_vpcpm.artifacts import save_encoder
 from sb3_vpcpm.cards import card_text
 from sb3_vpcpm.encoder import PixelEncoder
-from sb3_vpcpm.fileio import atomic_write_bytes, exclusive
+from sb3_vpcpm.fileio import atomic_write_bytes, exclusive, read_record
 from sb3_vpcpm.precision import autocast_context, resolve_precision
 from sb3_vpcpm.precision import resolve_device as _resolve_device
 from sb3_vpcpm.pretraining.dataset import (
@@ -296,9 +296,14 @@ class VPCPMPretrainer:
 
     def _train(self) -> PixelEncoder:
         if self.iteration == 0 and self.log_dir is not None and self._log_files():
-            raise FileExistsError(
-                f"{self.log_dir} already holds {', '.join(self._log_files())} of another run; call resume() "
-                "(--resume) to continue it, choose another log_dir, or clear it with reset_log_dir() (--overwrite).")
+            if (self.log_dir / CHECKPOINT_NAME).exists():
+                advice = ("call resume() (--resume) to continue it, choose another log_dir, or clear it with "
+                          "reset_log_dir() (--overwrite)")
+            else:  # resuming would only say that there is no checkpoint
+                advice = ("it stopped before its first checkpoint, so there is nothing to resume: clear it with "
+                          "reset_log_dir() (--overwrite) or choose another log_dir")
+            raise FileExistsError(f"{self.log_dir} already holds {', '.join(self._log_files())} of another run; "
+                                  f"{advice}.")
         if self.iteration >= self.iterations:
             return self.encoder
         if self.log_dir is not None:
@@ -513,7 +518,10 @@ class VPCPMPretrainer:
         """
         if checkpoint is None and self.log_dir is None:
             raise ValueError("Nothing to resume from: pass checkpoint=... or construct the trainer with log_dir.")
+        started = checkpoint is None and bool(self._log_files())  # a run that wrote logs, then stopped
         path, record = read_checkpoint(checkpoint if checkpoint is not None else self.log_dir,
+                                       "the run there stopped before its first checkpoint: start it again with "
+                                       "--overwrite (reset_log_dir()) instead of --resume" if started else
                                        "start without resume (drop --resume)")
         self._check_resumable(record["config"], path)
         tensors = _checkpoint_tensors(path, record, "restart the run without --resume")
@@ -629,8 +637,9 @@ def read_checkpoint(checkpoint: str | os.PathLike, remedy: str = "pass a pretrai
         path = path / CHECKPOINT_NAME
     if not path.is_file():
         raise FileNotFoundError(f"No checkpoint at {path}; {remedy}.")
-    record = json.loads(path.read_text())
-    if record.get("format") != CHECKPOINT_FORMAT or record.get("format_version") != CHECKPOINT_VERSION:
+    record = read_record(path)
+    if not isinstance(record, dict) or record.get("format") != CHECKPOINT_FORMAT or \
+            record.get("format_version") != CHECKPOINT_VERSION:
         raise ValueError(f"{path} is not a {CHECKPOINT_FORMAT} v{CHECKPOINT_VERSION} checkpoint.")
     return path, record
 
