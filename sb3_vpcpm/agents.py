@@ -462,6 +462,21 @@ def _is_finite_number(value: Any) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
+def _reference_source_problem(source: str, shared: bool) -> str | None:
+    """What is wrong with where an encoder reference points (any agent: a hub spec is pinned to a commit; a
+    folder from the hub: never a local path outside the folder, absolute or climbing out with ``..``), None if
+    nothing."""
+    if source.startswith(HUB_PREFIX):
+        try:
+            pinned = hub.is_pinned(hub.parse_hub_spec(source)[1])
+        except ValueError:
+            pinned = False
+        return None if pinned else "is not a hub spec pinned to a commit (hub:ORG/NAME@COMMIT)"
+    if shared and (Path(source).is_absolute() or ".." in Path(source).parts):
+        return "is a local path outside the folder, which a folder from the hub never reads"
+    return None
+
+
 def _check_record(config: dict[str, Any], source: Path, shared: bool) -> None:
     """What a folder someone else wrote must hold besides its envelope (:func:`parse_agent_config`), checked
     before anything is built: settings, counters, the temperature, the spaces' shapes and the policy kwargs, each
@@ -521,6 +536,11 @@ def _check_record(config: dict[str, Any], source: Path, shared: bool) -> None:
     referenced = isinstance(reference, dict) and set(reference) == {"source", "sha256"} and \
         isinstance(reference["source"], str) and isinstance(reference["sha256"], str) and \
         _SHA256_RE.fullmatch(reference["sha256"]) is not None
+    if referenced:
+        problem = _reference_source_problem(reference["source"], shared)
+        if problem:
+            raise ValueError(f"{source}: the encoder reference's source {_short(reference['source'])} {problem}: "
+                             "download or export the agent again.")
     if encoder is not None and not local and not referenced:
         raise ValueError(f"{source}: features_extractor_kwargs.encoder must be null or an encoder reference "
                          '({"encoder_reference": {"source": ..., "sha256": ...}}, what save_agent writes), got '

@@ -109,6 +109,10 @@ CONFIG_CASES = {
         lambda c: c["observation_space"].update(shape=[512, 512, 256], dtype="float64"), "observation_space"),
     "an observation space of 4096^3": (_set(("observation_space", "shape"), [4096] * 3), "observation_space"),
     "an encoder given as a plain spec": (_set((*EXTRACTOR, "encoder"), "hub:third/tracker@main"), "encoder"),
+    "an encoder reference to an unpinned hub spec": (_set((*EXTRACTOR, "encoder"), {"encoder_reference": {
+        "source": "hub:third/tracker@main", "sha256": "a" * 64}}), "pinned"),
+    "an encoder reference without a sha256": (_set((*EXTRACTOR, "encoder"), {"encoder_reference": {
+        "source": "../encoder", "sha256": "x"}}), "encoder"),
 }
 
 
@@ -234,3 +238,18 @@ def test_a_finished_run_leaves_no_lock_file(run):
     from sb3_vpcpm.fileio import lock_path
 
     assert (run / "agent").is_dir() and not lock_path(run).exists()
+
+
+def test_a_folder_from_the_hub_never_reads_a_local_path(exported, tmp_path, monkeypatch):
+    snapshot = tmp_path / "hub" / "models--org--agent" / "snapshots" / ("c" * 40)
+    shutil.copytree(exported, snapshot)
+    read = []
+    from sb3_vpcpm import torch_layers
+
+    monkeypatch.setattr(torch_layers, "local_encoder_path", lambda spec: read.append(spec))
+    for source in ("/home/someone/encoder", "../../../../encoder"):
+        _edit_config(snapshot, _set((*EXTRACTOR, "encoder"), {"encoder_reference": {"source": source,
+                                                                                    "sha256": "a" * 64}}))
+        with pytest.raises(ValueError, match="a folder from the hub never reads"):
+            load_agent(snapshot)
+    assert not read
