@@ -378,11 +378,12 @@ def _finalize(model: PixelSAC, out: Path, wall: float, eval_freq: int, env_steps
         save_checkpoint(model, out / CHECKPOINT_DIR, wall_time_s=wall)
     else:
         shutil.rmtree(out / CHECKPOINT_DIR, ignore_errors=True)
+    meta["wall_time_s"] = wall
+    atomic_write_text(out / RUN_FILE, json.dumps(meta, indent=2))  # first: the report gives the wall time
     if (out / "eval.csv").exists():
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             build_report([out], out, at_steps=sorted({eval_freq * (env_steps // eval_freq), env_steps}))
-    meta["wall_time_s"] = wall
     meta["folder_bytes"] = folder_bytes(out, exclude=(RUN_FILE,))  # what the run left, run.json aside
     atomic_write_text(out / RUN_FILE, json.dumps(meta, indent=2))
     logger.info("%s holds %.1f MB", out, meta["folder_bytes"] / 1e6)

@@ -49,6 +49,9 @@ def test_train_resume_and_report(tmp_path):
     assert not list(out.rglob("*.pkl"))
     meta = json.loads((out / "run.json").read_text())
     assert meta["pixel_spec"]["action_repeat"] == 8 and meta["pixel_spec"]["image_size"] == 84
+    # the report of the run gives its wall time (it was built before run.json recorded it, and said "–")
+    row = next(line for line in (out / "results.md").read_text().splitlines() if line.startswith("| `"))
+    assert row.rstrip(" |").endswith("min"), row
     with pytest.raises(FileExistsError, match="--resume"):
         train_agent(env_steps=800, **common)
     with pytest.raises(ValueError, match="--extend"):
