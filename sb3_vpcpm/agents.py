@@ -24,6 +24,7 @@ anything else.
 from __future__ import annotations
 
 import hashlib
+import inspect
 import itertools
 import math
 import os
@@ -41,6 +42,7 @@ from safetensors.numpy import load as load_numpy
 from safetensors.numpy import save as save_numpy
 from stable_baselines3 import SAC
 from stable_baselines3.common.torch_layers import NatureCNN
+from stable_baselines3.sac.policies import SACPolicy
 
 from sb3_vpcpm import hub
 from sb3_vpcpm.agent_format import (
@@ -71,6 +73,7 @@ from sb3_vpcpm.buffers import FeatureCacheReplayBuffer, PixelReplayBuffer
 from sb3_vpcpm.envs import check_env_spec
 from sb3_vpcpm.fileio import fsync_tree, fsync_write, set_aside, staging_dir, swap_in
 from sb3_vpcpm.hub import referenced_artifact
+from sb3_vpcpm.policies import RADSACPolicy
 from sb3_vpcpm.precision import resolve_device
 from sb3_vpcpm.serialization import (
     SAFETENSORS_CODES,
@@ -421,11 +424,11 @@ def read_agent_config(path: str | os.PathLike[str]) -> dict[str, Any]:
 _COUNTERS = ("num_timesteps", "n_updates", "episode_num")
 #: Largest count a folder may record (a float64 holds every integer up to it exactly).
 _MAX_COUNT = 2**53
-#: Policy kwargs the package's own policy takes (SB3's SACPolicy's and RADSACPolicy's), of which a config may name
-#: these only; ``activation_fn`` is a class outside :data:`_CLASSES`, so no config holds it.
-_POLICY_KWARGS = ("net_arch", "features_extractor_class", "features_extractor_kwargs", "share_features_extractor",
-                  "encoder_tau", "log_std_bounds", "actor_projection", "optimizer_class", "optimizer_kwargs",
-                  "n_critics", "use_sde", "log_std_init", "use_expln", "clip_mean", "normalize_images")
+#: Policy kwargs a config may name: those the agents' policy takes (RADSACPolicy's own and SB3's SACPolicy's it
+#: passes on), but the spaces and schedule (the loader's) and ``activation_fn`` (a class outside :data:`_CLASSES`).
+_POLICY_KWARGS = tuple(sorted(
+    {name for cls in (RADSACPolicy, SACPolicy) for name in inspect.signature(cls.__init__).parameters}
+    - {"self", "observation_space", "action_space", "lr_schedule", "activation_fn", "args", "kwargs"}))
 #: Integer architecture kwargs of an extractor, with their bounds (:data:`ARCHITECTURE_BOUNDS`' where it has one).
 _EXTRACTOR_INTS = ("features_dim", "n_filters", "n_layers", "image_size")
 _MAX_IMAGE_SIZE = ARCHITECTURE_BOUNDS["observation_shape"][1][1]
@@ -517,8 +520,6 @@ def _check_record(config: dict[str, Any], source: Path, shared: bool) -> None:
         raise ValueError(f"{source}: features_extractor_class must be VPCPMExtractor or NatureCNN and "
                          f"features_extractor_kwargs a mapping, got {_short(policy.get('features_extractor_class'))}"
                          f" and {_short(extractor)}.")
-    import inspect
-
     takes = set(inspect.signature(_CLASSES[extractor_class].__init__).parameters) - {"self", "observation_space"}
     if set(extractor) - takes:
         raise ValueError(f"{source}: features_extractor_kwargs has {sorted(set(extractor) - takes)}, which "
