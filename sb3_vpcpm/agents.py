@@ -466,9 +466,11 @@ def _is_finite_number(value: Any) -> bool:
 
 
 def _reference_source_problem(source: str, shared: bool) -> str | None:
-    """What is wrong with where an encoder reference points (any agent: a hub spec is pinned to a commit; a
-    folder from the hub: never a local path outside the folder, absolute or climbing out with ``..``), None if
-    nothing."""
+    """What is wrong with where the encoder reference of a folder that stores its encoder points (the weights come
+    from the folder; the reference is read only where this machine holds that artifact already): a hub spec is
+    pinned to a commit, and a folder from the hub names no local path outside it (absolute, or climbing out with
+    ``..``). None if nothing. A folder that leaves its encoder out follows
+    :func:`sb3_vpcpm.hub.check_encoder_source`."""
     if source.startswith(HUB_PREFIX):
         try:
             pinned = hub.is_pinned(hub.parse_hub_spec(source)[1])
@@ -537,7 +539,7 @@ def _check_record(config: dict[str, Any], source: Path, shared: bool) -> None:
     referenced = isinstance(reference, dict) and set(reference) == {"source", "sha256"} and \
         isinstance(reference["source"], str) and isinstance(reference["sha256"], str) and \
         _SHA256_RE.fullmatch(reference["sha256"]) is not None
-    if referenced:
+    if referenced and agent_encoder_weights(config) == "stored":  # a referenced one: hub.check_encoder_source
         problem = _reference_source_problem(reference["source"], shared)
         if problem:
             raise ValueError(f"{source}: the encoder reference's source {_short(reference['source'])} {problem}: "
