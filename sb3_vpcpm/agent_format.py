@@ -39,7 +39,8 @@ SHARED_FILES = (POLICY_NAME, CONFIG_NAME, MODEL_CARD_NAME, CURVES_NAME, EPISODE_
 #: Largest size of each shared file, checked before a download and before a read.
 MAX_BYTES = {CONFIG_NAME: 1 << 20, MODEL_CARD_NAME: 1 << 20, CURVES_NAME: 8 << 20, EPISODE_NAME: 32 << 20,
              POLICY_NAME: 1 << 30}
-_SHA_RE = re.compile(r"[0-9a-f]{64}")
+#: A sha256 hex digest, as every record of this package writes one.
+SHA256_RE = re.compile(r"[0-9a-f]{64}")
 #: How ``policy.safetensors`` holds the encoder (``config.json``'s ``"encoder_weights"``): ``"stored"`` (in the
 #: file), or ``"referenced"``: a frozen encoder left out, read at load time from the artifact its encoder reference
 #: names (a pinned hub spec, or a folder relative to the agent folder) and checked against its sha256.
@@ -60,7 +61,7 @@ def parse_agent_config(raw: bytes, source: str | os.PathLike[str]) -> dict[str, 
         raise ValueError(f"{source} lists no {POLICY_NAME} with its sha256.")
     for name, digest in files.items():
         if not isinstance(name, str) or not is_plain_file_name(name) or name in (CONFIG_NAME, MODEL_CARD_NAME) or \
-                not isinstance(digest, str) or not _SHA_RE.fullmatch(digest):
+                not isinstance(digest, str) or not SHA256_RE.fullmatch(digest):
             raise ValueError(f"{source}: files must map plain file names (not {CONFIG_NAME} or {MODEL_CARD_NAME}) to "
                              f"sha256 hex digests, got {name!r}: {digest!r}.")
     weights_torch_dtype(agent_weights_dtype(config), str(source))

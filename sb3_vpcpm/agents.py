@@ -28,7 +28,6 @@ import inspect
 import itertools
 import math
 import os
-import re
 import reprlib
 import shutil
 import warnings
@@ -53,6 +52,7 @@ from sb3_vpcpm.agent_format import (
     MODEL_CARD_NAME,
     OPTIMIZERS_NAME,
     POLICY_NAME,
+    SHA256_RE,
     agent_encoder_reference,
     agent_encoder_weights,
     agent_file,
@@ -95,7 +95,6 @@ ALGO_CLASSES: dict[str, type[PixelSAC]] = {"rad": RAD, "drq": DrQ}
 _CLASSES: dict[str, type] = {"VPCPMExtractor": VPCPMExtractor, "NatureCNN": NatureCNN, "Adam": th.optim.Adam,
                              "AdamW": th.optim.AdamW}
 #: Algorithm attributes that are not settings, saved so that the agent continues exactly as it was.
-_SHA256_RE = re.compile(r"[0-9a-f]{64}")
 _EXTRAS = ("encoder_precision", "head_precision", "cache_features", "target_entropy", "train_freq",
            "gradient_steps", "seed")
 
@@ -115,6 +114,16 @@ def _json_value(value: Any, where: str) -> Any:
                     f"one of the classes {sorted(_CLASSES)} only).")
 
 
+def _named_class(name: Any, kinds: tuple[type, ...] = (object,)) -> type:
+    """The class a config names, one of :data:`_CLASSES` (of ``kinds``), or the one-line refusal."""
+    found = _CLASSES.get(name) if isinstance(name, str) else None
+    if found is None or not issubclass(found, kinds):
+        allowed = sorted(key for key, cls in _CLASSES.items() if issubclass(cls, kinds))
+        raise ValueError(f"An agent config names the class {_short(name)} there; only {allowed} are loaded: export "
+                         "the agent again with sb3_vpcpm.")
+    return found
+
+
 def _from_json(value: Any) -> Any:
     if isinstance(value, list):
         return [_from_json(v) for v in value]
@@ -123,10 +132,7 @@ def _from_json(value: Any) -> Any:
             ref = value["encoder_reference"]
             return EncoderReference(str(ref["source"]), str(ref["sha256"]), from_saved_model=True)
         if set(value) == {"class"}:
-            if value["class"] not in _CLASSES:
-                raise ValueError(f"An agent config names the class {value['class']!r}; only {sorted(_CLASSES)} "
-                                 "are loaded.")
-            return _CLASSES[value["class"]]
+            return _named_class(value["class"])
         return {k: _from_json(v) for k, v in value.items()}
     return value
 
@@ -429,6 +435,9 @@ _MAX_COUNT = 2**53
 _POLICY_KWARGS = tuple(sorted(
     {name for cls in (RADSACPolicy, SACPolicy) for name in inspect.signature(cls.__init__).parameters}
     - {"self", "observation_space", "action_space", "lr_schedule", "activation_fn", "args", "kwargs"}))
+#: Policy kwargs that are true or false, and those that are numbers.
+_BOOL_KWARGS = ("share_features_extractor", "actor_projection", "use_sde", "use_expln", "normalize_images")
+_NUMBER_KWARGS = ("encoder_tau", "log_std_init", "clip_mean")
 #: Integer architecture kwargs of an extractor, with their bounds (:data:`ARCHITECTURE_BOUNDS`' where it has one).
 _EXTRACTOR_INTS = ("features_dim", "n_filters", "n_layers", "image_size")
 _MAX_IMAGE_SIZE = ARCHITECTURE_BOUNDS["observation_shape"][1][1]
@@ -477,8 +486,9 @@ def _reference_source_problem(source: str, shared: bool) -> str | None:
         except ValueError:
             pinned = False
         return None if pinned else "is not a hub spec pinned to a commit (hub:ORG/NAME@COMMIT)"
-    if shared and (Path(source).is_absolute() or ".." in Path(source).parts):
-        return "is a local path outside the folder, which a folder from the hub never reads"
+    if shared and (not is_plain_file_name(source) or source.startswith("~")):
+        # a plain name (what export writes) is read only where it holds that very artifact (its sha256)
+        return "is a local path, which a folder from the hub never reads"
     return None
 
 
@@ -512,12 +522,31 @@ def _check_record(config: dict[str, Any], source: Path, shared: bool) -> None:
     n_critics = policy.get("n_critics", 2)
     if not isinstance(n_critics, int) or isinstance(n_critics, bool) or not 1 <= n_critics <= 16:
         raise ValueError(f"{source}: n_critics must be an integer in [1, 16], got {n_critics!r}.")
+    for name in _BOOL_KWARGS:
+        if name in policy and not isinstance(policy[name], bool):
+            raise ValueError(f"{source}: policy_kwargs.{name} must be true or false, got {_short(policy[name])}.")
+    for name in _NUMBER_KWARGS:
+        if name in policy and not _is_finite_number(policy[name]):
+            raise ValueError(f"{source}: policy_kwargs.{name} must be a finite number, got {_short(policy[name])}.")
+    optimizer = policy.get("optimizer_class", {"class": "Adam"})
+    optimizer_class = _named_class(optimizer.get("class") if isinstance(optimizer, dict) else optimizer,
+                                   (th.optim.Optimizer,))
+    optimizer_kwargs = policy.get("optimizer_kwargs") or {}
+    allowed = set(inspect.signature(optimizer_class.__init__).parameters) - {"self", "params", "lr"}
+
+    def plain(value: Any) -> bool:
+        return value is None or isinstance(value, bool) or _is_finite_number(value) or (
+            isinstance(value, list) and all(_is_finite_number(v) for v in value))
+
+    if not isinstance(optimizer_kwargs, dict) or set(optimizer_kwargs) - allowed or \
+            not all(plain(value) for value in optimizer_kwargs.values()):
+        raise ValueError(f"{source}: optimizer_kwargs must map {optimizer_class.__name__}'s keywords "
+                         f"{sorted(allowed)} to numbers or true/false, got {_short(optimizer_kwargs)}.")
     extractor = policy.get("features_extractor_kwargs") or {}
     extractor_class = (policy.get("features_extractor_class") or {}).get("class", "VPCPMExtractor") \
         if isinstance(policy.get("features_extractor_class", {}), dict) else None
-    if isinstance(extractor_class, str) and extractor_class not in _CLASSES:
-        raise ValueError(f"An agent config names the class {_short(extractor_class)}; only {sorted(_CLASSES)} are "
-                         "loaded.")
+    if isinstance(extractor_class, str):
+        _named_class(extractor_class, (th.nn.Module,))
     if not isinstance(extractor, dict) or extractor_class not in ("VPCPMExtractor", "NatureCNN"):
         raise ValueError(f"{source}: features_extractor_class must be VPCPMExtractor or NatureCNN and "
                          f"features_extractor_kwargs a mapping, got {_short(policy.get('features_extractor_class'))}"
@@ -535,10 +564,13 @@ def _check_record(config: dict[str, Any], source: Path, shared: bool) -> None:
     encoder = extractor.get("encoder")
     reference = encoder.get("encoder_reference") if isinstance(encoder, dict) and set(encoder) == {
         "encoder_reference"} else None
-    local = isinstance(encoder, str) and not shared and not encoder.startswith(HUB_PREFIX)
+    # a spec string (sb3_vpcpm < 0.3 saved the spec a model was built with): a folder of this machine, or a hub
+    # spec pinned to a commit (immutable); never an unpinned one, which fetches whatever it names now
+    local = isinstance(encoder, str) and not shared and (
+        not encoder.startswith(HUB_PREFIX) or _reference_source_problem(encoder, shared) is None)
     referenced = isinstance(reference, dict) and set(reference) == {"source", "sha256"} and \
         isinstance(reference["source"], str) and isinstance(reference["sha256"], str) and \
-        _SHA256_RE.fullmatch(reference["sha256"]) is not None
+        SHA256_RE.fullmatch(reference["sha256"]) is not None
     if referenced and agent_encoder_weights(config) == "stored":  # a referenced one: hub.check_encoder_source
         problem = _reference_source_problem(reference["source"], shared)
         if problem:
@@ -567,11 +599,10 @@ def _parameter_floor(config: dict[str, Any], observation_space: Any, action_spac
     if problem:
         raise ValueError(f"{source}: observation_space {problem}: refused.")
     arch = policy.get("net_arch", [256, 256])
-    n_critics = policy.get("n_critics", 2)
-    if not (isinstance(arch, list) and len(arch) <= 16 and all(isinstance(w, int) and 1 <= w <= 8192 for w in arch)
-            and isinstance(n_critics, int) and 1 <= n_critics <= 16):
-        raise ValueError(f"{source}: net_arch must be at most 16 widths in [1, 8192] and n_critics in [1, 16], got "
-                         f"{arch!r} and {n_critics!r}.")
+    n_critics = policy.get("n_critics", 2)  # checked with the other kwargs (_check_record)
+    if not (isinstance(arch, list) and len(arch) <= 16 and all(isinstance(w, int) and not isinstance(w, bool) and
+                                                               1 <= w <= 8192 for w in arch)):
+        raise ValueError(f"{source}: net_arch must be at most 16 widths in [1, 8192], got {_short(arch)}.")
     extractor = policy.get("features_extractor_kwargs") or {}
 
     def given(name: str) -> int:  # what the config leaves to the encoder artifact counts as the smallest allowed

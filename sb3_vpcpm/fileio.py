@@ -12,6 +12,7 @@ import errno
 import hashlib
 import json
 import os
+import re
 import shutil
 import socket
 import stat
@@ -38,6 +39,27 @@ def read_record(path: str | os.PathLike[str], limit: int = MAX_RECORD_BYTES) -> 
     """The JSON value of the record at ``path``, its size checked before it is read (a ``ValueError`` for more
     than ``limit`` bytes, a file that is not a regular one, or JSON that does not parse; ``OSError`` as opening
     it raises). At most ``limit + 1`` bytes are ever read, even from a file that grows meanwhile."""
+    raw = read_bounded(path, limit, "a record")
+    try:
+        record = json.loads(raw)
+    except RecursionError:
+        raise ValueError(f"{path} is nested deeper than a record is read: refused.") from None
+    except (UnicodeDecodeError, ValueError) as exc:
+        raise ValueError(f"{path} is not valid JSON ({str(exc)[:200]}).") from None
+    if json_depth(record) > MAX_JSON_DEPTH:
+        raise ValueError(f"{path} is nested more than {MAX_JSON_DEPTH} levels deep, which no record of this package "
+                         "is: refused.")
+    return record
+
+
+def read_bounded(path: str | os.PathLike[str], limit: int, what: str = "the file") -> bytes:
+    """The bytes of the regular file at ``path``, at most ``limit`` of them: the one rule for reading a file
+    someone else may have made (a ``ValueError`` for a larger file, a FIFO, a device such as ``/dev/zero`` behind
+    a link, a folder; ``OSError`` as opening it raises). At most ``limit + 1`` bytes are ever read, even from a
+    file that grows meanwhile.
+
+    :param what: what the file is, for the message ("a record", "a sweep spec")
+    """
     path = Path(path)
     # O_NONBLOCK: opening a FIFO for reading would otherwise wait for a writer
     with open(os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0)), "rb") as file:
@@ -45,16 +67,27 @@ def read_record(path: str | os.PathLike[str], limit: int = MAX_RECORD_BYTES) -> 
         if not stat.S_ISREG(info.st_mode):
             raise ValueError(f"{path} is not a regular file: refused.")
         if info.st_size > limit:
-            raise ValueError(f"{path} is {info.st_size:,} bytes, more than the {limit:,} a record may have: refused.")
+            raise ValueError(f"{path} is {info.st_size:,} bytes, more than the {limit:,} {what} may have: refused.")
         raw = file.read(limit + 1)
     if len(raw) > limit:
-        raise ValueError(f"{path} is more than the {limit:,} bytes a record may have: refused.")
-    try:
-        return json.loads(raw)
-    except RecursionError:
-        raise ValueError(f"{path} is nested deeper than a record is read: refused.") from None
-    except (UnicodeDecodeError, ValueError) as exc:
-        raise ValueError(f"{path} is not valid JSON ({str(exc)[:200]}).") from None
+        raise ValueError(f"{path} is more than the {limit:,} bytes {what} may have: refused.")
+    return raw
+
+
+#: Deepest nesting of the JSON records this package reads (its own are at most 6 deep): deeper ones are refused
+#: before any code walks them.
+MAX_JSON_DEPTH = 32
+
+
+def json_depth(value: Any) -> int:
+    """How deeply ``value`` (parsed JSON) nests lists and objects, found without recursion."""
+    deepest, stack = 0, [(value, 1)]
+    while stack:
+        item, depth = stack.pop()
+        if isinstance(item, (dict, list)):
+            deepest = max(deepest, depth)
+            stack.extend((child, depth + 1) for child in (item.values() if isinstance(item, dict) else item))
+    return deepest
 
 
 def declared_format(path: str | os.PathLike[str]) -> Any:
@@ -125,15 +158,28 @@ def fsync_tree(folder: str | os.PathLike[str]) -> None:
 
 
 def _owner() -> str:
-    """This process in a staging folder's name: a hash of the host name, and the pid."""
-    return f"{hashlib.sha256(socket.gethostname().encode()).hexdigest()[:8]}-{os.getpid()}"
+    """This process in a staging folder's name: a hash of where its pid means this process (the host, its boot and
+    its pid namespace: containers that share a host name do not share pids), and the pid."""
+    where = [socket.gethostname()]
+    for name in ("/proc/sys/kernel/random/boot_id", "/proc/self/ns/pid"):
+        try:  # Linux; elsewhere the host name alone
+            where.append(open(name).read().strip() if name.endswith("boot_id") else str(os.stat(name).st_ino))
+        except OSError:
+            pass
+    return f"{hashlib.sha256(' '.join(where).encode()).hexdigest()[:8]}-{os.getpid()}"
 
 
 _OWNER = _owner()
 os.register_at_fork(after_in_child=lambda: globals().update(_OWNER=_owner()))
 
 
+#: The tail of a staging folder's name: the owner (:func:`_owner`) and a random part.
+_STAGING_OWNER = re.compile(r"(?P<where>[0-9a-f]{8})-(?P<pid>[0-9]{1,10})-[0-9a-f]{12}")
+
+
 def _alive(pid: int) -> bool:
+    if not 0 < pid < 2**31:
+        return True  # not a pid of this system: nothing to tell it by
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
@@ -152,8 +198,8 @@ def stale_leftovers(path: str | os.PathLike[str]) -> list[Path]:
     host = _OWNER.split("-")[0]
     found = []
     for leftover in path.parent.glob(f".{path.name}.tmp-*"):
-        parts = leftover.name.removeprefix(f".{path.name}.tmp-").split("-")
-        if len(parts) == 3 and parts[0] == host and parts[1].isdigit() and not _alive(int(parts[1])):
+        owner = _STAGING_OWNER.fullmatch(leftover.name.removeprefix(f".{path.name}.tmp-"))
+        if owner and owner["where"] == host and not _alive(int(owner["pid"])):
             found.append(leftover)
     if path.exists():
         found.extend(set_aside(path))
@@ -193,6 +239,17 @@ def lock_path(folder: str | os.PathLike[str]) -> Path:
 
 
 _LOCKS: dict[str, filelock.FileLock] = {}
+#: Tries to take a lock whose file changed meanwhile (its holder ended and removed it) before it counts as taken.
+_LOCK_ATTEMPTS = 5
+
+
+def _identity(path: Path) -> tuple[int, int] | None:
+    """The device and inode of the file at ``path`` now, None where there is none."""
+    try:
+        info = os.stat(path)
+    except OSError:
+        return None
+    return info.st_dev, info.st_ino
 os.register_at_fork(after_in_child=_LOCKS.clear)  # a forked child holds nothing of its parent's
 
 
@@ -239,21 +296,28 @@ def exclusive(folder: str | os.PathLike[str], job: str) -> Iterator[None]:
     if key not in _LOCKS:
         _LOCKS[key] = filelock.FileLock(path, timeout=0, fallback_to_soft=False, on_acquired=_holder_record(job))
     lock = _LOCKS[key]
-    try:
-        lock.acquire()
-    except filelock.Timeout:
-        raise FolderInUseError(
-            f"{folder} is in use by {_holder_text(path)} now. Wait for it to finish or stop it, then run this "
-            f"again: it resumes. (Its lock, {path.name}, goes with its process; deleting it would let a second "
-            "writer in.)"
-        ) from None
+    for attempt in range(_LOCK_ATTEMPTS):
+        before = _identity(path)
+        try:
+            lock.acquire()
+            break
+        except filelock.Timeout:
+            # The holder unlinked the lock file as it ended (see below) between our open and our lock: the file we
+            # locked has no name any more, so filelock refused it. The lock is free: try again on the path.
+            if attempt + 1 < _LOCK_ATTEMPTS and _identity(path) != before:
+                continue
+            raise FolderInUseError(
+                f"{folder} is in use by {_holder_text(path)} now. Wait for it to finish or stop it, then run this "
+                f"again: it resumes. (Its lock, {path.name}, goes with its process; deleting it would let a second "
+                "writer in.)"
+            ) from None
     try:
         yield
     finally:
         if lock.lock_counter == 1:
             # The last hold ends: the lock file goes, unlinked while still locked, so that a finished job leaves
-            # nothing behind. A contender that opened it before is not let in on the unlinked file: filelock
-            # retries on the path when the file it locked has no links left.
+            # nothing behind. A contender that opened it before locks a file with no links left, which filelock
+            # refuses: it tries again on the path (above).
             with contextlib.suppress(OSError):
                 path.unlink()
         lock.release()

@@ -20,6 +20,8 @@ from gymnasium import spaces
 from safetensors.torch import load as load_safetensors
 from safetensors.torch import save as save_safetensors
 
+from sb3_vpcpm.fileio import MAX_JSON_DEPTH, json_depth
+
 #: The dtypes a saved Box space may have.
 _SPACE_DTYPES = ("uint8", "float32", "float64", "int64")
 #: How the safetensors files of encoders and agents may store floating-point weights (their ``config.json``'s
@@ -53,6 +55,11 @@ def optimizer_state(optimizer: th.optim.Optimizer, prefix: str) -> tuple[dict[st
     return tensors, record
 
 
+#: The moments every parameter with state has, by optimizer class.
+_MOMENTS: dict[type, tuple[str, ...]] = {th.optim.Adam: ("exp_avg", "exp_avg_sq"),
+                                         th.optim.AdamW: ("exp_avg", "exp_avg_sq")}
+
+
 def _optimizer_record_problem(optimizer: th.optim.Optimizer, record: Any) -> str | None:
     """What is wrong with a record of :func:`optimizer_state` for ``optimizer`` (its param groups and their
     hyperparameters, the indices with state, their scalars), None if nothing."""
@@ -65,8 +72,12 @@ def _optimizer_record_problem(optimizer: th.optim.Optimizer, record: Any) -> str
         if not isinstance(group, dict) or "params" not in group:
             return "a param group must be a mapping with its params"
         for key, value in group.items():
-            # a key of another torch release's optimizer: torch keeps it, so it may only be a plain value
-            expected = own.get(key, value if value is None or isinstance(value, bool) else 0.0)
+            if key not in own:  # a key of another torch release's optimizer: torch keeps it, so only a plain value
+                if not (value is None or isinstance(value, bool) or
+                        (isinstance(value, (int, float)) and math.isfinite(value))):
+                    return f"the param-group key {str(key)[:40]}, unknown to this torch, holds {str(value)[:40]}"
+                continue
+            expected = own[key]
             if key == "params":
                 if value != expected:
                     return f"param group params must be {expected}"
@@ -103,10 +114,19 @@ def load_optimizer_state(optimizer: th.optim.Optimizer, tensors: dict[str, th.Te
         raise ValueError(f"{source} is malformed ({problem}): save the agent again, or load it with "
                          "optimizers=False.")
     state: dict[int, dict[str, Any]] = {}
+    params = [param for group in optimizer.param_groups for param in group["params"]]
     for index in record["indices"]:
         entry = dict(record["scalars"].get(str(index), {}))
         key_prefix = f"{prefix}/{index}/"
-        entry.update({k.removeprefix(key_prefix): v for k, v in tensors.items() if k.startswith(key_prefix)})
+        moments = {k.removeprefix(key_prefix): v for k, v in tensors.items() if k.startswith(key_prefix)}
+        wrong = sorted(k for k, v in moments.items() if v.dim() > 0 and v.shape != params[index].shape)
+        missing = sorted(set(_MOMENTS.get(type(optimizer), ())) - set(moments))
+        if wrong or missing:
+            raise ValueError(f"{source} does not fit the optimizer: parameter {index} has "
+                             + (f"{wrong[0]} of shape {tuple(moments[wrong[0]].shape)}, not "
+                                f"{tuple(params[index].shape)}" if wrong else f"no {missing}")
+                             + ": save the agent again, or load it with optimizers=False.")
+        entry.update(moments)
         state[int(index)] = entry
     groups = [{**g, "betas": tuple(g["betas"])} if "betas" in g else g for g in record["param_groups"]]
     optimizer.load_state_dict({"state": state, "param_groups": groups})
@@ -148,22 +168,6 @@ def box_from_json(record: Any, what: str) -> spaces.Box:
     dtype = np.dtype(record["dtype"])
     low, high = (np.broadcast_to(np.asarray(record[k], dtype=dtype), tuple(shape)) for k in ("low", "high"))
     return spaces.Box(low, high, tuple(shape), dtype)
-
-
-#: Deepest nesting of the JSON records this package reads (its own are at most 6 deep): deeper ones are refused
-#: before any code walks them.
-MAX_JSON_DEPTH = 32
-
-
-def json_depth(value: Any) -> int:
-    """How deeply ``value`` (parsed JSON) nests lists and objects, found without recursion."""
-    deepest, stack = 0, [(value, 1)]
-    while stack:
-        item, depth = stack.pop()
-        if isinstance(item, (dict, list)):
-            deepest = max(deepest, depth)
-            stack.extend((child, depth + 1) for child in (item.values() if isinstance(item, dict) else item))
-    return deepest
 
 
 def parse_versioned_json(raw: bytes, source: Path, fmt: str, version: int | tuple[int, ...], fix: str,

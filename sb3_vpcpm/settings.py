@@ -160,13 +160,17 @@ class AgentSettings:
 
     @classmethod
     def from_dict(cls, record: Any, source: str = "settings") -> AgentSettings:
-        """Rebuild settings from :meth:`to_dict`: every setting, none other (a ``ValueError`` naming ``source``
-        and the keys otherwise)."""
-        names = [field.name for field in dataclasses.fields(cls)]
-        if not isinstance(record, dict) or set(record) != set(names):
-            found = set(record) if isinstance(record, dict) else set()
-            raise ValueError(f"{source} must have exactly the settings {names}; missing "
-                             f"{sorted(set(names) - found)}, unknown {sorted(map(str, found - set(names)))[:5]}.")
+        """Rebuild settings from :meth:`to_dict`: a ``ValueError`` naming ``source`` for a setting this release does
+        not know or a missing one without a default (a missing one with a default, a setting added after the record
+        was written, takes it)."""
+        fields = dataclasses.fields(cls)
+        names = [field.name for field in fields]
+        required = {field.name for field in fields
+                    if field.default is dataclasses.MISSING and field.default_factory is dataclasses.MISSING}
+        found = set(record) if isinstance(record, dict) else set()
+        if not isinstance(record, dict) or found - set(names) or required - found:
+            raise ValueError(f"{source} must be a mapping of the settings {names}; missing "
+                             f"{sorted(required - found)}, unknown {sorted(map(str, found - set(names)))[:5]}.")
         try:
             return cls(**record)
         except TypeError as exc:  # e.g. a number where a tuple goes

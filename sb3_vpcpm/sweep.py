@@ -54,7 +54,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from sb3_vpcpm.fileio import read_record
+from sb3_vpcpm.fileio import read_bounded, read_record
 
 STAGES = ("collect", "pretrain", "probe", "train")
 #: Job arguments that name another job's output (relative to the sweep's root): a job waits for each of them.
@@ -128,10 +128,10 @@ def load_spec(path: str | os.PathLike[str]) -> dict[str, Any]:
     """Read a sweep spec (``.yaml``/``.yml`` with a ``yaml.SafeLoader`` that refuses anchors and aliases, or
     ``.toml``) and check it (:func:`check_spec`)."""
     path = Path(path)
-    if path.is_file() and path.stat().st_size > MAX_SPEC_BYTES:
-        raise ValueError(f"{path} is {path.stat().st_size:,} bytes, more than the {MAX_SPEC_BYTES:,} a sweep spec may "
-                         "have.")
-    text = path.read_text()
+    try:
+        text = read_bounded(path, MAX_SPEC_BYTES, "a sweep spec").decode()
+    except UnicodeDecodeError:
+        raise ValueError(f"{path} is not UTF-8 text: a sweep spec is YAML or TOML.") from None
     if path.suffix in (".yaml", ".yml"):
         import yaml
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import shutil
 import struct
 from pathlib import Path
@@ -89,7 +90,8 @@ def _delete(path: tuple[str, ...]):
 EXTRACTOR = ("policy_kwargs", "features_extractor_kwargs")
 CONFIG_CASES = {
     "settings with an extra key": (_set(("settings", "bogus"), 1), "settings"),
-    "settings without a key": (_delete(("settings", "gamma")), "settings"),
+    "settings without a key": (_delete(("settings", "image_size")), "settings"),
+    "settings that are not a mapping": (_set(("settings",), [1]), "settings"),
     "counters with an extra key": (_set(("counters", "bogus"), 1), "counters"),
     "counters without a key": (_delete(("counters", "episode_num")), "counters"),
     "num_timesteps Infinity": (_set(("counters", "num_timesteps"), math.inf), "counters"),
@@ -111,6 +113,10 @@ CONFIG_CASES = {
     "an encoder given as a plain spec": (_set((*EXTRACTOR, "encoder"), "hub:third/tracker@main"), "encoder"),
     "an encoder reference to an unpinned hub spec": (_set((*EXTRACTOR, "encoder"), {"encoder_reference": {
         "source": "hub:third/tracker@main", "sha256": "a" * 64}}), "pinned"),
+    "an unknown optimizer kwarg": (_set(("policy_kwargs", "optimizer_kwargs"), {"bogus": 1}), "optimizer_kwargs"),
+    "an optimizer that is an extractor": (_set(("policy_kwargs", "optimizer_class"), {"class": "VPCPMExtractor"}),
+                                          "class"),
+    "use_sde a string": (_set(("policy_kwargs", "use_sde"), "yes"), "use_sde"),
     "an encoder reference without a sha256": (_set((*EXTRACTOR, "encoder"), {"encoder_reference": {
         "source": "../encoder", "sha256": "x"}}), "encoder"),
 }
@@ -217,6 +223,54 @@ def test_a_malformed_optimizers_record_is_refused_as_a_value_error(with_optimize
         load_agent(folder, optimizers=True)
 
 
+def _edit_group(edit):
+    def change(config):
+        edit(config["optimizers"]["actor"]["param_groups"][0])
+    return change
+
+
+@pytest.mark.parametrize(("edit", "word"), [
+    (_edit_group(lambda g: g.update(lr="x")), "lr must be a finite number"),
+    (_edit_group(lambda g: g.update(betas=[0.9])), "betas must be 2 finite numbers"),
+    (_edit_group(lambda g: g.update(amsgrad=3)), "amsgrad must be true, false or null"),
+    (_edit_group(lambda g: g.update(from_a_newer_torch=["x"])), "unknown to this torch"),
+])
+def test_malformed_optimizer_hyperparameters_are_refused(with_optimizers, tmp_path, edit, word):
+    folder = Path(shutil.copytree(with_optimizers, tmp_path / "agent"))
+    _edit_config(folder, edit)
+    with pytest.raises(ValueError, match=word):
+        load_agent(folder, optimizers=True)
+
+
+def test_another_torch_s_plain_param_group_keys_are_kept(with_optimizers, tmp_path):
+    folder = Path(shutil.copytree(with_optimizers, tmp_path / "agent"))
+    _edit_config(folder, _edit_group(lambda g: g.update(from_a_newer_torch=False)))
+    model = load_agent(folder, optimizers=True)
+    assert model.actor.optimizer.param_groups[0]["from_a_newer_torch"] is False
+
+
+def _optimizer_tensors(folder: Path, edit) -> None:
+    tensors = load_file(folder / OPTIMIZERS_NAME)
+    edit(tensors)
+    save_file(tensors, folder / OPTIMIZERS_NAME, metadata={"format": "sb3_vpcpm.agent.optimizers"})
+    _rehash(folder, OPTIMIZERS_NAME)
+
+
+def _first_moment(tensors: dict, suffix: str = "exp_avg") -> str:
+    return sorted(k for k in tensors if k.startswith("actor/") and k.endswith("/" + suffix))[0]
+
+
+@pytest.mark.parametrize(("damage", "word"), [
+    (lambda t: t.pop(_first_moment(t)), "no ['exp_avg']"),
+    (lambda t: t.update({_first_moment(t): t[_first_moment(t)].reshape(-1)[:-1].clone()}), "of shape"),
+])
+def test_optimizer_moments_that_do_not_fit_are_refused(with_optimizers, tmp_path, damage, word):
+    folder = Path(shutil.copytree(with_optimizers, tmp_path / "agent"))
+    _optimizer_tensors(folder, damage)
+    with pytest.raises(ValueError, match=re.escape(word)):
+        load_agent(folder, optimizers=True)
+
+
 def test_non_finite_optimizer_state_is_refused(with_optimizers, tmp_path):
     folder = Path(shutil.copytree(with_optimizers, tmp_path / "agent"))
     tensors = load_file(folder / OPTIMIZERS_NAME)
@@ -247,9 +301,9 @@ def test_a_folder_from_the_hub_never_reads_a_local_path(exported, tmp_path, monk
     from sb3_vpcpm import torch_layers
 
     monkeypatch.setattr(torch_layers, "local_encoder_path", lambda spec: read.append(spec))
-    for source in ("/home/someone/encoder", "../../../../encoder"):
+    for source in ("/home/someone/encoder", "../../../../encoder", "~/encoder", "models/encoder"):
         _edit_config(snapshot, _set((*EXTRACTOR, "encoder"), {"encoder_reference": {"source": source,
                                                                                     "sha256": "a" * 64}}))
-        with pytest.raises(ValueError, match="a folder from the hub never reads"):
+        with pytest.raises(ValueError, match="which a folder from the hub never reads"):
             load_agent(snapshot)
     assert not read

@@ -62,8 +62,20 @@ def test_an_oversized_record_is_refused_without_reading_it(tmp_path, name):
 
 
 def test_a_record_that_is_a_fifo_or_a_folder_is_not_read(tmp_path):
+    import signal
+
     os.mkfifo(tmp_path / "run.json")  # opening a FIFO for reading would block until a writer came
-    assert not is_run_folder(tmp_path)
+
+    def hung(*_):
+        raise AssertionError("reading a FIFO record blocked")
+
+    previous = signal.signal(signal.SIGALRM, hung)
+    signal.alarm(10)
+    try:
+        assert not is_run_folder(tmp_path)
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, previous)
     (tmp_path / "agent" / "config.json").mkdir(parents=True)
     assert not is_agent_folder(tmp_path / "agent")
 
@@ -82,12 +94,15 @@ def test_what_a_killed_writer_left_is_removed_by_the_next_writer(tmp_path):
     subprocess.run([sys.executable, "-c", KILLED_WRITER, str(out)], check=False)
     left = list(tmp_path.glob(".agent.tmp-*"))
     assert len(left) == 1
+    for odd in (".agent.tmp-²", f".agent.tmp-{left[0].name.split('-')[1]}-{10**30}-{'0' * 12}"):
+        (tmp_path / odd).mkdir()  # not a staging folder this package names: kept, and no crash
     live = staging_dir(out)  # this process's own, still being written: kept by the next one
     out.mkdir()
     (tmp_path / ".agent.old-1234abcd").mkdir()  # set aside by a swap that was killed before deleting it
     again = staging_dir(out)
-    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".agent.")) == sorted(
-        [live.name, again.name])
+    assert not left[0].exists(), "the killed writer's staging folder was left"
+    assert live.is_dir() and again.is_dir() and not (tmp_path / ".agent.old-1234abcd").exists()
+    assert all((tmp_path / odd).is_dir() for odd in (".agent.tmp-²",)), "a folder it did not name was removed"
 
 
 def test_a_set_aside_folder_is_kept_while_it_is_the_only_copy(tmp_path):
@@ -130,3 +145,54 @@ def test_a_pretraining_stopped_before_its_first_checkpoint_advises_what_works(tm
     assert resumed.exit_code == 1 and "--overwrite" in resumed.output and "drop --resume" not in resumed.output, \
         resumed.output
     assert CliRunner().invoke(main, [*args, "--overwrite"]).exit_code == 0
+
+
+def test_a_lock_freed_while_it_was_being_taken_is_taken(tmp_path, monkeypatch):
+    # The order a contender can meet: it opens the lock file, the holder unlinks it and releases as its job ends,
+    # then the contender's flock succeeds on a file with no name, which filelock refuses (Timeout). Not in use.
+    import filelock
+
+    from sb3_vpcpm import fileio
+
+    folder = tmp_path / "run"
+    with exclusive(folder, "train"):
+        pass
+    lock = fileio._LOCKS[str(lock_path(folder))]
+    real, calls = lock.acquire, []
+
+    def raced(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 1:
+            lock_path(folder).unlink()  # the holder's last act, as the contender locks
+            raise filelock.Timeout(str(lock_path(folder)))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(lock, "acquire", raced)
+    lock_path(folder).touch()  # the holder's lock file, when the contender comes
+    with exclusive(folder, "train"):
+        assert len(calls) == 2
+
+
+def test_a_lock_another_holds_is_refused_at_once(tmp_path):
+    import threading
+
+    from sb3_vpcpm.fileio import FolderInUseError
+
+    folder, held, done = tmp_path / "run", threading.Event(), threading.Event()
+
+    def hold():
+        with exclusive(folder, "collect"):
+            held.set()
+            done.wait(30)
+
+    thread = threading.Thread(target=hold)
+    thread.start()
+    try:
+        assert held.wait(30)
+        with pytest.raises(FolderInUseError, match="in use by"):
+            with exclusive(folder, "train"):
+                pass
+    finally:
+        done.set()
+        thread.join()
+    assert not lock_path(folder).exists()

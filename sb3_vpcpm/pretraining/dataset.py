@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from sb3_vpcpm.fileio import atomic_write_bytes
+from sb3_vpcpm.fileio import atomic_write_bytes, read_bounded
 from sb3_vpcpm.serialization import parse_versioned_json
 from sb3_vpcpm.version import __version__
 
@@ -230,10 +230,10 @@ def read_manifest(path: str | os.PathLike) -> tuple[dict[str, Any], bytes]:
         hint = "" if path.exists() else " (the folder does not exist)"
         raise DatasetError(f"No {MANIFEST_NAME} in {manifest_path.parent}{hint}: not a dataset. "
                            "Create one with `sb3-vpcpm collect --task DOMAIN-TASK --out FOLDER`.")
-    if manifest_path.stat().st_size > MAX_MANIFEST_BYTES:
-        raise DatasetError(f"{manifest_path} is {manifest_path.stat().st_size:,} bytes, more than the "
-                           f"{MAX_MANIFEST_BYTES:,} a manifest may have: not a dataset this package wrote.")
-    raw = manifest_path.read_bytes()
+    try:
+        raw = read_bounded(manifest_path, MAX_MANIFEST_BYTES, "a manifest")
+    except ValueError as exc:
+        raise DatasetError(f"{exc} It is not a dataset this package wrote.") from None
     manifest = parse_versioned_json(raw, manifest_path, FORMAT, FORMAT_VERSION, "re-collect the dataset",
                                     DatasetError)
     missing = [k for k in ("pixel_spec", "episodes", "transitions") if k not in manifest]
