@@ -239,6 +239,8 @@ def lock_path(folder: str | os.PathLike[str]) -> Path:
 
 
 _LOCKS: dict[str, filelock.FileLock] = {}
+#: The device and inode of the file each held lock locked (``on_acquired`` records it).
+_LOCKED: dict[str, tuple[int, int]] = {}
 #: Tries to take a lock whose file changed meanwhile (its holder ended and removed it) before it counts as taken.
 _LOCK_ATTEMPTS = 5
 
@@ -253,11 +255,14 @@ def _identity(path: Path) -> tuple[int, int] | None:
 os.register_at_fork(after_in_child=_LOCKS.clear)  # a forked child holds nothing of its parent's
 
 
-def _holder_record(job: str) -> Callable[[int], None]:
-    """Write who holds the lock into the locked file itself (pid, host, job), for a contender's message."""
+def _holder_record(job: str, key: str) -> Callable[[int], None]:
+    """Write who holds the lock into the locked file itself (pid, host, job), for a contender's message, and note
+    which file was locked (:data:`_LOCKED`)."""
     record = json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "job": job}).encode()
 
     def write(fd: int) -> None:
+        info = os.fstat(fd)
+        _LOCKED[key] = (info.st_dev, info.st_ino)
         with contextlib.suppress(OSError):  # a diagnostic: never a reason to fail the job
             os.ftruncate(fd, 0)
             os.pwrite(fd, record, 0)
@@ -294,13 +299,13 @@ def exclusive(folder: str | os.PathLike[str], job: str) -> Iterator[None]:
     path.parent.mkdir(parents=True, exist_ok=True)
     key = str(path)
     if key not in _LOCKS:
-        _LOCKS[key] = filelock.FileLock(path, timeout=0, fallback_to_soft=False, on_acquired=_holder_record(job))
+        _LOCKS[key] = filelock.FileLock(path, timeout=0, fallback_to_soft=False,
+                                        on_acquired=_holder_record(job, key))
     lock = _LOCKS[key]
     for attempt in range(_LOCK_ATTEMPTS):
         before = _identity(path)
         try:
             lock.acquire()
-            break
         except filelock.Timeout:
             # The holder unlinked the lock file as it ended (see below) between our open and our lock: the file we
             # locked has no name any more, so filelock refused it. The lock is free: try again on the path.
@@ -311,6 +316,14 @@ def exclusive(folder: str | os.PathLike[str], job: str) -> Iterator[None]:
                 f"again: it resumes. (Its lock, {path.name}, goes with its process; deleting it would let a second "
                 "writer in.)"
             ) from None
+        if lock.lock_counter > 1 or _LOCKED.get(key) == _identity(path):
+            break
+        # What we locked is no longer the file at the path (its holder removed it as it ended, and on NFS an open
+        # file is renamed rather than removed, so filelock cannot tell): let go, and lock the path's file.
+        lock.release()
+    else:
+        raise FolderInUseError(f"{folder}: its lock file {path.name} kept changing while it was being taken; run "
+                               "this again.")
     try:
         yield
     finally:
@@ -318,8 +331,9 @@ def exclusive(folder: str | os.PathLike[str], job: str) -> Iterator[None]:
             # The last hold ends: the lock file goes, unlinked while still locked, so that a finished job leaves
             # nothing behind. A contender that opened it before locks a file with no links left, which filelock
             # refuses: it tries again on the path (above).
-            with contextlib.suppress(OSError):
-                path.unlink()
+            if _LOCKED.get(key) == _identity(path):  # ours: the file we locked is the one at the path
+                with contextlib.suppress(OSError):
+                    path.unlink()
         lock.release()
 
 

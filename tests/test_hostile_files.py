@@ -196,3 +196,28 @@ def test_a_lock_another_holds_is_refused_at_once(tmp_path):
         done.set()
         thread.join()
     assert not lock_path(folder).exists()
+
+
+def test_a_lock_whose_file_was_replaced_as_it_was_taken_is_taken_again(tmp_path, monkeypatch):
+    # What NFS does to an open file that its holder removes (it renames it, so filelock sees links left): the
+    # contender locks the old file while the path names a new one. It must not hold that: it locks the path's.
+    from sb3_vpcpm import fileio
+
+    folder = tmp_path / "run"
+    with exclusive(folder, "train"):
+        pass
+    lock = fileio._LOCKS[str(lock_path(folder))]
+    real, calls = lock.acquire, []
+
+    def replaced(*args, **kwargs):
+        calls.append(1)
+        held = real(*args, **kwargs)
+        if len(calls) == 1:
+            (tmp_path / "new").write_text("")
+            os.replace(tmp_path / "new", lock_path(folder))
+        return held
+
+    monkeypatch.setattr(lock, "acquire", replaced)
+    with exclusive(folder, "train"):
+        assert len(calls) == 2
+        assert fileio._LOCKED[str(lock_path(folder))] == fileio._identity(lock_path(folder))
