@@ -147,27 +147,35 @@ def test_a_pretraining_stopped_before_its_first_checkpoint_advises_what_works(tm
     assert CliRunner().invoke(main, [*args, "--overwrite"]).exit_code == 0
 
 
-def test_a_lock_freed_while_it_was_being_taken_is_taken(tmp_path, monkeypatch):
-    # The order a contender can meet: it opens the lock file, the holder unlinks it and releases as its job ends,
-    # then the contender's flock succeeds on a file with no name, which filelock refuses (Timeout). Not in use.
-    import filelock
-
+def _first_acquire(folder: Path, monkeypatch, first) -> list:
+    """The folder's lock with its first acquisition replaced by ``first(real_acquire)``; the list of calls."""
     from sb3_vpcpm import fileio
 
-    folder = tmp_path / "run"
     with exclusive(folder, "train"):
         pass
     lock = fileio._LOCKS[str(lock_path(folder))]
     real, calls = lock.acquire, []
 
-    def raced(*args, **kwargs):
+    def acquire(*args, **kwargs):
         calls.append(1)
-        if len(calls) == 1:
-            lock_path(folder).unlink()  # the holder's last act, as the contender locks
-            raise filelock.Timeout(str(lock_path(folder)))
-        return real(*args, **kwargs)
+        return first(lambda: real(*args, **kwargs)) if len(calls) == 1 else real(*args, **kwargs)
 
-    monkeypatch.setattr(lock, "acquire", raced)
+    monkeypatch.setattr(lock, "acquire", acquire)
+    return calls
+
+
+def test_a_lock_freed_while_it_was_being_taken_is_taken(tmp_path, monkeypatch):
+    # The order a contender can meet: it opens the lock file, the holder unlinks it and releases as its job ends,
+    # then the contender's flock succeeds on a file with no name, which filelock refuses (Timeout). Not in use.
+    import filelock
+
+    folder = tmp_path / "run"
+
+    def raced(real):
+        lock_path(folder).unlink()  # the holder's last act, as the contender locks
+        raise filelock.Timeout(str(lock_path(folder)))
+
+    calls = _first_acquire(folder, monkeypatch, raced)
     lock_path(folder).touch()  # the holder's lock file, when the contender comes
     with exclusive(folder, "train"):
         assert len(calls) == 2
@@ -204,20 +212,14 @@ def test_a_lock_whose_file_was_replaced_as_it_was_taken_is_taken_again(tmp_path,
     from sb3_vpcpm import fileio
 
     folder = tmp_path / "run"
-    with exclusive(folder, "train"):
-        pass
-    lock = fileio._LOCKS[str(lock_path(folder))]
-    real, calls = lock.acquire, []
 
-    def replaced(*args, **kwargs):
-        calls.append(1)
-        held = real(*args, **kwargs)
-        if len(calls) == 1:
-            (tmp_path / "new").write_text("")
-            os.replace(tmp_path / "new", lock_path(folder))
+    def replaced(real):
+        held = real()
+        (tmp_path / "new").write_text("")
+        os.replace(tmp_path / "new", lock_path(folder))
         return held
 
-    monkeypatch.setattr(lock, "acquire", replaced)
+    calls = _first_acquire(folder, monkeypatch, replaced)
     with exclusive(folder, "train"):
         assert len(calls) == 2
         assert fileio._LOCKED[str(lock_path(folder))] == fileio._identity(lock_path(folder))
