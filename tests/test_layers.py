@@ -85,7 +85,8 @@ def test_the_layers():
     rl_side = {"sb3_vpcpm.algorithms", "sb3_vpcpm.policies", "sb3_vpcpm.buffers", "sb3_vpcpm.torch_layers",
                "sb3_vpcpm.training", "sb3_vpcpm.callbacks"}
     assert graph["sb3_vpcpm.encoder"] == set()
-    assert graph["sb3_vpcpm.serialization"] <= {"sb3_vpcpm.version"}  # file formats both sides share
+    assert graph["sb3_vpcpm.fileio"] == set()  # how files are read and written, by every part
+    assert graph["sb3_vpcpm.serialization"] <= {"sb3_vpcpm.version", "sb3_vpcpm.fileio"}  # formats both sides share
     assert reaches("sb3_vpcpm.artifacts") <= {"sb3_vpcpm.encoder", "sb3_vpcpm.fileio", "sb3_vpcpm.serialization",
                                               "sb3_vpcpm.version"}
     assert "sb3_vpcpm.torch_layers" not in reaches("sb3_vpcpm.hub")
