@@ -42,10 +42,15 @@ def _copy(exported: Path, tmp_path: Path) -> Path:
     return Path(shutil.copytree(exported, tmp_path / "agent"))
 
 
+#: Stands for a value nested 950 deep, written out as text (json.dumps of it would itself recurse too deeply).
+NESTED = "<nested 950 deep>"
+
+
 def _edit_config(folder: Path, edit, allow_nan: bool = False) -> None:
     config = json.loads((folder / CONFIG_NAME).read_text())
     edit(config)
-    (folder / CONFIG_NAME).write_text(json.dumps(config, allow_nan=allow_nan))
+    text = json.dumps(config, allow_nan=allow_nan)
+    (folder / CONFIG_NAME).write_text(text.replace(json.dumps(NESTED), '{"a": ' * 950 + "{}" + "}" * 950))
 
 
 def _rehash(folder: Path, name: str) -> None:
@@ -60,13 +65,6 @@ def _one_line_refusal(folder: Path) -> str:
     lines = result.output.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("Error: "), result.output
     return lines[0]
-
-
-def _nested(depth: int) -> dict:
-    value: dict = {}
-    for _ in range(depth):
-        value = {"a": value}
-    return value
 
 
 def _set(path: tuple[str, ...], value):
@@ -100,7 +98,7 @@ CONFIG_CASES = {
     "features_dim -5": (_set((*EXTRACTOR, "features_dim"), -5), "features_dim"),
     "features_dim 16.0": (_set((*EXTRACTOR, "features_dim"), 16.0), "features_dim"),
     "n_layers true": (_set((*EXTRACTOR, "n_layers"), True), "n_layers"),
-    "policy_kwargs nested 950 deep": (_set(("policy_kwargs", "optimizer_kwargs"), _nested(950)), "nested"),
+    "policy_kwargs nested 950 deep": (_set(("policy_kwargs", "optimizer_kwargs"), NESTED), "nested"),
     "an unknown policy kwarg": (_set(("policy_kwargs", "bogus"), 1), "bogus"),
     "an unknown extractor kwarg": (_set((*EXTRACTOR, "bogus"), 1), "bogus"),
     "a NaN log_ent_coef": (_set(("log_ent_coef",), math.nan), "log_ent_coef"),

@@ -106,15 +106,20 @@ print(sum(node["Alive"] for node in ray.nodes()))
 """
 
 
-def _wait_for_nodes(address: str, env: dict, count: int, started: list, timeout: float = 120) -> None:
-    deadline = time.monotonic() + timeout
+def _wait_for_nodes(address: str, env: dict, count: int, started: list, timeout: float = 600) -> None:
+    """Until ``count`` nodes are alive (a loaded machine takes minutes to start a node: be patient)."""
+    deadline, last = time.monotonic() + timeout, ""
     while True:
         assert all(p.poll() is None for p in started), "a ray start --block ended: see its log under HOME/logs"
-        found = subprocess.run([sys.executable, "-c", COUNT_NODES, address], env=env, capture_output=True,
-                               text=True, timeout=120)
-        if found.returncode == 0 and found.stdout.strip().splitlines()[-1:] == [str(count)]:
-            return
-        assert time.monotonic() < deadline, f"{count} nodes never joined: {found.stderr[-500:]}"
+        try:
+            found = subprocess.run([sys.executable, "-c", COUNT_NODES, address], env=env, capture_output=True,
+                                   text=True, timeout=180)
+            if found.returncode == 0 and found.stdout.strip().splitlines()[-1:] == [str(count)]:
+                return
+            last = found.stderr[-500:]
+        except subprocess.TimeoutExpired:
+            last = "a client did not connect within 180 s"
+        assert time.monotonic() < deadline, f"{count} nodes never joined: {last}"
         time.sleep(2)
 
 
@@ -123,7 +128,7 @@ def test_a_client_without_the_token_is_refused(cluster, tmp_path):
     # no RAY_AUTH_TOKEN, and a HOME without .ray/auth_token
     bare = {**{k: v for k, v in env.items() if k != "RAY_AUTH_TOKEN"}, "HOME": str(tmp_path)}
     found = subprocess.run([sys.executable, "-c", COUNT_NODES, address], env=bare, capture_output=True, text=True,
-                           timeout=120)
+                           timeout=300)
     assert found.returncode != 0 and "token" in found.stderr.lower()
 
 
