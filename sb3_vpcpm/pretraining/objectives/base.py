@@ -168,7 +168,8 @@ class BilinearSimilarity(nn.Module):
 
         Computed in float32 with autocast off, even inside a bf16 region: without a temperature the logits of
         near-identical early features differ by less than bf16's spacing at their magnitude, so bf16 logits
-        tie and InfoNCE sits at chance for hundreds of iterations longer (METHOD.md, 2026-12-15)."""
+        tie and InfoNCE sits at chance for hundreds of iterations longer (docs/results.md, "Pretraining
+        numerics: fp32 InfoNCE logits")."""
         with fp32_context(anchors.device):
             logits = anchors.float() @ (self.W.float() @ positives.float().T)
             return logits - logits.max(dim=1, keepdim=True).values.detach()
