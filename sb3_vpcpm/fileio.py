@@ -41,14 +41,23 @@ def read_record(path: str | os.PathLike[str], limit: int = MAX_RECORD_BYTES) -> 
     it raises). At most ``limit + 1`` bytes are ever read, even from a file that grows meanwhile."""
     raw = read_bounded(path, limit, "a record")
     try:
+        return parse_json(raw, path)
+    except ValueError as exc:
+        raise ValueError(f"{exc}: refused.") from None
+
+
+def parse_json(raw: bytes, source: str | os.PathLike[str]) -> Any:
+    """The JSON value of ``raw`` (the bytes of ``source``), or a ``ValueError`` naming ``source``: not JSON, or
+    nested deeper than :data:`MAX_JSON_DEPTH` (then no code walks it)."""
+    try:
         record = json.loads(raw)
     except RecursionError:
-        raise ValueError(f"{path} is nested deeper than a record is read: refused.") from None
+        raise ValueError(f"{source} is nested deeper than JSON is read here") from None
     except (UnicodeDecodeError, ValueError) as exc:
-        raise ValueError(f"{path} is not valid JSON ({str(exc)[:200]}).") from None
+        raise ValueError(f"{source} is not valid JSON ({type(exc).__name__}: {str(exc)[:200]})") from None
     if json_depth(record) > MAX_JSON_DEPTH:
-        raise ValueError(f"{path} is nested more than {MAX_JSON_DEPTH} levels deep, which no record of this package "
-                         "is: refused.")
+        raise ValueError(f"{source} is nested more than {MAX_JSON_DEPTH} levels deep, which no file of this package "
+                         "is")
     return record
 
 

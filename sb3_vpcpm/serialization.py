@@ -20,7 +20,7 @@ from gymnasium import spaces
 from safetensors.torch import load as load_safetensors
 from safetensors.torch import save as save_safetensors
 
-from sb3_vpcpm.fileio import MAX_JSON_DEPTH, json_depth
+from sb3_vpcpm.fileio import parse_json
 
 #: The dtypes a saved Box space may have.
 _SPACE_DTYPES = ("uint8", "float32", "float64", "int64")
@@ -179,14 +179,9 @@ def parse_versioned_json(raw: bytes, source: Path, fmt: str, version: int | tupl
     from sb3_vpcpm.version import __version__
 
     try:
-        record = json.loads(raw)
-    except RecursionError:
-        raise error(f"{source} is nested deeper than JSON is read here; {fix}.") from None
-    except (UnicodeDecodeError, ValueError) as exc:
-        raise error(f"{source} is not valid JSON ({type(exc).__name__}: {str(exc)[:200]}); {fix}.") from None
-    if json_depth(record) > MAX_JSON_DEPTH:
-        raise error(f"{source} is nested more than {MAX_JSON_DEPTH} levels deep, which no file of this package "
-                    f"is; {fix}.")
+        record = parse_json(raw, source)
+    except ValueError as exc:
+        raise error(f"{exc}; {fix}.") from None
     if not isinstance(record, dict) or record.get("format") != fmt:
         found = record.get("format") if isinstance(record, dict) else type(record).__name__
         raise error(f"{source} is not an {fmt} file (format {found!r}); {fix}.")

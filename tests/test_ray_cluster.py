@@ -8,10 +8,12 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -57,12 +59,14 @@ def _stop(process: subprocess.Popen) -> None:
 def cluster(tmp_path_factory):
     """The address of a two-node cluster with token authentication, and the environment that reaches it."""
     home = tmp_path_factory.mktemp("home")  # the token goes to HOME/.ray/auth_token: never the user's own
+    # Ray's session folder holds AF_UNIX sockets, whose paths may not exceed 107 bytes: a short folder of /tmp
+    sessions = Path(tempfile.mkdtemp(prefix="ray", dir="/tmp"))
     env = {**os.environ, "HOME": str(home), "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
            "RAY_USAGE_STATS_ENABLED": "0"}
     for name in ("RAY_ADDRESS", "RAY_AUTH_TOKEN", "RAY_AUTH_TOKEN_PATH", "RAY_AUTH_MODE"):
         env.pop(name, None)
     tokenless = subprocess.Popen([RAY, "start", "--head", "--block", "--node-ip-address", "127.0.0.1", "--port",
-                                  str(_free_port()), "--num-cpus", "1", "--temp-dir", str(home / "ray"),
+                                  str(_free_port()), "--num-cpus", "1", "--temp-dir", str(sessions),
                                   "--include-dashboard", "false"],
                                  env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                                  start_new_session=True)
@@ -86,7 +90,7 @@ def cluster(tmp_path_factory):
     try:
         started.append(subprocess.Popen(
             [RAY, "start", "--head", "--block", "--node-ip-address", "127.0.0.1", "--port", str(port),
-             "--num-cpus", "1", "--temp-dir", str(home / "ray"), "--include-dashboard", "false"],
+             "--num-cpus", "1", "--temp-dir", str(sessions), "--include-dashboard", "false"],
             env=env, stdout=open(logs / "head.log", "w"), stderr=subprocess.STDOUT, start_new_session=True))
         _wait_for_nodes(address, env, 1, started)
         started.append(subprocess.Popen(
@@ -97,6 +101,7 @@ def cluster(tmp_path_factory):
     finally:
         for process in reversed(started):
             _stop(process)
+        shutil.rmtree(sessions, ignore_errors=True)
 
 
 COUNT_NODES = """
