@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from sb3_vpcpm.artifacts import HUB_PREFIX
+from sb3_vpcpm.errors import InvalidArgumentError, InvalidRecordError, NotFoundError
 from sb3_vpcpm.fileio import declared_format, resolved
 from sb3_vpcpm.serialization import parse_versioned_json, sha256_file, weights_torch_dtype
 
@@ -58,20 +59,23 @@ def parse_agent_config(raw: bytes, source: str | os.PathLike[str]) -> dict[str, 
                                   "save the agent again with save_agent", newer="upgrade sb3_vpcpm to load it")
     files = config.get("files")
     if not isinstance(files, dict) or POLICY_NAME not in files:
-        raise ValueError(f"{source} lists no {POLICY_NAME} with its sha256.")
+        raise InvalidRecordError(f"{source} lists no {POLICY_NAME} with its sha256.")
     for name, digest in files.items():
         if not isinstance(name, str) or not is_plain_file_name(name) or name in (CONFIG_NAME, MODEL_CARD_NAME) or \
                 not isinstance(digest, str) or not SHA256_RE.fullmatch(digest):
-            raise ValueError(f"{source}: files must map plain file names (not {CONFIG_NAME} or {MODEL_CARD_NAME}) to "
-                             f"sha256 hex digests, got {name!r}: {digest!r}.")
+            raise InvalidRecordError(
+                f"{source}: files must map plain file names (not {CONFIG_NAME} or {MODEL_CARD_NAME}) to "
+                f"sha256 hex digests, got {name!r}: {digest!r}.")
     weights_torch_dtype(agent_weights_dtype(config), str(source))
     if agent_encoder_weights(config) not in ENCODER_WEIGHTS or not isinstance(agent_has_critics(config), bool):
-        raise ValueError(f"{source}: encoder_weights must be one of {list(ENCODER_WEIGHTS)} and critics true or "
-                         f"false, got {config.get('encoder_weights')!r} and {config.get('critics')!r}.")
+        raise InvalidArgumentError(
+            f"{source}: encoder_weights must be one of {list(ENCODER_WEIGHTS)} and critics true or "
+            f"false, got {config.get('encoder_weights')!r} and {config.get('critics')!r}.")
     if config["format_version"] != format_version(agent_has_critics(config), agent_encoder_weights(config)):
-        raise ValueError(f"{source}: format_version {config['format_version']} does not match what the folder holds "
-                         f"(critics {agent_has_critics(config)}, encoder {agent_encoder_weights(config)}): the "
-                         "config was edited; download or export the agent again.")
+        raise InvalidRecordError(
+            f"{source}: format_version {config['format_version']} does not match what the folder holds "
+            f"(critics {agent_has_critics(config)}, encoder {agent_encoder_weights(config)}): the "
+            "config was edited; download or export the agent again.")
     return config
 
 
@@ -167,17 +171,18 @@ def agent_file(folder: Path, name: str) -> Path:
         target = resolved(path, strict=True)
         info = os.stat(target)
     except FileNotFoundError:
-        raise FileNotFoundError(f"{path} is missing.") from None
+        raise NotFoundError(f"{path} is missing.") from None
     roots = {folder.resolve()}
     if is_hub_snapshot(folder):
         roots.add((folder.parent.parent / "blobs").resolve())  # a Hugging Face cache snapshot links into its blobs
     if target.parent not in roots:
-        raise ValueError(f"{path} is a link to {target}, outside the agent folder: refused.")
+        raise InvalidRecordError(f"{path} is a link to {target}, outside the agent folder: refused.")
     if not stat.S_ISREG(info.st_mode):
-        raise ValueError(f"{path} is not a regular file: refused.")
+        raise InvalidRecordError(f"{path} is not a regular file: refused.")
     limit = MAX_BYTES.get(name)
     if limit is not None and info.st_size > limit:
-        raise ValueError(f"{path} is {info.st_size} bytes, more than the {limit} an agent's {name} may have: refused.")
+        raise InvalidRecordError(
+            f"{path} is {info.st_size} bytes, more than the {limit} an agent's {name} may have: refused.")
     return path
 
 

@@ -23,6 +23,7 @@ anything else.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import inspect
 import itertools
@@ -31,19 +32,20 @@ import os
 import reprlib
 import shutil
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch as th
+from gymnasium import spaces
 from safetensors.numpy import load as load_numpy
 from safetensors.numpy import save as save_numpy
 from stable_baselines3 import SAC
 from stable_baselines3.common.torch_layers import NatureCNN
 from stable_baselines3.sac.policies import SACPolicy
 
-from sb3_vpcpm import hub
+from sb3_vpcpm import errors, hub, sb3_compat
 from sb3_vpcpm.agent_format import (
     AGENT_FORMAT,
     BUFFER_NAME,
@@ -67,7 +69,8 @@ from sb3_vpcpm.agent_format import (
     with_encoder_source,
 )
 from sb3_vpcpm.algorithms import ACTING_ONLY_MESSAGE, RAD, DrQ, PixelSAC
-from sb3_vpcpm.artifacts import ARCHITECTURE_BOUNDS, HUB_PREFIX, expected_state, weights_header
+from sb3_vpcpm.artifact_format import ARCHITECTURE_BOUNDS
+from sb3_vpcpm.artifacts import HUB_PREFIX, expected_state, weights_header
 from sb3_vpcpm.artifacts import encoder_weights as artifact_weights
 from sb3_vpcpm.buffers import FeatureCacheReplayBuffer, PixelReplayBuffer
 from sb3_vpcpm.envs import check_env_spec
@@ -119,8 +122,9 @@ def _named_class(name: Any, kinds: tuple[type, ...] = (object,)) -> type:
     found = _CLASSES.get(name) if isinstance(name, str) else None
     if found is None or not issubclass(found, kinds):
         allowed = sorted(key for key, cls in _CLASSES.items() if issubclass(cls, kinds))
-        raise ValueError(f"An agent config names the class {_short(name)} there; only {allowed} are loaded: export "
-                         "the agent again with sb3_vpcpm.")
+        raise errors.InvalidRecordError(
+            f"An agent config names the class {_short(name)} there; only {allowed} are loaded: export "
+            "the agent again with sb3_vpcpm.")
     return found
 
 
@@ -176,8 +180,7 @@ def agent_config(model: PixelSAC) -> dict[str, Any]:
         "policy_kwargs": _json_value(_policy_kwargs_record(model), "policy_kwargs"),
         "observation_space": box_to_json(model.observation_space),
         "action_space": box_to_json(model.action_space),
-        "counters": {"num_timesteps": int(model.num_timesteps), "n_updates": int(model._n_updates),
-                     "episode_num": int(model._episode_num)},
+        "counters": sb3_compat.counters(model),
         # the learned temperature is part of the agent, saved with or without the optimizers
         "log_ent_coef": log_ent_coef,
     }
@@ -237,7 +240,8 @@ def is_stored(key: str, critics: bool = True, encoder_weights: str = "stored", l
 
 def _check_contents(critics: bool, encoder_weights: str) -> None:
     if encoder_weights not in ENCODER_WEIGHTS:
-        raise ValueError(f"encoder_weights must be one of {list(ENCODER_WEIGHTS)}, got {encoder_weights!r}.")
+        raise errors.InvalidArgumentError(
+            f"encoder_weights must be one of {list(ENCODER_WEIGHTS)}, got {encoder_weights!r}.")
     if not isinstance(critics, bool):
         raise TypeError(f"critics must be True or False, got {critics!r}.")
 
@@ -252,12 +256,14 @@ def referenced_encoder(model: PixelSAC) -> EncoderReference:
         reference = getattr(extractor, "encoder_reference", None)
         if not isinstance(extractor, VPCPMExtractor) or not extractor.freeze or \
                 not isinstance(reference, EncoderReference):
-            raise ValueError("A referenced encoder (encoder_source=..., `export --encoder-source`) leaves out frozen "
-                             "pretrained conv layers, but this agent's encoder is trained or not built from an "
-                             "artifact: store it in the agent (drop --encoder-source; encoder_weights='stored').")
+            raise errors.InvalidArgumentError(
+                "A referenced encoder (encoder_source=..., `export --encoder-source`) leaves out frozen "
+                "pretrained conv layers, but this agent's encoder is trained or not built from an "
+                "artifact: store it in the agent (drop --encoder-source; encoder_weights='stored').")
         if found is not None and reference != found:
-            raise ValueError(f"The agent's critic and target critic reference two artifacts ({found.source}, "
-                             f"{reference.source}): save it with encoder_weights='stored'.")
+            raise errors.InvalidArgumentError(
+                f"The agent's critic and target critic reference two artifacts ({found.source}, "
+                f"{reference.source}): save it with encoder_weights='stored'.")
         if extractor.freeze == "all" or not model.policy.has_actor_projection:
             # the artifact's bytes in float32 or, for a float16 artifact (loaded as float32, so exactly), float16
             digests = [hashlib.sha256(artifact_weights(extractor.encoder, dtype)).hexdigest()
@@ -269,8 +275,9 @@ def referenced_encoder(model: PixelSAC) -> EncoderReference:
                 th.equal(tensor.detach().cpu(), artifact[f"convs.{name}"].to(tensor.dtype))
                 for name, tensor in extractor.encoder.convs.state_dict().items())
         if not same:
-            raise ValueError(f"The agent's frozen conv layers are not those of the artifact {reference.source} it "
-                             f"references (weights sha256 {reference.sha256}): save it with encoder_weights='stored'.")
+            raise errors.IncompatibleError(
+                f"The agent's frozen conv layers are not those of the artifact {reference.source} it "
+                f"references (weights sha256 {reference.sha256}): save it with encoder_weights='stored'.")
         found = reference
     assert found is not None
     return found
@@ -289,8 +296,9 @@ def _cast_state(state: dict[str, th.Tensor], dtype: th.dtype) -> dict[str, th.Te
     cast = {k: v.detach().to(dtype) if v.is_floating_point() else v for k, v in state.items()}
     overflow = next((k for k, v in cast.items() if v.is_floating_point() and not bool(th.isfinite(v).all())), None)
     if overflow is not None:
-        raise ValueError(f"{overflow} is not finite in {str(dtype).removeprefix('torch.')}: save the agent with "
-                         "weights_dtype='float32'.")
+        raise errors.InvalidArgumentError(
+            f"{overflow} is not finite in {str(dtype).removeprefix('torch.')}: save the agent with "
+            "weights_dtype='float32'.")
     return cast
 
 
@@ -308,8 +316,9 @@ def round_weights(model: PixelSAC, weights_dtype: str, *, critics: bool = True,
         return model
     buffer = getattr(model, "replay_buffer", None)
     if isinstance(buffer, FeatureCacheReplayBuffer) and buffer.size() > 0:
-        raise ValueError(f"The replay buffer caches {buffer.size()} transitions' features of the encoder as it is: "
-                         "round the weights of an agent loaded for acting (load_agent without an env) instead.")
+        raise errors.InvalidArgumentError(
+            f"The replay buffer caches {buffer.size()} transitions' features of the encoder as it is: "
+            "round the weights of an agent loaded for acting (load_agent without an env) instead.")
     legacy = not model.policy.has_actor_projection
     stored = {k: v for k, v in model.policy.state_dict().items() if is_stored(k, critics, encoder_weights, legacy)}
     model.policy.load_state_dict(_cast_state(stored, dtype), strict=False)
@@ -348,22 +357,25 @@ def save_agent(model: PixelSAC, path: str | os.PathLike[str], *, optimizers: boo
     """
     _check_contents(critics, encoder_weights)
     if encoder_source is not None and encoder_weights != "referenced":
-        raise ValueError("encoder_source names the artifact of a referenced encoder: pass "
+        raise errors.InvalidArgumentError("encoder_source names the artifact of a referenced encoder: pass "
                          "encoder_weights='referenced' with it, or leave it out to store the encoder.")
     dtype = weights_torch_dtype(weights_dtype)
     if dtype != th.float32 and (optimizers or replay_buffer):
-        raise ValueError(f"weights_dtype={weights_dtype!r} is for shared agents (sb3-vpcpm export); a folder that "
-                         "resumes training keeps float32: pass optimizers=False and replay_buffer=False.")
+        raise errors.InvalidArgumentError(
+            f"weights_dtype={weights_dtype!r} is for shared agents (sb3-vpcpm export); a folder that "
+            "resumes training keeps float32: pass optimizers=False and replay_buffer=False.")
     if not critics and (optimizers or replay_buffer):
-        raise ValueError("critics=False writes an agent for acting only, which cannot resume training: pass "
-                         "optimizers=False and replay_buffer=False.")
+        raise errors.InvalidArgumentError(
+            "critics=False writes an agent for acting only, which cannot resume training: pass "
+            "optimizers=False and replay_buffer=False.")
     if getattr(model, "acting_only", False) and (critics or optimizers or replay_buffer):
-        raise ValueError("This agent was loaded from a folder without critics: its critics are not the trained ones, "
-                         "so it is saved for acting only: pass critics=False, optimizers=False and "
-                         "replay_buffer=False.")
+        raise errors.InvalidArgumentError(
+            "This agent was loaded from a folder without critics: its critics are not the trained ones, "
+            "so it is saved for acting only: pass critics=False, optimizers=False and "
+            "replay_buffer=False.")
     owned = sorted(set(metadata or {}) & set(_OWN_KEYS))
     if owned:
-        raise ValueError(f"metadata may not set {owned}: save_agent writes them itself.")
+        raise errors.InvalidArgumentError(f"metadata may not set {owned}: save_agent writes them itself.")
     path = Path(path)
     check_replaceable(path)
     config = {**agent_config(model), **(metadata or {}), "weights_dtype": weights_dtype, "critics": critics,
@@ -378,8 +390,9 @@ def save_agent(model: PixelSAC, path: str | os.PathLike[str], *, optimizers: boo
                             "relative to the agent folder (e.g. '../../cartpole-swingup') or a pinned hub spec.")
     reserved = {CONFIG_NAME, MODEL_CARD_NAME, POLICY_NAME, OPTIMIZERS_NAME, BUFFER_NAME} & set(files or {})
     if reserved or not all(is_plain_file_name(name) for name in files or {}):
-        raise ValueError(f"files may not name {sorted(reserved) or 'paths or hidden files'}: save_agent writes "
-                         "those itself; pass plain file names.")
+        raise errors.InvalidArgumentError(
+            f"files may not name {sorted(reserved) or 'paths or hidden files'}: save_agent writes "
+            "those itself; pass plain file names.")
     legacy = not model.policy.has_actor_projection
     state = {k: v for k, v in model.policy.state_dict().items() if is_stored(k, critics, encoder_weights, legacy)}
     contents = {POLICY_NAME: tensors_to_bytes(_cast_state(state, dtype), "sb3_vpcpm.agent.policy"), **(files or {})}
@@ -405,25 +418,119 @@ def save_agent(model: PixelSAC, path: str | os.PathLike[str], *, optimizers: boo
     return path
 
 
-def read_agent_config(path: str | os.PathLike[str]) -> dict[str, Any]:
-    """The validated ``config.json`` of an agent folder (no weights read)."""
+@dataclasses.dataclass(frozen=True)
+class Counters:
+    """Where an agent's training stood: agent steps, gradient updates and finished episodes."""
+
+    num_timesteps: int
+    n_updates: int
+    episode_num: int
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class AgentConfig(Mapping):
+    """An agent folder's ``config.json``, checked once where it is read (:func:`read_agent_config`): typed where
+    loading reads it, and a read-only mapping of the file's JSON (``config["evaluation"]``) for what it only shows
+    (cards, evaluation records). :func:`save_agent` writes the file; :func:`agent_config` is a model's record.
+
+    :param algo: ``"rad"`` or ``"drq"`` (:data:`ALGO_CLASSES`)
+    :param settings: the agent's settings (the paper's Table 1 and the overrides)
+    :param extras: the algorithm keywords that are not settings, as JSON (:data:`_EXTRAS`)
+    :param policy_kwargs: the policy's keywords, as JSON (classes and encoder references as saved)
+    :param observation_space: the observations it takes
+    :param action_space: the actions it gives
+    :param counters: where training stood
+    :param log_ent_coef: the learned temperature (None for a fixed ``ent_coef``)
+    :param files: each file of the folder but ``config.json`` and the card, with its sha256
+    :param critics: whether the critics are stored (False: an agent for acting only)
+    :param encoder_weights: ``"stored"`` or ``"referenced"`` (the frozen encoder read from its artifact)
+    :param weights_dtype: how ``policy.safetensors`` stores its floating-point weights
+    :param format_version: the folder's version (:func:`~sb3_vpcpm.agent_format.format_version`)
+    :param pixel_spec: the pixels of its env (:class:`~sb3_vpcpm.envs.PixelSpec` as a dict), where recorded
+    :param pending_gradient_steps: a training checkpoint's gradient steps still to make after its rollout
+    :param record: the file's JSON as read
+    """
+
+    algo: str
+    settings: AgentSettings
+    extras: Mapping[str, Any]
+    policy_kwargs: Mapping[str, Any]
+    observation_space: spaces.Box
+    action_space: spaces.Box
+    counters: Counters
+    log_ent_coef: float | None
+    files: Mapping[str, str]
+    critics: bool
+    encoder_weights: str
+    weights_dtype: str
+    format_version: int
+    pixel_spec: Mapping[str, Any] | None
+    pending_gradient_steps: int
+    record: Mapping[str, Any]
+
+    @property
+    def optimizer_records(self) -> Mapping[str, Any] | None:
+        """The optimizers' records (hyperparameters, parameter groups), where the folder stores their states."""
+        optimizers = self.record.get("optimizers")
+        return optimizers if isinstance(optimizers, dict) else None
+
+    def __getitem__(self, key: str) -> Any:
+        return self.record[key]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self.record)
+
+    def __len__(self) -> int:
+        return len(self.record)
+
+
+def read_agent_config(path: str | os.PathLike[str]) -> AgentConfig:
+    """The :class:`AgentConfig` of an agent folder, every key checked before anything is built (no weights read):
+    its envelope (:func:`~sb3_vpcpm.agent_format.parse_agent_config`), then what loading it needs
+    (:func:`_check_record`).
+
+    :raises ~sb3_vpcpm.errors.NotFoundError: no ``config.json`` there (naming a folder an interrupted save set aside)
+    :raises ~sb3_vpcpm.errors.InvalidRecordError: a key of the wrong type or out of bounds, naming it
+    """
     config_path = Path(path) / CONFIG_NAME
     if not config_path.is_file():
         aside = sorted((p for p in set_aside(path) if (p / CONFIG_NAME).is_file()),
                        key=lambda p: (p / CONFIG_NAME).stat().st_mtime)  # the newest, where several were left
         if not Path(path).exists() and aside:  # a crash between swap_in's two renames
-            raise FileNotFoundError(f"{path} is missing: a save into it was interrupted and left the previous agent "
-                                    f"at {aside[-1]}: rename that folder back to {path}.")
-        raise FileNotFoundError(f"{config_path} is missing: {path} is not an agent folder (save_agent writes one).")
+            raise errors.NotFoundError(f"{path} is missing: a save into it was interrupted and left the previous "
+                                       f"agent at {aside[-1]}: rename that folder back to {path}.")
+        raise errors.NotFoundError(
+            f"{config_path} is missing: {path} is not an agent folder (save_agent writes one).")
     config = parse_agent_config(agent_file(Path(path), CONFIG_NAME).read_bytes(), config_path)
     if config.get("algo") not in ALGO_CLASSES:
-        raise ValueError(f"{config_path}: algo must be one of {sorted(ALGO_CLASSES)}, got {config.get('algo')!r}.")
+        raise errors.InvalidRecordError(
+            f"{config_path}: algo must be one of {sorted(ALGO_CLASSES)}, got {_short(config.get('algo'))}.")
     unknown = sorted(set(config.get("extras") or {}) - set(_EXTRAS))
     if not isinstance(config.get("extras"), dict) or unknown:
-        raise ValueError(f"{config_path}: extras may have {list(_EXTRAS)} only, got "
-                         f"{unknown or config.get('extras')!r}.")
+        raise errors.InvalidRecordError(f"{config_path}: extras may have {list(_EXTRAS)} only, got "
+                                        f"{_short(unknown or config.get('extras'))}.")
     _check_record(config, config_path, shared=is_hub_snapshot(Path(path).absolute()))
-    return config
+    pending = config.get("pending_gradient_steps") or 0
+    if not _is_count(pending):
+        raise errors.InvalidRecordError(
+            f"{config_path}: pending_gradient_steps must be a count, got {_short(pending)}.")
+    if config.get("optimizers") is not None and OPTIMIZERS_NAME in config["files"] and \
+            not isinstance(config["optimizers"], dict):
+        raise errors.InvalidRecordError(
+            f"{config_path}: optimizers must map actor, critic and ent_coef to their records, got "
+            f"{_short(config.get('optimizers'))}: save the agent again.")
+    pixel_spec = config.get("pixel_spec")
+    return AgentConfig(
+        algo=config["algo"], settings=AgentSettings.from_dict(config["settings"], f"{config_path}: settings"),
+        extras=config["extras"], policy_kwargs=config["policy_kwargs"],
+        observation_space=box_from_json(config["observation_space"], "observation_space"),
+        action_space=box_from_json(config["action_space"], "action_space"),
+        counters=Counters(**{name: int(config["counters"][name]) for name in _COUNTERS}),
+        log_ent_coef=None if config.get("log_ent_coef") is None else float(config["log_ent_coef"]),
+        files=config["files"], critics=agent_has_critics(config), encoder_weights=agent_encoder_weights(config),
+        weights_dtype=agent_weights_dtype(config), format_version=config["format_version"],
+        pixel_spec=pixel_spec if isinstance(pixel_spec, dict) else None, pending_gradient_steps=int(pending),
+        record=config)
 
 
 #: The counters an agent folder records, each a count.
@@ -505,29 +612,34 @@ def _check_record(config: dict[str, Any], source: Path, shared: bool) -> None:
     counters = config.get("counters")
     if not isinstance(counters, dict) or set(counters) != set(_COUNTERS) or \
             not all(_is_count(value) for value in counters.values()):
-        raise ValueError(f"{source}: counters must be exactly {list(_COUNTERS)}, each an integer in [0, 2^53], got "
-                         f"{_short(counters)}: save the agent again with save_agent.")
+        raise errors.InvalidRecordError(
+            f"{source}: counters must be exactly {list(_COUNTERS)}, each an integer in [0, 2^53], got "
+            f"{_short(counters)}: save the agent again with save_agent.")
     if config.get("log_ent_coef") is not None and not _is_finite_number(config["log_ent_coef"]):
-        raise ValueError(f"{source}: log_ent_coef must be a finite number, got {config['log_ent_coef']!r} (a "
-                         "diverged run?): load an earlier checkpoint of the run.")
+        raise errors.IntegrityError(
+            f"{source}: log_ent_coef must be a finite number, got {config['log_ent_coef']!r} (a "
+            "diverged run?): load an earlier checkpoint of the run.")
     for name, check in (("observation_space", observation_shape_problem), ("action_space", action_shape_problem)):
         record = config.get(name)
         problem = check(record.get("shape") if isinstance(record, dict) else None)
         if problem:
-            raise ValueError(f"{source}: {name} {problem}: refused before building anything.")
+            raise errors.InvalidRecordError(f"{source}: {name} {problem}: refused before building anything.")
     policy = config.get("policy_kwargs")
     if not isinstance(policy, dict) or set(policy) - set(_POLICY_KWARGS):
         unknown = sorted(set(policy) - set(_POLICY_KWARGS)) if isinstance(policy, dict) else policy
-        raise ValueError(f"{source}: policy_kwargs may have {list(_POLICY_KWARGS)}, got {_short(unknown)}.")
+        raise errors.InvalidRecordError(
+            f"{source}: policy_kwargs may have {list(_POLICY_KWARGS)}, got {_short(unknown)}.")
     n_critics = policy.get("n_critics", 2)
     if not isinstance(n_critics, int) or isinstance(n_critics, bool) or not 1 <= n_critics <= 16:
-        raise ValueError(f"{source}: n_critics must be an integer in [1, 16], got {n_critics!r}.")
+        raise errors.InvalidRecordError(f"{source}: n_critics must be an integer in [1, 16], got {n_critics!r}.")
     for name in _BOOL_KWARGS:
         if name in policy and not isinstance(policy[name], bool):
-            raise ValueError(f"{source}: policy_kwargs.{name} must be true or false, got {_short(policy[name])}.")
+            raise errors.InvalidRecordError(
+                f"{source}: policy_kwargs.{name} must be true or false, got {_short(policy[name])}.")
     for name in _NUMBER_KWARGS:
         if name in policy and not _is_finite_number(policy[name]):
-            raise ValueError(f"{source}: policy_kwargs.{name} must be a finite number, got {_short(policy[name])}.")
+            raise errors.InvalidRecordError(
+                f"{source}: policy_kwargs.{name} must be a finite number, got {_short(policy[name])}.")
     optimizer = policy.get("optimizer_class", {"class": "Adam"})
     optimizer_class = _named_class(optimizer.get("class") if isinstance(optimizer, dict) else optimizer,
                                    (th.optim.Optimizer,))
@@ -540,7 +652,7 @@ def _check_record(config: dict[str, Any], source: Path, shared: bool) -> None:
 
     if not isinstance(optimizer_kwargs, dict) or set(optimizer_kwargs) - allowed or \
             not all(plain(value) for value in optimizer_kwargs.values()):
-        raise ValueError(f"{source}: optimizer_kwargs must map {optimizer_class.__name__}'s keywords "
+        raise errors.InvalidRecordError(f"{source}: optimizer_kwargs must map {optimizer_class.__name__}'s keywords "
                          f"{sorted(allowed)} to numbers or true/false, got {_short(optimizer_kwargs)}.")
     extractor = policy.get("features_extractor_kwargs") or {}
     extractor_class = (policy.get("features_extractor_class") or {}).get("class", "VPCPMExtractor") \
@@ -548,19 +660,21 @@ def _check_record(config: dict[str, Any], source: Path, shared: bool) -> None:
     if isinstance(extractor_class, str):
         _named_class(extractor_class, (th.nn.Module,))
     if not isinstance(extractor, dict) or extractor_class not in ("VPCPMExtractor", "NatureCNN"):
-        raise ValueError(f"{source}: features_extractor_class must be VPCPMExtractor or NatureCNN and "
+        raise errors.InvalidRecordError(f"{source}: features_extractor_class must be VPCPMExtractor or NatureCNN and "
                          f"features_extractor_kwargs a mapping, got {_short(policy.get('features_extractor_class'))}"
                          f" and {_short(extractor)}.")
     takes = set(inspect.signature(_CLASSES[extractor_class].__init__).parameters) - {"self", "observation_space"}
     if set(extractor) - takes:
-        raise ValueError(f"{source}: features_extractor_kwargs has {sorted(set(extractor) - takes)}, which "
-                         f"{extractor_class} does not take; it takes {sorted(takes)}.")
+        raise errors.InvalidRecordError(
+            f"{source}: features_extractor_kwargs has {sorted(set(extractor) - takes)}, which "
+            f"{extractor_class} does not take; it takes {sorted(takes)}.")
     for name in _EXTRACTOR_INTS:
         value = extractor.get(name)
         low, high = ARCHITECTURE_BOUNDS.get(name, (1, _MAX_IMAGE_SIZE))
         if value is not None and (not isinstance(value, int) or isinstance(value, bool) or not low <= value <= high):
-            raise ValueError(f"{source}: features_extractor_kwargs.{name} must be an integer in [{low}, {high}], got "
-                             f"{value!r}.")
+            raise errors.InvalidRecordError(
+                f"{source}: features_extractor_kwargs.{name} must be an integer in [{low}, {high}], got "
+                f"{value!r}.")
     encoder = extractor.get("encoder")
     reference = encoder.get("encoder_reference") if isinstance(encoder, dict) and set(encoder) == {
         "encoder_reference"} else None
@@ -574,12 +688,14 @@ def _check_record(config: dict[str, Any], source: Path, shared: bool) -> None:
     if referenced and agent_encoder_weights(config) == "stored":  # a referenced one: hub.check_encoder_source
         problem = _reference_source_problem(reference["source"], shared)
         if problem:
-            raise ValueError(f"{source}: the encoder reference's source {_short(reference['source'])} {problem}: "
-                             "download or export the agent again.")
+            raise errors.InvalidRecordError(
+                f"{source}: the encoder reference's source {_short(reference['source'])} {problem}: "
+                "download or export the agent again.")
     if encoder is not None and not local and not referenced:
-        raise ValueError(f"{source}: features_extractor_kwargs.encoder must be null or an encoder reference "
-                         '({"encoder_reference": {"source": ..., "sha256": ...}}, what save_agent writes), got '
-                         f"{_short(encoder)}: an agent folder never names an encoder to fetch.")
+        raise errors.InvalidRecordError(
+            f"{source}: features_extractor_kwargs.encoder must be null or an encoder reference "
+            '({"encoder_reference": {"source": ..., "sha256": ...}}, what save_agent writes), got '
+            f"{_short(encoder)}: an agent folder never names an encoder to fetch.")
 
 
 def _short(value: Any, limit: int = 120) -> str:
@@ -597,12 +713,13 @@ def _parameter_floor(config: dict[str, Any], observation_space: Any, action_spac
     shape = tuple(observation_space.shape)
     problem = observation_shape_problem(list(shape))
     if problem:
-        raise ValueError(f"{source}: observation_space {problem}: refused.")
+        raise errors.InvalidRecordError(f"{source}: observation_space {problem}: refused.")
     arch = policy.get("net_arch", [256, 256])
     n_critics = policy.get("n_critics", 2)  # checked with the other kwargs (_check_record)
     if not (isinstance(arch, list) and len(arch) <= 16 and all(isinstance(w, int) and not isinstance(w, bool) and
                                                                1 <= w <= 8192 for w in arch)):
-        raise ValueError(f"{source}: net_arch must be at most 16 widths in [1, 8192], got {_short(arch)}.")
+        raise errors.InvalidRecordError(
+            f"{source}: net_arch must be at most 16 widths in [1, 8192], got {_short(arch)}.")
     extractor = policy.get("features_extractor_kwargs") or {}
 
     def given(name: str) -> int:  # what the config leaves to the encoder artifact counts as the smallest allowed
@@ -637,8 +754,9 @@ def _load_weights(model: PixelSAC, weights: dict[str, th.Tensor], path: Path, st
         model.policy.load_state_dict(weights, strict=strict)
     except RuntimeError as exc:
         details = " ".join(str(exc).split()).removeprefix("Error(s) in loading state_dict for RADSACPolicy: ")
-        raise ValueError(f"{path} does not fit the network its {CONFIG_NAME} describes ({details[:300]}): download "
-                         "or export the agent again.") from None
+        raise errors.InvalidRecordError(
+            f"{path} does not fit the network its {CONFIG_NAME} describes ({details[:300]}): download "
+            "or export the agent again.") from None
 
 
 def _check_stored_dtype(header: dict[str, Any], name: str, path: Path) -> None:
@@ -647,8 +765,9 @@ def _check_stored_dtype(header: dict[str, Any], name: str, path: Path) -> None:
     floating = set(SAFETENSORS_CODES.values())
     wrong = sorted(key for key, entry in header.items() if entry.get("dtype") in floating - {expected})
     if wrong:
-        raise ValueError(f"{path}: {wrong[0]} is stored as {header[wrong[0]]['dtype']}, but {CONFIG_NAME} records "
-                         f"weights_dtype {name}: the folder was edited or mixed up; download or export it again.")
+        raise errors.InvalidRecordError(
+            f"{path}: {wrong[0]} is stored as {header[wrong[0]]['dtype']}, but {CONFIG_NAME} records "
+            f"weights_dtype {name}: the folder was edited or mixed up; download or export it again.")
 
 
 def check_replaceable(path: Path) -> None:
@@ -658,8 +777,9 @@ def check_replaceable(path: Path) -> None:
     :raises FileExistsError: naming what to do
     """
     if path.exists() and any(path.iterdir()) and not is_agent_folder(path):
-        raise FileExistsError(f"{path} exists and is not an agent folder (an encoder artifact, a run?), so it is not "
-                              "replaced; choose another path.")
+        raise errors.AlreadyExistsError(
+            f"{path} exists and is not an agent folder (an encoder artifact, a run?), so it is not "
+            "replaced; choose another path.")
 
 
 def _local_encoder(policy_kwargs: dict[str, Any], folder: Path, from_hub: bool) -> dict[str, Any]:
@@ -668,8 +788,9 @@ def _local_encoder(policy_kwargs: dict[str, Any], folder: Path, from_hub: bool) 
     extractor_kwargs = dict(policy_kwargs.get("features_extractor_kwargs") or {})
     reference = extractor_kwargs.get("encoder")
     if not isinstance(reference, EncoderReference):
-        raise ValueError(f"{folder / CONFIG_NAME} leaves its encoder to an artifact but names none: export the agent "
-                         "again.")
+        raise errors.InvalidRecordError(
+            f"{folder / CONFIG_NAME} leaves its encoder to an artifact but names none: export the agent "
+            "again.")
     source = reference.source
     artifact = referenced_artifact(folder, source, reference.sha256, shared=from_hub)
     local = source if source.startswith(HUB_PREFIX) else str(artifact)
@@ -679,7 +800,8 @@ def _local_encoder(policy_kwargs: dict[str, Any], folder: Path, from_hub: bool) 
 
 def load_agent(path: str | os.PathLike[str], env: Any = None, *, device: str = "auto",
                optimizers: bool = True, replay_buffer: bool = False, stock_sac: bool = False) -> PixelSAC | SAC:
-    """Rebuild the ``RAD`` / ``DrQ`` of an agent folder, without unpickling anything.
+    """Rebuild the ``RAD`` / ``DrQ`` of an agent folder, without unpickling anything: check its record, build the
+    model it describes, then restore its weights, optimizers and (with ``replay_buffer``) its replay buffer.
 
     :param path: the agent folder, or ``"hub:ORG/NAME@REVISION"`` (downloaded into the Hugging Face cache and
         verified, see :func:`sb3_vpcpm.hub.resolve`)
@@ -692,105 +814,144 @@ def load_agent(path: str | os.PathLike[str], env: Any = None, *, device: str = "
     :return: the model, ``num_timesteps`` and update counters as saved
     """
     if stock_sac and replay_buffer:
-        raise ValueError("stock_sac=True starts SB3's own replay buffer; load the agent's with stock_sac=False.")
+        raise errors.InvalidArgumentError(
+            "stock_sac=True starts SB3's own replay buffer; load the agent's with stock_sac=False.")
     resolve_device(device)  # a wrong device is refused before any download or file is read
-    folder = hub.resolve(path, kind="agent") if os.fspath(path).startswith(HUB_PREFIX) else Path(path)
+    from_hub = os.fspath(path).startswith(HUB_PREFIX)
+    folder = hub.resolve(path, kind="agent") if from_hub else Path(path)
     config = read_agent_config(folder)
-    critics, encoder_storage = agent_has_critics(config), agent_encoder_weights(config)
-    if not critics and (env is not None or replay_buffer):
-        raise ValueError(f"{folder} holds the actor only (an agent for acting: exported with --actor-only), so it "
-                         "cannot continue training: load it without env to act, or continue from an agent folder "
-                         "with critics (the run's own, or `sb3-vpcpm export RUN --out DIR` without --actor-only).")
-    sha = config["files"]
-    observation_space = box_from_json(config["observation_space"], "observation_space")
-    action_space = box_from_json(config["action_space"], "action_space")
-    policy_path = agent_file(folder, POLICY_NAME)
-    header = {key: entry for key, entry in weights_header(policy_path).items()
-              if key != "__metadata__" and isinstance(entry, dict)}
-    _check_stored_dtype(header, agent_weights_dtype(config), policy_path)
-    stored = sum(math.prod(entry["shape"]) for entry in header.values() if isinstance(entry.get("shape"), list))
-    floor = _parameter_floor(config, observation_space, action_space, folder / CONFIG_NAME, critics, encoder_storage)
-    if floor > stored:
-        raise ValueError(f"{folder / CONFIG_NAME} describes a network of at least {floor:,} parameters, but "
-                         f"{POLICY_NAME} holds {stored:,}: refused before building it.")
-    if isinstance(config.get("pixel_spec"), dict):
-        check_env_spec(env, config["pixel_spec"], f"the agent at {folder}")
-    settings = AgentSettings.from_dict(config["settings"])
-    extras = _from_json(config["extras"])
-    kwargs = dict(settings.algo_kwargs(), **{k: v for k, v in extras.items() if k not in ("seed",)})
-    if isinstance(kwargs.get("train_freq"), list):
-        kwargs["train_freq"] = tuple(kwargs["train_freq"])
-    if not critics or stock_sac:  # it acts and never learns, or to_stock_sac gives the SAC its own buffer: no
-        kwargs["buffer_size"] = settings.frame_stack + 1  # replay buffer of the run's size (3 GB of frames at 100k)
-    cls = ALGO_CLASSES[config["algo"]]
-    policy_kwargs = upgrade_policy_kwargs(_from_json(config["policy_kwargs"]))
-    if encoder_storage == "referenced":
-        # a folder of the Hugging Face cache is someone else's, however it is named
-        from_hub = os.fspath(path).startswith(HUB_PREFIX) or is_hub_snapshot(folder.absolute())
-        policy_kwargs = _local_encoder(policy_kwargs, folder, from_hub)
-    model = cls("RADSACPolicy", env, device=device, seed=extras.get("seed"), _init_setup_model=False,
-                policy_kwargs=policy_kwargs, **kwargs)
-    if env is None:
-        model.observation_space, model.action_space, model.n_envs = observation_space, action_space, 1
-    elif model.observation_space != observation_space or model.action_space != action_space:
-        raise ValueError(f"The env's spaces ({model.observation_space}, {model.action_space}) are not the saved "
-                         f"agent's ({observation_space}, {action_space}).")
-    model.settings = settings
-    model._setup_model()
-    weights = tensors_from_file(policy_path, "sb3_vpcpm.agent.policy", sha[POLICY_NAME])
-    if critics and encoder_storage == "stored":
-        _load_weights(model, weights, policy_path, strict=True)  # float16 weights are copied into float32 tensors
-    else:
-        legacy = not model.policy.has_actor_projection
-        expected = {key for key in model.policy.state_dict() if is_stored(key, critics, encoder_storage, legacy)}
-        missing, unexpected = sorted(expected - set(weights)), sorted(set(weights) - expected)
-        if missing or unexpected:
-            raise ValueError(f"{policy_path} does not hold what its {CONFIG_NAME} describes (missing {missing[:3]}, "
-                             f"unexpected {unexpected[:3]}): download or export the agent again.")
-        _load_weights(model, weights, policy_path, strict=False)
-        if encoder_storage == "referenced" and any(
-                getattr(m, "_awaiting_weights", False) for m in model.policy.modules()):
-            raise ValueError(f"The encoder artifact that {folder} references, checked a moment ago, could not be "
-                             "read by the extractor (was it replaced meanwhile?): load the agent again.")
-    tensors: dict[str, th.Tensor] = {}
-    if optimizers and OPTIMIZERS_NAME in sha:
-        if not isinstance(config.get("optimizers"), dict):
-            raise ValueError(f"{folder / CONFIG_NAME}: optimizers must map actor, critic and ent_coef to their "
-                             f"records, got {_short(config.get('optimizers'))}: save the agent again.")
-        tensors = tensors_from_file(agent_file(folder, OPTIMIZERS_NAME), "sb3_vpcpm.agent.optimizers",
-                                    sha[OPTIMIZERS_NAME])
-        for name, optimizer in (("actor", model.actor.optimizer), ("critic", model.critic.optimizer),
-                                ("ent_coef", model.ent_coef_optimizer)):
-            if optimizer is not None and name in config["optimizers"]:
-                load_optimizer_state(optimizer, tensors, config["optimizers"][name], name,
-                                     f"{folder / CONFIG_NAME}: optimizers.{name}")
-    if model.log_ent_coef is not None and config.get("log_ent_coef") is not None:
-        with th.no_grad():
-            model.log_ent_coef.fill_(float(config["log_ent_coef"]))
-    elif model.log_ent_coef is not None and "log_ent_coef" in tensors:  # older folders kept it with the optimizers
-        with th.no_grad():
-            model.log_ent_coef.copy_(tensors["log_ent_coef"])
+    _check_loadable(config, folder, env, replay_buffer)
+    # a folder of the Hugging Face cache is someone else's, however it is named
+    model = _build(config, folder, env, device, small_buffer=not config.critics or stock_sac,
+                   from_hub=from_hub or is_hub_snapshot(folder.absolute()))
+    _restore_policy(model, config, folder)
+    _restore_optimizers(model, config, folder, optimizers)
     if replay_buffer:
-        if BUFFER_NAME not in sha:
-            raise FileNotFoundError(f"{folder} holds no {BUFFER_NAME} to resume training from.")
-        buffer_path = agent_file(folder, BUFFER_NAME)
-        data = buffer_path.read_bytes()  # hashed and loaded from the same bytes
-        if hashlib.sha256(data).hexdigest() != sha[BUFFER_NAME]:
-            raise ValueError(f"{buffer_path} does not match the sha256 its config records: the file is damaged.")
-        arrays = load_numpy(data)
-        model.replay_buffer.load_state_arrays({k: np.asarray(v) for k, v in arrays.items()})
-        if model.cache_features:
-            model._attach_cache()
-        # a training checkpoint, written before the gradient steps that followed its rollout: the next learn makes them
-        model.pending_gradient_steps = int(config.get("pending_gradient_steps") or 0)
-    model.acting_only = not critics
-    counters = config["counters"]
-    model.num_timesteps, model._n_updates = int(counters["num_timesteps"]), int(counters["n_updates"])
-    model._episode_num = int(counters["episode_num"])
+        _restore_replay_buffer(model, config, folder)
+    model.acting_only = not config.critics
+    sb3_compat.set_counters(model, **dataclasses.asdict(config.counters))
     # without the replay buffer, learn() collects learning_starts fresh transitions before the first update
     # (PixelSAC._setup_learn, with SB3's default reset_num_timesteps=True or without)
     return to_stock_sac(model, env, device=device) if stock_sac else model
 
+
+def _check_loadable(config: AgentConfig, folder: Path, env: Any, replay_buffer: bool) -> None:
+    """What this load asks of the folder, refused before anything is built: training needs the critics, the policy
+    file must hold at least the network the record describes (no allocation from a crafted record), and ``env``
+    must render the agent's pixels."""
+    if not config.critics and (env is not None or replay_buffer):
+        raise errors.InvalidArgumentError(
+            f"{folder} holds the actor only (an agent for acting: exported with --actor-only), so it "
+            "cannot continue training: load it without env to act, or continue from an agent folder "
+            "with critics (the run's own, or `sb3-vpcpm export RUN --out DIR` without --actor-only).")
+    policy_path = agent_file(folder, POLICY_NAME)
+    header = {key: entry for key, entry in weights_header(policy_path).items()
+              if key != "__metadata__" and isinstance(entry, dict)}
+    _check_stored_dtype(header, config.weights_dtype, policy_path)
+    stored = sum(math.prod(entry["shape"]) for entry in header.values() if isinstance(entry.get("shape"), list))
+    floor = _parameter_floor(config.record, config.observation_space, config.action_space, folder / CONFIG_NAME,
+                             config.critics, config.encoder_weights)
+    if floor > stored:
+        raise errors.InvalidRecordError(
+            f"{folder / CONFIG_NAME} describes a network of at least {floor:,} parameters, but "
+            f"{POLICY_NAME} holds {stored:,}: refused before building it.")
+    if config.pixel_spec is not None:
+        check_env_spec(env, config.pixel_spec, f"the agent at {folder}")
+
+
+def _build(config: AgentConfig, folder: Path, env: Any, device: str, *, small_buffer: bool,
+           from_hub: bool) -> PixelSAC:
+    """The untrained model the record describes, on ``env``'s spaces (the saved ones) or the saved spaces alone.
+
+    :param small_buffer: a replay buffer of one transition instead of the run's (an agent that acts and never
+        learns, or whose replay buffer :func:`to_stock_sac` replaces: 3 GB of frames at 100k saved)
+    """
+    extras = _from_json(config.extras)
+    kwargs = dict(config.settings.algo_kwargs(), **{k: v for k, v in extras.items() if k != "seed"})
+    if isinstance(kwargs.get("train_freq"), list):
+        kwargs["train_freq"] = tuple(kwargs["train_freq"])
+    if small_buffer:
+        kwargs["buffer_size"] = config.settings.frame_stack + 1
+    policy_kwargs = upgrade_policy_kwargs(_from_json(config.policy_kwargs))
+    if config.encoder_weights == "referenced":
+        policy_kwargs = _local_encoder(policy_kwargs, folder, from_hub)
+    model = sb3_compat.build_unset(ALGO_CLASSES[config.algo], "RADSACPolicy", env,
+                                   observation_space=config.observation_space, action_space=config.action_space,
+                                   device=device, seed=extras.get("seed"), policy_kwargs=policy_kwargs, **kwargs)
+    if env is not None and (model.observation_space != config.observation_space
+                            or model.action_space != config.action_space):
+        raise errors.IncompatibleError(
+            f"The env's spaces ({model.observation_space}, {model.action_space}) are not the saved agent's "
+            f"({config.observation_space}, {config.action_space}).")
+    model.settings = config.settings
+    sb3_compat.setup_model(model)
+    return model
+
+
+def _restore_policy(model: PixelSAC, config: AgentConfig, folder: Path) -> None:
+    """The policy's weights from ``policy.safetensors`` (its sha256 checked): all of them for a full folder, else
+    exactly what the folder stores (:func:`is_stored`), the rest being the referenced artifact's."""
+    policy_path = agent_file(folder, POLICY_NAME)
+    weights = tensors_from_file(policy_path, "sb3_vpcpm.agent.policy", config.files[POLICY_NAME])
+    if config.critics and config.encoder_weights == "stored":
+        _load_weights(model, weights, policy_path, strict=True)  # float16 weights are copied into float32 tensors
+        return
+    legacy = not model.policy.has_actor_projection
+    expected = {key for key in model.policy.state_dict()
+                if is_stored(key, config.critics, config.encoder_weights, legacy)}
+    missing, unexpected = sorted(expected - set(weights)), sorted(set(weights) - expected)
+    if missing or unexpected:
+        raise errors.InvalidRecordError(
+            f"{policy_path} does not hold what its {CONFIG_NAME} describes (missing {missing[:3]}, "
+            f"unexpected {unexpected[:3]}): download or export the agent again.")
+    _load_weights(model, weights, policy_path, strict=False)
+    if config.encoder_weights == "referenced" and any(
+            getattr(m, "_awaiting_weights", False) for m in model.policy.modules()):
+        raise errors.IntegrityError(
+            f"The encoder artifact that {folder} references, checked a moment ago, could not be read by the "
+            "extractor (was it replaced meanwhile?): load the agent again.")
+
+
+def _restore_optimizers(model: PixelSAC, config: AgentConfig, folder: Path, optimizers: bool) -> None:
+    """The optimizers' states (with ``optimizers``, where the folder stores them) and the learned temperature."""
+    tensors: dict[str, th.Tensor] = {}
+    records = config.optimizer_records
+    if optimizers and OPTIMIZERS_NAME in config.files:
+        if records is None:
+            raise errors.InvalidRecordError(
+                f"{folder / CONFIG_NAME}: optimizers must map actor, critic and ent_coef to their records, got "
+                f"{_short(config.get('optimizers'))}: save the agent again.")
+        tensors = tensors_from_file(agent_file(folder, OPTIMIZERS_NAME), "sb3_vpcpm.agent.optimizers",
+                                    config.files[OPTIMIZERS_NAME])
+        for name, optimizer in (("actor", model.actor.optimizer), ("critic", model.critic.optimizer),
+                                ("ent_coef", model.ent_coef_optimizer)):
+            if optimizer is not None and name in records:
+                load_optimizer_state(optimizer, tensors, records[name], name,
+                                     f"{folder / CONFIG_NAME}: optimizers.{name}")
+    if model.log_ent_coef is None:
+        return
+    with th.no_grad():
+        if config.log_ent_coef is not None:
+            model.log_ent_coef.fill_(config.log_ent_coef)
+        elif "log_ent_coef" in tensors:  # older folders kept it with the optimizers
+            model.log_ent_coef.copy_(tensors["log_ent_coef"])
+
+
+def _restore_replay_buffer(model: PixelSAC, config: AgentConfig, folder: Path) -> None:
+    """The replay buffer of a training checkpoint (hashed and loaded from the same bytes)."""
+    if BUFFER_NAME not in config.files:
+        raise errors.NotFoundError(f"{folder} holds no {BUFFER_NAME} to resume training from.")
+    buffer_path = agent_file(folder, BUFFER_NAME)
+    data = buffer_path.read_bytes()
+    if hashlib.sha256(data).hexdigest() != config.files[BUFFER_NAME]:
+        raise errors.IntegrityError(f"{buffer_path} does not match the sha256 its config records: the file is "
+                                    "damaged.")
+    arrays = load_numpy(data)
+    model.replay_buffer.load_state_arrays({k: np.asarray(v) for k, v in arrays.items()})
+    if model.cache_features:
+        model._attach_cache()
+    # a training checkpoint, written before the gradient steps that followed its rollout: the next learn makes them
+    model.pending_gradient_steps = config.pending_gradient_steps
 
 
 class ActingOnlySAC(SAC):
@@ -799,12 +960,13 @@ class ActingOnlySAC(SAC):
     (SB3's zip would pass for an agent that can continue training)."""
 
     def _setup_learn(self, *args: Any, **kwargs: Any) -> Any:
-        raise ValueError(ACTING_ONLY_MESSAGE)
+        raise errors.InvalidArgumentError(ACTING_ONLY_MESSAGE)
 
     def save(self, *args: Any, **kwargs: Any) -> None:
-        raise ValueError("This SAC acts for an agent folder without critics (exported with --actor-only), which it "
-                         "cannot stand for in SB3's zip: share the agent folder itself, or convert an agent folder "
-                         "with critics.")
+        raise errors.InvalidArgumentError(
+            "This SAC acts for an agent folder without critics (exported with --actor-only), which it "
+            "cannot stand for in SB3's zip: share the agent folder itself, or convert an agent folder "
+            "with critics.")
 
 
 def to_stock_sac(model: PixelSAC, env: Any = None, *, device: str = "auto") -> SAC:
@@ -831,8 +993,9 @@ def to_stock_sac(model: PixelSAC, env: Any = None, *, device: str = "auto") -> S
     """
     acting_only = getattr(model, "acting_only", False)
     if acting_only and env is not None:
-        raise ValueError("This agent was loaded from a folder without critics (exported with --actor-only): a stock "
-                         "SAC of it acts (env=None) but does not train; continue from an agent folder with critics.")
+        raise errors.InvalidArgumentError(
+            "This agent was loaded from a folder without critics (exported with --actor-only): a stock "
+            "SAC of it acts (env=None) but does not train; continue from an agent folder with critics.")
     settings = model.settings
     check_env_spec(env, settings.env_kwargs(), "this agent")
     kwargs = dict(model.policy_kwargs)
@@ -852,16 +1015,17 @@ def to_stock_sac(model: PixelSAC, env: Any = None, *, device: str = "auto") -> S
     # counted from the agent's num_timesteps (learn with reset_num_timesteps=False, which keeps the counters),
     # whether its env is given here or to set_env later
     learning_starts = model.learning_starts if acting_only else model.num_timesteps + settings.learning_starts
-    sac = (ActingOnlySAC if acting_only else SAC)("CnnPolicy", env, learning_rate=settings.learning_rate,
-              buffer_size=settings.frame_stack + 1 if acting_only else settings.buffer_size,
-              replay_buffer_class=PixelReplayBuffer,
-              learning_starts=learning_starts, batch_size=settings.batch_size, tau=settings.tau,
-              gamma=settings.gamma, ent_coef=settings.ent_coef if temperature is None else f"auto_{temperature}",
-              target_update_interval=settings.target_update_interval, target_entropy=model.target_entropy,
-              policy_kwargs=policy_kwargs, device=device, seed=model.seed, _init_setup_model=False)
-    if env is None:
-        sac.observation_space, sac.action_space, sac.n_envs = model.observation_space, model.action_space, 1
-    sac._setup_model()
+    sac = sb3_compat.build_unset(
+        ActingOnlySAC if acting_only else SAC, "CnnPolicy", env, observation_space=model.observation_space,
+        action_space=model.action_space, learning_rate=settings.learning_rate,
+        buffer_size=settings.frame_stack + 1 if acting_only else settings.buffer_size,
+        replay_buffer_class=PixelReplayBuffer,  # its batches share the frozen convs' passes (StockSACBatch)
+        learning_starts=learning_starts, batch_size=settings.batch_size, tau=settings.tau,
+        gamma=settings.gamma, ent_coef=settings.ent_coef if temperature is None else f"auto_{temperature}",
+        target_update_interval=settings.target_update_interval, target_entropy=model.target_entropy,
+        policy_kwargs=policy_kwargs, device=device, seed=model.seed)
+    sb3_compat.setup_model(sac)
+    sac.set_logger(sb3_compat.folderless_logger())  # no empty SB3-<date> folder in the temp dir at learn()
     if sac.ent_coef_optimizer is not None:  # the agent's temperature optimizer settings (SB3: lr, (0.9, 0.999))
         sac.ent_coef_optimizer = th.optim.Adam([sac.log_ent_coef], lr=settings.ent_coef_lr,
                                                betas=tuple(settings.ent_coef_betas))
@@ -880,8 +1044,9 @@ def to_stock_sac(model: PixelSAC, env: Any = None, *, device: str = "auto") -> S
     unused = sorted(set(source) - set(mapping.values()))
     missing = sorted(name for name in mapping.values() if name not in source)
     if unused or missing:
-        raise ValueError(f"The agent's weights do not map onto SB3's SAC policy (unused {unused[:3]}, missing "
-                         f"{missing[:3]}).")
+        raise errors.IncompatibleError(
+            f"The agent's weights do not map onto SB3's SAC policy (unused {unused[:3]}, missing "
+            f"{missing[:3]}).")
     sac.policy.load_state_dict({key: source[name] for key, name in mapping.items()})
-    sac.num_timesteps, sac._n_updates, sac._episode_num = model.num_timesteps, model._n_updates, model._episode_num
+    sb3_compat.set_counters(sac, **sb3_compat.counters(model))
     return sac

@@ -39,13 +39,15 @@ from stable_baselines3.common.base_class import maybe_make_env
 from stable_baselines3.common.preprocessing import preprocess_obs
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
 
+from sb3_vpcpm import sb3_compat
 from sb3_vpcpm.artifacts import check_encoder_compatibility
 from sb3_vpcpm.augmentations import random_crop, random_shift
 from sb3_vpcpm.buffers import FeatureCacheReplayBuffer, PixelReplayBuffer
 from sb3_vpcpm.envs import check_env_spec, pixel_spec_of
+from sb3_vpcpm.errors import InvalidArgumentError, TrainingDivergedError
 from sb3_vpcpm.policies import ActorProjection, RADSACPolicy
 from sb3_vpcpm.precision import autocast_context, cpu_has_native_bf16, resolve_precision, run_encoder
-from sb3_vpcpm.settings import AgentSettings, paper_settings
+from sb3_vpcpm.settings import AgentSettings, Augmentation, paper_settings, parse_augmentation
 from sb3_vpcpm.torch_layers import VPCPMExtractor
 
 DIVERGED_HINT = ("Nothing was updated with it and the last checkpoint is untouched: resume from it with a lower "
@@ -56,12 +58,6 @@ DIVERGED_HINT = ("Nothing was updated with it and the last checkpoint is untouch
 AFTER_BAD_GRADIENT = ", after a finite loss gave a NaN/inf gradient"
 
 
-class TrainingDivergedError(FloatingPointError):
-    """A loss, a gradient or an action of RL training became NaN or infinite."""
-
-
-#: Augmentations drawn in the update: RAD's random crop, DrQ's random shift, or none.
-AUGMENTATIONS = ("crop", "shift", "none")
 
 
 #: Why an agent loaded from a folder without critics does not learn, and what to do instead.
@@ -78,6 +74,8 @@ class PixelSAC(SAC):
     this class's algorithm (:attr:`paper_algo`); ``model.settings`` holds the effective values. The policy's
     ``encoder_tau``, ``net_arch`` and ``log_std_bounds`` come from there too unless ``policy_kwargs`` sets them.
 
+    :param policy: ``"RADSACPolicy"``, or ``"CnnPolicy"``, which names :class:`~sb3_vpcpm.policies.RADSACPolicy`
+        here too (not SB3's ``CnnPolicy``): RAD and DrQ need its encoder shared by actor and critic
     :param actor_update_interval: gradient steps between actor (and temperature) updates
     :param n_target_augmentations: K, augmented next observations the target is averaged over
     :param n_q_augmentations: M, augmented observations the Q loss is averaged over
@@ -99,6 +97,7 @@ class PixelSAC(SAC):
     :param debug: also check every gradient for NaN/inf (losses and actions are always checked)
     """
 
+    #: Policy names (SB3 resolves them here): "CnnPolicy" is RADSACPolicy for RAD and DrQ, on purpose (see ``policy``).
     policy_aliases: ClassVar[dict[str, type]] = {"RADSACPolicy": RADSACPolicy, "CnnPolicy": RADSACPolicy}
     policy: RADSACPolicy
     #: Whose paper settings fill the arguments left as None.
@@ -138,7 +137,7 @@ class PixelSAC(SAC):
         **kwargs: Any,
     ) -> None:
         if kwargs.get("use_sde"):
-            raise ValueError(f"{type(self).__name__} does not support use_sde; drop it.")
+            raise InvalidArgumentError(f"{type(self).__name__} does not support use_sde; drop it.")
         env = maybe_make_env(env, verbose)
         spec = pixel_spec_of(env)
         given = dict(learning_rate=learning_rate, buffer_size=buffer_size, learning_starts=learning_starts,
@@ -157,9 +156,8 @@ class PixelSAC(SAC):
         self.settings = settings
         policy_kwargs = {**settings.policy_kwargs(), "actor_projection": True, **policy_kwargs}
         if settings.actor_update_interval < 1 or settings.n_target_augmentations < 1 or settings.n_q_augmentations < 1:
-            raise ValueError("actor_update_interval, n_target_augmentations and n_q_augmentations must be >= 1")
-        if settings.augmentation not in AUGMENTATIONS:
-            raise ValueError(f"augmentation must be one of {AUGMENTATIONS}, got {settings.augmentation!r}")
+            raise InvalidArgumentError(
+                "actor_update_interval, n_target_augmentations and n_q_augmentations must be >= 1")
         self.actor_update_interval = settings.actor_update_interval
         self.n_target_augmentations = settings.n_target_augmentations
         self.n_q_augmentations = settings.n_q_augmentations
@@ -172,8 +170,9 @@ class PixelSAC(SAC):
         if encoder_precision is None:
             encoder_precision = extractor_kwargs.get("precision", "auto")
         elif extractor_kwargs.get("precision", encoder_precision) != encoder_precision:
-            raise ValueError(f"encoder_precision={encoder_precision!r} but features_extractor_kwargs has precision="
-                             f"{extractor_kwargs['precision']!r}; give one of them.")
+            raise InvalidArgumentError(
+                f"encoder_precision={encoder_precision!r} but features_extractor_kwargs has precision="
+                f"{extractor_kwargs['precision']!r}; give one of them.")
         self.encoder_precision = encoder_precision
         self.head_precision = head_precision
         self.cache_features = cache_features
@@ -183,9 +182,10 @@ class PixelSAC(SAC):
             replay_buffer_class = FeatureCacheReplayBuffer if cache_features else PixelReplayBuffer
         if cache_features:
             if not issubclass(replay_buffer_class, FeatureCacheReplayBuffer):
-                raise ValueError("cache_features=True needs replay_buffer_class=FeatureCacheReplayBuffer "
+                raise InvalidArgumentError("cache_features=True needs replay_buffer_class=FeatureCacheReplayBuffer "
                                  f"(or None), got {replay_buffer_class.__name__}.")
         buffer_kwargs.setdefault("augmentation", None)
+        buffer_kwargs.setdefault("share_encoded_batches", False)  # this update encodes each batch once by itself
         super().__init__(
             policy,
             env,
@@ -210,7 +210,7 @@ class PixelSAC(SAC):
     def _setup_model(self) -> None:
         # Here, not in __init__: SB3's load restores the settings and policy kwargs just before this, and the
         # observation space is channels-first by now (VecTransposeImage).
-        if self.augmentation == "crop":
+        if self.augmentation == Augmentation.CROP:
             self._check_crop()
         super()._setup_model()
         if not isinstance(self.policy, RADSACPolicy):
@@ -235,7 +235,7 @@ class PixelSAC(SAC):
         if self.cache_features:
             extractor = self.critic.features_extractor
             if not isinstance(extractor, VPCPMExtractor) or not extractor.freeze:
-                raise ValueError("cache_features=True needs a VPCPM encoder with frozen convs: pass "
+                raise InvalidArgumentError("cache_features=True needs a VPCPM encoder with frozen convs: pass "
                                  "policy_kwargs=vpcpm_policy_kwargs(..., freeze=True), or cache_features=False.")
             self._attach_cache()
 
@@ -243,7 +243,7 @@ class PixelSAC(SAC):
         """Refuse crops that cannot augment; let a random VPCPM encoder see the crops (its image size)."""
         obs_size = self.observation_space.shape[-1]
         if self.crop_size >= obs_size:
-            raise ValueError(
+            raise InvalidArgumentError(
                 f"crop_size={self.crop_size} is not below the {obs_size}-px observations, so RAD's random crops "
                 "would not augment: render larger images than the crops (the paper renders 100 px for 84-px crops: "
                 "make_dmc_env(..., image_size=100)), lower crop_size, or use augmentation='shift' (DrQ)."
@@ -263,8 +263,8 @@ class PixelSAC(SAC):
         if config is None:
             return []
         messages = check_encoder_compatibility(config, self.observation_space, pixel_spec_of(self.env))
-        pretrained = ((config.get("training") or {}).get("augmentation") or {}).get("name")
-        expected = {"crop": "random_crop", "shift": "random_shift", "none": "none"}[self.augmentation]
+        pretrained = config.augmentation  # an EncoderConfig (sb3_vpcpm.artifact_format)
+        expected = parse_augmentation(self.augmentation).record_name
         if pretrained is not None and pretrained != expected:
             messages.append(f"The encoder was pretrained with {pretrained} views, this agent trains on {expected} "
                             "views: its features may be off-distribution (for DrQ, pretrain with --augmentation shift "
@@ -316,9 +316,9 @@ class PixelSAC(SAC):
 
     def _augment(self, observations: th.Tensor) -> th.Tensor:
         """A fresh augmentation of raw uint8 frames, one random offset per sample."""
-        if self.augmentation == "crop":
+        if self.augmentation == Augmentation.CROP:
             return random_crop(observations, self.crop_size)
-        if self.augmentation == "shift":
+        if self.augmentation == Augmentation.SHIFT:
             return random_shift(observations, self.pad)
         return observations  # "none"
 
@@ -384,8 +384,9 @@ class PixelSAC(SAC):
 
     def _setup_learn(self, *args: Any, **kwargs: Any) -> Any:
         if self.acting_only:
-            raise ValueError(ACTING_ONLY_MESSAGE)
-        setup = super()._setup_learn(*args, **kwargs)  # SB3 resets num_timesteps here (reset_num_timesteps=True)
+            raise InvalidArgumentError(ACTING_ONLY_MESSAGE)
+        with sb3_compat.no_log_folder(self):  # SB3's default logger would leave an empty folder in the temp dir
+            setup = super()._setup_learn(*args, **kwargs)  # SB3 resets num_timesteps (reset_num_timesteps=True)
         if self.cache_features and isinstance(self.replay_buffer, FeatureCacheReplayBuffer):
             # the observations this learn() stores, checked against the memory available before it starts
             self.replay_buffer.check_memory(int(setup[0]) - self.num_timesteps)

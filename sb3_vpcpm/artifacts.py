@@ -33,27 +33,29 @@ from gymnasium import spaces
 from safetensors.torch import load as load_safetensors
 from safetensors.torch import save as save_safetensors
 
+from sb3_vpcpm import errors
+from sb3_vpcpm.artifact_format import (
+    ARTIFACT_FORMAT,
+    FORMAT_VERSION,
+    EncoderConfig,
+    parse_encoder_config,
+)
 from sb3_vpcpm.encoder import PixelEncoder
 from sb3_vpcpm.fileio import fsync_dir as _fsync_dir
 from sb3_vpcpm.fileio import fsync_write as _fsync_write
 from sb3_vpcpm.fileio import resolved
 from sb3_vpcpm.fileio import staging_dir as _staging_dir
 from sb3_vpcpm.fileio import swap_in as _swap_in
-from sb3_vpcpm.serialization import SAFETENSORS_CODES, WEIGHTS_DTYPES, refuse_non_finite, weights_torch_dtype
+from sb3_vpcpm.serialization import SAFETENSORS_CODES, WEIGHTS_DTYPES, refuse_non_finite
 from sb3_vpcpm.version import __version__
 
 WEIGHTS_NAME = "encoder.safetensors"
 CONFIG_NAME = "config.json"
 MODEL_CARD_NAME = "README.md"
-ARTIFACT_FORMAT = "sb3_vpcpm-encoder"
 #: Value of ``"format"`` in the safetensors metadata of ``encoder.safetensors``.
 WEIGHTS_FORMAT = "sb3_vpcpm.encoder"
-FORMAT_VERSION = 1
 HUB_PREFIX = "hub:"
 _DTYPES = WEIGHTS_DTYPES
-#: What a config.json may hold (they are read from strangers: bounds come before any allocation).
-ARCHITECTURE_BOUNDS = {"observation_shape": ((1, 48), (8, 1024)), "features_dim": (1, 4096), "n_filters": (1, 512),
-                       "n_layers": (1, 16)}
 MAX_PARAMETERS = 50_000_000
 MAX_CONFIG_BYTES = 1 << 20
 MAX_HEADER_BYTES = 1 << 20
@@ -68,7 +70,7 @@ def artifact_folder(path: str | os.PathLike[str]) -> Path:
     """
     text = os.fspath(path)
     if text.startswith(HUB_PREFIX):
-        raise ValueError(
+        raise errors.InvalidArgumentError(
             f"{text!r} is a hub spec and sb3_vpcpm.artifacts reads local folders: use sb3_vpcpm.load_encoder "
             "(sb3_vpcpm.hub.load_encoder), which downloads it, or sb3_vpcpm.hub.resolve_encoder_path."
         )
@@ -76,12 +78,12 @@ def artifact_folder(path: str | os.PathLike[str]) -> Path:
     if folder.is_file() and folder.name in (WEIGHTS_NAME, CONFIG_NAME):
         folder = folder.parent
     if not folder.exists():
-        raise FileNotFoundError(
+        raise errors.NotFoundError(
             f"No encoder artifact at {folder}: expected a folder holding {WEIGHTS_NAME} and {CONFIG_NAME} "
             "(written by `sb3-vpcpm pretrain` or sb3_vpcpm.artifacts.save_encoder)."
         )
     if not folder.is_dir():
-        raise ValueError(
+        raise errors.InvalidArgumentError(
             f"{folder} is a file; pass the artifact folder that holds {WEIGHTS_NAME} and {CONFIG_NAME}."
         )
     return folder.resolve()
@@ -91,12 +93,12 @@ def _check_overwritable(path: Path, overwrite: bool) -> None:
     if not path.exists():
         return
     if not overwrite:
-        raise FileExistsError(
+        raise errors.AlreadyExistsError(
             f"{path} already exists; pass overwrite=True to replace it or choose another path."
         )
     if path.is_file() or (any(path.iterdir()) and not (path / CONFIG_NAME).exists()):
         # Replacing means deleting the old folder: never do that to something that is not an artifact.
-        raise FileExistsError(
+        raise errors.AlreadyExistsError(
             f"{path} exists and is not an encoder artifact; choose another path or remove it."
         )
 
@@ -108,12 +110,12 @@ def _artifact_config(
     channels = encoder.observation_shape[0]
     frame_stack = merged.get("frame_stack", channels // 3 if channels % 3 == 0 else None)
     if frame_stack is not None and 3 * int(frame_stack) != channels:
-        raise ValueError(
+        raise errors.InvalidArgumentError(
             f"config frame_stack={frame_stack} does not match the encoder's {channels} input channels "
             "(3 per RGB frame); fix the config."
         )
     if merged.get("image_size", encoder.image_size) != encoder.image_size:
-        raise ValueError(
+        raise errors.InvalidArgumentError(
             f"config image_size={merged['image_size']} differs from the encoder's input size "
             f"{encoder.image_size}; image_size is what the encoder sees (the crop size), not the render size."
         )
@@ -138,7 +140,7 @@ def encoder_weights(encoder: PixelEncoder, dtype: th.dtype = th.float32) -> byte
     :param dtype: ``th.float32`` or ``th.float16``
     """
     if dtype not in _DTYPES.values():
-        raise ValueError(f"dtype must be th.float32 or th.float16, got {dtype}")
+        raise errors.InvalidArgumentError(f"dtype must be th.float32 or th.float16, got {dtype}")
     tensors = {
         name: tensor.detach().to("cpu", dtype).contiguous() for name, tensor in encoder.state_dict().items()
     }
@@ -174,11 +176,12 @@ def save_encoder(
     path = Path(path).expanduser().absolute()
     _check_overwritable(path, overwrite)
     weights = encoder_weights(encoder, dtype)
-    full_config = _artifact_config(encoder, config, weights, dtype)
+    full_config = parse_encoder_config(_artifact_config(encoder, config, weights, dtype), "config")  # as read
     try:
-        config_text = json.dumps(full_config, indent=2, sort_keys=True, allow_nan=False) + "\n"
+        config_text = json.dumps(full_config.to_dict(), indent=2, sort_keys=True, allow_nan=False) + "\n"
     except (TypeError, ValueError) as exc:
-        raise ValueError(f"The artifact config must be JSON-serialisable without NaN/inf: {exc}") from exc
+        raise errors.InvalidArgumentError(
+            f"The artifact config must be JSON-serialisable without NaN/inf: {exc}") from exc
 
     staging = _staging_dir(path)
     try:
@@ -197,21 +200,21 @@ def save_encoder(
     return path
 
 
-def read_encoder_config(path: str | os.PathLike[str]) -> dict[str, Any]:
+def read_encoder_config(path: str | os.PathLike[str]) -> EncoderConfig:
     """Read and validate the ``config.json`` of an artifact, without touching the weights.
 
     :param path: artifact folder (see :func:`artifact_folder`)
-    :return: the config dict
+    :return: the config (:class:`~sb3_vpcpm.artifact_format.EncoderConfig`: typed, and a read-only mapping of the
+        file's JSON)
     """
     folder = artifact_folder(path)
     config_path = artifact_file(folder, CONFIG_NAME, max_bytes=MAX_CONFIG_BYTES)
     try:
         config = json.loads(config_path.read_bytes())
     except (UnicodeDecodeError, ValueError, RecursionError) as exc:  # ValueError: bad JSON, 5000-digit integers
-        raise ValueError(f"{config_path} is not valid JSON ({type(exc).__name__}: {str(exc)[:200]}); "
+        raise errors.InvalidRecordError(f"{config_path} is not valid JSON ({type(exc).__name__}: {str(exc)[:200]}); "
                          "re-create or re-download the artifact.") from None
-    validate_encoder_config(config, source=str(config_path))
-    return config
+    return parse_encoder_config(config, source=str(config_path))
 
 
 def artifact_file(folder: Path, name: str, max_bytes: int | None = None) -> Path:
@@ -220,7 +223,7 @@ def artifact_file(folder: Path, name: str, max_bytes: int | None = None) -> Path
     link leaving the folder, a FIFO, a device, a folder) is refused, named as what it is."""
     path = folder / name
     if not os.path.lexists(path):
-        raise FileNotFoundError(f"{path} is missing: the folder is not a complete encoder artifact; re-create or "
+        raise errors.NotFoundError(f"{path} is missing: the folder is not a complete encoder artifact; re-create or "
                                 "re-download it.")
     target = resolved(path)
     if path.is_symlink():
@@ -228,61 +231,18 @@ def artifact_file(folder: Path, name: str, max_bytes: int | None = None) -> Path
         if folder.parent.name == "snapshots":
             allowed.append((folder.parent.parent / "blobs").resolve())
         if not any(target.is_relative_to(root) for root in allowed):
-            raise ValueError(f"{path} is a symlink to {target}, outside the artifact folder: refused.")
+            raise errors.InvalidRecordError(f"{path} is a symlink to {target}, outside the artifact folder: refused.")
     mode = os.stat(target).st_mode if target.exists() else None
     if mode is None or not stat.S_ISREG(mode):
         kind = ("a missing target" if mode is None else "a FIFO" if stat.S_ISFIFO(mode) else
                 "a device" if stat.S_ISCHR(mode) or stat.S_ISBLK(mode) else "a socket" if stat.S_ISSOCK(mode) else
                 "a folder" if stat.S_ISDIR(mode) else "not a regular file")
-        raise ValueError(f"{path} is {kind}, not a regular file: refused.")
+        raise errors.InvalidRecordError(f"{path} is {kind}, not a regular file: refused.")
     if max_bytes is not None and os.stat(target).st_size > max_bytes:
-        raise ValueError(f"{path} is {os.stat(target).st_size} bytes, more than the {max_bytes} an artifact's "
-                         f"{name} may have: refused.")
+        raise errors.InvalidRecordError(
+            f"{path} is {os.stat(target).st_size} bytes, more than the {max_bytes} an artifact's "
+            f"{name} may have: refused.")
     return path
-
-
-def validate_encoder_config(config: Any, source: str = "encoder config") -> None:
-    """Check the format keys and the architecture of an artifact config (raises ``ValueError``)."""
-    if not isinstance(config, dict) or config.get("format") != ARTIFACT_FORMAT:
-        found = config.get("format") if isinstance(config, dict) else type(config).__name__
-        raise ValueError(
-            f"{source} is not an sb3_vpcpm encoder config (format={found!r}, expected {ARTIFACT_FORMAT!r})."
-        )
-    version = config.get("format_version")
-    if not isinstance(version, int) or version < 1:
-        raise ValueError(f"{source} has an invalid format_version {version!r}.")
-    if version > FORMAT_VERSION:
-        raise ValueError(
-            f"{source} has format_version {version}, newer than this sb3_vpcpm "
-            f"({__version__}) reads ({FORMAT_VERSION}); upgrade sb3_vpcpm."
-        )
-    missing = [
-        key for key in ("architecture", "image_size", "weights_sha256", "weights_dtype") if key not in config
-    ]
-    if missing:
-        raise ValueError(f"{source} lacks the keys {missing}; re-create the artifact with save_encoder.")
-    architecture = config["architecture"]
-    if not isinstance(architecture, dict) or set(architecture) != set(ARCHITECTURE_BOUNDS):
-        keys = sorted(architecture) if isinstance(architecture, dict) else architecture
-        raise ValueError(f"{source}: architecture must have exactly the keys {sorted(ARCHITECTURE_BOUNDS)}, got "
-                         f"{keys!r}.")
-    shape = architecture["observation_shape"]
-    if not isinstance(shape, list) or len(shape) != 3:
-        raise ValueError(f"{source}: architecture.observation_shape must be [C, H, W], got {shape!r}.")
-    channels, size = ARCHITECTURE_BOUNDS["observation_shape"]
-    checks = [("channels", shape[0], channels), ("image size", shape[1], size), ("image size", shape[2], size)]
-    checks += [(key, architecture[key], ARCHITECTURE_BOUNDS[key]) for key in ("features_dim", "n_filters", "n_layers")]
-    for name, value, (low, high) in checks:
-        if not isinstance(value, int) or isinstance(value, bool) or not low <= value <= high:
-            raise ValueError(f"{source}: architecture {name} must be an integer in [{low}, {high}], got {value!r}.")
-    if shape[1] != shape[2]:
-        raise ValueError(f"{source}: architecture.observation_shape must be square, got {shape}.")
-    if shape[1] != config["image_size"]:
-        raise ValueError(
-            f"{source}: image_size {config['image_size']} does not match "
-            f"architecture.observation_shape {shape}."
-        )
-    weights_torch_dtype(config["weights_dtype"], str(source))
 
 
 def expected_state(architecture: Mapping[str, Any], source: str) -> dict[str, tuple[int, ...]]:
@@ -292,12 +252,13 @@ def expected_state(architecture: Mapping[str, Any], source: str) -> dict[str, tu
         with th.device("meta"):
             state = PixelEncoder(**architecture).state_dict()
     except ValueError as exc:
-        raise ValueError(f"{source}: {exc}") from None
+        raise errors.InvalidRecordError(f"{source}: {exc}") from None
     shapes = {key: tuple(value.shape) for key, value in state.items()}
     count = sum(math.prod(shape) for shape in shapes.values())
     if count > MAX_PARAMETERS:
-        raise ValueError(f"{source}: the architecture has {count:,} parameters, more than the {MAX_PARAMETERS:,} an "
-                         "encoder artifact may have: refused.")
+        raise errors.InvalidRecordError(
+            f"{source}: the architecture has {count:,} parameters, more than the {MAX_PARAMETERS:,} an "
+            "encoder artifact may have: refused.")
     return shapes
 
 
@@ -327,16 +288,18 @@ def weights_header(weights_path: Path) -> dict[str, Any]:
                 header = None
     if isinstance(header, dict) and not all(_is_tensor_entry(entry) for key, entry in header.items()
                                             if key != "__metadata__"):
-        raise ValueError(f"{weights_path} is not a valid safetensors file (a tensor entry of its header is not "
-                         "a dtype name, a shape of sizes and two data offsets). Re-create the file (save_encoder, "
-                         "save_agent) or re-download it.")
+        raise errors.InvalidRecordError(
+            f"{weights_path} is not a valid safetensors file (a tensor entry of its header is not "
+            "a dtype name, a shape of sizes and two data offsets). Re-create the file (save_encoder, "
+            "save_agent) or re-download it.")
     if not isinstance(header, dict):
         hint = ""
         if prefix[:4] == b"PK\x03\x04" or prefix[:1] == b"\x80":
             hint = " It looks like a pickle / torch.save file, which sb3_vpcpm never loads."
-        raise ValueError(f"{weights_path} is not a valid safetensors file (no readable header of at most "
-                         f"{MAX_HEADER_BYTES} bytes).{hint} Re-create the file (save_encoder, save_agent) or "
-                         "re-download it.")
+        raise errors.InvalidRecordError(
+            f"{weights_path} is not a valid safetensors file (no readable header of at most "
+            f"{MAX_HEADER_BYTES} bytes).{hint} Re-create the file (save_encoder, save_agent) or "
+            "re-download it.")
     return header
 
 
@@ -349,12 +312,12 @@ def _parse_weights(weights_path: Path, data: bytes) -> dict[str, th.Tensor]:
         hint = ""
         if data[:4] == b"PK\x03\x04" or data[:1] == b"\x80":
             hint = " It looks like a pickle / torch.save file, which sb3_vpcpm never loads."
-        raise ValueError(
+        raise errors.InvalidRecordError(
             f"{weights_path} is not a valid safetensors file ({type(exc).__name__}: {exc}).{hint} "
             "Re-create the artifact with save_encoder or re-download it."
         ) from None
     if metadata.get("format") != WEIGHTS_FORMAT:
-        raise ValueError(
+        raise errors.InvalidRecordError(
             f"{weights_path} has safetensors metadata {metadata}, expected "
             f"{{'format': {WEIGHTS_FORMAT!r}}}: it was not written by sb3_vpcpm.save_encoder."
         )
@@ -380,7 +343,7 @@ def _header_problems(header: Mapping[str, Any], expected: Mapping[str, tuple[int
     return sorted(problems)
 
 
-def load_encoder(path: str | os.PathLike[str]) -> tuple[PixelEncoder, dict[str, Any]]:
+def load_encoder(path: str | os.PathLike[str]) -> tuple[PixelEncoder, EncoderConfig]:
     """Load and verify an encoder artifact.
 
     Checks, in order: ``config.json`` format keys; a valid safetensors header written by save_encoder;
@@ -389,31 +352,31 @@ def load_encoder(path: str | os.PathLike[str]) -> tuple[PixelEncoder, dict[str, 
     an error is raised.
 
     :param path: artifact folder (see :func:`artifact_folder`; hub specs: :func:`sb3_vpcpm.hub.load_encoder`)
-    :return: the encoder (float32, CPU) and the config dict
+    :return: the encoder (float32, CPU) and its config (:class:`~sb3_vpcpm.artifact_format.EncoderConfig`)
     """
     folder = artifact_folder(path)
     config = read_encoder_config(folder)
     weights_path = artifact_file(folder, WEIGHTS_NAME)
-    expected = expected_state(config["architecture"], f"{folder / CONFIG_NAME}")
+    expected = expected_state(config.architecture.to_dict(), f"{folder / CONFIG_NAME}")
     header = weights_header(weights_path)
-    problems = _header_problems(header, expected, _DTYPES[config["weights_dtype"]])
+    problems = _header_problems(header, expected, _DTYPES[config.weights_dtype])
     if problems:
-        raise ValueError(
+        raise errors.InvalidRecordError(
             f"{weights_path} does not match the architecture in {CONFIG_NAME}: " + "; ".join(problems)
         )
     # The tensors the header declares, and at most a header's worth besides: nothing larger is read into memory.
-    itemsize = th.empty((), dtype=_DTYPES[config["weights_dtype"]]).element_size()
+    itemsize = th.empty((), dtype=_DTYPES[config.weights_dtype]).element_size()
     limit = 8 + MAX_HEADER_BYTES + itemsize * sum(math.prod(shape) for shape in expected.values())
     data = artifact_file(folder, WEIGHTS_NAME, max_bytes=limit).read_bytes()
     tensors = _parse_weights(weights_path, data)
     digest = hashlib.sha256(data).hexdigest()
-    if digest != config["weights_sha256"]:
-        raise ValueError(
-            f"{weights_path} has sha256 {digest} but {CONFIG_NAME} records {config['weights_sha256']}: "
+    if digest != config.weights_sha256:
+        raise errors.IntegrityError(
+            f"{weights_path} has sha256 {digest} but {CONFIG_NAME} records {config.weights_sha256}: "
             "the file is corrupted or was replaced. Re-download or re-create the artifact."
         )
     refuse_non_finite(tensors, weights_path)
-    encoder = PixelEncoder(**config["architecture"])
+    encoder = PixelEncoder(**config.architecture.to_dict())
     encoder.load_state_dict({key: tensor.float() for key, tensor in tensors.items()}, strict=True)
     return encoder, config
 
@@ -444,17 +407,17 @@ def check_encoder_compatibility(
     encoder_shape = tuple(config["architecture"]["observation_shape"])
     obs_shape = tuple(observation_space.shape or ())
     if not isinstance(observation_space, spaces.Box) or len(obs_shape) != 3:
-        raise ValueError(
+        raise errors.IncompatibleError(
             f"The encoder takes (C, H, W) image observations {encoder_shape}, but the observation "
             f"space is {observation_space}; use a pixel env such as sb3_vpcpm.make_dmc_env."
         )
     if obs_shape[0] != encoder_shape[0]:
-        raise ValueError(
+        raise errors.IncompatibleError(
             f"The encoder expects {encoder_shape[0]} channels (shape {encoder_shape}) but the env gives "
             f"observations of shape {obs_shape}: make the env with frame_stack={encoder_shape[0] // 3}."
         )
     if obs_shape[1] < encoder_shape[1] or obs_shape[2] < encoder_shape[2]:
-        raise ValueError(
+        raise errors.IncompatibleError(
             f"The encoder expects {encoder_shape[1]}x{encoder_shape[2]} images (shape {encoder_shape}) but "
             f"the env gives smaller observations of shape {obs_shape}: "
             f"render at image_size >= {encoder_shape[1]}."

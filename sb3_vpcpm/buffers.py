@@ -24,7 +24,9 @@ from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_vpcpm.augmentations import random_crop, random_shift, replicate_pad
 from sb3_vpcpm.encoder import conv_map_size
-from sb3_vpcpm.torch_layers import VPCPMExtractor, register_caching_encoder
+from sb3_vpcpm.errors import InvalidArgumentError, InvalidRecordError, NotEnoughMemoryError
+from sb3_vpcpm.settings import Augmentation, parse_augmentation
+from sb3_vpcpm.torch_layers import EncodedBatches, StockSACBatch, VPCPMExtractor
 
 try:
     import psutil
@@ -53,8 +55,6 @@ def available_memory() -> int | None:
     return None
 
 
-#: Valid values of ``augmentation``: RAD's random crop, DrQ's random shift, or raw frames.
-AUGMENTATIONS = ("crop", "shift", None)
 #: Crop size of RAD (renders 100x100, trains on 84x84 crops).
 DEFAULT_CROP_SIZE = 84
 
@@ -62,12 +62,12 @@ DEFAULT_CROP_SIZE = 84
 def _frame_layout(observation_space: spaces.Space, frame_stack: int | None) -> tuple[int, int]:
     """Check that observations are channel-first frame stacks; return ``(frame_stack, frame_channels)``."""
     if not isinstance(observation_space, spaces.Box) or not is_image_space(observation_space):
-        raise ValueError(
+        raise InvalidArgumentError(
             f"PixelReplayBuffer stores image observations, Box(0, 255, (C, H, W), uint8), got "
             f"{observation_space}. Use stable_baselines3's ReplayBuffer (the default) for other spaces."
         )
     if not is_image_space_channels_first(observation_space):
-        raise ValueError(
+        raise InvalidArgumentError(
             f"PixelReplayBuffer expects channel-first images (C, H, W), got shape {observation_space.shape}. "
             "Wrap the env in stable_baselines3.common.vec_env.VecTransposeImage (SB3's algorithms do it "
             "for you) and pass the transposed observation space."
@@ -75,13 +75,13 @@ def _frame_layout(observation_space: spaces.Space, frame_stack: int | None) -> t
     channels = observation_space.shape[0]
     if frame_stack is None:
         if channels % 3 != 0:
-            raise ValueError(
+            raise InvalidArgumentError(
                 f"Cannot infer the number of stacked RGB frames from {channels} channels; pass "
                 "frame_stack=<number of stacked frames> in replay_buffer_kwargs."
             )
         frame_stack = channels // 3
     if not isinstance(frame_stack, (int, np.integer)) or frame_stack < 1 or channels % frame_stack != 0:
-        raise ValueError(
+        raise InvalidArgumentError(
             f"frame_stack must be a positive integer that divides the {channels} observation channels, "
             f"got {frame_stack!r}."
         )
@@ -90,30 +90,31 @@ def _frame_layout(observation_space: spaces.Space, frame_stack: int | None) -> t
 
 def _augmentation_settings(augmentation: str | None, image_size: int | None, pad: int,
                            height: int, width: int) -> tuple[str | None, int, int]:
-    """Validate the augmentation arguments; return ``(augmentation, output image size, pad)``."""
-    if augmentation not in AUGMENTATIONS:
-        raise ValueError(f"Unknown augmentation {augmentation!r}. Valid values: {AUGMENTATIONS}")
-    if augmentation == "crop":
+    """Validate the augmentation arguments; return ``(augmentation, output image size, pad)``, the augmentation
+    as ``"crop"``, ``"shift"`` or None (raw frames)."""
+    kind = parse_augmentation(augmentation)
+    augmentation = None if kind is Augmentation.NONE else kind.value
+    if kind is Augmentation.CROP:
         size = DEFAULT_CROP_SIZE if image_size is None else image_size
         if not isinstance(size, (int, np.integer)) or size < 1:
-            raise ValueError(f"image_size must be a positive integer, got {size!r}")
+            raise InvalidArgumentError(f"image_size must be a positive integer, got {size!r}")
         if size > height or size > width:
-            raise ValueError(
+            raise InvalidArgumentError(
                 f"Cannot crop {size}x{size} from the rendered {height}x{width} frames: render larger "
                 f"frames (e.g. make_dmc_env(..., image_size=100) for 84x84 crops) or pass a smaller "
                 f"image_size in replay_buffer_kwargs."
             )
         return augmentation, int(size), pad
     if height != width:
-        raise ValueError(f"PixelReplayBuffer with augmentation={augmentation!r} expects square frames, "
+        raise InvalidArgumentError(f"PixelReplayBuffer with augmentation={augmentation!r} expects square frames, "
                          f"got {height}x{width}.")
     if image_size is not None and image_size != height:
-        raise ValueError(
+        raise InvalidArgumentError(
             f"augmentation={augmentation!r} keeps the rendered size ({height}), got image_size={image_size}. "
             "Use augmentation='crop' to change the size, or leave image_size out."
         )
-    if augmentation == "shift" and (not isinstance(pad, (int, np.integer)) or pad < 0):
-        raise ValueError(f"pad must be a non-negative integer (DrQ uses 4), got {pad!r}")
+    if kind is Augmentation.SHIFT and (not isinstance(pad, (int, np.integer)) or pad < 0):
+        raise InvalidArgumentError(f"pad must be a non-negative integer (DrQ uses 4), got {pad!r}")
     return augmentation, height, int(pad)
 
 
@@ -149,6 +150,11 @@ class PixelReplayBuffer(ReplayBuffer):
         augmentations keep the rendered size
     :param pad: Padding of ``"shift"`` in pixels
     :param frame_stack: Number of stacked frames in an observation (default: channels // 3, RGB frames)
+    :param share_encoded_batches: For SB3's stock ``SAC``: let frozen extractors
+        (:class:`~sb3_vpcpm.torch_layers.VPCPMExtractor`) of equal weights, the actor's, the critic's and the
+        target's, share what they encode of each sampled batch, kept in this buffer's :attr:`encoded_batches`
+        (:class:`~sb3_vpcpm.torch_layers.StockSACBatch`): two conv passes per update instead of five. False turns it
+        off (``RAD`` and ``DrQ`` do: their update encodes each batch once)
     """
 
     def __init__(
@@ -165,9 +171,10 @@ class PixelReplayBuffer(ReplayBuffer):
         image_size: int | None = None,
         pad: int = 4,
         frame_stack: int | None = None,
+        share_encoded_batches: bool = True,
     ) -> None:
         if optimize_memory_usage:
-            raise ValueError(
+            raise InvalidArgumentError(
                 "PixelReplayBuffer already stores each frame once and does not support "
                 "optimize_memory_usage=True; leave optimize_memory_usage=False (the default)."
             )
@@ -176,7 +183,7 @@ class PixelReplayBuffer(ReplayBuffer):
         BaseBuffer.__init__(self, buffer_size, observation_space, action_space, device, n_envs=n_envs)
         self.buffer_size = max(buffer_size // n_envs, 1)
         if self.buffer_size < self.frame_stack + 1:
-            raise ValueError(
+            raise InvalidArgumentError(
                 f"buffer_size={buffer_size} leaves {self.buffer_size} frames per env, fewer than the "
                 f"{self.frame_stack + 1} frames of one transition; use buffer_size >= "
                 f"{(self.frame_stack + 1) * n_envs}."
@@ -204,6 +211,9 @@ class PixelReplayBuffer(ReplayBuffer):
         self._episode_start = np.zeros(self.n_envs, dtype=np.int64)
         self._needs_start = np.ones(self.n_envs, dtype=bool)
         self._last_next_obs = np.zeros((self.n_envs, *self.obs_shape), dtype=np.uint8)
+        #: What frozen extractors encoded of this buffer's recent batches (None: not shared, see
+        #: ``share_encoded_batches``).
+        self.encoded_batches = EncodedBatches() if share_encoded_batches else None
         self._warn_if_too_large()
 
     # ------------------------------------------------------------------ memory
@@ -222,7 +232,7 @@ class PixelReplayBuffer(ReplayBuffer):
         otherwise the allocator fails with an error that names nothing, or the machine swaps)."""
         total = psutil.virtual_memory().total if psutil is not None else _physical_memory()
         if total is not None and frame_bytes > total:
-            raise ValueError(
+            raise InvalidArgumentError(
                 f"buffer_size={self.buffer_size * self.n_envs} needs {frame_bytes / 1e9:.1f} GB for its frames alone, "
                 f"more than this machine's {total / 1e9:.1f} GB of memory; lower buffer_size."
             )
@@ -257,14 +267,15 @@ class PixelReplayBuffer(ReplayBuffer):
         expected = {name: getattr(self, name) for name in (*self._SLOT_ARRAYS, *self._ENV_ARRAYS)}
         missing = sorted(set(expected) - set(arrays))
         if missing:
-            raise ValueError(f"The saved replay buffer lacks {missing}.")
+            raise InvalidRecordError(f"The saved replay buffer lacks {missing}.")
         filled = len(arrays["frames"])
         for name, target in expected.items():
             array = arrays[name]
             shape = (filled, *target.shape[1:]) if name in self._SLOT_ARRAYS else target.shape
             if filled > self.buffer_size or array.shape != shape or array.dtype != target.dtype:
-                raise ValueError(f"The saved replay buffer's {name} is {array.dtype}{list(array.shape)}, this buffer "
-                                 f"needs {target.dtype}{list(shape)}: it was saved by another configuration.")
+                raise InvalidRecordError(
+                    f"The saved replay buffer's {name} is {array.dtype}{list(array.shape)}, this buffer "
+                    f"needs {target.dtype}{list(shape)}: it was saved by another configuration.")
         for name, target in expected.items():
             if name in self._SLOT_ARRAYS:
                 target[:filled] = arrays[name]
@@ -297,7 +308,7 @@ class PixelReplayBuffer(ReplayBuffer):
         channels = self.frame_shape[0]
         for env_idx in range(self.n_envs):
             if not np.array_equal(next_obs[env_idx, :-channels], obs[env_idx, channels:]):
-                raise ValueError(
+                raise InvalidArgumentError(
                     f"next_obs of env {env_idx} is not obs shifted by one frame of {channels} channels: "
                     f"PixelReplayBuffer needs stacks of {self.frame_stack} frames, newest last. Pass the "
                     "env's number of stacked frames as frame_stack in replay_buffer_kwargs (frame_stack=1 "
@@ -360,10 +371,15 @@ class PixelReplayBuffer(ReplayBuffer):
 
         :param batch_size: Number of transitions to sample
         :param env: associated VecEnv, to normalize the rewards when sampling
-        :return: uint8 observations of shape ``(batch_size, *sample_shape)`` on ``self.device``, augmented
+        :return: uint8 observations of shape ``(batch_size, *sample_shape)`` on ``self.device``, augmented; with
+            ``share_encoded_batches``, marked as this buffer's (:class:`~sb3_vpcpm.torch_layers.StockSACBatch`)
         """
         batch_inds, env_indices = self._draw(batch_size)
-        return self._get_samples(batch_inds, env=env, env_indices=env_indices)
+        samples = self._get_samples(batch_inds, env=env, env_indices=env_indices)
+        if getattr(self, "encoded_batches", None) is None:  # also a buffer pickled before sb3_vpcpm had it
+            return samples
+        return samples._replace(observations=StockSACBatch.mark(samples.observations, self),
+                                next_observations=StockSACBatch.mark(samples.next_observations, self))
 
     def _draw(self, batch_size: int) -> tuple[np.ndarray, np.ndarray]:
         # Rejection sampling from all written (slot, env) pairs is uniform over the sampleable ones
@@ -375,7 +391,7 @@ class PixelReplayBuffer(ReplayBuffer):
         while len(slots) < batch_size:
             rounds += 1
             if rounds > 16 and len(slots) == 0 and self.size() == 0:
-                raise ValueError("The replay buffer holds no complete transition yet; add() some before "
+                raise InvalidArgumentError("The replay buffer holds no complete transition yet; add() some before "
                                  "sampling (SAC's learning_starts must be >= 1).")
             candidates = np.random.randint(0, max(high, 1), size=2 * batch_size)  # noqa: NPY002
             candidate_envs = np.random.randint(0, self.n_envs, size=2 * batch_size)  # noqa: NPY002
@@ -404,7 +420,7 @@ class PixelReplayBuffer(ReplayBuffer):
             raise IndexError("Some (slot, env) pairs hold no complete transition; use sample() to draw "
                              "valid ones.")
         if env is not None and getattr(env, "norm_obs", False):
-            raise ValueError("PixelReplayBuffer stores raw uint8 frames and cannot normalize observations; "
+            raise InvalidArgumentError("PixelReplayBuffer stores raw uint8 frames and cannot normalize observations; "
                              "use VecNormalize(norm_obs=False) with image observations.")
 
         observations, next_observations = self._stacks(batch_inds, env_indices)
@@ -502,7 +518,7 @@ class FeatureCacheReplayBuffer(PixelReplayBuffer):
                  **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         if cache_dtype not in CACHE_DTYPES:
-            raise ValueError(f"cache_dtype must be one of {list(CACHE_DTYPES)}, got {cache_dtype!r}.")
+            raise InvalidArgumentError(f"cache_dtype must be one of {list(CACHE_DTYPES)}, got {cache_dtype!r}.")
         self.cache_dtype = cache_dtype
         self.conv_maps: th.Tensor | None = None  # allocated by attach_encoder, once the map's shape is known
         self._conv_fn: Callable[[th.Tensor], th.Tensor] | None = None
@@ -512,10 +528,8 @@ class FeatureCacheReplayBuffer(PixelReplayBuffer):
         if encoder is not None:
             self.extractor = VPCPMExtractor(self.observation_space, encoder=encoder, freeze=True,
                                             precision=precision).to(self.device)
-            register_caching_encoder(self.extractor)
-            augmentation = "none" if self.augmentation is None else self.augmentation
             self.attach_encoder(self.extractor.conv_map, n_filters=self.extractor.encoder.n_filters,
-                                n_layers=self.extractor.encoder.n_layers, augmentation=augmentation,
+                                n_layers=self.extractor.encoder.n_layers, augmentation=self.augmentation,
                                 crop_size=self.extractor.image_size, pad=self.pad)
 
     # ------------------------------------------------------------------ the cache
@@ -538,7 +552,7 @@ class FeatureCacheReplayBuffer(PixelReplayBuffer):
         if new > 0 and new * per > available:
             fits = max(int(0.9 * available) // per + stored, self.frame_stack + 1)
             frame = int(np.prod(self.frame_shape))
-            raise MemoryError(
+            raise NotEnoughMemoryError(
                 f"The conv-map cache stores {self.bytes_per_observation / 1e3:.0f} KB per observation and its frame "
                 f"{frame / 1e3:.0f} KB: {new} more observations need {new * per / 1e9:.1f} GB, more than the "
                 f"{available / 1e9:.1f} GB available; use buffer_size={fits} (or fewer), or cache_features=False.")
@@ -558,17 +572,17 @@ class FeatureCacheReplayBuffer(PixelReplayBuffer):
         A buffer that already holds transitions (loaded from a checkpoint) has its maps computed here.
         """
         size = self.frame_shape[1]
-        if augmentation == "crop":
+        kind = parse_augmentation(augmentation)
+        if kind is Augmentation.CROP:
             self._source, source, out = ("crop", 0), size, crop_size
-        elif augmentation == "shift":
+        elif kind is Augmentation.SHIFT:
             self._source, source, out = ("shift", pad), size + 2 * pad, size
-        elif augmentation in ("none", None):
-            self._source, source, out = ("none", 0), size, size
         else:
-            raise ValueError(f"Unknown augmentation {augmentation!r}; valid: crop, shift, none.")
+            self._source, source, out = ("none", 0), size, size
         self.map_size, self.window_size = conv_map_size(source, n_layers), conv_map_size(out, n_layers)
         if self.window_size < 1 or out > source:
-            raise ValueError(f"Cannot cache conv maps of {out}-px views of {source}-px frames with {n_layers} layers.")
+            raise InvalidArgumentError(
+                f"Cannot cache conv maps of {out}-px views of {source}-px frames with {n_layers} layers.")
         # even pixel offsets 0, 2, ..., up to the largest crop offset: 2 * max_offset <= source - out
         self.max_offset = min((source - out) // 2, self.map_size - self.window_size)
         shape = (self.buffer_size, self.n_envs, n_filters, self.map_size, self.map_size)
@@ -578,7 +592,7 @@ class FeatureCacheReplayBuffer(PixelReplayBuffer):
                 self.conv_maps = th.empty(shape, dtype=dtype)
             except RuntimeError as exc:
                 per = int(np.prod(shape[2:])) * th.empty((), dtype=dtype).element_size()
-                raise MemoryError(
+                raise NotEnoughMemoryError(
                     f"The conv-map cache of buffer_size={self.buffer_size * self.n_envs} ({per / 1e3:.0f} KB per "
                     f"observation, {self.buffer_size * self.n_envs * per / 1e9:.1f} GB) cannot be allocated on this "
                     "machine: lower buffer_size, or use cache_features=False.") from exc
@@ -652,7 +666,6 @@ class FeatureCacheReplayBuffer(PixelReplayBuffer):
         self.__dict__.update(state)
         if self.extractor is not None:
             self._conv_fn = self.extractor.conv_map
-            register_caching_encoder(self.extractor)
 
     # ------------------------------------------------------------------ writing and sampling
     def add(self, obs, next_obs, action, reward, done, infos) -> None:  # type: ignore[override]
@@ -667,12 +680,14 @@ class FeatureCacheReplayBuffer(PixelReplayBuffer):
 
     def sample(self, batch_size: int, env: VecNormalize | None = None) -> ReplayBufferSamples:
         """Pixels (see :class:`PixelReplayBuffer`); with ``encoder``, one cached conv window of each side instead,
-        flattened and times 255 (see the class docstring)."""
+        flattened, times 255 and marked as this buffer's (see the class docstring): the policy's extractors accept
+        them when their conv weights and precision are this buffer's encoder's."""
         if self.extractor is None:
             return super().sample(batch_size, env=env)
         samples = self.sample_conv_features(batch_size, 1, 1, env=env, dtype=th.float32)
-        return ReplayBufferSamples(observations=samples.conv_features[0] * 255, actions=samples.actions,
-                                   next_observations=samples.next_conv_features[0] * 255,
+        return ReplayBufferSamples(observations=StockSACBatch.mark(samples.conv_features[0] * 255, self),
+                                   actions=samples.actions,
+                                   next_observations=StockSACBatch.mark(samples.next_conv_features[0] * 255, self),
                                    dones=samples.dones, rewards=samples.rewards)
 
     def sample_conv_features(self, batch_size: int, n_obs_views: int = 1, n_next_views: int = 1,

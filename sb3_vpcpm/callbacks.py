@@ -18,7 +18,9 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.evaluation import evaluate_policy
 
+from sb3_vpcpm import sb3_compat
 from sb3_vpcpm.envs import pixel_spec_of
+from sb3_vpcpm.errors import InvalidArgumentError, InvalidRecordError
 from sb3_vpcpm.fileio import atomic_write_text, naming
 from sb3_vpcpm.progress import progress_bar
 
@@ -47,7 +49,7 @@ def read_eval_csv(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
                 })
             except (KeyError, TypeError, ValueError) as exc:
                 what = f"no {exc} column" if isinstance(exc, KeyError) else str(exc)
-                raise ValueError(f"{path}, line {line}, is not an evaluation CSV of sb3-vpcpm train ({what}); "
+                raise InvalidRecordError(f"{path}, line {line}, is not an evaluation CSV of sb3-vpcpm train ({what}); "
                                  "restore it from the run.") from None
     return rows
 
@@ -86,7 +88,8 @@ class PaperEvalCallback(BaseCallback):
     ) -> None:
         super().__init__(verbose)
         if eval_freq < 1 or n_eval_episodes < 1:
-            raise ValueError(f"eval_freq and n_eval_episodes must be >= 1, got {eval_freq}, {n_eval_episodes}")
+            raise InvalidArgumentError(
+                f"eval_freq and n_eval_episodes must be >= 1, got {eval_freq}, {n_eval_episodes}")
         self.eval_env = eval_env
         self.log_path = Path(log_path)
         self.eval_freq = eval_freq
@@ -212,7 +215,7 @@ class CheckpointCallback(BaseCallback):
                  save: Callable[[Any, Path, int], None], last: int | None = None) -> None:
         super().__init__()
         if every < 1:
-            raise ValueError(f"every must be >= 1 environment step, got {every}")
+            raise InvalidArgumentError(f"every must be >= 1 environment step, got {every}")
         self.folder, self.every, self.action_repeat, self.save = Path(folder), every, action_repeat, save
         self.last = last
         self._next = every
@@ -225,11 +228,7 @@ class CheckpointCallback(BaseCallback):
 
     def _pending_gradient_steps(self) -> int:
         """The gradient steps ``OffPolicyAlgorithm.learn`` makes right after the rollout now ending."""
-        model = self.model
-        if not (model.num_timesteps > 0 and model.num_timesteps > model.learning_starts):
-            return 0
-        collected = int(self.locals.get("num_collected_steps", 1)) * self.training_env.num_envs
-        return max(int(model.gradient_steps if model.gradient_steps >= 0 else collected), 0)
+        return sb3_compat.gradient_steps_after_rollout(self.model, self.locals, self.training_env.num_envs)
 
     def _on_rollout_end(self) -> None:
         env_steps = self.model.num_timesteps * self.action_repeat

@@ -21,6 +21,7 @@ from sb3_vpcpm import agent_format
 from sb3_vpcpm.artifacts import CONFIG_NAME, HUB_PREFIX, WEIGHTS_NAME
 from sb3_vpcpm.envs import default_action_repeat, default_camera_id
 from sb3_vpcpm.published import references_for
+from sb3_vpcpm.settings import Augmentation, parse_augmentation
 
 LIBRARY_NAME = "sb3-vpcpm"
 BASE_TAGS = ("reinforcement-learning", "stable-baselines3", "dm-control", "vpcpm", "pixel-encoder")
@@ -58,7 +59,7 @@ def _use(config: Mapping[str, Any], source: str) -> str:
     size = f"{config['image_size']}x{config['image_size']}"
     renders = f"{spec['image_size']}x{spec['image_size']} renders are center-cropped when acting. " if (
         spec.get("image_size", config["image_size"]) != config["image_size"]) else ""
-    algo = "drq" if augmentation_name(config) == "random_shift" else "rad"
+    algo = "drq" if pretraining_augmentation(config) is Augmentation.SHIFT else "rad"
     buffer_augmentation = ('augmentation="shift", pad=4' if algo == "drq" else
                            f'augmentation="crop", image_size={config["image_size"]}')
     train = (f"`sb3-vpcpm train --task {task_name(config)} --algo {algo} --encoder {source} --mode frozen` trains "
@@ -93,9 +94,8 @@ def _build(config: Mapping[str, Any], source: str) -> str:
     task, transitions = task_name(config), dataset.get("transitions")
     batch = training.get("batch_size")
     paper = is_paper_scale(config)
-    augmentation = training.get("augmentation") or {}
-    options = "" if augmentation.get("name", "random_crop") == "random_crop" else (
-        f" --augmentation {augmentation['name'].removeprefix('random_')}")
+    augmentation = pretraining_augmentation(config)
+    options = "" if augmentation is Augmentation.CROP else f" --augmentation {augmentation}"
     collect = (f"sb3-vpcpm collect --task {task} --image-size {spec['image_size']} --render-profile "
                f"{spec['render_profile']} --seed 0 --out data/{task}")
     pretrain = (f"sb3-vpcpm pretrain --data data/{task} --objective {objective_name(config)} --out ENCODER "
@@ -384,7 +384,7 @@ def index_row(folder_name: str, config: Mapping[str, Any]) -> str:
     """The row of a shipped encoder in ``models/README.md``."""
     spec, training, probe = pixel_spec(config), config["training"], config["probe"]
     device = "GPU" if str(config["device"]).startswith("cuda") else "CPU (2 cores)"
-    augmentation = augmentation_name(config).removeprefix("random_")
+    augmentation = pretraining_augmentation(config)
     data = (f"{_thousands(config['dataset']['transitions'])} random transitions, {spec['image_size']}x"
             f"{spec['image_size']}, {spec['render_profile']} profile, {augmentation}")
     scale = "paper" if is_paper_scale(config) else "CPU"
@@ -409,16 +409,18 @@ def objective_name(config: Mapping[str, Any]) -> str:
     return str(objective.get("name", "unknown") if isinstance(objective, Mapping) else objective)
 
 
-def augmentation_name(config: Mapping[str, Any]) -> str:
-    """How the pretraining views were cut: ``random_crop`` (RAD's), ``random_shift`` (DrQ's) or ``none``."""
+def pretraining_augmentation(config: Mapping[str, Any]) -> Augmentation:
+    """How the pretraining views were cut (``training.augmentation.name``: ``random_crop``, RAD's and the default,
+    ``random_shift``, DrQ's, or ``none``)."""
     training = config.get("training") if isinstance(config.get("training"), Mapping) else {}
     augmentation = training.get("augmentation") if isinstance(training.get("augmentation"), Mapping) else {}
-    return str(augmentation.get("name", "random_crop"))
+    return parse_augmentation(augmentation.get("name", Augmentation.CROP))
 
 
 def shipped_name(config: Mapping[str, Any]) -> str:
     """The folder name of a shipped encoder: ``<domain>-<task>``, with ``-drq`` for DrQ-matched (shift) ones."""
-    return (task_name(config) or "encoder") + ("-drq" if augmentation_name(config) == "random_shift" else "")
+    return (task_name(config) or "encoder") + ("-drq" if pretraining_augmentation(config) is Augmentation.SHIFT
+                                               else "")
 
 
 def is_paper_scale(config: Mapping[str, Any]) -> bool:

@@ -15,6 +15,8 @@ from typing import Any
 import torch as th
 from torch import nn
 
+from sb3_vpcpm.errors import InvalidArgumentError
+
 
 def weight_init(module: nn.Module) -> None:
     """SAC-AE / CURL / RAD / DrQ init (their ``weight_init``): orthogonal linear layers, delta-orthogonal
@@ -36,13 +38,13 @@ def _as_shape(observation_space_or_shape: Any) -> tuple[int, int, int]:
     # A gymnasium Box (or anything with a ``shape``) or the shape itself: duck-typed, so this module needs torch only.
     shape = getattr(observation_space_or_shape, "shape", observation_space_or_shape)
     if shape is None or len(shape) != 3:
-        raise ValueError(
+        raise InvalidArgumentError(
             f"PixelEncoder expects channel-first (C, H, W) images, got shape {shape}; "
             "wrap the env with VecTransposeImage or pass a (C, H, W) shape."
         )
     channels, height, width = (int(s) for s in shape)
     if height != width:
-        raise ValueError(
+        raise InvalidArgumentError(
             f"PixelEncoder expects square images, got {height}x{width}; crop or resize them first."
         )
     return channels, height, width
@@ -84,9 +86,9 @@ class PixelEncoder(nn.Module):
     ) -> None:
         super().__init__()
         if (observation_space_or_shape is None) == (observation_shape is None):
-            raise ValueError("Pass exactly one of observation_space_or_shape and observation_shape.")
+            raise InvalidArgumentError("Pass exactly one of observation_space_or_shape and observation_shape.")
         if n_layers < 1:
-            raise ValueError(f"n_layers must be >= 1, got {n_layers}")
+            raise InvalidArgumentError(f"n_layers must be >= 1, got {n_layers}")
         self.observation_shape = _as_shape(
             observation_shape if observation_space_or_shape is None else observation_space_or_shape
         )
@@ -104,7 +106,7 @@ class PixelEncoder(nn.Module):
             with th.no_grad():
                 conv_map = self.convs(th.zeros(1, *self.observation_shape))
         except RuntimeError as exc:  # a kernel larger than the remaining feature map
-            raise ValueError(
+            raise InvalidArgumentError(
                 f"Images of {self.image_size}x{self.image_size} are too small for {n_layers} conv layers; "
                 "use larger images or fewer layers."
             ) from exc

@@ -20,6 +20,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from sb3_vpcpm.errors import InvalidArgumentError, RenderingError
 from sb3_vpcpm.settings import default_action_repeat
 
 #: The six DMC tasks of the paper (PlaNet benchmark), ``(domain, task)``.
@@ -91,7 +92,7 @@ def parse_task(name: str) -> tuple[str, str]:
         if name in (f"{domain}-{task}", f"{domain}_{task}", env_id(domain, task)):
             return domain, task
     valid = ", ".join(f"{d}-{t}" for d, t in SUITE_TASKS)
-    raise ValueError(f"Unknown task {name!r}. Valid tasks are 'DOMAIN-TASK' with one of: {valid}")
+    raise InvalidArgumentError(f"Unknown task {name!r}. Valid tasks are 'DOMAIN-TASK' with one of: {valid}")
 
 
 @dataclass(frozen=True)
@@ -149,7 +150,7 @@ def check_env_spec(env: Any, wanted: Mapping[str, Any], what: str) -> None:
         domain, task = wanted.get("domain", spec.domain), wanted.get("task", spec.task)
         options = ", ".join(f"{key}={wanted[key]!r}" for key in ("image_size", "frame_stack", "action_repeat",
                                                                  "camera_id", "render_profile") if key in wanted)
-        raise ValueError(
+        raise InvalidArgumentError(
             "The env has " + ", ".join(f"{key}={value!r} ({what} has {wanted[key]!r})" for key, value in differ.items()
                                        if key not in ("domain", "task"))
             + f": it renders or steps otherwise. Make the env with sb3_vpcpm.make_dmc_env({domain!r}, {task!r}, "
@@ -173,25 +174,26 @@ def select_gl_backend() -> None:
             if backend == "osmesa":
                 os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
             return
-    raise RuntimeError(_GL_PACKAGES)
+    raise RenderingError(_GL_PACKAGES)
 
 
 def _validate(domain: str, task: str, image_size: int, frame_stack: int, action_repeat: int | None,
               render_profile: str) -> None:
     domains = sorted({d for d, _ in SUITE_TASKS})
     if domain not in domains:
-        raise ValueError(f"Unknown dm_control domain {domain!r}. Valid domains: {', '.join(domains)}")
+        raise InvalidArgumentError(f"Unknown dm_control domain {domain!r}. Valid domains: {', '.join(domains)}")
     tasks = [t for d, t in SUITE_TASKS if d == domain]
     if task not in tasks:
-        raise ValueError(f"Unknown task {task!r} for domain {domain!r}. Valid tasks: {', '.join(tasks)}")
+        raise InvalidArgumentError(f"Unknown task {task!r} for domain {domain!r}. Valid tasks: {', '.join(tasks)}")
     if not isinstance(image_size, (int, np.integer)) or not 16 <= image_size <= MAX_IMAGE_SIZE:
-        raise ValueError(f"image_size must be an integer in [16, {MAX_IMAGE_SIZE}], got {image_size!r}")
+        raise InvalidArgumentError(f"image_size must be an integer in [16, {MAX_IMAGE_SIZE}], got {image_size!r}")
     if not isinstance(frame_stack, (int, np.integer)) or frame_stack < 1:
-        raise ValueError(f"frame_stack must be an integer >= 1, got {frame_stack!r}")
+        raise InvalidArgumentError(f"frame_stack must be an integer >= 1, got {frame_stack!r}")
     if action_repeat is not None and (not isinstance(action_repeat, (int, np.integer)) or action_repeat < 1):
-        raise ValueError(f"action_repeat must be an integer >= 1 or None (paper default), got {action_repeat!r}")
+        raise InvalidArgumentError(
+            f"action_repeat must be an integer >= 1 or None (paper default), got {action_repeat!r}")
     if render_profile not in RENDER_PROFILES:
-        raise ValueError(f"render_profile must be one of {RENDER_PROFILES}, got {render_profile!r}")
+        raise InvalidArgumentError(f"render_profile must be one of {RENDER_PROFILES}, got {render_profile!r}")
 
 
 class DMCPixelEnv(gym.Env):
@@ -230,7 +232,7 @@ class DMCPixelEnv(gym.Env):
     ) -> None:
         _validate(domain, task, image_size, frame_stack, action_repeat, render_profile)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+            raise InvalidArgumentError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.pixel_spec = PixelSpec(
             domain=domain,
             task=task,
@@ -290,7 +292,7 @@ class DMCPixelEnv(gym.Env):
             frame = self._render_camera().render(render_flag_overrides=dict(self._render_flags))
         except Exception as exc:  # the GL loaders raise a zoo of types
             if "gl" in type(exc).__module__.lower() or "context" in str(exc).lower():
-                raise RuntimeError(f"{_GL_PACKAGES}\nMUJOCO_GL={os.environ.get('MUJOCO_GL')!r}: {exc}") from exc
+                raise RenderingError(f"{_GL_PACKAGES}\nMUJOCO_GL={os.environ.get('MUJOCO_GL')!r}: {exc}") from exc
             raise
         # a copy: the camera renders every frame into the same buffer, and frame is a view of it
         return np.array(frame.transpose(2, 0, 1), order="C", copy=True)
@@ -325,7 +327,7 @@ class DMCPixelEnv(gym.Env):
     def step(self, action: np.ndarray):
         action = np.asarray(action, dtype=np.float64)
         if action.shape != self.action_space.shape:
-            raise ValueError(f"Expected an action of shape {self.action_space.shape}, got {action.shape}")
+            raise InvalidArgumentError(f"Expected an action of shape {self.action_space.shape}, got {action.shape}")
         total_reward = 0.0
         terminated = truncated = False
         for _ in range(self.pixel_spec.action_repeat):
@@ -410,7 +412,7 @@ def make_dmc_vec_env(
     from stable_baselines3.common.env_util import make_vec_env
 
     if n_envs < 1:
-        raise ValueError(f"n_envs must be >= 1, got {n_envs}")
+        raise InvalidArgumentError(f"n_envs must be >= 1, got {n_envs}")
     _validate(domain, task, env_kwargs.get("image_size", 84), env_kwargs.get("frame_stack", 3),
               env_kwargs.get("action_repeat"), env_kwargs.get("render_profile", "paper"))
     select_gl_backend()  # so subprocesses inherit the choice

@@ -24,6 +24,8 @@ from typing import Any
 
 import filelock
 
+from sb3_vpcpm.errors import FolderInUseError, InvalidRecordError, WriteError
+
 #: Suffix of temporary files: loaders never count a file that ends with it.
 TEMP_SUFFIX = ".tmp"
 # mkstemp creates files readable by their owner only; written files should get the usual permissions.
@@ -43,7 +45,7 @@ def read_record(path: str | os.PathLike[str], limit: int = MAX_RECORD_BYTES) -> 
     try:
         return parse_json(raw, path)
     except ValueError as exc:
-        raise ValueError(f"{exc}: refused.") from None
+        raise InvalidRecordError(f"{exc}: refused.") from None
 
 
 def parse_json(raw: bytes, source: str | os.PathLike[str]) -> Any:
@@ -52,12 +54,13 @@ def parse_json(raw: bytes, source: str | os.PathLike[str]) -> Any:
     try:
         record = json.loads(raw)
     except RecursionError:
-        raise ValueError(f"{source} is nested deeper than JSON is read here") from None
+        raise InvalidRecordError(f"{source} is nested deeper than JSON is read here") from None
     except (UnicodeDecodeError, ValueError) as exc:
-        raise ValueError(f"{source} is not valid JSON ({type(exc).__name__}: {str(exc)[:200]})") from None
+        raise InvalidRecordError(f"{source} is not valid JSON ({type(exc).__name__}: {str(exc)[:200]})") from None
     if json_depth(record) > MAX_JSON_DEPTH:
-        raise ValueError(f"{source} is nested more than {MAX_JSON_DEPTH} levels deep, which no file of this package "
-                         "is")
+        raise InvalidRecordError(
+            f"{source} is nested more than {MAX_JSON_DEPTH} levels deep, which no file of this package "
+            "is")
     return record
 
 
@@ -74,12 +77,13 @@ def read_bounded(path: str | os.PathLike[str], limit: int, what: str = "the file
     with open(os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0)), "rb") as file:
         info = os.fstat(file.fileno())
         if not stat.S_ISREG(info.st_mode):
-            raise ValueError(f"{path} is not a regular file: refused.")
+            raise InvalidRecordError(f"{path} is not a regular file: refused.")
         if info.st_size > limit:
-            raise ValueError(f"{path} is {info.st_size:,} bytes, more than the {limit:,} {what} may have: refused.")
+            raise InvalidRecordError(
+                f"{path} is {info.st_size:,} bytes, more than the {limit:,} {what} may have: refused.")
         raw = file.read(limit + 1)
     if len(raw) > limit:
-        raise ValueError(f"{path} is more than the {limit:,} bytes {what} may have: refused.")
+        raise InvalidRecordError(f"{path} is more than the {limit:,} bytes {what} may have: refused.")
     return raw
 
 
@@ -116,10 +120,10 @@ def resolved(path: str | os.PathLike[str], *, strict: bool = False) -> Path:
     try:
         return Path(path).resolve(strict=strict)
     except RuntimeError:
-        raise ValueError(f"{path} is a symlink loop: refused.") from None
+        raise InvalidRecordError(f"{path} is a symlink loop: refused.") from None
     except OSError as exc:
         if exc.errno == errno.ELOOP:
-            raise ValueError(f"{path} is a symlink loop: refused.") from None
+            raise InvalidRecordError(f"{path} is a symlink loop: refused.") from None
         raise
 
 
@@ -145,7 +149,7 @@ def naming(path: str | os.PathLike[str]) -> Iterator[None]:
         yield
     except OSError as exc:
         if exc.filename is None and exc.errno is not None:
-            raise OSError(exc.errno, f"{exc.strerror} (while writing)", os.fspath(path)) from exc
+            raise WriteError(exc.errno, f"{exc.strerror} (while writing)", os.fspath(path)) from exc
         raise
 
 
@@ -232,11 +236,6 @@ def staging_dir(path: str | os.PathLike[str]) -> Path:
         except FileExistsError:
             continue
         return staging
-
-
-class FolderInUseError(OSError):
-    """Another process is writing the folder now (a pretraining, collection or training job in it); an OSError,
-    like ``EBUSY``, so the commands report it as one line."""
 
 
 def lock_path(folder: str | os.PathLike[str]) -> Path:

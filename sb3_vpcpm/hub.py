@@ -26,7 +26,6 @@ import re
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 from huggingface_hub import CommitOperationAdd, HfApi, constants, snapshot_download
 from huggingface_hub.errors import (
@@ -38,6 +37,7 @@ from huggingface_hub.errors import (
 from huggingface_hub.utils import HFValidationError, validate_repo_id
 
 from sb3_vpcpm import agent_format, artifacts
+from sb3_vpcpm.artifact_format import EncoderConfig, parse_encoder_config
 from sb3_vpcpm.artifacts import (
     CONFIG_NAME,
     HUB_PREFIX,
@@ -45,13 +45,22 @@ from sb3_vpcpm.artifacts import (
     MAX_PARAMETERS,
     MODEL_CARD_NAME,
     WEIGHTS_NAME,
-    validate_encoder_config,
 )
 from sb3_vpcpm.cards import LIBRARY_NAME, agent_card_text, card_text, objective_name, task_name
 from sb3_vpcpm.encoder import PixelEncoder
+from sb3_vpcpm.errors import (
+    AlreadyExistsError,
+    HubAccessError,
+    HubConnectionError,
+    IntegrityError,
+    InvalidArgumentError,
+    InvalidRecordError,
+    NotFoundError,
+)
 from sb3_vpcpm.fileio import atomic_write_text
 from sb3_vpcpm.fileio import staging_dir as _staging_dir
 from sb3_vpcpm.fileio import swap_in as _swap_in
+from sb3_vpcpm.serialization import sha256_file
 from sb3_vpcpm.version import __version__
 
 logger = logging.getLogger(__name__)
@@ -92,7 +101,7 @@ KINDS = {kind.name: kind for kind in (ENCODER, AGENT)}
 
 def _kind(name: str | None) -> ArtifactKind | None:
     if name is not None and name not in KINDS:
-        raise ValueError(f"kind must be one of {sorted(KINDS)} or None, got {name!r}.")
+        raise InvalidArgumentError(f"kind must be one of {sorted(KINDS)} or None, got {name!r}.")
     return None if name is None else KINDS[name]
 
 
@@ -122,15 +131,16 @@ def parse_hub_spec(spec: str | os.PathLike[str]) -> tuple[str, str | None]:
     text = os.fspath(spec)
     usage = "expected 'hub:ORG/NAME@REVISION' (REVISION: a 40-hex commit to pin, or a branch or tag)"
     if not text.startswith(HUB_PREFIX):
-        raise ValueError(f"{text!r} is not a hub spec: {usage}.")
+        raise InvalidArgumentError(f"{text!r} is not a hub spec: {usage}.")
     repo_id, at, revision = text[len(HUB_PREFIX) :].partition("@")
     problem = _repo_id_problem(repo_id)
     if problem is not None:
-        raise ValueError(f"{text!r}: {problem}; {usage}.")
+        raise InvalidArgumentError(f"{text!r}: {problem}; {usage}.")
     if at and (not _REVISION_RE.fullmatch(revision) or ".." in revision or "//" in revision
                or revision.endswith(("/", ".lock"))):
-        raise ValueError(f"{text!r}: empty or malformed revision {revision!r} after '@' (letters, digits, '.', "
-                         f"'_', '-' and single '/' between names); {usage}.")
+        raise InvalidArgumentError(
+            f"{text!r}: empty or malformed revision {revision!r} after '@' (letters, digits, '.', "
+            f"'_', '-' and single '/' between names); {usage}.")
     return repo_id, (revision if at else None)
 
 
@@ -159,19 +169,22 @@ def check_encoder_source(source: str, where: str, *, shared: bool, fix: str | No
     """
     if source.startswith(HUB_PREFIX):
         if not is_pinned(parse_hub_spec(source)[1]):
-            raise ValueError(f"{where}: the encoder source {source!r} names no commit, so the agent could load another "
-                             "encoder than the one it was trained with: "
-                             + (fix or "pin it (hub:ORG/NAME@COMMIT)."))
+            raise InvalidRecordError(
+                f"{where}: the encoder source {source!r} names no commit, so the agent could load another "
+                "encoder than the one it was trained with: "
+                + (fix or "pin it (hub:ORG/NAME@COMMIT)."))
     elif shared:
-        raise ValueError(f"{where} leaves its frozen encoder to the local path {source!r}, which nobody else has: a "
-                         "shared agent references its encoder by a pinned hub spec; "
-                         + (fix or "push the encoder first and export the agent with --encoder-source "
-                                   "hub:ORG/NAME@COMMIT, or export it with the encoder stored."))
+        raise InvalidRecordError(
+            f"{where} leaves its frozen encoder to the local path {source!r}, which nobody else has: a "
+            "shared agent references its encoder by a pinned hub spec; "
+            + (fix or "push the encoder first and export the agent with --encoder-source "
+            "hub:ORG/NAME@COMMIT, or export it with the encoder stored."))
     elif not source or Path(source).is_absolute():
-        raise ValueError(f"{where}: the encoder source {source!r} is not a folder relative to the agent folder, which "
-                         "is what moves with it to another machine: "
-                         + (fix or "give the encoder artifact's folder relative to the agent folder (e.g. "
-                                   "'../../cartpole-swingup'), or a pinned hub spec."))
+        raise InvalidRecordError(
+            f"{where}: the encoder source {source!r} is not a folder relative to the agent folder, which "
+            "is what moves with it to another machine: "
+            + (fix or "give the encoder artifact's folder relative to the agent folder (e.g. "
+            "'../../cartpole-swingup'), or a pinned hub spec."))
 
 
 def resolve_encoder_path(spec: str | os.PathLike[str]) -> Path:
@@ -203,7 +216,7 @@ def local_encoder_path(spec: str | os.PathLike[str]) -> Path | None:
         return None
 
 
-def load_encoder(spec: str | os.PathLike[str]) -> tuple[PixelEncoder, dict[str, Any]]:
+def load_encoder(spec: str | os.PathLike[str]) -> tuple[PixelEncoder, EncoderConfig]:
     """Load and verify the encoder artifact of a spec (see :func:`sb3_vpcpm.artifacts.load_encoder`).
 
     :param spec: artifact folder or ``"hub:ORG/NAME@REV"``
@@ -212,7 +225,7 @@ def load_encoder(spec: str | os.PathLike[str]) -> tuple[PixelEncoder, dict[str, 
     return artifacts.load_encoder(resolve_encoder_path(spec))
 
 
-def read_encoder_config(spec: str | os.PathLike[str]) -> dict[str, Any]:
+def read_encoder_config(spec: str | os.PathLike[str]) -> EncoderConfig:
     """The validated ``config.json`` of a spec's artifact, without reading the weights."""
     return artifacts.read_encoder_config(resolve_encoder_path(spec))
 
@@ -264,7 +277,8 @@ def resolve(spec: str | os.PathLike[str], kind: str | None = "encoder") -> Path:
         # Pinned to the commit checked above: the files land in snapshots/<commit>, whatever else the hub says.
         folder = _download_snapshot(repo_id, commit, spec, found)
         if folder.name != commit:
-            raise ValueError(f"{spec}: the hub at {endpoint()} served commit {folder.name!r} for {commit}: refused.")
+            raise IntegrityError(
+                f"{spec}: the hub at {endpoint()} served commit {folder.name!r} for {commit}: refused.")
         problem = _verified_or_evicted(folder, spec, found)
         if problem is None:
             if not is_pinned(revision):  # what huggingface_hub records for a branch, written from validated names
@@ -273,7 +287,7 @@ def resolve(spec: str | os.PathLike[str], kind: str | None = "encoder") -> Path:
                 atomic_write_text(refs, commit)
             _log_resolution(spec, repo_id, revision, folder.name)
             return folder
-    raise ValueError(
+    raise IntegrityError(
         f"{problem} It failed twice, so the repo itself is inconsistent (or something between you and "
         f"{endpoint()} alters downloads): ask its author to re-push it with `sb3-vpcpm push`."
     )
@@ -290,7 +304,7 @@ def _local_kind(folder: Path) -> str:
     for kind in (AGENT, ENCODER):
         if (folder / kind.weights).is_file():
             return kind.name
-    raise FileNotFoundError(f"{folder} is neither an encoder artifact ({WEIGHTS_NAME}) nor an agent folder "
+    raise NotFoundError(f"{folder} is neither an encoder artifact ({WEIGHTS_NAME}) nor an agent folder "
                             f"({AGENT.weights}).")
 
 
@@ -336,19 +350,21 @@ def referenced_artifact(folder: Path, source: str, sha256: str, *, shared: bool,
     else:
         artifact = Path(os.path.realpath(folder / source))  # folder itself may not exist yet
         if not artifact.is_dir():
-            raise FileNotFoundError(f"{folder} leaves its frozen encoder to the artifact {source!r} (relative to the "
+            raise NotFoundError(f"{folder} leaves its frozen encoder to the artifact {source!r} (relative to the "
                                     f"agent folder), which is not at {artifact}: put that encoder artifact there, or "
                                     "use an agent folder that stores its encoder.")
     try:
         found = load_encoder(artifact)[1]["weights_sha256"]  # the weights checked against their config
     except (OSError, ValueError) as exc:
-        raise ValueError(f"The encoder artifact {artifact} that {folder} references fails its checks ({exc}): restore "
-                         "that artifact (download or copy it again), or use an agent folder that stores its "
-                         "encoder.") from exc
+        raise IntegrityError(
+            f"The encoder artifact {artifact} that {folder} references fails its checks ({exc}): restore "
+            "that artifact (download or copy it again), or use an agent folder that stores its "
+            "encoder.") from exc
     if found != sha256:
-        raise ValueError(f"The encoder artifact {artifact} that {folder} references has weights sha256 {found}, not "
-                         f"the {sha256} the agent was trained with: reference (or restore) the artifact it was trained "
-                         "with, or use an agent folder that stores its encoder.")
+        raise IntegrityError(
+            f"The encoder artifact {artifact} that {folder} references has weights sha256 {found}, not "
+            f"the {sha256} the agent was trained with: reference (or restore) the artifact it was trained "
+            "with, or use an agent folder that stores its encoder.")
     return artifact
 
 
@@ -382,7 +398,7 @@ def push_encoder(
     _, config = artifacts.load_encoder(folder)
     weights, config_bytes = (folder / WEIGHTS_NAME).read_bytes(), (folder / CONFIG_NAME).read_bytes()
     if hashlib.sha256(weights).hexdigest() != config["weights_sha256"]:
-        raise ValueError(f"{folder / WEIGHTS_NAME} changed while it was being pushed; push again.")
+        raise IntegrityError(f"{folder / WEIGHTS_NAME} changed while it was being pushed; push again.")
     card = card_text(config, f"{HUB_PREFIX}{repo_id}@{revision or constants.DEFAULT_REVISION}")
     operations = [
         CommitOperationAdd(path_in_repo=WEIGHTS_NAME, path_or_fileobj=weights),
@@ -431,20 +447,24 @@ def push_agent(
     config = agent_format.parse_agent_config(config_bytes, folder / CONFIG_NAME)
     extra = sorted(set(config["files"]) - set(AGENT.files))
     if extra:
-        raise ValueError(f"{folder} holds {', '.join(extra)} besides a shared agent's files (a training checkpoint?): "
-                         "write a shareable folder with `sb3-vpcpm export RUN --out DIR` and push that.")
+        raise InvalidArgumentError(
+            f"{folder} holds {', '.join(extra)} besides a shared agent's files (a training checkpoint?): "
+            "write a shareable folder with `sb3-vpcpm export RUN --out DIR` and push that.")
     if "pixel_spec" not in config:
-        raise ValueError(f"{folder / CONFIG_NAME} records no pixel_spec, so nobody could build its env: write the "
-                         "folder with `sb3-vpcpm export RUN --out DIR` and push that.")
+        raise InvalidArgumentError(
+            f"{folder / CONFIG_NAME} records no pixel_spec, so nobody could build its env: write the "
+            "folder with `sb3-vpcpm export RUN --out DIR` and push that.")
     if not isinstance(config.get("evaluation"), dict):
-        raise ValueError(f"{folder / CONFIG_NAME} records no evaluation, so it is not a shared agent folder (a run's "
-                         "own agent/ folder?): write one with `sb3-vpcpm export RUN --out DIR` and push that.")
+        raise InvalidArgumentError(
+            f"{folder / CONFIG_NAME} records no evaluation, so it is not a shared agent folder (a run's "
+            "own agent/ folder?): write one with `sb3-vpcpm export RUN --out DIR` and push that.")
     reference = agent_format.agent_encoder_reference(config)
     source = str(reference.get("source", ""))
     if encoder_source is not None:
         if agent_format.agent_encoder_weights(config) != "referenced":
-            raise ValueError(f"{folder} stores its encoder: encoder_source (--encoder-source) names the artifact of "
-                             "an agent that references its encoder; push this one without it.")
+            raise InvalidArgumentError(
+                f"{folder} stores its encoder: encoder_source (--encoder-source) names the artifact of "
+                "an agent that references its encoder; push this one without it.")
         referenced_artifact(folder, encoder_source, str(reference.get("sha256")), shared=True,
                             fix="give the encoder's pinned hub spec (push it first: `sb3-vpcpm push ENCODER --repo "
                                 "ORG/NAME` prints it).")
@@ -459,13 +479,14 @@ def push_agent(
                              "push AGENT --repo ORG/NAME --encoder-source hub:ORG/ENCODER@COMMIT`), or export the "
                              "agent with the encoder stored.")
     elif os.path.isabs(os.path.expanduser(source)):
-        raise ValueError(f"{folder / CONFIG_NAME} names its encoder by the local path {source!r}, which means nothing "
-                         "on other machines: write the folder with `sb3-vpcpm export RUN --out DIR` (it records the "
-                         "encoder's label) and push that.")
+        raise InvalidArgumentError(
+            f"{folder / CONFIG_NAME} names its encoder by the local path {source!r}, which means nothing "
+            "on other machines: write the folder with `sb3-vpcpm export RUN --out DIR` (it records the "
+            "encoder's label) and push that.")
     contents = {name: agent_format.agent_file(folder, name).read_bytes() for name in sorted(config["files"])}
     for name, data in contents.items():
         if hashlib.sha256(data).hexdigest() != config["files"][name]:
-            raise ValueError(f"{folder / name} does not match the sha256 its {CONFIG_NAME} records: the folder is "
+            raise IntegrityError(f"{folder / name} does not match the sha256 its {CONFIG_NAME} records: the folder is "
                              "damaged or changed while it was being pushed.")
     card = agent_card_text(config, f"{HUB_PREFIX}{repo_id}@{revision or constants.DEFAULT_REVISION}")
     operations = [CommitOperationAdd(path_in_repo=name, path_or_fileobj=data) for name, data in contents.items()]
@@ -479,15 +500,16 @@ def push_agent(
 
 def _check_push(path: str | os.PathLike[str], repo_id: str, revision: str | None, what: str) -> None:
     if os.fspath(path).startswith(HUB_PREFIX):
-        raise ValueError(f"{what}, got the hub spec {os.fspath(path)!r}.")
+        raise InvalidArgumentError(f"{what}, got the hub spec {os.fspath(path)!r}.")
     if not _is_org_name(repo_id) or repo_id.startswith(HUB_PREFIX) or "@" in repo_id:
-        raise ValueError(f"repo_id (--repo) must be ORG/NAME, without {HUB_PREFIX!r} or @REVISION (--revision "
-                         f"names the branch), got {repo_id!r}.")
+        raise InvalidArgumentError(
+            f"repo_id (--repo) must be ORG/NAME, without {HUB_PREFIX!r} or @REVISION (--revision "
+            f"names the branch), got {repo_id!r}.")
     problem = _repo_id_problem(repo_id)  # the hub's naming rules, before any file is read
     if problem is not None:
-        raise ValueError(f"repo_id (--repo) {problem}.")
+        raise InvalidArgumentError(f"repo_id (--repo) {problem}.")
     if revision is not None and (is_pinned(revision) or not revision.strip()):
-        raise ValueError(f"revision must be a branch name to commit to, got {revision!r}.")
+        raise InvalidArgumentError(f"revision must be a branch name to commit to, got {revision!r}.")
 
 
 def _commit(repo_id: str, operations: list[CommitOperationAdd], message: str, *, revision: str | None,
@@ -502,15 +524,15 @@ def _commit(repo_id: str, operations: list[CommitOperationAdd], message: str, *,
     except HfHubHTTPError as exc:
         status = getattr(exc.response, "status_code", None)
         if status in (401, 403):
-            raise PermissionError(
+            raise HubAccessError(
                 f"The hub at {endpoint()} refused the push to {repo_id} ({status}): log in with a token that can "
                 f"write to {repo_id!r} (`hf auth login`, or set HF_TOKEN)."
             ) from exc
-        raise ConnectionError(f"Pushing to {repo_id} at {endpoint()} failed: {exc}") from exc
+        raise HubConnectionError(f"Pushing to {repo_id} at {endpoint()} failed: {exc}") from exc
     except Exception as exc:
         if not _is_http_error(exc):
             raise
-        raise ConnectionError(f"Pushing to {repo_id} at {endpoint()} failed ({type(exc).__name__}: {exc}); "
+        raise HubConnectionError(f"Pushing to {repo_id} at {endpoint()} failed ({type(exc).__name__}: {exc}); "
                               "check your connection and HF_ENDPOINT.") from exc
     return str(commit.oid)
 
@@ -555,14 +577,15 @@ def _cached_any(repo_id: str, revision: str | None, kind: ArtifactKind | None, s
     return None, kind
 
 
-def _wrong_kind(spec: str, found: ArtifactKind, wanted: ArtifactKind) -> ValueError:
-    return ValueError(f"{spec} is an sb3_vpcpm {found.name}, not an {wanted.name}: load it with {found.loader}.")
+def _wrong_kind(spec: str, found: ArtifactKind, wanted: ArtifactKind) -> InvalidArgumentError:
+    return InvalidArgumentError(
+        f"{spec} is an sb3_vpcpm {found.name}, not an {wanted.name}: load it with {found.loader}.")
 
 
-def _offline_error(spec: str, repo_id: str, revision: str | None, *, evicted: bool) -> FileNotFoundError:
+def _offline_error(spec: str, repo_id: str, revision: str | None, *, evicted: bool) -> NotFoundError:
     state = ("was corrupted in the cache and has been removed" if evicted
              else f"is not in the Hugging Face cache ({constants.HF_HUB_CACHE})")
-    return FileNotFoundError(
+    return NotFoundError(
         f"{spec} (repo {repo_id}, revision {revision or constants.DEFAULT_REVISION}) {state}, and HF_HUB_OFFLINE=1 "
         f"forbids downloading it. Run once online, with HF_HUB_OFFLINE unset: `sb3-vpcpm download {spec} --out DIR` "
         "(it fills the cache for every later offline run)."
@@ -580,7 +603,8 @@ def _check_repo_files(repo_id: str, revision: str | None, spec: str, kind: Artif
     except Exception as exc:
         raise _hub_error(exc, spec, repo_id, revision) from exc
     if not isinstance(info.sha, str) or not _COMMIT_RE.fullmatch(info.sha):
-        raise ValueError(f"{spec}: the hub at {endpoint()} names the commit {info.sha!r}, not a 40-hex sha: refused.")
+        raise IntegrityError(
+            f"{spec}: the hub at {endpoint()} names the commit {info.sha!r}, not a 40-hex sha: refused.")
     files = sorted(sibling.rfilename for sibling in info.siblings or [])
     found = next((candidate for candidate in (AGENT, ENCODER) if candidate.weights in files), None)
     if kind is not None and found is not None and found is not kind:
@@ -588,7 +612,7 @@ def _check_repo_files(repo_id: str, revision: str | None, spec: str, kind: Artif
     expected = found or kind or ENCODER
     pickled = [name for name in files if name.lower().endswith(PICKLE_SUFFIXES)]
     if found is None and pickled:
-        raise ValueError(
+        raise InvalidRecordError(
             f"{spec} is refused: the repo holds only pickled weights ({', '.join(pickled)}) and no "
             f"{expected.weights}. sb3_vpcpm never downloads or loads pickle files, since unpickling can run arbitrary "
             f"code. Ask the author to publish the {expected.name} as safetensors (`sb3-vpcpm push`), or pick "
@@ -596,17 +620,18 @@ def _check_repo_files(repo_id: str, revision: str | None, spec: str, kind: Artif
         )
     missing = [name for name in (expected.weights, CONFIG_NAME) if name not in files]
     if missing:
-        raise ValueError(
+        raise InvalidRecordError(
             f"{spec} is not an sb3_vpcpm {expected.name} artifact: the repo lacks {', '.join(missing)} (it has: "
             f"{', '.join(files) or 'no files'}). They are published with `sb3-vpcpm push`."
         )
     for sibling in info.siblings or []:
         limit = expected.max_bytes.get(sibling.rfilename)
         if limit is not None and not isinstance(sibling.size, int):
-            raise ValueError(f"{spec}: the hub at {endpoint()} gives no size for {sibling.rfilename}, so its download "
-                             "cannot be bounded: refused.")
+            raise InvalidRecordError(
+                f"{spec}: the hub at {endpoint()} gives no size for {sibling.rfilename}, so its download "
+                "cannot be bounded: refused.")
         if limit is not None and sibling.size > limit:
-            raise ValueError(f"{spec}: {sibling.rfilename} is {sibling.size} bytes, more than the {limit} an "
+            raise InvalidRecordError(f"{spec}: {sibling.rfilename} is {sibling.size} bytes, more than the {limit} an "
                              f"{expected.name}'s may have: refused before downloading it.")
     return info.sha, expected
 
@@ -614,15 +639,15 @@ def _check_repo_files(repo_id: str, revision: str | None, spec: str, kind: Artif
 def _hub_error(exc: BaseException, spec: str, repo_id: str, revision: str | None) -> BaseException:
     where = endpoint()
     if isinstance(exc, RevisionNotFoundError):
-        return ValueError(f"{spec}: repo {repo_id} at {where} has no revision {revision!r}; use a branch, tag "
-                          "or full commit sha from its history.")
+        return InvalidArgumentError(f"{spec}: repo {repo_id} at {where} has no revision {revision!r}; use a "
+                                    "branch, tag or full commit sha from its history.")
     if isinstance(exc, RepositoryNotFoundError):
-        return ValueError(f"{spec}: no model repo {repo_id} at {where}, or it is private or gated and no valid "
-                          "token was sent (`hf auth login`, or set HF_TOKEN).")
+        return InvalidArgumentError(f"{spec}: no model repo {repo_id} at {where}, or it is private or gated and "
+                                    "no valid token was sent (`hf auth login`, or set HF_TOKEN).")
     if isinstance(exc, LocalEntryNotFoundError) or _is_http_error(exc):
         status = getattr(getattr(exc, "response", None), "status_code", None)
         answer = f"answered HTTP {status}" if status else f"could not be reached ({type(exc).__name__}: {exc})"
-        return ConnectionError(
+        return HubConnectionError(
             f"Downloading {spec} (repo {repo_id}) failed: the hub at {where} {answer}. Check your connection "
             "and HF_ENDPOINT; partial downloads are discarded, so running again is safe. Once downloaded, the "
             "artifact also loads with HF_HUB_OFFLINE=1."
@@ -661,8 +686,8 @@ def _verified_or_evicted(folder: Path, spec: str, kind: ArtifactKind) -> str | N
         except (UnicodeDecodeError, json.JSONDecodeError) as exc:
             problem = f"{spec}: {CONFIG_NAME} (commit {folder.name}) is not valid JSON ({exc})."
     if problem is None:
-        validate_encoder_config(config, source=f"{spec} {CONFIG_NAME} (commit {folder.name})")
-        digest = _sha256(folder / WEIGHTS_NAME)
+        parse_encoder_config(config, source=f"{spec} {CONFIG_NAME} (commit {folder.name})")
+        digest = sha256_file(folder / WEIGHTS_NAME)
         if digest == config["weights_sha256"]:
             return None
         problem = (f"{spec}: {WEIGHTS_NAME} (commit {folder.name}) has sha256 {digest}, but {CONFIG_NAME} records "
@@ -687,11 +712,13 @@ def _agent_verified_or_evicted(folder: Path, spec: str) -> str | None:
         unlisted = sorted(name for name in AGENT.files if name not in (CONFIG_NAME, MODEL_CARD_NAME)
                           and name not in config["files"] and (folder / name).exists())
         if extra:
-            raise ValueError(f"{source} lists {', '.join(extra)}, which a shared agent does not hold: refused; ask "
-                             "its author to push an `sb3-vpcpm export` folder.")
+            raise InvalidRecordError(
+                f"{source} lists {', '.join(extra)}, which a shared agent does not hold: refused; ask "
+                "its author to push an `sb3-vpcpm export` folder.")
         if unlisted:
-            raise ValueError(f"{source} does not list {', '.join(unlisted)}, which the repo holds, so they cannot be "
-                             "verified: refused; ask its author to push an `sb3-vpcpm export` folder.")
+            raise InvalidRecordError(
+                f"{source} does not list {', '.join(unlisted)}, which the repo holds, so they cannot be "
+                "verified: refused; ask its author to push an `sb3-vpcpm export` folder.")
         if agent_format.agent_encoder_weights(config) == "referenced":  # and so do its downloaded copies
             check_encoder_source(str(agent_format.agent_encoder_reference(config).get("source")), source,
                                  shared=True, fix=RECEIVED_FIX)
@@ -702,14 +729,6 @@ def _agent_verified_or_evicted(folder: Path, spec: str) -> str | None:
     logger.warning(problem)
     _evict(folder, AGENT)
     return problem
-
-
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as file:
-        for block in iter(lambda: file.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def _evict(folder: Path, kind: ArtifactKind) -> None:
@@ -741,13 +760,14 @@ def _download_to(spec: str | os.PathLike[str], out: str | os.PathLike[str], *, o
     out = Path(out).expanduser().absolute()
     if out.exists():
         if not out.is_dir():
-            raise FileExistsError(f"{out} is a file; choose a folder for --out.")
+            raise AlreadyExistsError(f"{out} is a file; choose a folder for --out.")
         if any(out.iterdir()) and not overwrite:
-            raise FileExistsError(f"{out} exists and is not empty; pass overwrite=True (--overwrite) to replace it.")
+            raise AlreadyExistsError(f"{out} exists and is not empty; pass overwrite=True (--overwrite) to replace it.")
         if any(out.iterdir()) and not (out / CONFIG_NAME).is_file():
             # Replacing means deleting the folder: never do that to something that is not an artifact.
-            raise FileExistsError(f"{out} is not an artifact folder (an encoder or an agent), so it is not replaced; "
-                                  "choose another.")
+            raise AlreadyExistsError(
+                f"{out} is not an artifact folder (an encoder or an agent), so it is not replaced; "
+                "choose another.")
     snapshot = resolve(spec, kind=kind)
     found = KINDS[_local_kind(snapshot)]
     if out.exists() and any(out.iterdir()):
@@ -756,7 +776,7 @@ def _download_to(spec: str | os.PathLike[str], out: str | os.PathLike[str], *, o
         except FileNotFoundError:
             existing = None
         if existing != found.name:  # an agent never replaces an encoder (agents may reference it), nor the reverse
-            raise FileExistsError(f"{out} holds {'an ' + existing if existing else 'no artifact'}, not an "
+            raise AlreadyExistsError(f"{out} holds {'an ' + existing if existing else 'no artifact'}, not an "
                                   f"{found.name}, so it is not replaced by {spec}: choose another folder.")
     staging = _staging_dir(out)
     try:
@@ -770,7 +790,7 @@ def _download_to(spec: str | os.PathLike[str], out: str | os.PathLike[str], *, o
             config = agent_format.parse_agent_config((staging / CONFIG_NAME).read_bytes(), staging / CONFIG_NAME)
             problem = agent_format.agent_problem(staging, config)
             if problem is not None:
-                raise ValueError(problem)
+                raise IntegrityError(problem)
             if agent_format.agent_encoder_weights(config) == "referenced":  # into the cache too: it loads offline
                 reference = agent_format.agent_encoder_reference(config)
                 referenced_artifact(out, str(reference.get("source")), str(reference.get("sha256")), shared=True)

@@ -19,7 +19,9 @@ from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.sac.policies import LOG_STD_MAX, LOG_STD_MIN, Actor, SACPolicy
 from torch import nn
 
+from sb3_vpcpm import sb3_compat
 from sb3_vpcpm.encoder import weight_init
+from sb3_vpcpm.errors import InvalidArgumentError
 from sb3_vpcpm.settings import ENCODER_TAU, LOG_STD_BOUNDS, NET_ARCH
 from sb3_vpcpm.torch_layers import VPCPMExtractor, default_optimizer_kwargs
 
@@ -113,7 +115,7 @@ class RADActor(Actor):
         if log_std_bounds is not None:
             low, high = (float(bound) for bound in log_std_bounds)
             if not low < high:
-                raise ValueError(f"log_std_bounds must be (min, max) with min < max, got {log_std_bounds}")
+                raise InvalidArgumentError(f"log_std_bounds must be (min, max) with min < max, got {log_std_bounds}")
             log_std_bounds = (low, high)
         self.log_std_bounds = log_std_bounds
 
@@ -207,13 +209,13 @@ class RADSACPolicy(SACPolicy):
         **kwargs: Any,
     ) -> None:
         if share_features_extractor:
-            raise ValueError(
+            raise InvalidArgumentError(
                 "RADSACPolicy always shares one encoder between actor and critic, trained by the critic "
                 "loss; share_features_extractor=True (SB3's actor-trained sharing) does not apply. Drop it, "
                 "or use 'CnnPolicy' for SB3's behaviour."
             )
         if not 0.0 <= encoder_tau <= 1.0:
-            raise ValueError(f"encoder_tau must be in [0, 1], got {encoder_tau}")
+            raise InvalidArgumentError(f"encoder_tau must be in [0, 1], got {encoder_tau}")
         # make_actor and _build run inside SACPolicy.__init__ and need them.
         self.log_std_bounds = None if log_std_bounds is None else tuple(log_std_bounds)
         self.actor_projection = bool(actor_projection)
@@ -302,5 +304,4 @@ class RADSACPolicy(SACPolicy):
         return data
 
 
-# A copy, so that SB3's own class attribute is never mutated.
-SAC.policy_aliases = {**SAC.policy_aliases, "RADSACPolicy": RADSACPolicy}
+sb3_compat.register_policy(SAC, "RADSACPolicy", RADSACPolicy)  # SAC("RADSACPolicy", env, ...)

@@ -14,6 +14,8 @@ from collections.abc import Callable
 
 import torch as th
 
+from sb3_vpcpm.errors import InvalidArgumentError
+
 PRECISIONS = ("auto", "fp32", "bf16")
 #: Environment variable that overrides what :func:`cpu_has_native_bf16` finds: ``0`` treats this CPU as one without
 #: native bf16 (``"auto"`` then resolves to fp32 on it, as on an AVX2-only CPU), ``1`` as one with it. Test suites
@@ -28,7 +30,7 @@ def cpu_has_native_bf16() -> bool:
     if override in ("0", "1"):
         return override == "1"
     if override:
-        raise ValueError(f"{NATIVE_BF16_ENV}={override!r}: set it to 0 (no native bf16) or 1, or unset it.")
+        raise InvalidArgumentError(f"{NATIVE_BF16_ENV}={override!r}: set it to 0 (no native bf16) or 1, or unset it.")
     return _cpuinfo_has_bf16()
 
 
@@ -45,7 +47,7 @@ def _cpuinfo_has_bf16() -> bool:
 def resolve_precision(precision: str, device: th.device | str) -> str:
     """``"fp32"`` or ``"bf16"`` for ``precision`` in ``("auto", "fp32", "bf16")`` on ``device``."""
     if precision not in PRECISIONS:
-        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+        raise InvalidArgumentError(f"precision must be one of {PRECISIONS}, got {precision!r}")
     if precision != "auto":
         return precision
     device = th.device(device)
@@ -85,7 +87,8 @@ def resolve_device(device: th.device | str) -> th.device:
     try:
         device = th.device(device)
     except (RuntimeError, TypeError):
-        raise ValueError(f"device={device!r} is not a torch device; use auto, cpu, cuda or cuda:N.") from None
+        raise InvalidArgumentError(f"device={device!r} is not a torch device; use auto, cpu, cuda or cuda:N.") from None
     if device.type == "cuda" and not th.cuda.is_available():
-        raise ValueError(f"device={device} was asked for but CUDA is not available; use --device cpu or auto.")
+        raise InvalidArgumentError(
+            f"device={device} was asked for but CUDA is not available; use --device cpu or auto.")
     return device

@@ -20,8 +20,10 @@ from typing import Any
 import numpy as np
 
 from sb3_vpcpm.callbacks import read_eval_csv
+from sb3_vpcpm.errors import AlreadyExistsError, InvalidRecordError, NotFoundError
 from sb3_vpcpm.fileio import atomic_write_bytes, atomic_write_text, read_record
 from sb3_vpcpm.published import ALGOS, REFERENCES, Reference, references_for
+from sb3_vpcpm.run_format import RUN_FILE
 
 
 @dataclass
@@ -38,10 +40,6 @@ class RunResult:
     meta: dict[str, Any] = field(default_factory=dict)
 
 
-#: The record a run folder of ``sb3-vpcpm train`` holds (its settings, wall time, ...).
-RUN_FILE = "run.json"
-
-
 def run_label(meta: dict[str, Any]) -> str:
     """``"RAD frozen vpcpm"``-style label of a run from its ``run.json``."""
     if "label" in meta:
@@ -56,18 +54,20 @@ def find_runs(paths: list[str | os.PathLike[str]]) -> list[RunResult]:
     for root in paths:
         root = Path(root)
         if not root.exists():
-            raise FileNotFoundError(f"No run folder at {root}")
+            raise NotFoundError(f"No run folder at {root}")
         candidates = [root] if (root / "eval.csv").exists() else sorted(p.parent for p in root.rglob("eval.csv"))
         for run_dir in candidates:
             meta_path = run_dir / RUN_FILE
             try:
                 meta = read_record(meta_path) if meta_path.exists() else {}
             except ValueError as exc:
-                raise ValueError(f"{meta_path} is not valid JSON ({exc}); restore it from the run, or leave its "
-                                 "folder out.") from None
+                raise InvalidRecordError(
+                    f"{meta_path} is not valid JSON ({exc}); restore it from the run, or leave its "
+                    "folder out.") from None
             if not isinstance(meta, dict):
-                raise ValueError(f"{meta_path} holds a JSON {type(meta).__name__}, not a run's record; restore it "
-                                 "from the run, or leave its folder out.")
+                raise InvalidRecordError(
+                    f"{meta_path} holds a JSON {type(meta).__name__}, not a run's record; restore it "
+                    "from the run, or leave its folder out.")
             rows = read_eval_csv(run_dir / "eval.csv")
             if not rows:
                 continue
@@ -83,7 +83,7 @@ def find_runs(paths: list[str | os.PathLike[str]]) -> list[RunResult]:
                 meta=meta,
             ))
     if not results:
-        raise FileNotFoundError(f"No evaluations under {', '.join(map(str, paths))} (an eval.csv with at least one "
+        raise NotFoundError(f"No evaluations under {', '.join(map(str, paths))} (an eval.csv with at least one "
                                 "row); pass run folders of sb3-vpcpm train, or folders holding them.")
     return results
 
@@ -255,7 +255,7 @@ def build_report(run_paths: list[str | os.PathLike[str]], out_dir: str | os.Path
     own_run = [Path(p).resolve() for p in run_paths] == [out_dir.resolve()]  # a run's own report, by train
     for name in (RUN_FILE, "config.json"):
         if (out_dir / name).is_file() and not (own_run and name == RUN_FILE):
-            raise FileExistsError(
+            raise AlreadyExistsError(
                 f"{out_dir} holds {name}: it is a run folder or an artifact, and a report there would replace its "
                 "own results.md and curves.png; choose another out_dir (--out), e.g. a new folder.")
     results = find_runs(run_paths)

@@ -20,6 +20,7 @@ from gymnasium import spaces
 from safetensors.torch import load as load_safetensors
 from safetensors.torch import save as save_safetensors
 
+from sb3_vpcpm.errors import IntegrityError, InvalidRecordError
 from sb3_vpcpm.fileio import parse_json
 
 #: The dtypes a saved Box space may have.
@@ -35,7 +36,7 @@ def weights_torch_dtype(name: Any, source: str = "weights_dtype") -> th.dtype:
     """The torch dtype of a ``weights_dtype`` name (:data:`WEIGHTS_DTYPES`), or a ``ValueError`` naming
     ``source`` and the choices."""
     if not isinstance(name, str) or name not in WEIGHTS_DTYPES:
-        raise ValueError(f"{source}: weights_dtype must be one of {list(WEIGHTS_DTYPES)}, got {name!r} (a file "
+        raise InvalidRecordError(f"{source}: weights_dtype must be one of {list(WEIGHTS_DTYPES)}, got {name!r} (a file "
                          "written by a newer sb3-vpcpm? Upgrade it, or save the weights again in one of those).")
     return WEIGHTS_DTYPES[name]
 
@@ -111,7 +112,7 @@ def load_optimizer_state(optimizer: th.optim.Optimizer, tensors: dict[str, th.Te
     """
     problem = _optimizer_record_problem(optimizer, record)
     if problem:
-        raise ValueError(f"{source} is malformed ({problem}): save the agent again, or load it with "
+        raise InvalidRecordError(f"{source} is malformed ({problem}): save the agent again, or load it with "
                          "optimizers=False.")
     state: dict[int, dict[str, Any]] = {}
     params = [param for group in optimizer.param_groups for param in group["params"]]
@@ -122,7 +123,7 @@ def load_optimizer_state(optimizer: th.optim.Optimizer, tensors: dict[str, th.Te
         wrong = sorted(k for k, v in moments.items() if v.dim() > 0 and v.shape != params[index].shape)
         missing = sorted(set(_MOMENTS.get(type(optimizer), ())) - set(moments))
         if wrong or missing:
-            raise ValueError(f"{source} does not fit the optimizer: parameter {index} has "
+            raise InvalidRecordError(f"{source} does not fit the optimizer: parameter {index} has "
                              + (f"{wrong[0]} of shape {tuple(moments[wrong[0]].shape)}, not "
                                 f"{tuple(params[index].shape)}" if wrong else f"no {missing}")
                              + ": save the agent again, or load it with optimizers=False.")
@@ -158,20 +159,20 @@ MAX_SPACE_ELEMENTS = 1 << 22
 def box_from_json(record: Any, what: str) -> spaces.Box:
     """The Box of :func:`box_to_json`, checked (``what`` names it in errors)."""
     if not isinstance(record, dict) or record.get("type") != "Box" or record.get("dtype") not in _SPACE_DTYPES:
-        raise ValueError(f"{what} must be a Box of {', '.join(_SPACE_DTYPES)}, got {record!r}")
+        raise InvalidRecordError(f"{what} must be a Box of {', '.join(_SPACE_DTYPES)}, got {record!r}")
     shape = record.get("shape")
     if not isinstance(shape, list) or not 1 <= len(shape) <= 3 or not all(
             isinstance(n, int) and 0 < n <= 4096 for n in shape):
-        raise ValueError(f"{what}: shape must be 1 to 3 sizes in 1..4096, got {shape!r}")
+        raise InvalidRecordError(f"{what}: shape must be 1 to 3 sizes in 1..4096, got {shape!r}")
     if math.prod(shape) > MAX_SPACE_ELEMENTS:
-        raise ValueError(f"{what}: shape {shape} has more than {MAX_SPACE_ELEMENTS:,} elements: refused.")
+        raise InvalidRecordError(f"{what}: shape {shape} has more than {MAX_SPACE_ELEMENTS:,} elements: refused.")
     dtype = np.dtype(record["dtype"])
     low, high = (np.broadcast_to(np.asarray(record[k], dtype=dtype), tuple(shape)) for k in ("low", "high"))
     return spaces.Box(low, high, tuple(shape), dtype)
 
 
 def parse_versioned_json(raw: bytes, source: Path, fmt: str, version: int | tuple[int, ...], fix: str,
-                         error: type[ValueError] = ValueError, newer: str | None = None) -> dict[str, Any]:
+                         error: type[ValueError] = InvalidRecordError, newer: str | None = None) -> dict[str, Any]:
     """A JSON object with ``"format": fmt`` and ``"format_version": version`` (one of them, given several: the
     files this package writes), or ``error`` naming ``source``, what is wrong and ``fix`` (what to do; ``newer``
     instead where the file's version is newer than any this package reads, e.g. "upgrade sb3_vpcpm")."""
@@ -194,6 +195,7 @@ def parse_versioned_json(raw: bytes, source: Path, fmt: str, version: int | tupl
 
 
 def sha256_file(path: str | os.PathLike[str]) -> str:
+    """The hex sha256 of a file, read 1 MiB at a time (every file checked against a recorded digest uses it)."""
     digest = hashlib.sha256()
     with open(path, "rb") as file:
         for block in iter(lambda: file.read(1 << 20), b""):
@@ -211,16 +213,16 @@ def tensors_from_file(path: Path, fmt: str, expected_sha256: str | None = None) 
     """The tensors of a safetensors file written with :func:`tensors_to_bytes` (format and sha256 checked)."""
     data = path.read_bytes()
     if expected_sha256 is not None and hashlib.sha256(data).hexdigest() != expected_sha256:
-        raise ValueError(f"{path} does not match the sha256 its config records: the file is damaged or was "
+        raise IntegrityError(f"{path} does not match the sha256 its config records: the file is damaged or was "
                          "replaced.")
     try:
         header_size = int.from_bytes(data[:8], "little")
         metadata = json.loads(data[8:8 + header_size]).get("__metadata__") or {}
         tensors = load_safetensors(data)
     except Exception as exc:  # safetensors raises its own error types
-        raise ValueError(f"{path} is not a valid safetensors file ({type(exc).__name__}: {exc}).") from None
+        raise InvalidRecordError(f"{path} is not a valid safetensors file ({type(exc).__name__}: {exc}).") from None
     if metadata.get("format") != fmt:
-        raise ValueError(f"{path} has format {metadata.get('format')!r}, expected {fmt!r}.")
+        raise InvalidRecordError(f"{path} has format {metadata.get('format')!r}, expected {fmt!r}.")
     refuse_non_finite(tensors, path)
     return tensors
 
@@ -230,4 +232,4 @@ def refuse_non_finite(tensors: dict[str, th.Tensor], path: str | os.PathLike[str
     diverged run, a damaged or forged file) is refused, naming the tensors, rather than loaded to fail later."""
     bad = sorted(key for key, tensor in tensors.items() if tensor.is_floating_point() and not th.isfinite(tensor).all())
     if bad:
-        raise ValueError(f"{path} holds NaN or infinite weights ({', '.join(bad[:5])}): refused.")
+        raise IntegrityError(f"{path} holds NaN or infinite weights ({', '.join(bad[:5])}): refused.")

@@ -4,6 +4,7 @@
 from it: the defaults of :class:`~sb3_vpcpm.algorithms.RAD` and :class:`~sb3_vpcpm.algorithms.DrQ` (which read
 the domain from the env), ``sb3-vpcpm train``, the rl-zoo3 configs (:mod:`sb3_vpcpm.zoo`) and the ``settings``
 that ``run.json`` records. An explicit argument overrides a setting (:meth:`AgentSettings.replace`).
+:class:`Augmentation` is the one vocabulary of augmentations, of the agents and of the pretraining views alike.
 
 What Table 1 says, plus RAD's and DrQ's code where the paper is silent:
 
@@ -25,8 +26,11 @@ both                    batch 512, buffer 1e5, 1000 random steps, frame stack 3,
 from __future__ import annotations
 
 import dataclasses
+import enum
 from dataclasses import dataclass, field
 from typing import Any
+
+from sb3_vpcpm.errors import InvalidArgumentError, InvalidRecordError
 
 #: Algorithms with paper settings.
 ALGOS = ("rad", "drq")
@@ -39,6 +43,46 @@ NET_ARCH = (1024, 1024)
 #: Soft-update rate of the target encoder: RAD's code 0.05; DrQ's code updates the whole critic with the
 #: critic tau, 0.01.
 ENCODER_TAU = {"rad": 0.05, "drq": 0.01}
+
+
+class Augmentation(str, enum.Enum):
+    """How training views are cut from the frames, in both stages: RAD's random crop, DrQ's random shift (pad,
+    then crop back to the frames' size) or none.
+
+    The value is the spelling of the Python API, the CLI and the agents' settings (``augmentation="crop"``);
+    :attr:`record_name` is the one an encoder's ``training.augmentation.name`` records (``"random_crop"``).
+    :func:`parse_augmentation` reads both.
+    """
+
+    CROP = "crop"
+    SHIFT = "shift"
+    NONE = "none"
+
+    def __str__(self) -> str:
+        return self.value
+
+    def __format__(self, spec: str) -> str:
+        return format(self.value, spec)
+
+    @property
+    def record_name(self) -> str:
+        """The name in an encoder artifact: that of the function drawing it (``random_crop``, ``random_shift``)."""
+        return self.value if self is Augmentation.NONE else f"random_{self.value}"
+
+
+def parse_augmentation(name: str | Augmentation | None) -> Augmentation:
+    """The augmentation a spelling names: ``"crop"`` or ``"random_crop"``, ``"shift"`` or ``"random_shift"``,
+    ``"none"`` or None (a replay buffer's "no augmentation").
+
+    :raises InvalidArgumentError: another name; the message lists the valid ones
+    """
+    if name is None:
+        return Augmentation.NONE
+    for member in Augmentation:
+        if name in (member.value, member.record_name):
+            return member
+    valid = ", ".join(m.value if m.record_name == m.value else f"{m.value} (or {m.record_name})" for m in Augmentation)
+    raise InvalidArgumentError(f"Unknown augmentation {name!r}; valid: {valid}.")
 
 _ENV, _ALGO, _POLICY = "env", "algo", "policy"
 #: Bounds that no run can mean to cross: one-line errors instead of allocator errors.
@@ -100,7 +144,8 @@ class AgentSettings:
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
-            raise ValueError(f"Unknown algo {self.algo!r}; valid: {', '.join(ALGOS)}")
+            raise InvalidArgumentError(f"Unknown algo {self.algo!r}; valid: {', '.join(ALGOS)}")
+        object.__setattr__(self, "augmentation", parse_augmentation(self.augmentation).value)
         for name in ("net_arch", "ent_coef_betas", "log_std_bounds"):
             value = getattr(self, name)
             if value is not None and not isinstance(value, tuple):
@@ -112,15 +157,15 @@ class AgentSettings:
         for name, (low, high) in _INT_BOUNDS.items():
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or not low <= value <= high:
-                raise ValueError(f"{name} must be an integer in [{low}, {high}], got {value!r}.")
+                raise InvalidArgumentError(f"{name} must be an integer in [{low}, {high}], got {value!r}.")
         if not all(isinstance(n, int) and 1 <= n <= MAX_WIDTH for n in self.net_arch):
-            raise ValueError(f"net_arch must be widths in [1, {MAX_WIDTH}], got {list(self.net_arch)}.")
+            raise InvalidArgumentError(f"net_arch must be widths in [1, {MAX_WIDTH}], got {list(self.net_arch)}.")
         for name, (low, high) in _FLOAT_BOUNDS.items():
             value = getattr(self, name)
             if callable(value) and name == "learning_rate":
                 continue  # a schedule
             if not isinstance(value, (int, float)) or isinstance(value, bool) or not low < value <= high:
-                raise ValueError(f"{name} must be a number in ({low}, {high}], got {value!r}.")
+                raise InvalidArgumentError(f"{name} must be a number in ({low}, {high}], got {value!r}.")
 
     @classmethod
     def names(cls, group: str | None = None) -> tuple[str, ...]:
@@ -169,12 +214,12 @@ class AgentSettings:
                     if field.default is dataclasses.MISSING and field.default_factory is dataclasses.MISSING}
         found = set(record) if isinstance(record, dict) else set()
         if not isinstance(record, dict) or found - set(names) or required - found:
-            raise ValueError(f"{source} must be a mapping of the settings {names}; missing "
+            raise InvalidRecordError(f"{source} must be a mapping of the settings {names}; missing "
                              f"{sorted(required - found)}, unknown {sorted(map(str, found - set(names)))[:5]}.")
         try:
             return cls(**record)
         except TypeError as exc:  # e.g. a number where a tuple goes
-            raise ValueError(f"{source}: {exc}") from None
+            raise InvalidRecordError(f"{source}: {exc}") from None
 
 
 def paper_settings(domain: str | None, algo: str) -> AgentSettings:
@@ -184,7 +229,7 @@ def paper_settings(domain: str | None, algo: str) -> AgentSettings:
     :param algo: ``"rad"`` or ``"drq"``
     """
     if algo not in ALGOS:
-        raise ValueError(f"Unknown algo {algo!r}; valid: {', '.join(ALGOS)}")
+        raise InvalidArgumentError(f"Unknown algo {algo!r}; valid: {', '.join(ALGOS)}")
     action_repeat = default_action_repeat(domain)
     if algo == "rad":
         return AgentSettings(

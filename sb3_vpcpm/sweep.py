@@ -54,6 +54,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from sb3_vpcpm.errors import InvalidArgumentError, InvalidRecordError
 from sb3_vpcpm.fileio import read_bounded, read_record
 
 STAGES = ("collect", "pretrain", "probe", "train")
@@ -104,7 +105,7 @@ class Job:
     resources: dict[str, float] = dataclasses.field(default_factory=dict)
 
 
-class _AliasError(ValueError):
+class _AliasError(InvalidRecordError):
     """A YAML anchor or alias in a sweep spec."""
 
 
@@ -131,25 +132,25 @@ def load_spec(path: str | os.PathLike[str]) -> dict[str, Any]:
     try:
         text = read_bounded(path, MAX_SPEC_BYTES, "a sweep spec").decode()
     except UnicodeDecodeError:
-        raise ValueError(f"{path} is not UTF-8 text: a sweep spec is YAML or TOML.") from None
+        raise InvalidRecordError(f"{path} is not UTF-8 text: a sweep spec is YAML or TOML.") from None
     if path.suffix in (".yaml", ".yml"):
         import yaml
 
         try:
             spec = yaml.load(text, Loader=_spec_loader())  # a SafeLoader
         except _AliasError as exc:
-            raise ValueError(f"{path}: {exc}") from None
+            raise InvalidRecordError(f"{path}: {exc}") from None
         except (yaml.YAMLError, ValueError) as exc:  # ValueError: a value YAML cannot build, such as 2001-13-45
-            raise ValueError(f"{path} is not valid YAML: {' '.join(str(exc).split())}") from None
+            raise InvalidRecordError(f"{path} is not valid YAML: {' '.join(str(exc).split())}") from None
     elif path.suffix == ".toml":
         import tomllib
 
         try:
             spec = tomllib.loads(text)
         except ValueError as exc:  # tomllib.TOMLDecodeError, or a value it cannot build
-            raise ValueError(f"{path} is not valid TOML: {exc}") from None
+            raise InvalidRecordError(f"{path} is not valid TOML: {exc}") from None
     else:
-        raise ValueError(f"{path}: a sweep spec is .yaml, .yml or .toml, got {_show(path.suffix)}.")
+        raise InvalidRecordError(f"{path}: a sweep spec is .yaml, .yml or .toml, got {_show(path.suffix)}.")
     return check_spec(spec, str(path))
 
 
@@ -206,12 +207,12 @@ def _is_seed(value: Any) -> bool:
 def _check_name(value: Any, where: str, what: str, source: str) -> None:
     """Refuse a value that is not a plain name (:data:`NAME`), saying where it is and what it should be."""
     if not _is_name(value):
-        raise ValueError(f"{source}: {where} {_show(value)} is not {what}; {NAME_RULE}.")
+        raise InvalidRecordError(f"{source}: {where} {_show(value)} is not {what}; {NAME_RULE}.")
 
 
-def _seed_error(seed: Any, where: str) -> ValueError:
+def _seed_error(seed: Any, where: str) -> InvalidRecordError:
     kind = "" if type(seed) is int else f" (a {type(seed).__name__})"
-    return ValueError(f"{where} values are {SEED_RULE} (numpy's seeds), got {_show(seed)}{kind}.")
+    return InvalidRecordError(f"{where} values are {SEED_RULE} (numpy's seeds), got {_show(seed)}{kind}.")
 
 
 def check_jobs(spec: dict[str, Any], source: str = "spec") -> None:
@@ -223,33 +224,34 @@ def check_jobs(spec: dict[str, Any], source: str = "spec") -> None:
 
     from sb3_vpcpm.envs import parse_task
     from sb3_vpcpm.pretraining.objectives import OBJECTIVES
+    from sb3_vpcpm.run_format import MODES
     from sb3_vpcpm.settings import ALGOS
-    from sb3_vpcpm.training import MODES
 
     for task in dict.fromkeys([*spec["tasks"], *itertools.chain.from_iterable((spec.get("transfer") or {}).values())]):
         try:
             parse_task(task)
         except ValueError as exc:
-            raise ValueError(f"{source}: {exc}") from None
+            raise InvalidRecordError(f"{source}: {exc}") from None
     for objective in spec.get("objectives") or ["vpcpm"]:
         if objective not in OBJECTIVES:
-            raise ValueError(f"{source}: objectives entry {_show(objective)} is not a registered pretraining "
+            raise InvalidRecordError(f"{source}: objectives entry {_show(objective)} is not a registered pretraining "
                              f"objective; they are {', '.join(OBJECTIVES)}.")
     for grid in _grids(spec):
         for key, valid in (("algo", ALGOS), ("mode", MODES)):
             bad = [value for value in grid[key] if value not in valid]
             if bad:
-                raise ValueError(f"{source}: train.grid.{key} values are {', '.join(valid)}, got {_show(bad)}.")
+                raise InvalidRecordError(f"{source}: train.grid.{key} values are {', '.join(valid)}, got {_show(bad)}.")
     for stage in STAGES:
         args = (spec.get(stage) or {}).get("args") or {}
         if not isinstance(args, dict):
-            raise ValueError(f"{source}: {stage}.args is a mapping of keyword arguments, got {_show(args)}.")
+            raise InvalidRecordError(f"{source}: {stage}.args is a mapping of keyword arguments, got {_show(args)}.")
         function = _stage_function(stage)
         takes = sorted(set(inspect.signature(function).parameters) - SWEEP_ARGS[stage] - {"self"})
         unknown = set(args) - set(takes)
         if unknown:
-            raise ValueError(f"{source}: {stage}.args has {_keys(unknown)}, which {function.__name__} does not take "
-                             f"or the sweep sets itself; it takes {takes}.")
+            raise InvalidRecordError(
+                f"{source}: {stage}.args has {_keys(unknown)}, which {function.__name__} does not take "
+                f"or the sweep sets itself; it takes {takes}.")
 
 
 def check_spec(spec: Any, source: str = "spec") -> dict[str, Any]:
@@ -264,64 +266,70 @@ def check_spec(spec: Any, source: str = "spec") -> dict[str, Any]:
     :raises ValueError: in one line, naming the bad key or value and what is expected
     """
     if not isinstance(spec, dict):
-        raise ValueError(f"{source} must be a mapping of {sorted(SPEC_KEYS)}, got {_show(spec)}.")
+        raise InvalidRecordError(f"{source} must be a mapping of {sorted(SPEC_KEYS)}, got {_show(spec)}.")
     unknown = set(spec) - SPEC_KEYS
     if unknown:
-        raise ValueError(f"{source}: unknown keys {_keys(unknown)}; a spec has {sorted(SPEC_KEYS)}.")
+        raise InvalidRecordError(f"{source}: unknown keys {_keys(unknown)}; a spec has {sorted(SPEC_KEYS)}.")
     if spec.get("name") is not None:
         _check_name(spec["name"], "name", "a plain name (the default root is runs/sweeps/NAME)", source)
     if spec.get("root") is not None and not (isinstance(spec["root"], str) and spec["root"]):
-        raise ValueError(f"{source}: 'root' is a folder (a local path or a shared filesystem), got "
+        raise InvalidRecordError(f"{source}: 'root' is a folder (a local path or a shared filesystem), got "
                          f"{_show(spec['root'])}.")
     tasks = spec.get("tasks")
     if not tasks or not isinstance(tasks, list):
-        raise ValueError(f"{source}: 'tasks' must be a non-empty list of DOMAIN-TASK names, got {_show(tasks)}.")
+        raise InvalidRecordError(
+            f"{source}: 'tasks' must be a non-empty list of DOMAIN-TASK names, got {_show(tasks)}.")
     for task in tasks:
         _check_name(task, "tasks entry", "a DOMAIN-TASK name such as cartpole-swingup", source)
     objectives = spec.get("objectives")
     if objectives is not None and not isinstance(objectives, list):
-        raise ValueError(f"{source}: 'objectives' is a list of pretraining objectives such as [vpcpm], got "
+        raise InvalidRecordError(f"{source}: 'objectives' is a list of pretraining objectives such as [vpcpm], got "
                          f"{_show(objectives)}.")
     for objective in objectives or []:
         _check_name(objective, "objectives entry", "the name of a pretraining objective such as vpcpm", source)
     for stage in STAGES:
         section = spec.get(stage) or {}
         if not isinstance(section, dict):
-            raise ValueError(f"{source}: '{stage}' is a mapping with {sorted(STAGE_KEYS)}, got {_show(section)}.")
+            raise InvalidRecordError(
+                f"{source}: '{stage}' is a mapping with {sorted(STAGE_KEYS)}, got {_show(section)}.")
         if set(section) - STAGE_KEYS:
-            raise ValueError(f"{source}: '{stage}' has unknown keys {_keys(set(section) - STAGE_KEYS)}; it may have "
-                             f"{sorted(STAGE_KEYS)}.")
+            raise InvalidRecordError(
+                f"{source}: '{stage}' has unknown keys {_keys(set(section) - STAGE_KEYS)}; it may have "
+                f"{sorted(STAGE_KEYS)}.")
         resources = section.get("resources") or {}
         if not isinstance(resources, dict) or set(resources) - RESOURCE_KEYS or not all(
                 isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= 0
                 for v in resources.values()):
-            raise ValueError(f"{source}: {stage}.resources may have num_cpus and num_gpus (non-negative numbers, "
-                             f"fractions allowed), got {_show(resources)}.")
+            raise InvalidRecordError(
+                f"{source}: {stage}.resources may have num_cpus and num_gpus (non-negative numbers, "
+                f"fractions allowed), got {_show(resources)}.")
         if section.get("grid") and stage != "train":
-            raise ValueError(f"{source}: only 'train' has a grid (the others run once per task or objective).")
+            raise InvalidRecordError(f"{source}: only 'train' has a grid (the others run once per task or objective).")
     for grid in _grids(spec):
         if not isinstance(grid, dict) or set(grid) - set(TRAIN_GRID) or not all(isinstance(v, list) and v
                                                                                 for v in grid.values()):
-            raise ValueError(f"{source}: train.grid has non-empty lists of {sorted(TRAIN_GRID)} (or is a list of "
-                             f"such grids), got {_show(grid)}.")
+            raise InvalidRecordError(
+                f"{source}: train.grid has non-empty lists of {sorted(TRAIN_GRID)} (or is a list of "
+                f"such grids), got {_show(grid)}.")
         for key in ("algo", "mode"):
             for value in grid[key]:
                 _check_name(value, f"train.grid.{key} value", f"a{'n algorithm' if key == 'algo' else ' mode'}", source)
         for encoder in grid["encoder"]:
             if encoder not in ("scratch", "pretrained"):
-                raise ValueError(f"{source}: train.grid.encoder values are 'scratch' or 'pretrained', got "
+                raise InvalidRecordError(f"{source}: train.grid.encoder values are 'scratch' or 'pretrained', got "
                                  f"{_show(encoder)}.")
         for seed in grid["seed"]:
             if not _is_seed(seed):
-                raise ValueError(f"{source}: {_seed_error(seed, 'train.grid.seed')}")
+                raise InvalidRecordError(f"{source}: {_seed_error(seed, 'train.grid.seed')}")
     transfer = spec.get("transfer") or {}
     if not isinstance(transfer, dict) or not all(isinstance(v, list) and v for v in transfer.values()):
-        raise ValueError(f"{source}: 'transfer' maps a pretraining task to the non-empty list of tasks its encoder "
-                         f"trains on, got {_show(transfer)}.")
+        raise InvalidRecordError(
+            f"{source}: 'transfer' maps a pretraining task to the non-empty list of tasks its encoder "
+            f"trains on, got {_show(transfer)}.")
     for origin, targets in transfer.items():
         _check_name(origin, "transfer source", "a DOMAIN-TASK name such as cartpole-swingup", source)
         if origin not in tasks:
-            raise ValueError(f"{source}: transfer source {_show(origin)} is not one of the spec's tasks "
+            raise InvalidRecordError(f"{source}: transfer source {_show(origin)} is not one of the spec's tasks "
                              f"{_show(tasks)}; add it to 'tasks' (its encoder is pretrained there) or remove it.")
         for target in targets:
             _check_name(target, f"transfer target (of {origin})", "a DOMAIN-TASK name such as cartpole-balance",
@@ -329,19 +337,21 @@ def check_spec(spec: Any, source: str = "spec") -> dict[str, Any]:
     encoders = spec.get("encoders")
     if encoders is not None:
         if not isinstance(encoders, str) or "{task}" not in encoders:
-            raise ValueError(f"{source}: 'encoders' is a folder or hub spec template with {{task}}, e.g. "
+            raise InvalidRecordError(f"{source}: 'encoders' is a folder or hub spec template with {{task}}, e.g. "
                              f"'models/{{task}}', got {_show(encoders)}.")
         try:
             encoders.format(task="x")
         except (KeyError, IndexError, ValueError):
-            raise ValueError(f"{source}: 'encoders' may hold {{task}} and no other braces, got "
+            raise InvalidRecordError(f"{source}: 'encoders' may hold {{task}} and no other braces, got "
                              f"{_show(encoders)}.") from None
         if len(spec.get("objectives") or ["vpcpm"]) != 1 or any(spec.get(stage) for stage in STAGES[:3]):
-            raise ValueError(f"{source}: with 'encoders' (ready encoders) a spec has one objective (the label its "
-                             "runs get) and no collect, pretrain or probe sections.")
+            raise InvalidRecordError(
+                f"{source}: with 'encoders' (ready encoders) a spec has one objective (the label its "
+                "runs get) and no collect, pretrain or probe sections.")
         if "render_profile" not in ((spec.get("train") or {}).get("args") or {}):
-            raise ValueError(f"{source}: with 'encoders', set train.args.render_profile (the encoders' profile), so "
-                             "that the scratch arms render the same pixels as the pretrained ones.")
+            raise InvalidRecordError(
+                f"{source}: with 'encoders', set train.args.render_profile (the encoders' profile), so "
+                "that the scratch arms render the same pixels as the pretrained ones.")
     return spec
 
 
@@ -356,7 +366,7 @@ def narrow(spec: dict[str, Any], tasks: list[str] | None = None, seeds: list[int
     if tasks:
         unknown = [task for task in dict.fromkeys(tasks) if task not in spec["tasks"]]
         if unknown:
-            raise ValueError(f"--task {_show(sorted(unknown, key=str))} is not in the spec's tasks "
+            raise InvalidArgumentError(f"--task {_show(sorted(unknown, key=str))} is not in the spec's tasks "
                              f"{_show(spec['tasks'])}.")
         spec["tasks"] = [task for task in spec["tasks"] if task in tasks]
         if spec.get("transfer"):  # a transfer source is one of the tasks: the others' transfers go with them
@@ -411,7 +421,7 @@ def check_size(spec: dict[str, Any], max_jobs: int | None = MAX_JOBS, source: st
     """
     count = count_jobs(spec)
     if max_jobs is not None and count > max_jobs:
-        raise ValueError(f"{source} plans up to {count} jobs, more than the limit of {max_jobs}: narrow it "
+        raise InvalidArgumentError(f"{source} plans up to {count} jobs, more than the limit of {max_jobs}: narrow it "
                          "(fewer tasks, objectives or grid values; --task, --seeds) or, if it is meant, raise the "
                          "limit (--max-jobs N, run_sweep(max_jobs=N)).")
     return count
@@ -444,8 +454,9 @@ def plan(spec: dict[str, Any], max_jobs: int | None = MAX_JOBS) -> list[Job]:
         made = Job(stage, run_id, merged, needs, dict(sections[stage].get("resources") or {}))
         if run_id in planned:  # the same run reached twice (a scratch run on a task that is also a transfer target)
             if planned[run_id] != made:
-                raise ValueError(f"The spec plans {run_id} twice, as different jobs ({_show(planned[run_id].args)} "
-                                 f"and {_show(made.args)}); give its tasks and transfer targets distinct names.")
+                raise InvalidRecordError(
+                    f"The spec plans {run_id} twice, as different jobs ({_show(planned[run_id].args)} "
+                    f"and {_show(made.args)}); give its tasks and transfer targets distinct names.")
             return made
         planned[run_id] = made
         jobs.append(made)
@@ -494,9 +505,10 @@ def check_inside(root: Path, jobs: list[Job]) -> None:
     for job in jobs:
         out = Path(os.path.normpath(top / job.run_id))
         if top not in out.parents:
-            raise ValueError(f"The sweep plans {job.stage} job {_show(job.run_id)} outside its root {top}; refusing "
-                             "the sweep before anything is submitted (its run ids are paths under ROOT: check the "
-                             "spec's names).")
+            raise InvalidRecordError(
+                f"The sweep plans {job.stage} job {_show(job.run_id)} outside its root {top}; refusing "
+                "the sweep before anything is submitted (its run ids are paths under ROOT: check the "
+                "spec's names).")
 
 
 # ---------------------------------------------------------------------------------------------- one job
@@ -529,14 +541,14 @@ def stale_reason(job: Job, root: Path) -> str | None:
     than the run was trained with, as after a rebuilt encoder is shipped in its place. Such a run is neither
     skipped as done nor trained over: the sweep reports the job as failed, saying what to do."""
     from sb3_vpcpm.artifacts import read_encoder_config
-    from sb3_vpcpm.training import RUN_FILE
+    from sb3_vpcpm.run_format import read_run_record
 
     encoder = job.args.get("encoder") if job.stage == "train" else None
     if encoder is None or str(encoder).startswith("hub:"):  # no encoder, or a hub spec (pinned by the run itself)
         return None
     folder = Path(encoder) if Path(encoder).is_absolute() else root / encoder
     try:
-        recorded = read_record(root / job.run_id / RUN_FILE).get("encoder_weights_sha256")
+        recorded = read_run_record(root / job.run_id).encoder_weights_sha256
         current = read_encoder_config(folder)["weights_sha256"]
     except (OSError, ValueError, KeyError, AttributeError):
         return None  # nothing to compare: the run's own checks decide when it resumes

@@ -13,7 +13,6 @@ from __future__ import annotations
 import functools
 import hashlib
 import os
-import weakref
 from pathlib import Path
 from typing import Any
 
@@ -25,8 +24,10 @@ from torch import nn
 from sb3_vpcpm.artifacts import CONFIG_NAME, HUB_PREFIX, WEIGHTS_NAME, check_encoder_compatibility, load_encoder
 from sb3_vpcpm.augmentations import center_crop
 from sb3_vpcpm.encoder import PixelEncoder
+from sb3_vpcpm.errors import IncompatibleError, IntegrityError, InvalidArgumentError
 from sb3_vpcpm.hub import local_encoder_path, pin_spec, resolve_encoder_path
 from sb3_vpcpm.precision import PRECISIONS, autocast_context, resolve_precision, run_encoder
+from sb3_vpcpm.settings import NET_ARCH
 
 #: Output size of the paper's encoder.
 DEFAULT_FEATURES_DIM = 50
@@ -98,8 +99,9 @@ def _read_artifact(folder: Path) -> tuple[dict[str, th.Tensor], dict[str, Any]]:
 
 
 @functools.lru_cache(maxsize=8)
-def _cached_artifact(folder: str, _version: tuple) -> tuple[dict[str, th.Tensor], dict[str, Any]]:
-    # Actor, critic and target critic each build an extractor: one verified read serves them all.
+def _cached_artifact(folder: str, file_version: tuple) -> tuple[dict[str, th.Tensor], dict[str, Any]]:
+    # Actor, critic and target critic each build an extractor: one verified read serves them all. Keyed on the files'
+    # (mtime, size, inode), so a replaced artifact is read again; callers copy the weights (load_state_dict).
     encoder, config = load_encoder(folder)
     return {k: v.detach().clone() for k, v in encoder.state_dict().items()}, config
 
@@ -114,17 +116,6 @@ def _restored_weights(reference: EncoderReference) -> tuple[dict[str, th.Tensor]
     except (OSError, ValueError):
         return None, None
     return (weights, config) if config["weights_sha256"] == reference.sha256 else (None, None)
-
-
-#: The encoders of the live FeatureCacheReplayBuffer(encoder=...) buffers of this process: a frozen extractor
-#: accepts cached features only with the weights and precision of one of them (see :meth:`VPCPMExtractor.forward`).
-_CACHING_ENCODERS: weakref.WeakSet[VPCPMExtractor] = weakref.WeakSet()
-
-
-def register_caching_encoder(extractor: VPCPMExtractor) -> None:
-    """Record that ``extractor`` fills a feature cache: frozen extractors with the same weights and precision
-    accept its 2-D cached features (``FeatureCacheReplayBuffer(encoder=...)`` calls this)."""
-    _CACHING_ENCODERS.add(extractor)
 
 
 def _parameters_to_buffers(module: nn.Module) -> None:
@@ -149,8 +140,9 @@ def freeze_mode(freeze: bool | str) -> bool | str:
         return "convs"
     if freeze == "all":
         return "all"
-    raise ValueError(f"freeze must be one of {list(FREEZE_MODES)}, got {freeze!r}: True (or 'convs') fixes the conv "
-                     "layers and trains the projection, 'all' fixes the whole encoder, False trains it.")
+    raise InvalidArgumentError(
+        f"freeze must be one of {list(FREEZE_MODES)}, got {freeze!r}: True (or 'convs') fixes the conv "
+        "layers and trains the projection, 'all' fixes the whole encoder, False trains it.")
 
 
 class VPCPMExtractor(BaseFeaturesExtractor):
@@ -201,7 +193,7 @@ class VPCPMExtractor(BaseFeaturesExtractor):
     ) -> None:
         obs_shape = tuple(observation_space.shape or ())
         if len(obs_shape) != 3:
-            raise ValueError(
+            raise InvalidArgumentError(
                 f"VPCPMExtractor needs (C, H, W) image observations, got shape {obs_shape}; "
                 "use a pixel env such as sb3_vpcpm.make_dmc_env."
             )
@@ -213,7 +205,7 @@ class VPCPMExtractor(BaseFeaturesExtractor):
         elif encoder is not None:
             reference, config = encoder_reference(encoder)
             if isinstance(encoder, EncoderReference) and encoder.sha256 != reference.sha256:
-                raise ValueError(
+                raise IntegrityError(
                     f"The encoder artifact {encoder.source} changed since these policy kwargs were made (weights "
                     f"sha256 {reference.sha256}, expected {encoder.sha256}); rebuild them with vpcpm_policy_kwargs."
                 )
@@ -225,7 +217,7 @@ class VPCPMExtractor(BaseFeaturesExtractor):
                                 ("n_filters", n_filters), ("n_layers", n_layers)):
                 expected = config["image_size"] if name == "image_size" else architecture[name]
                 if value is not None and value != expected:
-                    raise ValueError(
+                    raise IncompatibleError(
                         f"{name}={value} but the encoder {encoder.source} has {name}={expected}; pass "
                         f"{name}={expected} or leave it out (vpcpm_policy_kwargs fills it in)."
                     )
@@ -253,7 +245,7 @@ class VPCPMExtractor(BaseFeaturesExtractor):
         self.encoder.register_load_state_dict_pre_hook(self._weights_arrive)
         self.image_size = self.encoder.image_size
         if precision not in PRECISIONS:
-            raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+            raise InvalidArgumentError(f"precision must be one of {PRECISIONS}, got {precision!r}")
         self.precision = precision
         self._bf16: dict[th.device, bool] = {}  # precision resolved per device, once
         self.encoder.to(memory_format=th.channels_last)  # oneDNN's and cuDNN's fast layout for these convolutions
@@ -281,8 +273,9 @@ class VPCPMExtractor(BaseFeaturesExtractor):
 
     def weights_key(self) -> str:
         """A digest of the conv layers' weights: extractors with equal frozen convs (the actor's, the critic's and
-        the target critic's copies of one artifact) share encoded batches through :data:`_MEMO`. Computed again
-        whenever a weight tensor was replaced or changed in place (its storage or version counter moved)."""
+        the target critic's copies of one artifact) share the batches they encode (:class:`EncodedBatches`), and
+        cached conv features are checked against it (:class:`StockSACBatch`). Computed again whenever a weight
+        tensor was replaced or changed in place (its storage or version counter moved)."""
         convs = self.encoder.convs
         stamp = tuple((t.data_ptr(), t._version) for t in convs.state_dict(keep_vars=True).values())
         if self._weights_key is None or self._weights_key[0] != stamp:
@@ -318,25 +311,30 @@ class VPCPMExtractor(BaseFeaturesExtractor):
 
     def conv_features(self, observations: th.Tensor) -> th.Tensor:
         """Flattened conv features ``(B, n_flatten)``, fp32, of images in [0, 1] (center-cropped to the encoder's
-        size); frozen convs run under ``th.no_grad()`` and share their passes (:data:`_MEMO`). A 2-D input is taken
-        as conv features that a :class:`~sb3_vpcpm.buffers.FeatureCacheReplayBuffer` cached (see :meth:`_cached`)."""
+        size); frozen convs run under ``th.no_grad()``. A batch that a replay buffer of this package sampled for SB3's
+        stock SAC (:class:`StockSACBatch`) brings that buffer's state: frozen convs share their passes through its
+        :class:`EncodedBatches`, and its cached conv features pass through, checked (see :meth:`_cached`)."""
         if self._awaiting_weights:
             raise RuntimeError(
                 f"This extractor was rebuilt from pickled policy kwargs, and the encoder {self.encoder_reference} "
                 "is not on this machine with the same weights: load the saved agent's state dict "
                 "(SAC.load does), or rebuild the policy kwargs with vpcpm_policy_kwargs where the artifact is."
             )
+        buffer = getattr(observations, "buffer", None) if isinstance(observations, StockSACBatch) else None
+        observations = unmarked(observations)
         if observations.dim() == 2:
-            return self._cached(observations)
+            return self._cached(observations, buffer)
         observations = self.crop(observations)
         if not self.freeze:
             return self._convs(observations)
+        batches = getattr(buffer, "encoded_batches", None)
         key = (self.weights_key(), self.precision, observations.device)
-        features = _MEMO.get(key, observations)
+        features = None if batches is None else batches.get(key, observations)
         if features is None:
             with th.no_grad():
                 features = self._convs(observations)
-            _MEMO.put(key, observations, features)
+            if batches is not None:
+                batches.put(key, observations, features)
         return features
 
     def project(self, conv_features: th.Tensor, head: nn.Module | None = None) -> th.Tensor:
@@ -353,24 +351,34 @@ class VPCPMExtractor(BaseFeaturesExtractor):
     def forward(self, observations: th.Tensor) -> th.Tensor:
         return self.project(self.conv_features(observations))
 
-    def _cached(self, conv_features: th.Tensor) -> th.Tensor:
-        """Conv features of a :class:`~sb3_vpcpm.buffers.FeatureCacheReplayBuffer` in stock SAC: it returns them
-        times 255, which SB3's image preprocessing divides away."""
+    def _cached(self, conv_features: th.Tensor, buffer: Any) -> th.Tensor:
+        """Conv features that ``buffer``, a :class:`~sb3_vpcpm.buffers.FeatureCacheReplayBuffer` with an ``encoder``,
+        sampled for SB3's stock SAC (see :class:`StockSACBatch`): accepted when its encoder has this extractor's conv
+        weights and precision."""
+        if buffer is None:
+            raise InvalidArgumentError(
+                f"VPCPMExtractor got {tuple(conv_features.shape)} inputs, not (C, H, W) images: it takes conv features "
+                "only as a FeatureCacheReplayBuffer(encoder=...) samples them for SB3's SAC; pass images, or call "
+                "project() on conv features.")
         if conv_features.shape[1] != self.encoder.n_flatten or not self.freeze:
-            raise ValueError(f"VPCPMExtractor got {tuple(conv_features.shape)} inputs: cached conv features need an "
-                             f"encoder with frozen convs (freeze=True) and {self.encoder.n_flatten} of them.")
-        key = self.weights_key()
-        if not any(e.precision == self.precision and e.weights_key() == key for e in list(_CACHING_ENCODERS)):
-            raise ValueError(
-                "VPCPMExtractor got cached conv features, but no FeatureCacheReplayBuffer(encoder=...) of this process "
-                f"encodes with this policy's conv weights at precision={self.precision!r}: give the buffer the "
-                "policy's encoder (the same artifact, freeze=True) and the same precision."
+            raise InvalidArgumentError(
+                f"VPCPMExtractor got {tuple(conv_features.shape)} inputs: cached conv features need an "
+                f"encoder with frozen convs (freeze=True) and {self.encoder.n_flatten} of them.")
+        encoder = getattr(buffer, "extractor", None)
+        if encoder is None or encoder.precision != self.precision or encoder.weights_key() != self.weights_key():
+            raise InvalidArgumentError(
+                "VPCPMExtractor got cached conv features from a FeatureCacheReplayBuffer whose encoder is not this "
+                f"policy's: only a buffer that encodes with this policy's conv weights at precision={self.precision!r} "
+                "can feed it; give the buffer the policy's encoder (the same artifact, freeze=True) and the same "
+                "precision."
             )
         return conv_features
 
 
-class _EncodedBatches:
-    """The last few batches each set of frozen weights encoded, found again by content.
+class EncodedBatches:
+    """The last few batches each set of frozen weights encoded, found again by content: owned by the replay buffer
+    that sampled them (``PixelReplayBuffer(share_encoded_batches=True)``), reached through its batches
+    (:class:`StockSACBatch`).
 
     SB3's SAC update runs the actor's, the critic's and the target critic's extractors five times on two
     batches (obs and next obs), each time on a fresh ``preprocess_obs`` copy of them. With frozen weights the
@@ -378,12 +386,18 @@ class _EncodedBatches:
     back: two encoder passes per update instead of five. A strided sample is compared first, so a miss costs a
     few microseconds; a hit is confirmed with a full ``torch.equal``. An input changed in place since it was
     stored (its version counter moved) is dropped, and nothing computed under ``torch.inference_mode`` is kept
-    (such tensors cannot be saved for backward outside it).
+    (such tensors cannot be saved for backward outside it). A pickled copy (SB3's ``save_replay_buffer``) is empty.
+
+    :param per_key: batches kept per set of weights (SB3's update: the observations and the next ones)
+    :param keys: sets of weights (with precision and device) kept
     """
 
     def __init__(self, per_key: int = 2, keys: int = 4) -> None:
         self.per_key, self.keys = per_key, keys
         self._entries: dict[tuple, list[tuple[th.Tensor, int, th.Tensor, th.Tensor]]] = {}
+
+    def __reduce__(self) -> tuple[type, tuple[int, int]]:
+        return type(self), (self.per_key, self.keys)
 
     @staticmethod
     def _sample(observations: th.Tensor) -> th.Tensor:
@@ -409,8 +423,54 @@ class _EncodedBatches:
             self._entries.pop(next(iter(self._entries)))
 
 
-#: Shared by every frozen VPCPMExtractor of this process (see :class:`_EncodedBatches`).
-_MEMO = _EncodedBatches()
+class StockSACBatch(th.Tensor):
+    """A batch that a replay buffer of this package sampled, marked with that buffer (:attr:`buffer`): the adapter to
+    SB3's stock ``SAC.train``, which hands an extractor nothing but a tensor.
+
+    SB3's update passes each sampled batch to the actor's, the critic's and the target critic's extractors through
+    ``preprocess_obs`` (``obs.float() / 255``). The mark survives exactly those steps (``float``, division, ``to``);
+    any other operation returns a plain tensor, so it never goes further than the extractor's input. From it a
+    :class:`VPCPMExtractor` reads:
+
+    - with pixels, the buffer's :class:`EncodedBatches` (``PixelReplayBuffer(share_encoded_batches=True)``, the
+      default outside RAD and DrQ, whose own update encodes each batch once): frozen extractors of equal weights
+      share what they encode, two conv passes per SB3 update instead of five;
+    - with cached conv features (``FeatureCacheReplayBuffer(encoder=...)``), the buffer's encoder, checked against
+      the extractor's weights and precision. The buffer returns them times 255, which ``preprocess_obs`` divides
+      away (keep SB3's ``normalize_images=True``).
+    """
+
+    #: The replay buffer that sampled the batch (its ``encoded_batches`` and ``extractor`` are read).
+    buffer: Any
+
+    @staticmethod
+    def mark(tensor: th.Tensor, buffer: Any) -> StockSACBatch:
+        """``tensor`` (no copy) marked as sampled by ``buffer``."""
+        marked = tensor.as_subclass(StockSACBatch)
+        marked.buffer = buffer
+        return marked
+
+    @classmethod
+    def __torch_function__(cls, func: Any, types: Any, args: Any = (), kwargs: Any = None) -> Any:
+        result = super().__torch_function__(func, types, args, kwargs)
+        if func in _MARK_KEEPING and isinstance(result, StockSACBatch):
+            result.buffer = next((getattr(a, "buffer", None) for a in args if isinstance(a, StockSACBatch)), None)
+            return result
+        return unmarked(result)
+
+
+#: What SB3's ``preprocess_obs`` does to a sampled batch (``obs.float() / 255``), and device moves: a
+#: :class:`StockSACBatch` stays one through them only.
+_MARK_KEEPING = frozenset({th.Tensor.float, th.Tensor.div, th.Tensor.__truediv__, th.Tensor.to})
+
+
+def unmarked(value: Any) -> Any:
+    """``value`` with every :class:`StockSACBatch` in it (a tensor, or a tuple or list of them) a plain tensor."""
+    if isinstance(value, StockSACBatch):
+        return value.as_subclass(th.Tensor)
+    if type(value) in (tuple, list):
+        return type(value)(unmarked(item) for item in value)
+    return value
 
 
 def default_optimizer_kwargs(
@@ -461,7 +521,7 @@ def vpcpm_policy_kwargs(
         reference, config = encoder_reference(encoder)
         architecture = config["architecture"]
         if features_dim is not None and features_dim != architecture["features_dim"]:
-            raise ValueError(
+            raise IncompatibleError(
                 f"features_dim={features_dim} but the encoder {encoder} outputs {architecture['features_dim']} "
                 "features; leave features_dim out to use the artifact's."
             )
@@ -473,7 +533,7 @@ def vpcpm_policy_kwargs(
     optimizer_kwargs = default_optimizer_kwargs(policy_kwargs.get("optimizer_class", th.optim.Adam),
                                                 policy_kwargs.pop("optimizer_kwargs", None))
     return {
-        "net_arch": [1024, 1024],
+        "net_arch": list(NET_ARCH),
         "features_extractor_class": VPCPMExtractor,
         **policy_kwargs,
         **({"optimizer_kwargs": optimizer_kwargs} if optimizer_kwargs else {}),

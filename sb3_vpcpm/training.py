@@ -22,8 +22,8 @@ weights, its evaluation, learning curve, a GIF of one episode and a model card, 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import io
-import json
 import logging
 import os
 import shutil
@@ -52,21 +52,40 @@ from sb3_vpcpm.agents import (
     save_agent,
 )
 from sb3_vpcpm.algorithms import PixelSAC
-from sb3_vpcpm.artifacts import ARTIFACT_FORMAT, HUB_PREFIX, read_encoder_config
+from sb3_vpcpm.artifact_format import ARTIFACT_FORMAT
+from sb3_vpcpm.artifacts import HUB_PREFIX, read_encoder_config
 from sb3_vpcpm.callbacks import CheckpointCallback, PaperEvalCallback, ProgressCallback, read_eval_csv
 from sb3_vpcpm.envs import PixelSpec, default_camera_id, make_dmc_vec_env, parse_task
+from sb3_vpcpm.errors import (
+    AlreadyExistsError,
+    IncompatibleError,
+    InvalidArgumentError,
+    MissingDependencyError,
+    NotFoundError,
+)
 from sb3_vpcpm.fileio import (
     atomic_write_bytes,
-    atomic_write_text,
     declared_format,
     exclusive,
-    read_record,
     recover_swapped,
     remove,
     write_leftovers,
 )
 from sb3_vpcpm.precision import resolve_device
-from sb3_vpcpm.report import RUN_FILE, build_report
+from sb3_vpcpm.report import build_report
+from sb3_vpcpm.run_format import (
+    EVAL_SEED_OFFSET,
+    MAX_ENV_STEPS,
+    MAX_EVAL_EPISODES,
+    MAX_SEED,
+    MODES,
+    RESUMED_FIELDS,
+    RUN_FILE,
+    RUN_FORMAT,
+    RunRecord,
+    read_run_record,
+    write_run_record,
+)
 from sb3_vpcpm.serialization import weights_torch_dtype
 from sb3_vpcpm.settings import ALGOS, AgentSettings, paper_settings
 from sb3_vpcpm.torch_layers import VPCPMExtractor, vpcpm_policy_kwargs
@@ -74,28 +93,18 @@ from sb3_vpcpm.version import __version__
 
 logger = logging.getLogger("sb3_vpcpm")
 
-MODES = ("frozen", "finetune")
-RUN_FORMAT = "sb3_vpcpm-run"
 CHECKPOINT_DIR = "checkpoint"
 AGENT_DIR = "agent"
 SB3_ZIP = "model.zip"
 #: Everything a run writes into its folder: the only names ``overwrite`` deletes.
 RUN_OUTPUTS = (RUN_FILE, "eval.csv", "tb", CHECKPOINT_DIR, AGENT_DIR, SB3_ZIP, "results.md", "curves.png")
-#: What ``resume`` must repeat exactly (``env_steps`` may grow with ``extend=True``).
-RESUMED_KEYS = ("task", "algo", "mode", "encoder_weights_sha256", "seed", "pixel_spec", "settings", "algo_extras",
-                "cache_features", "eval_freq", "eval_episodes")
-#: Largest values that are accepted (beyond them a run cannot be meant: one-line errors before any allocation).
-MAX_ENV_STEPS = 10**9
-#: The evaluation env of a run is seeded with the run's seed plus this.
-EVAL_SEED_OFFSET = 10_000
-MAX_SEED = 2**32 - EVAL_SEED_OFFSET - 1  # numpy seeds are < 2**32
 
 
 def save_checkpoint(model: PixelSAC, folder: str | os.PathLike[str], wall_time_s: float | None = None,
                     pending_gradient_steps: int = 0) -> None:
     """The model, its optimizers and the filled part of its replay buffer, without pickle
     (:func:`sb3_vpcpm.agents.save_agent`): written next to ``folder``, fsynced, swapped in. Weights that are not
-    finite are refused (:class:`~sb3_vpcpm.algorithms.TrainingDivergedError`), so the previous checkpoint stays
+    finite are refused (:class:`~sb3_vpcpm.errors.TrainingDivergedError`), so the previous checkpoint stays
     the last good state.
 
     :param wall_time_s: the run's training time up to this checkpoint (recorded in its ``config.json``, where a
@@ -146,7 +155,7 @@ def clear_run_folder(out: Path) -> None:
     """Delete what a run wrote in ``out`` (:data:`RUN_OUTPUTS` and its staging leftovers), nothing else; refuse a
     folder that is not recognisably a run folder of this package."""
     if not is_run_folder(out):
-        raise FileExistsError(
+        raise AlreadyExistsError(
             f"{out} is not a run folder of sb3-vpcpm train (it has no {RUN_FILE} written by it), so --overwrite does "
             "not delete anything in it; choose another --out."
         )
@@ -159,34 +168,36 @@ def _checkpoint_steps(folder: Path) -> int | None:
     """Agent steps of a complete checkpoint folder, None for anything else."""
     try:
         config = read_agent_config(folder)
-        if all((folder / name).is_file() for name in config["files"]):
-            return int(config["counters"]["num_timesteps"])
+        if all((folder / name).is_file() for name in config.files):
+            return config.counters.num_timesteps
     except (OSError, ValueError, KeyError, TypeError):
         pass
     return None
 
 
-def _check_resumable(out: Path, record: dict[str, Any], extend: bool) -> dict[str, Any]:
+def _check_resumable(out: Path, record: RunRecord, extend: bool) -> RunRecord:
     """The recorded run, after checking that ``record`` asks for the same run (refusing a mismatch by name)."""
     if not is_run_folder(out):
-        raise FileNotFoundError(f"--resume: {out} is not a run folder of sb3-vpcpm train.")
+        raise NotFoundError(f"--resume: {out} is not a run folder of sb3-vpcpm train.")
     # A crash between swap_in's two renames left the last checkpoint aside: put back the most advanced complete one
     # (the rest of what interrupted writes left is deleted once the run is known to be this one).
     if recover_swapped(out / CHECKPOINT_DIR, _checkpoint_steps):
         logger.warning("%s: put back the checkpoint an interrupted save had set aside.", out / CHECKPOINT_DIR)
-    saved = read_record(out / RUN_FILE)
-    asked = json.loads(json.dumps({key: record.get(key) for key in RESUMED_KEYS}))
-    differ = [key for key in RESUMED_KEYS if saved.get(key) != asked[key]]
+    saved = read_run_record(out)
+    before, asked = saved.resumed(), record.resumed()
+    differ = [key for key in RESUMED_FIELDS if before[key] != asked[key]]
     if differ:
-        details = "; ".join(_differences(key, saved.get(key), asked[key]) for key in differ)
-        raise ValueError(f"--resume: {out} is another run ({details}). Resume with the same options, or train into "
-                         "another --out.")
-    if record["env_steps"] != saved["env_steps"]:
-        if record["env_steps"] < saved["env_steps"] or not extend:
-            raise ValueError(f"--resume: {out} was started for {saved['env_steps']} env steps, now "
-                             f"{record['env_steps']}; pass --extend to train it further (the same run, more steps).")
+        details = "; ".join(_differences(key, before[key], asked[key]) for key in differ)
+        raise IncompatibleError(
+            f"--resume: {out} is another run ({details}). Resume with the same options, or train into "
+            "another --out.")
+    if record.env_steps != saved.env_steps:
+        if record.env_steps < saved.env_steps or not extend:
+            raise IncompatibleError(f"--resume: {out} was started for {saved.env_steps} env steps, now "
+                                    f"{record.env_steps}; pass --extend to train it further (the same run, more "
+                                    "steps).")
     if not (out / CHECKPOINT_DIR / "config.json").is_file():
-        raise FileNotFoundError(
+        raise NotFoundError(
             f"--resume: {out} has no checkpoint ({out / CHECKPOINT_DIR}): a finished run drops its replay buffer; "
             "train with --keep-buffer to be able to extend it."
         )
@@ -206,28 +217,27 @@ def _differences(key: str, saved: Any, asked: Any) -> str:
         "no such entry" if asked is _ABSENT else repr(asked))
 
 
-def _prepare_out(out: Path, resume: bool, overwrite: bool, record: dict[str, Any], extend: bool
-                 ) -> dict[str, Any] | None:
+def _prepare_out(out: Path, resume: bool, overwrite: bool, record: RunRecord, extend: bool) -> RunRecord | None:
     """The recorded run when resuming (checked against ``record``), None for a new run; refuse to clobber."""
     if resume and overwrite:
-        raise ValueError("Pass either --resume or --overwrite, not both.")
+        raise InvalidArgumentError("Pass either --resume or --overwrite, not both.")
     if extend and not resume:
-        raise ValueError("--extend trains a run further: pass it with --resume (and the larger --env-steps).")
+        raise InvalidArgumentError("--extend trains a run further: pass it with --resume (and the larger --env-steps).")
     if out.exists() and not out.is_dir():
-        raise FileExistsError(f"--out {out} is a file; choose a folder.")
+        raise AlreadyExistsError(f"--out {out} is a file; choose a folder.")
     if resume:
         if not out.is_dir():
-            raise FileNotFoundError(f"--resume: no run at {out}.")
+            raise NotFoundError(f"--resume: no run at {out}.")
         saved = _check_resumable(out, record, extend)
         for path in write_leftovers(out, RUN_OUTPUTS):
             remove(path)
         return saved
     if out.exists() and any(out.iterdir()):
         if not is_run_folder(out):
-            raise FileExistsError(f"{out} is not empty and is not a run folder of sb3-vpcpm train (it has no "
+            raise AlreadyExistsError(f"{out} is not empty and is not a run folder of sb3-vpcpm train (it has no "
                                   f"{RUN_FILE} written by it); choose another --out, a new or empty folder.")
         if not overwrite:
-            raise FileExistsError(
+            raise AlreadyExistsError(
                 f"The run folder {out} exists. Pass --resume to continue it, --overwrite to replace it, or "
                 "choose another --out."
             )
@@ -239,11 +249,11 @@ def _prepare_out(out: Path, resume: bool, overwrite: bool, record: dict[str, Any
 def _validate(env_steps: int, seed: int, device: str, eval_freq: int, eval_episodes: int,
               checkpoint_every: int | None) -> None:
     checks = (("env_steps", env_steps, 1, MAX_ENV_STEPS), ("seed", seed, 0, MAX_SEED),
-              ("eval_freq", eval_freq, 1, MAX_ENV_STEPS), ("eval_episodes", eval_episodes, 1, 1000),
+              ("eval_freq", eval_freq, 1, MAX_ENV_STEPS), ("eval_episodes", eval_episodes, 1, MAX_EVAL_EPISODES),
               ("checkpoint_every", checkpoint_every or 1, 1, MAX_ENV_STEPS))
     for name, value, low, high in checks:
         if not isinstance(value, int) or isinstance(value, bool) or not low <= value <= high:
-            raise ValueError(f"{name} must be an integer in [{low}, {high}], got {value!r}.")
+            raise InvalidArgumentError(f"{name} must be an integer in [{low}, {high}], got {value!r}.")
     resolve_device(device)
 
 
@@ -301,31 +311,15 @@ def _resumed_model(envs: _Envs, out: Path, device: str) -> PixelSAC:
 
 
 def _run_record(domain: str, task: str, algo: str, mode: str, encoder: str | None, config: dict | None,
-                label: str | None, seed: int, env_steps: int, settings: AgentSettings, render_profile: str,
-                cache_features: bool, eval_freq: int, eval_episodes: int, extra_algo: dict[str, Any]
-                ) -> dict[str, Any]:
-    """What ``run.json`` records about the request; resuming must repeat :data:`RESUMED_KEYS` of it."""
+                settings: AgentSettings, render_profile: str, **fields: Any) -> RunRecord:
+    """The record of a new run (``run.json``) of ``task`` on ``encoder`` (``config`` its artifact config); resuming
+    must repeat its :meth:`~sb3_vpcpm.run_format.RunRecord.resumed` fields. ``fields``: the rest of
+    :class:`~sb3_vpcpm.run_format.RunRecord`'s (``seed``, ``env_steps``, ``eval_freq``, ...)."""
     spec = PixelSpec(domain=domain, task=task, camera_id=default_camera_id(domain), render_profile=render_profile,
                      **settings.env_kwargs())
-    return {
-        "format": RUN_FORMAT,
-        "task": f"{domain}-{task}",
-        "algo": algo,
-        "mode": mode,
-        "encoder": encoder,
-        "encoder_label": encoder_label(encoder),
-        "encoder_weights_sha256": (config or {}).get("weights_sha256"),
-        "label": label or default_label(algo, mode, encoder),
-        "seed": seed,
-        "env_steps": env_steps,
-        "pixel_spec": spec.to_dict(),
-        "settings": settings.to_dict(),
-        "algo_extras": {k: (list(v) if isinstance(v, tuple) else v) for k, v in extra_algo.items()},
-        "cache_features": bool(cache_features and mode == "frozen"),
-        "eval_freq": eval_freq,
-        "eval_episodes": eval_episodes,
-        "package_version": __version__,
-    }
+    return RunRecord(task=f"{domain}-{task}", algo=algo, mode=mode, encoder=encoder,
+                     encoder_label=encoder_label(encoder), encoder_weights_sha256=(config or {}).get("weights_sha256"),
+                     pixel_spec=spec.to_dict(), settings=settings.to_dict(), package_version=__version__, **fields)
 
 
 def _learn(model: PixelSAC, envs: _Envs, out: Path, env_steps: int, resuming: bool, eval_freq: int,
@@ -369,24 +363,24 @@ def _finalize(model: PixelSAC, out: Path, wall: float, eval_freq: int, env_steps
     kept only with ``keep_buffer``, the report, and ``run.json`` with the run's wall time ``wall`` and the
     folder's size."""
     model.check_finite_weights(", so they were not saved")
-    meta = read_record(out / RUN_FILE)
+    meta = read_run_record(out)
     save_agent(model, out / AGENT_DIR, optimizers=False, replay_buffer=False,
-               metadata={"pixel_spec": meta["pixel_spec"]})
+               metadata={"pixel_spec": dict(meta.pixel_spec)})
     if sb3_zip:
         atomic_write_bytes(out / SB3_ZIP, _sb3_zip(model))
     if keep_buffer:
         save_checkpoint(model, out / CHECKPOINT_DIR, wall_time_s=wall)
     else:
         shutil.rmtree(out / CHECKPOINT_DIR, ignore_errors=True)
-    meta["wall_time_s"] = wall
-    atomic_write_text(out / RUN_FILE, json.dumps(meta, indent=2))  # first: the report gives the wall time
+    meta = dataclasses.replace(meta, wall_time_s=wall)
+    write_run_record(out, meta)  # first: the report gives the wall time
     if (out / "eval.csv").exists():
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             build_report([out], out, at_steps=sorted({eval_freq * (env_steps // eval_freq), env_steps}))
-    meta["folder_bytes"] = folder_bytes(out, exclude=(RUN_FILE,))  # what the run left, run.json aside
-    atomic_write_text(out / RUN_FILE, json.dumps(meta, indent=2))
-    logger.info("%s holds %.1f MB", out, meta["folder_bytes"] / 1e6)
+    meta = dataclasses.replace(meta, folder_bytes=folder_bytes(out, exclude=(RUN_FILE,)))  # run.json aside
+    write_run_record(out, meta)
+    logger.info("%s holds %.1f MB", out, meta.folder_bytes / 1e6)
 
 
 def _sb3_zip(model: PixelSAC) -> bytes:
@@ -461,9 +455,9 @@ def train_agent(
     """
     domain, task_name = parse_task(task)
     if algo not in ALGOS:
-        raise ValueError(f"Unknown algo {algo!r}; valid: {', '.join(ALGOS)}")
+        raise InvalidArgumentError(f"Unknown algo {algo!r}; valid: {', '.join(ALGOS)}")
     if mode not in MODES:
-        raise ValueError(f"Unknown mode {mode!r}; valid: {', '.join(MODES)}")
+        raise InvalidArgumentError(f"Unknown mode {mode!r}; valid: {', '.join(MODES)}")
     _validate(env_steps, seed, device, eval_freq, eval_episodes, checkpoint_every)
     out = Path(out)
     if torch_threads is not None:
@@ -475,8 +469,10 @@ def train_agent(
     config = hub.read_encoder_config(encoder) if encoder is not None else None
     if render_profile is None:
         render_profile = (config or {}).get("pixel_spec", {}).get("render_profile", "paper")
-    record = _run_record(domain, task_name, algo, mode, encoder, config, label, seed, env_steps, settings,
-                         render_profile, cache_features, eval_freq, eval_episodes, extra_algo)
+    record = _run_record(domain, task_name, algo, mode, encoder, config, settings, render_profile,
+                         label=label or default_label(algo, mode, encoder), seed=seed, env_steps=env_steps,
+                         algo_extras=extra_algo, cache_features=bool(cache_features and mode == "frozen"),
+                         eval_freq=eval_freq, eval_episodes=eval_episodes)
     with exclusive(out, "train"):  # from the checks of the folder to the final agent: one process at a time
         created = not out.exists()
         saved = _prepare_out(out, resume, overwrite, record, extend)
@@ -493,10 +489,9 @@ def train_agent(
                 # The training time up to the checkpoint resumed from (a checkpoint without one, from an older
                 # version: run.json's, the sum of the sessions that finished).
                 wall_before = float(read_agent_config(out / CHECKPOINT_DIR).get("wall_time_s",
-                                                                                 saved.get("wall_time_s", 0.0)))
-                resumes = [*saved.get("resumes", []), int(model.num_timesteps)]  # agent steps at each resume
-                atomic_write_text(out / RUN_FILE, json.dumps({**saved, "env_steps": env_steps, "resumes": resumes},
-                                                             indent=2))
+                                                                                 saved.wall_time_s or 0.0))
+                write_run_record(out, dataclasses.replace(  # the agent steps at each resume
+                    saved, env_steps=env_steps, resumes=(*saved.resumes, int(model.num_timesteps))))
             else:
                 try:
                     model = _new_model(algo, envs, settings, encoder, mode, seed, out, device, cache_features,
@@ -506,9 +501,9 @@ def train_agent(
                     _remove_if_never_started(out, created)
                     raise
                 # what "auto" resolved to on this machine (bf16 where the CPU or GPU runs it natively)
-                record["precision"] = {"encoder": "bf16" if model._bf16 else "fp32",
-                                       "heads": "bf16" if model._heads_bf16 else "fp32"}
-                atomic_write_text(out / RUN_FILE, json.dumps(record, indent=2))
+                record = dataclasses.replace(record, precision={"encoder": "bf16" if model._bf16 else "fp32",
+                                                                "heads": "bf16" if model._heads_bf16 else "fp32"})
+                write_run_record(out, record)
             model.debug = debug
             wall = _learn(model, envs, out, env_steps, saved is not None, eval_freq, eval_episodes, checkpoint_every,
                           progress_bar, f"{domain}-{task_name}", wall_before)
@@ -527,8 +522,8 @@ def _remove_if_never_started(out: Path, created: bool) -> None:
 
 
 def load_run(path: str | os.PathLike[str], device: str = "auto", *, trust_pickle: bool = False
-             ) -> tuple[PixelSAC, dict[str, Any]]:
-    """Load a run folder's final agent (its pickle-free ``agent/`` folder) and its metadata.
+             ) -> tuple[PixelSAC, RunRecord]:
+    """Load a run folder's final agent (its pickle-free ``agent/`` folder) and its record (``run.json``).
 
     :param path: the run folder, or its ``model.zip`` (an SB3 zip: only with ``trust_pickle``)
     :param trust_pickle: open an SB3 zip, which unpickles (runs) whatever code it holds: only for files you made
@@ -537,27 +532,25 @@ def load_run(path: str | os.PathLike[str], device: str = "auto", *, trust_pickle
     run_dir = path if path.is_dir() else path.parent
     meta_path = run_dir / RUN_FILE
     if not is_run_folder(run_dir):
-        raise FileNotFoundError(f"{run_dir} is not a run folder of `sb3-vpcpm train` (it has no {RUN_FILE} written by "
+        raise NotFoundError(f"{run_dir} is not a run folder of `sb3-vpcpm train` (it has no {RUN_FILE} written by "
                                 "it); pass the --out folder of a training run.")
-    meta = read_record(meta_path)
-    if meta.get("algo") not in ALGO_CLASSES:
-        raise ValueError(f"{meta_path}: algo must be one of {sorted(ALGO_CLASSES)}, got {meta.get('algo')!r}.")
+    meta = read_run_record(meta_path)
     if path.is_dir():
         if not (path / AGENT_DIR).is_dir():
             if (path / CHECKPOINT_DIR).is_dir():
-                raise FileNotFoundError(f"No trained agent in {path} ({path / AGENT_DIR} is missing): the run has "
+                raise NotFoundError(f"No trained agent in {path} ({path / AGENT_DIR} is missing): the run has "
                                         "not finished; --resume it.")
-            raise FileNotFoundError(f"No trained agent in {path}: {path / AGENT_DIR} is missing and there is no "
+            raise NotFoundError(f"No trained agent in {path}: {path / AGENT_DIR} is missing and there is no "
                                     "checkpoint to resume. A copy of a run's record (its run.json and eval.csv): "
                                     "evaluate the folder the run was trained in; a run stopped before its first "
                                     "checkpoint: train it again with --overwrite.")
         return load_agent(path / AGENT_DIR, device=device, optimizers=False), meta
     if not trust_pickle:
-        raise ValueError(
+        raise InvalidArgumentError(
             f"{path} is an SB3 zip: loading one unpickles it, which runs whatever code it holds. Pass the run folder "
             f"({run_dir}) to load its pickle-free agent, or --trust-pickle if you made this file yourself."
         )
-    return ALGO_CLASSES[meta["algo"]].load(path, device=device), meta
+    return ALGO_CLASSES[meta.algo].load(path, device=device), meta
 
 
 def load_trained(target: str | os.PathLike[str], device: str = "auto", *, trust_pickle: bool = False
@@ -571,18 +564,20 @@ def load_trained(target: str | os.PathLike[str], device: str = "auto", *, trust_
     folder = Path(name)
     if not name.startswith(HUB_PREFIX) and (is_run_folder(folder) or folder.suffix == ".zip"):
         model, meta = load_run(folder, device=device, trust_pickle=trust_pickle)
-        return model, meta["pixel_spec"]
+        return model, dict(meta.pixel_spec)
     if not name.startswith(HUB_PREFIX) and not (folder / CONFIG_NAME).is_file():
-        raise FileNotFoundError(f"{name} is not a run folder, an agent folder or a hub:ORG/NAME@REV spec.")
+        raise NotFoundError(f"{name} is not a run folder, an agent folder or a hub:ORG/NAME@REV spec.")
     if not name.startswith(HUB_PREFIX) and declared_format(folder / CONFIG_NAME) == ARTIFACT_FORMAT:
-        raise ValueError(f"{name} is an encoder artifact, not an agent: train an agent on it (`sb3-vpcpm train "
-                         f"--encoder {name} ...`), or pass a run folder, an agent folder or hub:ORG/NAME@REV.")
+        raise InvalidArgumentError(
+            f"{name} is an encoder artifact, not an agent: train an agent on it (`sb3-vpcpm train "
+            f"--encoder {name} ...`), or pass a run folder, an agent folder or hub:ORG/NAME@REV.")
     folder = hub.resolve(name, kind="agent") if name.startswith(HUB_PREFIX) else folder
     config = read_agent_config(folder)
-    if not isinstance(config.get("pixel_spec"), dict):
-        raise ValueError(f"{folder / CONFIG_NAME} records no pixel_spec, so its env cannot be built: evaluate the run "
-                         "folder it came from, or write a shared folder with `sb3-vpcpm export RUN`.")
-    return load_agent(folder, device=device, optimizers=False), config["pixel_spec"]
+    if config.pixel_spec is None:
+        raise InvalidArgumentError(
+            f"{folder / CONFIG_NAME} records no pixel_spec, so its env cannot be built: evaluate the run "
+            "folder it came from, or write a shared folder with `sb3-vpcpm export RUN`.")
+    return load_agent(folder, device=device, optimizers=False), dict(config.pixel_spec)
 
 
 def _evaluation_env(pixel_spec: dict[str, Any], seed: int) -> VecEnv:
@@ -754,7 +749,7 @@ def export_run(run: str | os.PathLike[str], out: str | os.PathLike[str], *, epis
 
     run, out = Path(run), Path(out)
     if out.exists() and any(out.iterdir()) and not overwrite:
-        raise FileExistsError(f"{out} exists and is not empty; pass overwrite=True (--overwrite) to replace it.")
+        raise AlreadyExistsError(f"{out} exists and is not empty; pass overwrite=True (--overwrite) to replace it.")
     check_replaceable(out)  # these are refused before the evaluations, not after
     weights_torch_dtype(weights_dtype)
     contents = {"critics": critics, "encoder_weights": "stored" if encoder_source is None else "referenced"}
@@ -762,7 +757,7 @@ def export_run(run: str | os.PathLike[str], out: str | os.PathLike[str], *, epis
     if encoder_source is not None:
         # checked before the evaluations, not after them (save_agent checks it again when it writes)
         referenced_artifact(out, encoder_source, referenced_encoder(model).sha256, shared=False)
-    spec = meta["pixel_spec"]
+    spec = dict(meta.pixel_spec)
     curve = []
     if (run / "eval.csv").is_file():  # a damaged one fails before the evaluations
         curve = [{"env_steps": row["env_steps"], "mean": row["mean"], "std": row["std"],
@@ -779,25 +774,24 @@ def export_run(run: str | os.PathLike[str], out: str | os.PathLike[str], *, epis
     if gif:
         with tempfile.TemporaryDirectory() as scratch:
             files[EPISODE_NAME] = write_video(Path(scratch) / EPISODE_NAME, frames, fps=video_fps(spec)).read_bytes()
-    encoder = meta.get("encoder")
-    portable = encoder if encoder is None or str(encoder).startswith(HUB_PREFIX) else meta.get("encoder_label")
+    encoder = meta.encoder
+    portable = encoder if encoder is None or encoder.startswith(HUB_PREFIX) else meta.encoder_label
     if encoder_source is not None:
         portable = encoder_source
     metadata = {
         "pixel_spec": spec,
-        "task": meta["task"],
-        "mode": meta["mode"],
-        "label": meta.get("label"),
+        "task": meta.task,
+        "mode": meta.mode,
+        "label": meta.label,
         # a local folder of the trainer's machine means nothing elsewhere: its label, and the weights' sha256
-        "encoder": {"label": meta.get("encoder_label"), "spec": portable, "objective": _encoder_objective(encoder),
-                    "weights_sha256": meta.get("encoder_weights_sha256")},
+        "encoder": {"label": meta.encoder_label, "spec": portable, "objective": _encoder_objective(encoder),
+                    "weights_sha256": meta.encoder_weights_sha256},
         # local folders of the trainer's machine become portable (save_agent writes a given encoder_source)
         "policy_kwargs": with_encoder_source(agent_config(model)["policy_kwargs"], str(portable),
                                              keep_hub_specs=True),
-        "training": {"seed": meta.get("seed"), "env_steps": int(model.num_timesteps) * int(spec["action_repeat"]),
-                     "wall_time_s": meta.get("wall_time_s"), "eval_episodes": meta.get("eval_episodes"),
-                     "eval_env_seed": None if meta.get("seed") is None else int(meta["seed"]) + EVAL_SEED_OFFSET,
-                     "package_version": meta.get("package_version")},
+        "training": {"seed": meta.seed, "env_steps": int(model.num_timesteps) * int(spec["action_repeat"]),
+                     "wall_time_s": meta.wall_time_s, "eval_episodes": meta.eval_episodes,
+                     "eval_env_seed": meta.seed + EVAL_SEED_OFFSET, "package_version": meta.package_version},
         "evaluation": {"episodes": episodes, "deterministic": True, "env_seed": seed, **_returns_record(returns),
                        "device": str(model.device), "encoder_precision": "bf16" if model._bf16 else "fp32",
                        "mujoco_gl": os.environ.get("MUJOCO_GL"), "versions": _versions()},
@@ -820,12 +814,13 @@ def check_video_path(path: str | os.PathLike[str]) -> Path:
     ``imageio-ffmpeg`` installed); else a one-line error saying what to pass."""
     path = Path(path)
     if path.suffix.lower() not in VIDEO_SUFFIXES:
-        raise ValueError(f"Cannot write a video to {path}: its name must end in {' or '.join(VIDEO_SUFFIXES)}.")
+        raise InvalidArgumentError(
+            f"Cannot write a video to {path}: its name must end in {' or '.join(VIDEO_SUFFIXES)}.")
     if path.suffix.lower() == ".mp4":
         try:
             import imageio_ffmpeg  # noqa: F401
         except ImportError as exc:
-            raise ImportError("Writing .mp4 needs imageio-ffmpeg: pip install 'sb3-vpcpm[video]', or use a "
+            raise MissingDependencyError("Writing .mp4 needs imageio-ffmpeg: pip install 'sb3-vpcpm[video]', or use a "
                               ".gif path.") from exc
     return path
 

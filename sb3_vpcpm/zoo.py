@@ -20,6 +20,7 @@ from typing import Any
 from sb3_vpcpm.algorithms import RAD, DrQ
 from sb3_vpcpm.artifacts import CONFIG_NAME, read_encoder_config
 from sb3_vpcpm.envs import PAPER_TASKS, env_id
+from sb3_vpcpm.errors import InvalidArgumentError, MissingDependencyError
 from sb3_vpcpm.settings import paper_settings
 from sb3_vpcpm.torch_layers import vpcpm_policy_kwargs
 
@@ -67,7 +68,7 @@ def register_zoo_algos() -> None:
     try:
         from rl_zoo3.utils import ALGOS
     except ImportError as exc:
-        raise ImportError("sb3-vpcpm zoo needs rl-zoo3: pip install rl_zoo3") from exc
+        raise MissingDependencyError("sb3-vpcpm zoo needs rl-zoo3: pip install rl_zoo3") from exc
     ALGOS.update(ZOO_ALGOS)
 
 
@@ -84,9 +85,10 @@ def zoo_train(args: Sequence[str]) -> None:
     algo = known.algo
     if algo in ZOO_ALGOS and known.conf_file is None:
         # rl-zoo3 would look for its own hyperparams/<algo>.yml, which it does not have for these
-        raise ValueError(f"--algo {algo} takes its hyperparameters from this package's zoo configs: pass -conf "
-                         f"zoo_configs/{algo}_scratch.py (encoder learnt from scratch) or -conf "
-                         f"zoo_configs/{algo}_pretrained.py (the shipped encoders, frozen).")
+        raise InvalidArgumentError(
+            f"--algo {algo} takes its hyperparameters from this package's zoo configs: pass -conf "
+            f"zoo_configs/{algo}_scratch.py (encoder learnt from scratch) or -conf "
+            f"zoo_configs/{algo}_pretrained.py (the shipped encoders, frozen).")
     register_zoo_algos()
     from rl_zoo3.train import train
 

@@ -1,14 +1,15 @@
-"""Paper-scale encoders within one device call: collect, pretrain, probe and (as time allows) RAD, per task.
+"""Paper-scale encoders on a GPU node: collect, pretrain, probe and RAD fine-tuning, task after task.
 
-Run by ``scripts/paper_scale.sh`` after it installed the bundle. Each task of ``--tasks`` gets its share of the
-time left (``--budget-s`` split evenly over the tasks still to do): collect the paper's transitions with the
-paper's rendering (``--workers`` processes), pretrain VPCPM at batch 512 for as many iterations as transitions, or
-as many as the task's share allows (measured: a short first stretch times one iteration, then training resumes up
-to what fits), probe against a random encoder, and, with time left in its share, a short RAD fine-tuning run on the
-new encoder. A device call brings back at most 8 files (16 MiB each, 64 MiB in all): the bulk (datasets, logs,
-checkpoints, run folders) stays in ``--work``, and ``--out`` gets one ``<task>.tar`` per task (the encoder artifact
-in ``models/<task>/``, its probe, the RAD run's results and evaluations) with ``timings.md`` (a row per step) and
-``timings.json``. ``--scale tiny`` runs the same steps at test sizes (for a CPU).
+Run by ``scripts/paper_scale.sh`` after it installed the wheelhouse. For each task of ``--tasks``: collect the
+paper's transitions with the paper's rendering (``--workers`` processes), pretrain VPCPM at batch 512 for as many
+iterations as transitions (the paper's count), probe against a random encoder, and fine-tune RAD on the new encoder
+for ``--rad-env-steps``. With ``--time-limit-s`` (a job's wall-time limit) each task gets its share of the time left
+(split evenly over the tasks still to do) and pretrains for as many iterations as fit in it (a short first stretch
+times an iteration, then training resumes up to what fits), and RAD runs only where the share leaves time for it.
+The bulk (datasets, logs, checkpoints, run folders) stays in ``--work``; ``--out`` gets what to bring back: one
+``<task>.tar`` per task (the encoder artifact in ``models/<task>/``, its probe, the RAD run's results and
+evaluations; ``--max-tar-mib`` refuses a larger one), ``timings.md`` (a row per step) and ``timings.json``.
+``--scale tiny`` runs the same steps at test sizes (for a CPU).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from __future__ import annotations
 import argparse
 import io
 import json
+import math
 import os
 import shutil
 import tarfile
@@ -42,15 +44,13 @@ SCALES = {
                             policy_overrides=dict(net_arch=[16])), first=2, rad_env_steps=160, rad_needs_s=5,
                  reserve_s=0, min_task_s=0),
 }
-#: What a device call brings back: at most 8 files of 16 MiB (one tar per task, and the two timings files).
-MAX_FILES, MAX_FILE_BYTES, MAX_BACK_BYTES = 8, 16 << 20, 64 << 20
 #: The files of a RAD run that travel back in its task's tar (the run's weights and logs stay in --work).
 RUN_FILES = ("run.json", "eval.csv", "results.md")
 
 
-def pack(task: str, encoder: Path, probe: Path, run: Path, out: Path) -> Path:
+def pack(task: str, encoder: Path, probe: Path, run: Path, out: Path, max_mib: float | None = None) -> Path:
     """``out/<task>.tar``: the encoder artifact (``models/<task>/``), its probe and the RAD run's records,
-    written atomically; refused over what one file back from a device call may be."""
+    written atomically; refused over ``max_mib`` (a limit of the transfer that brings it back), where given."""
     buffer = io.BytesIO()
     with tarfile.open(fileobj=buffer, mode="w") as archive:
         archive.add(encoder, arcname=f"models/{task}")
@@ -59,18 +59,16 @@ def pack(task: str, encoder: Path, probe: Path, run: Path, out: Path) -> Path:
             if (run / name).is_file():
                 archive.add(run / name, arcname=f"runs/{task}/{name}")
     data = buffer.getvalue()
-    others = sum(p.stat().st_size for p in out.glob("*.tar") if p.name != f"{task}.tar")
-    if len(data) > MAX_FILE_BYTES or others + len(data) > MAX_BACK_BYTES - (1 << 20):  # 1 MiB for the timings
-        raise ValueError(f"{task}.tar would be {len(data) / 2**20:.1f} MiB (with the other tars "
-                         f"{(others + len(data)) / 2**20:.1f}), more than a device call brings back "
-                         f"({MAX_FILE_BYTES >> 20} MiB a file, {MAX_BACK_BYTES >> 20} MiB in all).")
+    if max_mib is not None and len(data) > max_mib * 2**20:
+        raise ValueError(f"{task}.tar would be {len(data) / 2**20:.1f} MiB, more than --max-tar-mib {max_mib:g}: "
+                         "raise it, or bring the task's folders back from --work instead.")
     atomic_write_bytes(out / f"{task}.tar", data)
     return out / f"{task}.tar"
 
 
 def preflight(task: str, device: str, scale: str) -> str:
-    """Fail in seconds, not minutes into the call: the env renders (EGL), the package imports, and at the paper's
-    scale the GPU is there (``--device auto`` falling back to the CPU would spend the call for nothing)."""
+    """Fail in seconds, not minutes into the job: the env renders (EGL), the package imports, and at the paper's
+    scale the GPU is there (``--device auto`` falling back to the CPU would spend the job for nothing)."""
     import torch as th
     from dm_control import suite
 
@@ -84,24 +82,43 @@ def preflight(task: str, device: str, scale: str) -> str:
     return resolved
 
 
+def seconds_per_iteration(trainer, iterations: int) -> float:
+    """The last logged window's time per iteration (past cuDNN's autotuning and start-up), else the run's mean."""
+    window_ms = trainer.last_metrics.get("time/ms_per_iteration")
+    return window_ms / 1000 if window_ms else trainer.stats["wall_time_s"] / max(iterations, 1)
+
+
+def iterations_that_fit(done: int, most: int, per_iteration_s: float, seconds: float) -> int:
+    """How many iterations to train in all, ``done`` of them already, at most ``most``, in ``seconds`` more
+    (``math.inf``: no limit)."""
+    if math.isinf(seconds):
+        return most
+    return max(done, min(most, done + int(max(seconds, 0) / max(per_iteration_s, 1e-6))))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--tasks", nargs="+", required=True)
     parser.add_argument("--out", type=Path, required=True, help="what comes back: a tar per task and the timings")
     parser.add_argument("--work", type=Path, required=True, help="the bulk: datasets, logs, run folders")
-    parser.add_argument("--budget-s", type=float, default=480, help="wall time for everything (a device call: 9 min)")
+    parser.add_argument("--time-limit-s", type=float, default=None,
+                        help="wall time for everything, e.g. a few minutes under the job's limit (none by default: "
+                             "each task trains the paper's count)")
+    parser.add_argument("--max-tar-mib", type=float, default=None,
+                        help="refuse a task's tar larger than this (a limit of the transfer back; none by default)")
+    parser.add_argument("--rad-env-steps", type=int, default=None,
+                        help="environment steps of the RAD fine-tuning run (the scale's by default; 0 skips it)")
     parser.add_argument("--workers", type=int, default=max((os.cpu_count() or 2) - 1, 1))
     parser.add_argument("--device", default="auto")
     parser.add_argument("--scale", choices=sorted(SCALES), default="paper")
     args = parser.parse_args()
-    if len(args.tasks) > MAX_FILES - 2:
-        parser.error(f"at most {MAX_FILES - 2} tasks a call: a device call brings back {MAX_FILES} files, a tar per "
-                     "task and the two timings files; give the others to the next call.")
     scale = SCALES[args.scale]
+    if args.rad_env_steps is not None:
+        scale = {**scale, "rad_env_steps": args.rad_env_steps}
     start, rows = time.perf_counter(), []
 
     def left() -> float:
-        return args.budget_s - (time.perf_counter() - start)
+        return math.inf if args.time_limit_s is None else args.time_limit_s - (time.perf_counter() - start)
 
     def record(task: str, step: str, seconds: float, **facts) -> None:
         rows.append({"task": task, "step": step, "seconds": round(seconds, 1), **facts})
@@ -128,8 +145,8 @@ def main() -> None:
 
 
 def run_task(task: str, share: float, device: str, args: argparse.Namespace, scale: dict, record) -> None:
-    """One task within ``share`` seconds: collect, pretrain to what fits, probe, pack (then RAD, packed again,
-    where the share plans for it from the start)."""
+    """One task within ``share`` seconds (``math.inf``: no limit): collect, pretrain (to what fits), probe, pack
+    (then RAD, packed again, where the share plans for it from the start)."""
     deadline = time.perf_counter() + share
 
     def task_left() -> float:
@@ -138,8 +155,9 @@ def run_task(task: str, share: float, device: str, args: argparse.Namespace, sca
     domain, name = parse_task(task)
     data, encoder = args.work / "data" / task, args.work / "models" / task
     run = args.work / "runs" / task
-    shutil.rmtree(run, ignore_errors=True)  # a warm machine's earlier call must not be packed as this one's
-    with_rad = share > 2 * scale["rad_needs_s"]  # RAD's time is kept out of the pretraining from the start
+    shutil.rmtree(run, ignore_errors=True)  # an earlier job's run in the same --work must not be packed as this one's
+    # RAD's time is kept out of the pretraining from the start
+    with_rad = scale["rad_env_steps"] > 0 and share > 2 * scale["rad_needs_s"]
     t = time.perf_counter()
     collect_kwargs = {"transitions": default_transitions(domain), **scale["collect"]}
     collect_dataset(domain, name, data, workers=args.workers, progress=False, resume=data.exists(), **collect_kwargs)
@@ -147,21 +165,17 @@ def run_task(task: str, share: float, device: str, args: argparse.Namespace, sca
     record(task, "collect", time.perf_counter() - t, transitions=transitions, workers=args.workers)
 
     # A first stretch times an iteration (its last window: cuDNN autotuning and start-up are in the first ones);
-    # training then resumes up to what fits (at most the paper's count).
+    # training then resumes up to what fits in the share (at most the paper's count; all of it without a limit).
     t = time.perf_counter()
-    log_dir = encoder.with_name(task + ".train")
+    settings = dict(log_dir=encoder.with_name(task + ".train"), overwrite=True, device=device, progress=False,
+                    checkpoint_every=0, **scale["pretrain"])
     first = min(scale["first"], transitions)
-    trainer = pretrain_encoder(data, encoder, "vpcpm", log_dir=log_dir, iterations=first, overwrite=True,
-                               device=device, progress=False, checkpoint_every=0, **scale["pretrain"])
-    window_ms = trainer.last_metrics.get("time/ms_per_iteration")
-    per_iteration = window_ms / 1000 if window_ms else trainer.stats["wall_time_s"] / max(first, 1)
+    trainer = pretrain_encoder(data, encoder, "vpcpm", iterations=first, **settings)
+    per_iteration = seconds_per_iteration(trainer, first)
     reserve = scale["reserve_s"] + (scale["rad_needs_s"] if with_rad else 0)
-    fit = int(max(task_left() - reserve, 0) / max(per_iteration, 1e-6))
-    iterations = max(first, min(transitions, first + fit))
+    iterations = iterations_that_fit(first, transitions, per_iteration, task_left() - reserve)
     if iterations > first:
-        trainer = pretrain_encoder(data, encoder, "vpcpm", log_dir=log_dir, iterations=iterations, resume=True,
-                                   overwrite=True, device=device, progress=False, checkpoint_every=0,
-                                   **scale["pretrain"])
+        trainer = pretrain_encoder(data, encoder, "vpcpm", iterations=iterations, resume=True, **settings)
     record(task, "pretrain", time.perf_counter() - t, iterations=trainer.iteration, of=transitions,
            ms_per_iteration=round(1000 * per_iteration, 1), device=str(trainer.device))
 
@@ -172,7 +186,7 @@ def run_task(task: str, share: float, device: str, args: argparse.Namespace, sca
     record(task, "probe", time.perf_counter() - t, r2=round(result.r2_mean, 3),
            random_r2=round(result.random_r2_mean or float("nan"), 3))
     t = time.perf_counter()
-    archive = pack(task, encoder, probe, run, args.out)  # the encoder comes back even if RAD is cut short
+    archive = pack(task, encoder, probe, run, args.out, args.max_tar_mib)  # the encoder, even if RAD is cut short
     record(task, "pack", time.perf_counter() - t, mib=round(archive.stat().st_size / 2**20, 1))
 
     if with_rad:  # RAD fine-tuned on the new encoder, in the time kept for it
@@ -182,7 +196,7 @@ def run_task(task: str, share: float, device: str, args: argparse.Namespace, sca
                     render_profile=scale["collect"]["render_profile"], **scale["train"])
         record(task, "rad finetune", time.perf_counter() - t, env_steps=scale["rad_env_steps"])
         t = time.perf_counter()
-        archive = pack(task, encoder, probe, run, args.out)
+        archive = pack(task, encoder, probe, run, args.out, args.max_tar_mib)
         record(task, "pack", time.perf_counter() - t, mib=round(archive.stat().st_size / 2**20, 1))
 
 

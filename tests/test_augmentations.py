@@ -1,12 +1,24 @@
-"""Batched RAD / DrQ augmentations: exact windows, one independent offset per sample."""
+"""Batched RAD / DrQ augmentations: exact windows, one independent offset per sample; their NumPy twins give the
+same windows; one vocabulary names them."""
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch as th
 import torch.nn.functional as F
 
-from sb3_vpcpm.augmentations import center_crop, crop_at, random_crop, random_shift
+from sb3_vpcpm.augmentations import (
+    center_crop,
+    crop_at,
+    crop_at_numpy,
+    random_crop,
+    random_shift,
+    shift_at,
+    shift_at_numpy,
+)
+from sb3_vpcpm.errors import InvalidArgumentError
+from sb3_vpcpm.settings import Augmentation, paper_settings, parse_augmentation
 
 DEVICES = ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(not th.cuda.is_available(), reason="no CUDA"))]
 DTYPES = [th.uint8, th.float32]
@@ -102,3 +114,55 @@ def test_bad_sizes_raise():
         random_shift(x[0], 4)
     with pytest.raises(ValueError, match="square"):
         random_shift(x[:, :, :, :30], 4)
+
+
+@pytest.mark.parametrize(("size", "crop", "pad"), [(48, 40, 4), (30, 17, 1), (24, 24, 0)])
+@pytest.mark.parametrize("nhwc", [False, True])
+def test_numpy_crops_and_shifts_match_the_torch_ones(size, crop, pad, nhwc):
+    # The pretraining trainer cuts views with the NumPy twins: same offsets, same windows as the RL side's torch ones.
+    rng = np.random.default_rng(size)
+    x = rng.integers(0, 256, (12, 9, size, size), dtype=np.uint8)
+    top, left = rng.integers(0, size - crop + 1, 12), rng.integers(0, size - crop + 1, 12)
+    expected = crop_at(th.from_numpy(x), th.from_numpy(top), th.from_numpy(left), crop)
+    shift_top, shift_left = rng.integers(0, 2 * pad + 1, 12), rng.integers(0, 2 * pad + 1, 12)
+    shifted = shift_at(th.from_numpy(x), th.from_numpy(shift_top), th.from_numpy(shift_left), pad)
+    for out, reference in ((crop_at_numpy(x, top, left, crop, nhwc), expected),
+                           (shift_at_numpy(x, shift_top, shift_left, pad, nhwc), shifted)):
+        assert out.dtype == np.uint8 and out.flags.c_contiguous
+        assert th.equal(th.from_numpy(out.transpose(0, 3, 1, 2) if nhwc else out), reference)
+
+
+def test_random_shift_is_shift_at_of_its_draws():
+    x = images(batch=32, size=40)
+    draws = th.Generator().manual_seed(3)
+    top, left = th.randint(0, 9, (32,), generator=draws), th.randint(0, 9, (32,), generator=draws)
+    assert th.equal(random_shift(x, 4, generator=th.Generator().manual_seed(3)), shift_at(x, top, left, 4))
+
+
+@pytest.mark.parametrize(("spelling", "member"), [
+    ("crop", Augmentation.CROP), ("random_crop", Augmentation.CROP), ("shift", Augmentation.SHIFT),
+    ("random_shift", Augmentation.SHIFT), ("none", Augmentation.NONE), (None, Augmentation.NONE),
+    (Augmentation.SHIFT, Augmentation.SHIFT),
+])
+def test_every_spelling_names_one_augmentation(spelling, member):
+    assert parse_augmentation(spelling) is member
+    # the agents' settings keep the short spelling that run.json and agent folders record
+    assert paper_settings("cartpole", "rad").replace(augmentation=spelling).augmentation == member.value
+
+
+def test_the_two_spellings_on_disk():
+    # config.json of an encoder records the function's name; the agents' settings, the CLI and the API the short one
+    assert [(m.value, m.record_name) for m in Augmentation] == [
+        ("crop", "random_crop"), ("shift", "random_shift"), ("none", "none")]
+    assert all(parse_augmentation(m.record_name) is m and f"{m}" == str(m) == m.value for m in Augmentation)
+
+
+@pytest.mark.parametrize("name", ["cutout", "Crop", "", 3])
+def test_an_unknown_augmentation_is_one_line_naming_the_valid_ones(name):
+    with pytest.raises(InvalidArgumentError) as error:
+        parse_augmentation(name)
+    message = str(error.value)
+    assert isinstance(error.value, ValueError) and "\n" not in message and repr(name) in message
+    assert all(spelling in message for spelling in ("crop", "random_crop", "shift", "random_shift", "none"))
+    with pytest.raises(InvalidArgumentError, match="Unknown augmentation"):
+        paper_settings("cartpole", "drq").replace(augmentation=name)

@@ -444,7 +444,7 @@ def test_bad_arguments_raise_clear_errors():
         PixelReplayBuffer(100, spaces.Box(-1, 1, (5,), dtype=np.float32), action_space)
     with pytest.raises(ValueError, match="VecTransposeImage"):
         PixelReplayBuffer(100, spaces.Box(0, 255, (40, 40, 9), dtype=np.uint8), action_space)
-    with pytest.raises(ValueError, match=r"'crop', 'shift', None"):
+    with pytest.raises(ValueError, match=r"Unknown augmentation .cutout.; valid: crop"):
         PixelReplayBuffer(100, obs_space, action_space, augmentation="cutout")
     with pytest.raises(ValueError, match="image_size=100"):
         PixelReplayBuffer(100, obs_space, action_space, augmentation="crop")  # 84 > 40

@@ -36,8 +36,10 @@ def import_graph() -> dict[str, set[str]]:
                 base = node.module or ""
                 if node.level:
                     base = ".".join([*package.split(".")[: len(package.split(".")) - node.level + 1], base])
-                targets.add(base)
-                targets |= {f"{base}.{alias.name}" for alias in node.names}
+                submodules = {f"{base}.{alias.name}" for alias in node.names}
+                targets |= submodules
+                if submodules - set(modules):  # a name of the module itself, not only its submodules
+                    targets.add(base)
         graph[name] = {t for t in targets if t in modules and t != name}
     return graph
 
@@ -84,11 +86,17 @@ def test_the_layers():
 
     rl_side = {"sb3_vpcpm.algorithms", "sb3_vpcpm.policies", "sb3_vpcpm.buffers", "sb3_vpcpm.torch_layers",
                "sb3_vpcpm.training", "sb3_vpcpm.callbacks"}
-    assert graph["sb3_vpcpm.encoder"] == set()
-    assert graph["sb3_vpcpm.fileio"] == set()  # how files are read and written, by every part
-    assert graph["sb3_vpcpm.serialization"] <= {"sb3_vpcpm.version", "sb3_vpcpm.fileio"}  # formats both sides share
+    assert graph["sb3_vpcpm.errors"] == set()  # raised by every part
+    assert graph["sb3_vpcpm.sb3_compat"] == set()  # SB3's private API: SB3 and torch only
+    assert graph["sb3_vpcpm.encoder"] <= {"sb3_vpcpm.errors"}
+    assert graph["sb3_vpcpm.fileio"] <= {"sb3_vpcpm.errors"}  # how files are read and written, by every part
+    assert graph["sb3_vpcpm.serialization"] <= {"sb3_vpcpm.version", "sb3_vpcpm.fileio", "sb3_vpcpm.errors"}
     assert reaches("sb3_vpcpm.artifacts") <= {"sb3_vpcpm.encoder", "sb3_vpcpm.fileio", "sb3_vpcpm.serialization",
-                                              "sb3_vpcpm.version"}
+                                              "sb3_vpcpm.version", "sb3_vpcpm.errors", "sb3_vpcpm.artifact_format"}
+    # the on-disk records: each read and written in one module that needs no torch model and no RL code
+    assert reaches("sb3_vpcpm.artifact_format") <= {"sb3_vpcpm.errors", "sb3_vpcpm.serialization", "sb3_vpcpm.fileio",
+                                                    "sb3_vpcpm.version"}
+    assert reaches("sb3_vpcpm.run_format") <= {"sb3_vpcpm.errors", "sb3_vpcpm.fileio"}
     assert "sb3_vpcpm.torch_layers" not in reaches("sb3_vpcpm.hub")
     for module in graph:
         if module.startswith("sb3_vpcpm.pretraining"):

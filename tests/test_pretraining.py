@@ -13,7 +13,7 @@ import torch as th
 from click.testing import CliRunner
 
 from sb3_vpcpm.artifacts import encoder_weights, load_encoder
-from sb3_vpcpm.augmentations import crop_at
+from sb3_vpcpm.augmentations import crop_at, shift_at
 from sb3_vpcpm.cli.pretraining import pretrain_command
 from sb3_vpcpm.pretraining.collect import collect_dataset
 from sb3_vpcpm.pretraining.dataset import DatasetError, load_dataset, write_dataset
@@ -23,7 +23,6 @@ from sb3_vpcpm.pretraining.trainer import (
     METRICS_NAME,
     NonFiniteLossError,
     VPCPMPretrainer,
-    _crop,
     _view,
     default_checkpoint_every,
     load_checkpoint_encoder,
@@ -194,6 +193,7 @@ def test_shift_views_match_drq_random_shift():
     padded = np.pad(images, ((0, 0), (0, 0), (4, 4), (4, 4)), mode="edge")
     expected = np.stack([padded[i, :, y:y + 24, x:x + 24] for i, (y, x) in enumerate(zip(top, left))])
     assert np.array_equal(shifted, expected) and not np.array_equal(shifted, images)
+    assert th.equal(th.from_numpy(shifted), shift_at(th.from_numpy(images), th.from_numpy(top), th.from_numpy(left), 4))
     assert np.array_equal(_view(images, 24, "center", 4, None, nhwc=False), images)
 
 
@@ -215,14 +215,14 @@ def test_shift_pretraining_on_84px_style_data(tmp_path):
 
 def test_crops_match_crop_at_and_are_independent_per_view(cartpole):
     images = np.random.default_rng(1).integers(0, 256, (6, 9, 48, 48), dtype=np.uint8)
-    crops = _crop(images, 40, "random", np.random.default_rng(5), nhwc=False)
+    crops = _view(images, 40, "random", 0, np.random.default_rng(5), nhwc=False)
     rng = np.random.default_rng(5)
     top, left = rng.integers(0, 9, size=6), rng.integers(0, 9, size=6)
     expected = crop_at(th.from_numpy(images), th.from_numpy(top), th.from_numpy(left), 40)
     assert th.equal(th.from_numpy(crops), expected)
-    nhwc = _crop(images, 40, "random", np.random.default_rng(5), nhwc=True)
+    nhwc = _view(images, 40, "random", 0, np.random.default_rng(5), nhwc=True)
     assert np.array_equal(nhwc.transpose(0, 3, 1, 2), crops)
-    assert np.array_equal(_crop(images, 40, "center", None, nhwc=False), images[:, :, 4:44, 4:44])
+    assert np.array_equal(_view(images, 40, "center", 0, None, nhwc=False), images[:, :, 4:44, 4:44])
 
     for precision in ("fp32", "bf16"):
         scaled = VPCPMPretrainer(cartpole, "curl", iterations=1, precision=precision, **TINY)._scale(nhwc)

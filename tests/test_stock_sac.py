@@ -11,11 +11,14 @@ import numpy as np
 import pytest
 import torch as th
 from stable_baselines3 import SAC
+from stable_baselines3.common.preprocessing import preprocess_obs
 
-from sb3_vpcpm import FeatureCacheReplayBuffer, PixelReplayBuffer, make_dmc_env, vpcpm_policy_kwargs
+from sb3_vpcpm import DrQ, FeatureCacheReplayBuffer, PixelReplayBuffer, make_dmc_env, torch_layers, vpcpm_policy_kwargs
+from sb3_vpcpm.agents import to_stock_sac
 from sb3_vpcpm.artifacts import save_encoder
 from sb3_vpcpm.encoder import PixelEncoder
-from sb3_vpcpm.torch_layers import _MEMO
+from sb3_vpcpm.errors import InvalidArgumentError
+from sb3_vpcpm.torch_layers import EncodedBatches, StockSACBatch
 
 
 @pytest.fixture(scope="module")
@@ -46,7 +49,7 @@ def _one_update(model, slots, seed=0):
 
 def test_frozen_stock_sac_encodes_each_batch_once_and_gives_the_same_update(artifact, monkeypatch):
     slots = np.arange(5, 21)
-    reference, shared = _sac(artifact), _sac(artifact)
+    reference, shared = _sac(artifact, share_encoded_batches=False), _sac(artifact)  # as before: every call encodes
     for model in (reference, shared):
         model.learn(40)
     calls = []
@@ -55,7 +58,6 @@ def test_frozen_stock_sac_encodes_each_batch_once_and_gives_the_same_update(arti
     losses, params = _one_update(shared, slots)
     assert calls == [16, 16], f"SB3's five encoder calls of an update became two: {calls}"
     calls.clear()
-    monkeypatch.setattr(_MEMO, "get", lambda key, observations: None)  # as before: every call encodes
     expected_losses, expected_params = _one_update(reference, slots)
     assert calls == [16] * 5
     assert losses == expected_losses and losses
@@ -115,3 +117,81 @@ def test_a_cached_buffer_refuses_a_policy_with_other_weights(tmp_path):
         model.learn(30)
         with pytest.raises(ValueError, match="encodes with this policy's conv weights"):
             model.train(gradient_steps=1, batch_size=8)
+
+
+# ------------------------------------------------------------------ who owns the shared passes (StockSACBatch)
+def _count_passes(monkeypatch):
+    calls = []
+    real = PixelEncoder.forward_conv
+    monkeypatch.setattr(PixelEncoder, "forward_conv", lambda self, x: calls.append(len(x)) or real(self, x))
+    return calls
+
+
+def test_encoded_batches_belong_to_their_buffer_not_to_the_process(artifact, monkeypatch):
+    """Two SACs on equal frames and weights: each update encodes its own batches (nothing reaches another model's
+    update), and a model with share_encoded_batches=False encodes at every call."""
+    slots = np.arange(5, 21)
+    first, second = _sac(artifact), _sac(artifact)
+    for model in (first, second):
+        model.learn(40)
+        assert isinstance(model.replay_buffer.encoded_batches, EncodedBatches)
+    calls = _count_passes(monkeypatch)
+    _one_update(first, slots)
+    _one_update(second, slots)
+    assert calls == [16, 16, 16, 16]
+    assert not hasattr(torch_layers, "_MEMO") and not hasattr(torch_layers, "_CACHING_ENCODERS")
+
+
+def test_the_mark_survives_preprocess_obs_and_nothing_else(artifact):
+    model = _sac(artifact)
+    model.learn(30)
+    samples = model.replay_buffer.sample(4)
+    assert isinstance(samples.observations, StockSACBatch) and samples.observations.buffer is model.replay_buffer
+    images = preprocess_obs(samples.observations, model.observation_space)
+    assert isinstance(images, StockSACBatch) and images.buffer is model.replay_buffer
+    assert th.equal(images, samples.observations.as_subclass(th.Tensor).float() / 255)
+    for other in (images[:, :3], images.reshape(4, -1), images + 1, th.split(images, 2)[0],
+                  model.critic.features_extractor(images)):
+        assert type(other) is th.Tensor
+
+
+def test_rad_and_drq_buffers_share_nothing(artifact):
+    env = make_dmc_env("cartpole", "swingup", image_size=32, render_profile="fast", seed=0)
+    model = DrQ("RADSACPolicy", env, policy_kwargs=vpcpm_policy_kwargs(artifact, freeze=True, net_arch=[16]),
+                buffer_size=300, batch_size=8, learning_starts=20, seed=0)
+    model.learn(25)
+    assert model.replay_buffer.encoded_batches is None
+    assert type(model.replay_buffer.sample(4).observations) is th.Tensor
+
+
+def test_a_plain_2d_input_is_not_taken_for_cached_features(artifact):
+    model = _sac(artifact)
+    extractor = model.critic.features_extractor
+    with pytest.raises(InvalidArgumentError, match=r"not \(C, H, W\) images"):
+        extractor(th.zeros(2, extractor.encoder.n_flatten))
+
+
+def test_to_stock_sac_shares_the_frozen_passes_of_each_batch(artifact, monkeypatch):
+    """The stock SAC of a frozen agent samples marked batches: its five extractor calls are two conv passes."""
+    env = make_dmc_env("cartpole", "swingup", image_size=32, render_profile="fast", seed=0)
+    policy_kwargs = vpcpm_policy_kwargs(artifact, freeze=True, net_arch=[16],
+                                        features_extractor_kwargs={"precision": "fp32"})
+    agent = DrQ("RADSACPolicy", env, policy_kwargs=policy_kwargs, buffer_size=300, batch_size=16,
+                learning_starts=10_000, seed=0)
+    sac = to_stock_sac(agent, env)
+    sac.learn(40)
+    calls = _count_passes(monkeypatch)
+    sac.train(gradient_steps=1, batch_size=16)
+    assert calls == [16, 16]
+
+
+def test_a_pickled_buffer_keeps_sharing_and_none_of_its_batches(artifact, tmp_path):
+    model = _sac(artifact)
+    model.learn(30)
+    model.train(gradient_steps=1, batch_size=8)
+    assert model.replay_buffer.encoded_batches._entries
+    model.save_replay_buffer(tmp_path / "buffer.pkl")
+    model.load_replay_buffer(tmp_path / "buffer.pkl")
+    assert isinstance(model.replay_buffer.encoded_batches, EncodedBatches)
+    assert model.replay_buffer.encoded_batches._entries == {}
+    model.train(gradient_steps=1, batch_size=8)

@@ -350,9 +350,20 @@ def test_the_extractor_runs_under_the_precision_policy(monkeypatch):
     assert th.equal(auto(x), auto.encoder(x)), "auto is fp32 where bf16 is emulated"
 
 
+class _Buffer:
+    """What a replay buffer lends the batches it samples for SB3's SAC (a StockSACBatch): its EncodedBatches."""
+
+    def __init__(self):
+        self.encoded_batches = torch_layers.EncodedBatches()
+
+
+def _sampled(batch, buffer):
+    return torch_layers.StockSACBatch.mark(batch, buffer)
+
+
 def test_frozen_extractors_encode_each_batch_once(artifact, monkeypatch):
-    """The actor's, critic's and target's copies of one frozen artifact share the encoded batches (the conv passes;
-    each projects them with its own weights)."""
+    """The actor's, critic's and target's copies of one frozen artifact share the batches of a buffer that they
+    encode (the conv passes; each projects them with its own weights)."""
     _, path = artifact
     kwargs = vpcpm_policy_kwargs(path, freeze=True)["features_extractor_kwargs"]
     extractors = [VPCPMExtractor(_box(), **kwargs) for _ in range(3)]
@@ -360,17 +371,23 @@ def test_frozen_extractors_encode_each_batch_once(artifact, monkeypatch):
     real = PixelEncoder.forward_conv
     monkeypatch.setattr(PixelEncoder, "forward_conv", lambda self, x: calls.append(len(x)) or real(self, x))
     obs, next_obs = th.rand(8, 9, 48, 48), th.rand(8, 9, 48, 48)
-    outputs = [extractor(batch.clone()) for batch in (obs, next_obs, obs, next_obs) for extractor in extractors]
+    buffer = _Buffer()
+    outputs = [extractor(_sampled(batch.clone(), buffer)) for batch in (obs, next_obs, obs, next_obs)
+               for extractor in extractors]
     assert calls == [8, 8], "two distinct batches: two encoder passes"
     for i in range(3):
         assert th.equal(outputs[i], outputs[6 + i]) and th.equal(outputs[3 + i], outputs[9 + i])
     changed = obs.clone()
     changed[3, 0, 10, 10] += 0.5  # one pixel differs: encoded again
-    extractors[0](changed)
+    extractors[0](_sampled(changed, buffer))
     assert calls == [8, 8, 8]
     random = VPCPMExtractor(_box(), image_size=40, freeze=True)  # other weights: never the artifact's features
-    random(obs)
+    random(_sampled(obs, buffer))
     assert calls == [8, 8, 8, 8]
+    extractors[0](_sampled(obs.clone(), _Buffer()))  # another buffer's batches: its own
+    extractors[0](obs.clone())  # a batch of no buffer: encoded at each call
+    extractors[1](obs.clone())
+    assert calls == [8] * 7
 
 
 def test_the_memo_never_returns_stale_features(artifact):
@@ -379,7 +396,8 @@ def test_the_memo_never_returns_stale_features(artifact):
     _, path = artifact
     kwargs = vpcpm_policy_kwargs(path, freeze=True, features_extractor_kwargs={"precision": "fp32"})
     extractor = VPCPMExtractor(_box(), **kwargs["features_extractor_kwargs"])
-    x = th.rand(8, 9, 48, 48)
+    buffer = _Buffer()
+    x = _sampled(th.rand(8, 9, 48, 48), buffer)
     first = extractor(x)
     x.copy_(th.rand(8, 9, 48, 48))
     th.testing.assert_close(extractor(x), extractor.encoder(center_crop(x, 40)), atol=1e-6, rtol=1e-5)
@@ -389,7 +407,7 @@ def test_the_memo_never_returns_stale_features(artifact):
     extractor.encoder.load_state_dict(other.state_dict())  # in place, below the extractor
     th.testing.assert_close(extractor(x), other(center_crop(x, 40)), atol=1e-6, rtol=1e-5)
     assert not th.allclose(extractor(x), before)
-    y = th.rand(8, 9, 48, 48)
+    y = _sampled(th.rand(8, 9, 48, 48), buffer)
     with th.inference_mode():
         extractor(y)
     head = th.nn.Linear(extractor.features_dim, 1)

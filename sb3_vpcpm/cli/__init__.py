@@ -26,12 +26,15 @@ from __future__ import annotations
 import click
 
 from sb3_vpcpm.cli import agents, envs, hub, pretraining, sweep
+from sb3_vpcpm.cli._common import DEBUG_ENV
 from sb3_vpcpm.version import __version__
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="sb3-vpcpm")
-def main() -> None:
+@click.option("--debug", is_flag=True, envvar=DEBUG_ENV,
+              help=f"Show the traceback of an error instead of its one-line message (or set {DEBUG_ENV}=1).")
+def main(debug: bool) -> None:
     """VPCPM pretrained pixel encoders for Stable-Baselines3.
 
     Stage 1 pretrains a conv encoder offline on reward-free random-policy data (collect, pretrain,

@@ -8,20 +8,30 @@ from typing import Any
 
 import click
 
-#: Errors a command reports as one line (``Error: ...``) instead of a traceback: they say what to do.
-USER_ERRORS: tuple[type[BaseException], ...] = (ValueError, OSError, ImportError, FloatingPointError)
+#: The environment variable of ``sb3-vpcpm --debug``: errors keep their tracebacks.
+DEBUG_ENV = "SB3_VPCPM_DEBUG"
+
+
+def debugging() -> bool:
+    """Whether ``sb3-vpcpm --debug`` (or ``SB3_VPCPM_DEBUG=1``) asks for tracebacks."""
+    context = click.get_current_context(silent=True)
+    return bool(context and context.find_root().params.get("debug"))
 
 
 def user_errors(function: Callable[..., Any]) -> Callable[..., Any]:
-    """Run a command body; an expected error becomes a ``click.ClickException`` with its message."""
+    """Run a command body; an :class:`~sb3_vpcpm.errors.VPCPMError` (the errors whose messages say what to do) and
+    an operating-system error about a file (``[Errno 13] Permission denied: 'out'``, a full disk) become a one-line
+    ``Error: ...``, the traceback shown under ``--debug``; anything else, a bug included, keeps its traceback."""
 
     @functools.wraps(function)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
+        from sb3_vpcpm.errors import VPCPMError
+
         try:
             return function(*args, **kwargs)
-        except click.ClickException:
-            raise
-        except USER_ERRORS as exc:
+        except (VPCPMError, OSError) as exc:
+            if debugging() or (not isinstance(exc, VPCPMError) and (exc.errno is None or exc.filename is None)):
+                raise
             raise click.ClickException(str(exc)) from exc
 
     return wrapper

@@ -12,6 +12,7 @@ from typing import Any
 import click
 
 from sb3_vpcpm.cli._common import LazyChoice, parse_task_option, user_errors
+from sb3_vpcpm.settings import Augmentation
 
 
 def _given(**options: Any) -> dict[str, Any]:
@@ -84,7 +85,7 @@ def collect_command(task: str, transitions: int | None, out: str, image_size: in
               help="Learning rate  [default: 1e-4 walker, 2e-4 cheetah, 1e-3 otherwise; 3e-4 classification]")
 @click.option("--image-size", type=click.IntRange(min=8), default=None,
               help="Size the encoder sees (crops of the stored frames)  [default: 84; the frames' size for shift]")
-@click.option("--augmentation", type=click.Choice(["crop", "shift", "none"]), default=None,
+@click.option("--augmentation", type=click.Choice([a.value for a in Augmentation]), default=None,
               help="crop: RAD's random crop (the paper's; 100-px data); shift: DrQ's pad-and-crop-back (84-px data, "
                    "for DrQ agents); none: center crops  [default: crop]")
 @click.option("--pad", type=click.IntRange(min=1), default=None, help="Padding of --augmentation shift  [default: 4]")

@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from sb3_vpcpm.envs import make_dmc_env
+from sb3_vpcpm.errors import AlreadyExistsError, InvalidArgumentError, NotFoundError
 from sb3_vpcpm.fileio import TEMP_SUFFIX, exclusive
 from sb3_vpcpm.pretraining.dataset import (
     MANIFEST_NAME,
@@ -84,11 +85,11 @@ def collect_dataset(
     """
     transitions = default_transitions(domain) if transitions is None else int(transitions)
     if transitions < 1:
-        raise ValueError(f"transitions must be >= 1, got {transitions}")
+        raise InvalidArgumentError(f"transitions must be >= 1, got {transitions}")
     if int(workers) < 1:
-        raise ValueError(f"workers must be >= 1, got {workers}")
+        raise InvalidArgumentError(f"workers must be >= 1, got {workers}")
     if int(frame_stack) < 1:
-        raise ValueError(f"frame_stack must be >= 1, got {frame_stack}")
+        raise InvalidArgumentError(f"frame_stack must be >= 1, got {frame_stack}")
     out = Path(out)
     with exclusive(out, "collect"):  # from the checks of the folder to the last episode: one process at a time
         _check_out(out, resume)  # before building an env: a wrong --out should fail at once
@@ -279,12 +280,12 @@ class _Collection:
 # ---------------------------------------------------------------------------------------------- folder
 def _check_out(out: Path, resume: bool) -> None:
     if out.exists() and not out.is_dir():
-        raise FileExistsError(f"--out {out} is a file; choose a folder")
+        raise AlreadyExistsError(f"--out {out} is a file; choose a folder")
     if resume and not out.exists():  # a mistyped --out would otherwise start another collection
-        raise FileNotFoundError(f"--resume: there is no collection at {out} to continue; check --out, or drop "
+        raise NotFoundError(f"--resume: there is no collection at {out} to continue; check --out, or drop "
                                 "--resume to start one there.")
     if not resume and out.exists() and any(out.iterdir()):
-        raise FileExistsError(f"{out} already exists and is not empty; pass --resume to continue or choose "
+        raise AlreadyExistsError(f"{out} already exists and is not empty; pass --resume to continue or choose "
                               "another --out")
 
 

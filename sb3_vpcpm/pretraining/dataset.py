@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from sb3_vpcpm.errors import AlreadyExistsError, InvalidArgumentError, InvalidRecordError
 from sb3_vpcpm.fileio import atomic_write_bytes, read_bounded
 from sb3_vpcpm.serialization import parse_versioned_json
 from sb3_vpcpm.version import __version__
@@ -57,7 +58,7 @@ CONTENTS = {
 _ZIP_DATE_TIME = (1980, 1, 1, 0, 0, 0)
 
 
-class DatasetError(ValueError):
+class DatasetError(InvalidRecordError):
     """A dataset folder that cannot be used as it is; the message says which file and what to do."""
 
 
@@ -91,16 +92,16 @@ def _episode_arrays(frames: np.ndarray, actions: np.ndarray, rewards: np.ndarray
     actions = np.asarray(actions, dtype=np.float32)
     length = actions.shape[0] if actions.ndim >= 1 else -1
     if frames.dtype != np.uint8 or frames.ndim != 4 or frames.shape[1] != 3:
-        raise ValueError(f"frames must be uint8 of shape (T+1, 3, H, W), got {frames.dtype} {frames.shape}")
+        raise InvalidArgumentError(f"frames must be uint8 of shape (T+1, 3, H, W), got {frames.dtype} {frames.shape}")
     if actions.ndim != 2 or length < 1 or frames.shape[0] != length + 1:
-        raise ValueError(f"actions must be (T, A) with T >= 1 and frames (T+1, 3, H, W); got actions "
+        raise InvalidArgumentError(f"actions must be (T, A) with T >= 1 and frames (T+1, 3, H, W); got actions "
                          f"{actions.shape} and frames {frames.shape}")
     rewards = np.zeros(length, np.float32) if rewards is None else np.asarray(rewards, dtype=np.float32)
     states = np.zeros((length + 1, 0), np.float32) if states is None else np.asarray(states, dtype=np.float32)
     if rewards.shape != (length,):
-        raise ValueError(f"rewards must have shape ({length},), got {rewards.shape}")
+        raise InvalidArgumentError(f"rewards must have shape ({length},), got {rewards.shape}")
     if states.ndim != 2 or states.shape[0] != length + 1:
-        raise ValueError(f"states must have shape ({length + 1}, S), got {states.shape}")
+        raise InvalidArgumentError(f"states must have shape ({length + 1}, S), got {states.shape}")
     return {"frames": frames, "actions": actions, "rewards": rewards, "states": states}
 
 
@@ -205,7 +206,7 @@ def write_dataset(
     """
     folder = Path(folder)
     if folder.exists() and any(folder.iterdir()):
-        raise FileExistsError(f"{folder} already exists and is not empty; choose another folder")
+        raise AlreadyExistsError(f"{folder} already exists and is not empty; choose another folder")
     folder.mkdir(parents=True, exist_ok=True)
     spec = pixel_spec.to_dict() if hasattr(pixel_spec, "to_dict") else dict(pixel_spec)
     entries = [
@@ -546,7 +547,7 @@ class TransitionDataset:
     def _stack(self, frame_stack: int | None) -> int:
         k = self.frame_stack if frame_stack is None else int(frame_stack)
         if k < 1:
-            raise ValueError(f"frame_stack must be >= 1, got {frame_stack}")
+            raise InvalidArgumentError(f"frame_stack must be >= 1, got {frame_stack}")
         return k
 
     def _stacked(self, frame: np.ndarray, k: int) -> np.ndarray:

@@ -45,6 +45,7 @@ from sb3_vpcpm.augmentations import center_crop
 from sb3_vpcpm.cards import card_text, probe_table
 from sb3_vpcpm.encoder import PixelEncoder
 from sb3_vpcpm.envs import select_gl_backend
+from sb3_vpcpm.errors import IncompatibleError, InvalidArgumentError
 from sb3_vpcpm.fileio import atomic_write_bytes
 from sb3_vpcpm.precision import autocast_context, resolve_precision
 from sb3_vpcpm.precision import resolve_device as _resolve_device
@@ -183,11 +184,11 @@ def probe_encoder(
     """
     start = time.perf_counter()
     if batch_size < 1:
-        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        raise InvalidArgumentError(f"batch_size must be >= 1, got {batch_size}")
     if ridge_alpha is not None and ridge_alpha < 0:
-        raise ValueError(f"ridge_alpha must be >= 0 (or None to cross-validate it), got {ridge_alpha}")
+        raise InvalidArgumentError(f"ridge_alpha must be >= 0 (or None to cross-validate it), got {ridge_alpha}")
     if max_frames is not None and max_frames < 2:
-        raise ValueError(f"max_frames must be >= 2 (or None for every frame), got {max_frames}")
+        raise InvalidArgumentError(f"max_frames must be >= 2 (or None for every frame), got {max_frames}")
     encoder, config = _as_encoder(encoder)
     dataset = data if isinstance(data, TransitionDataset) else load_dataset(data)
     check_probe_data(config, dataset)
@@ -258,15 +259,17 @@ def check_probe_data(config: dict[str, Any], dataset: TransitionDataset) -> list
     where = dataset.path or "the dataset"
     trained_profile, profile = trained.get("render_profile"), spec.get("render_profile")
     if trained_profile is not None and profile is not None and trained_profile != profile:
-        raise ValueError(f"The encoder was pretrained on frames rendered with render_profile={trained_profile!r} "
-                         f"but {where} has render_profile={profile!r}; probe it on data collected with "
-                         f"`sb3-vpcpm collect --render-profile {trained_profile}`.")
+        raise IncompatibleError(
+            f"The encoder was pretrained on frames rendered with render_profile={trained_profile!r} "
+            f"but {where} has render_profile={profile!r}; probe it on data collected with "
+            f"`sb3-vpcpm collect --render-profile {trained_profile}`.")
     if 3 * dataset.frame_stack != channels:
-        raise ValueError(f"The encoder takes stacks of {channels // 3} frames ({channels} channels) but {where} has "
-                         f"frame_stack={dataset.frame_stack}; probe it on data collected with "
-                         f"`sb3-vpcpm collect --frame-stack {channels // 3}`.")
+        raise IncompatibleError(
+            f"The encoder takes stacks of {channels // 3} frames ({channels} channels) but {where} has "
+            f"frame_stack={dataset.frame_stack}; probe it on data collected with "
+            f"`sb3-vpcpm collect --frame-stack {channels // 3}`.")
     if dataset.image_size < size:
-        raise ValueError(f"The encoder takes {size}x{size} images but the frames of {where} are "
+        raise IncompatibleError(f"The encoder takes {size}x{size} images but the frames of {where} are "
                          f"{dataset.image_size}x{dataset.image_size}; probe it on data collected with "
                          f"`sb3-vpcpm collect --image-size {size}` or larger (center crops are taken).")
     messages = []
@@ -294,7 +297,7 @@ def split_episodes(num_episodes: int, holdout_fraction: float = 0.2, seed: int =
     :return: ``(train_episodes, test_episodes)``, each sorted
     """
     if not 0.0 < holdout_fraction < 1.0:
-        raise ValueError(f"holdout_fraction must be in (0, 1), got {holdout_fraction}")
+        raise InvalidArgumentError(f"holdout_fraction must be in (0, 1), got {holdout_fraction}")
     if num_episodes < 2:
         raise DatasetError(f"The probe needs at least 2 episodes (one to fit, one held out), the dataset has "
                            f"{num_episodes}; collect more transitions.")
@@ -435,24 +438,25 @@ def write_probe_to_artifact(
     :return: the artifact folder
     """
     if os.fspath(path).startswith(HUB_PREFIX):
-        raise ValueError(f"Cannot write into {os.fspath(path)!r}: hub downloads live in a shared cache. Download "
-                         "the artifact into a folder (`sb3-vpcpm download`) and pass that folder.")
+        raise InvalidArgumentError(
+            f"Cannot write into {os.fspath(path)!r}: hub downloads live in a shared cache. Download "
+            "the artifact into a folder (`sb3-vpcpm download`) and pass that folder.")
     folder = artifact_folder(path)
     _, config = load_encoder(folder)  # verifies the weights before anything is written next to them
-    if result.encoder_sha256 is not None and result.encoder_sha256 != config["weights_sha256"]:
-        raise ValueError(f"This probe result was measured for the encoder with weights sha256 "
-                         f"{result.encoder_sha256}, but {folder} holds {config['weights_sha256']}; probe "
-                         "this artifact instead.")
+    if result.encoder_sha256 is not None and result.encoder_sha256 != config.weights_sha256:
+        raise IncompatibleError(f"This probe result was measured for the encoder with weights sha256 "
+                                f"{result.encoder_sha256}, but {folder} holds {config.weights_sha256}; probe "
+                                "this artifact instead.")
     record = result.to_dict()
     if data is not None:
         fingerprint, data_path = _dataset_identity(data)
         if result.dataset_fingerprint is not None and fingerprint != result.dataset_fingerprint:
-            raise ValueError(f"The probe result came from dataset {result.dataset_fingerprint[:16]}, not from "
+            raise IncompatibleError(f"The probe result came from dataset {result.dataset_fingerprint[:16]}, not from "
                              f"{data_path or data} ({str(fingerprint)[:16]}); pass the dataset that was probed.")
         record.update(dataset_fingerprint=fingerprint, dataset_path=data_path)
     record["package_version"] = __version__
-    config["probe"] = record
-    config_text = json.dumps(config, indent=2, sort_keys=True, allow_nan=False) + "\n"
+    config = config.replace(probe=record)
+    config_text = json.dumps(config.to_dict(), indent=2, sort_keys=True, allow_nan=False) + "\n"
 
     atomic_write_bytes(folder / CONFIG_NAME, config_text.encode())
     atomic_write_bytes(folder / MODEL_CARD_NAME, card_text(config, os.fspath(path)).encode())

@@ -39,7 +39,9 @@ import torch as th
 from safetensors.torch import load as load_safetensors
 from safetensors.torch import save as save_safetensors
 
+from sb3_vpcpm import errors
 from sb3_vpcpm.artifacts import save_encoder
+from sb3_vpcpm.augmentations import crop_at_numpy, shift_at_numpy
 from sb3_vpcpm.cards import card_text
 from sb3_vpcpm.encoder import PixelEncoder
 from sb3_vpcpm.fileio import atomic_write_bytes, exclusive, read_record
@@ -55,6 +57,7 @@ from sb3_vpcpm.pretraining.dataset import (
 from sb3_vpcpm.pretraining.objectives import Objective, check_objective_kwargs, get_objective_class
 from sb3_vpcpm.progress import progress_bar
 from sb3_vpcpm.serialization import load_optimizer_state, optimizer_state
+from sb3_vpcpm.settings import Augmentation, parse_augmentation
 from sb3_vpcpm.version import __version__
 
 CHECKPOINT_NAME = "checkpoint.json"
@@ -77,12 +80,12 @@ def default_checkpoint_every(iterations: int) -> int:
     return max(1, min(1000, int(iterations) // 10))
 
 
-class NonFiniteLossError(FloatingPointError):
+class NonFiniteLossError(errors.TrainingDivergedError):
     """A loss, a parameter or an optimizer state became NaN or infinite; the message names the iteration, what
     went wrong and the last checkpoint."""
 
 
-class RepresentationCollapseError(FloatingPointError):
+class RepresentationCollapseError(errors.VPCPMError, FloatingPointError):
     """Every frame maps to (nearly) the same features for ``collapse_patience`` iterations in a row."""
 
 
@@ -93,10 +96,6 @@ COLLAPSE_STD = 1e-5
 
 
 DataSource = str | os.PathLike | TransitionDataset
-#: How views are cut from the stored frames (see ``augmentation`` of :class:`VPCPMPretrainer`).
-AUGMENTATIONS = ("crop", "shift", "none")
-#: Their names in the artifact's ``training.augmentation`` (what the RL side reads to compare with an agent).
-AUGMENTATION_NAMES = {"crop": "random_crop", "shift": "random_shift", "none": "none"}
 #: What the encoder sees unless told: the paper's 84x84.
 DEFAULT_IMAGE_SIZE = 84
 
@@ -116,8 +115,8 @@ class VPCPMPretrainer:
     :param augmentation: how each view is cut from its stored frames: ``"crop"`` (RAD's random crop to
         ``image_size``, the paper's), ``"shift"`` (DrQ's random shift: replicate-pad by ``pad``, random crop back
         to the frames' size; for DrQ agents, which see 84-px renders) or ``"none"`` (center crops, no
-        augmentation). A crop as large as the frames has one offset, so it is refused: pick ``"shift"`` or
-        ``"none"``.
+        augmentation), or any spelling of :func:`~sb3_vpcpm.settings.parse_augmentation`. A crop as large as the
+        frames has one offset, so it is refused: pick ``"shift"`` or ``"none"``.
     :param pad: padding of ``"shift"`` in pixels (DrQ: 4)
     :param features_dim: encoder output size (50)
     :param n_filters: conv filters (32)
@@ -148,7 +147,7 @@ class VPCPMPretrainer:
         batch_size: int = 512,
         lr: float | None = None,
         image_size: int | None = None,
-        augmentation: str = "crop",
+        augmentation: str | Augmentation = Augmentation.CROP,
         pad: int = 4,
         features_dim: int = 50,
         n_filters: int = 32,
@@ -170,35 +169,37 @@ class VPCPMPretrainer:
         check_objective_kwargs(objective_class, objective_kwargs or {})
         self.datasets = _load_data(data, verify=verify)
         if len(self.datasets) > 1 and objective_class.name != "classification":
-            raise ValueError(f"{len(self.datasets)} datasets were given, but only the classification objective "
-                             f"trains on several; pass one dataset for {objective!r}.")
+            raise errors.InvalidArgumentError(
+                f"{len(self.datasets)} datasets were given, but only the classification objective "
+                f"trains on several; pass one dataset for {objective!r}.")
         frame_size = self.datasets[0].image_size
-        if augmentation not in AUGMENTATIONS:
-            raise ValueError(f"augmentation must be one of {AUGMENTATIONS}, got {augmentation!r}")
+        augmentation = parse_augmentation(augmentation)
         if image_size is None:
-            image_size = frame_size if augmentation == "shift" else min(DEFAULT_IMAGE_SIZE, frame_size)
-        if augmentation == "shift" and image_size != frame_size:
-            raise ValueError(f"augmentation='shift' keeps the frames' size ({frame_size}), got image_size="
-                             f"{image_size}: leave image_size out, or use augmentation='crop' to cut smaller views.")
-        if augmentation == "crop" and image_size == frame_size:
-            raise ValueError(
+            image_size = frame_size if augmentation is Augmentation.SHIFT else min(DEFAULT_IMAGE_SIZE, frame_size)
+        if augmentation is Augmentation.SHIFT and image_size != frame_size:
+            raise errors.InvalidArgumentError(
+                f"augmentation='shift' keeps the frames' size ({frame_size}), got image_size="
+                f"{image_size}: leave image_size out, or use augmentation='crop' to cut smaller views.")
+        if augmentation is Augmentation.CROP and image_size == frame_size:
+            raise errors.InvalidArgumentError(
                 f"A {image_size}x{image_size} random crop of {frame_size}x{frame_size} frames has a single offset, so "
                 "it would train with no augmentation. Use augmentation='shift' (DrQ's pad-4 random shift, for "
                 f"{frame_size}-px agents such as DrQ), collect larger frames (--image-size {image_size + 16}), or "
                 "augmentation='none' to train without augmentation on purpose.")
-        if augmentation == "shift" and (not isinstance(pad, int) or pad < 1):
-            raise ValueError(f"pad must be an integer >= 1 for augmentation='shift' (DrQ uses 4), got {pad!r}")
+        if augmentation is Augmentation.SHIFT and (not isinstance(pad, int) or pad < 1):
+            raise errors.InvalidArgumentError(
+                f"pad must be an integer >= 1 for augmentation='shift' (DrQ uses 4), got {pad!r}")
         for value, name in ((batch_size, "batch_size"), (image_size, "image_size"), (log_interval, "log_interval")):
             if int(value) < 1:
-                raise ValueError(f"{name} must be >= 1, got {value}")
+                raise errors.InvalidArgumentError(f"{name} must be >= 1, got {value}")
         if batch_size < len(self.datasets):
-            raise ValueError(f"batch_size={batch_size} is smaller than the number of datasets "
+            raise errors.InvalidArgumentError(f"batch_size={batch_size} is smaller than the number of datasets "
                              f"({len(self.datasets)}): every class needs samples in each batch.")
         if (checkpoint_every is not None and checkpoint_every < 0) or prefetch < 0:
-            raise ValueError("checkpoint_every and prefetch must be >= 0")
+            raise errors.InvalidArgumentError("checkpoint_every and prefetch must be >= 0")
         for ds in self.datasets:
             if ds.image_size < image_size:
-                raise ValueError(
+                raise errors.InvalidArgumentError(
                     f"The frames of {ds.path or ds} are {ds.image_size}x{ds.image_size}, smaller than the crop "
                     f"image_size={image_size}. Collect with --image-size {image_size + 16} (the paper renders "
                     f"100 for 84 crops) or lower image_size to at most {ds.image_size}.")
@@ -206,11 +207,11 @@ class VPCPMPretrainer:
         self.objective_name = objective_class.name
         self.batch_size = int(batch_size)
         self.image_size = int(image_size)
-        self.augmentation, self.pad = augmentation, int(pad) if augmentation == "shift" else 0
+        self.augmentation, self.pad = augmentation, int(pad) if augmentation is Augmentation.SHIFT else 0
         self.seed = int(seed)
         self.iterations = int(iterations) if iterations is not None else sum(ds.num_transitions for ds in self.datasets)
         if self.iterations < 1:
-            raise ValueError(f"iterations must be >= 1, got {self.iterations}")
+            raise errors.InvalidArgumentError(f"iterations must be >= 1, got {self.iterations}")
         self.lr = float(lr) if lr is not None else objective_class.default_lr(self.domain)
         self.device = _resolve_device(device)
         self.precision_requested = precision
@@ -278,8 +279,8 @@ class VPCPMPretrainer:
                 {k: v for k, v in group.items() if k != "params"} for group in opt.param_groups]}
                 for step, opt in self.optimizers.items()},
             "steps": list(self.objective.steps),
-            "augmentation": {"name": AUGMENTATION_NAMES[self.augmentation], "size": self.image_size,
-                             **({"pad": self.pad} if self.augmentation == "shift" else {}),
+            "augmentation": {"name": self.augmentation.record_name, "size": self.image_size,
+                             **({"pad": self.pad} if self.augmentation is Augmentation.SHIFT else {}),
                              "views": {name: vars(view) for name, view in self.objective.views.items()}},
         }
 
@@ -287,7 +288,7 @@ class VPCPMPretrainer:
     def train(self) -> PixelEncoder:
         """Train from the current iteration up to ``iterations`` and return the online encoder.
 
-        :raises ~sb3_vpcpm.fileio.FolderInUseError: another process is training in ``log_dir`` now
+        :raises ~sb3_vpcpm.errors.FolderInUseError: another process is training in ``log_dir`` now
         """
         if self.log_dir is None:
             return self._train()
@@ -302,8 +303,9 @@ class VPCPMPretrainer:
             else:  # resuming would only say that there is no checkpoint
                 advice = ("it stopped before its first checkpoint, so there is nothing to resume: clear it with "
                           "reset_log_dir() (--overwrite) or choose another log_dir")
-            raise FileExistsError(f"{self.log_dir} already holds {', '.join(self._log_files())} of another run; "
-                                  f"{advice}.")
+            raise errors.AlreadyExistsError(
+                f"{self.log_dir} already holds {', '.join(self._log_files())} of another run; "
+                f"{advice}.")
         if self.iteration >= self.iterations:
             return self.encoder
         if self.log_dir is not None:
@@ -439,7 +441,7 @@ class VPCPMPretrainer:
         on_host = self.device.type == "cpu"
         batch = {}
         for name, view in self.objective.views.items():
-            mode = "center" if self.augmentation == "none" else view.crop
+            mode = "center" if self.augmentation is Augmentation.NONE else view.crop
             nhwc = on_host and self.channels_last
             crop = _view(sources[view.source], self.image_size, mode, self.pad, rng, nhwc=nhwc)
             batch[name] = self._scale(crop) if on_host else th.from_numpy(crop)
@@ -474,7 +476,7 @@ class VPCPMPretrainer:
         """Write a checkpoint of the current iteration under ``log_dir`` (tensors first, then the JSON that
         points at them: a crash at any moment leaves the previous checkpoint usable)."""
         if self.log_dir is None:
-            raise ValueError("This trainer has no log_dir to write checkpoints to; pass log_dir=...")
+            raise errors.InvalidArgumentError("This trainer has no log_dir to write checkpoints to; pass log_dir=...")
         self.log_dir.mkdir(parents=True, exist_ok=True)
         tensors: dict[str, th.Tensor] = {f"model/{k}": v for k, v in self.objective.state_dict().items()}
         optimizers = {}
@@ -517,7 +519,8 @@ class VPCPMPretrainer:
         :return: the iteration training continues from
         """
         if checkpoint is None and self.log_dir is None:
-            raise ValueError("Nothing to resume from: pass checkpoint=... or construct the trainer with log_dir.")
+            raise errors.InvalidArgumentError(
+                "Nothing to resume from: pass checkpoint=... or construct the trainer with log_dir.")
         started = checkpoint is None and bool(self._log_files())  # a run that wrote logs, then stopped
         path, record = read_checkpoint(checkpoint if checkpoint is not None else self.log_dir,
                                        "the run there stopped before its first checkpoint: start it again with "
@@ -544,8 +547,9 @@ class VPCPMPretrainer:
         differ = [key for key in _RESUME_KEYS if saved.get(key) != current.get(key)]
         if differ:
             details = "; ".join(f"{k}: checkpoint {saved.get(k)!r}, now {current.get(k)!r}" for k in differ)
-            raise ValueError(f"{path} was written by a run with other settings ({details}). Resume with the "
-                             "same options, or start a new run in another log_dir.")
+            raise errors.IncompatibleError(
+                f"{path} was written by a run with other settings ({details}). Resume with the "
+                "same options, or start a new run in another log_dir.")
 
     def _log_files(self) -> list[str]:
         """The names in ``log_dir`` that a training run writes and that exist now."""
@@ -566,8 +570,9 @@ class VPCPMPretrainer:
 
     def _reset_log_files(self, present: list[str]) -> None:
         if not (self.log_dir / LOG_MARKER).is_file() and not (self.log_dir / CHECKPOINT_NAME).is_file():
-            raise FileExistsError(f"{self.log_dir} holds {', '.join(present)} that sb3-vpcpm pretrain did not write, "
-                                  "so --overwrite deletes nothing there; choose another --log-dir.")
+            raise errors.AlreadyExistsError(
+                f"{self.log_dir} holds {', '.join(present)} that sb3-vpcpm pretrain did not write, "
+                "so --overwrite deletes nothing there; choose another --log-dir.")
         for name in present:
             path = self.log_dir / name
             if path.is_dir() and not path.is_symlink():
@@ -636,19 +641,20 @@ def read_checkpoint(checkpoint: str | os.PathLike, remedy: str = "pass a pretrai
     if path.is_dir() or path.name != CHECKPOINT_NAME:
         path = path / CHECKPOINT_NAME
     if not path.is_file():
-        raise FileNotFoundError(f"No checkpoint at {path}; {remedy}.")
+        raise errors.NotFoundError(f"No checkpoint at {path}; {remedy}.")
     record = read_record(path)
     if not isinstance(record, dict) or record.get("format") != CHECKPOINT_FORMAT or \
             record.get("format_version") != CHECKPOINT_VERSION:
-        raise ValueError(f"{path} is not a {CHECKPOINT_FORMAT} v{CHECKPOINT_VERSION} checkpoint.")
+        raise errors.InvalidRecordError(f"{path} is not a {CHECKPOINT_FORMAT} v{CHECKPOINT_VERSION} checkpoint.")
     return path, record
 
 
 def _checkpoint_tensors(path: Path, record: dict[str, Any], remedy: str) -> dict[str, th.Tensor]:
     data = (path.parent / record["tensors"]).read_bytes()
     if hashlib.sha256(data).hexdigest() != record["tensors_sha256"]:
-        raise ValueError(f"{path.parent / record['tensors']} does not match the sha256 in {path}: the checkpoint is "
-                         f"damaged; {remedy}.")
+        raise errors.IntegrityError(
+            f"{path.parent / record['tensors']} does not match the sha256 in {path}: the checkpoint is "
+            f"damaged; {remedy}.")
     return load_safetensors(data)
 
 
@@ -715,28 +721,20 @@ def _device_name(device: th.device) -> str:
     return platform.processor() or platform.machine()
 
 
-def _view(images: np.ndarray, size: int, mode: str, pad: int, rng: np.random.Generator, nhwc: bool) -> np.ndarray:
-    """A view of ``(B, C, H, W)`` uint8 images: with ``pad``, DrQ's random shift (replicate-pad, then a random
-    crop back to the input size, offsets from ``rng``); otherwise :func:`_crop`."""
-    if pad and mode == "random":
-        padded = np.pad(images, ((0, 0), (0, 0), (pad, pad), (pad, pad)), mode="edge")
-        return _crop(padded, images.shape[-1], mode, rng, nhwc)
-    return _crop(images, size, mode, rng, nhwc)
-
-
-def _crop(images: np.ndarray, size: int, mode: str, rng: np.random.Generator, nhwc: bool) -> np.ndarray:
-    """``size x size`` windows of ``(B, C, H, W)`` uint8 images: random offsets per sample (drawn from
-    ``rng``, top then left) or the centre. Returns NCHW, or NHWC when ``nhwc`` (channels_last memory)."""
+def _view(images: np.ndarray, size: int, mode: str, pad: int, rng: np.random.Generator | None, nhwc: bool
+          ) -> np.ndarray:
+    """A view of ``(B, C, H, W)`` uint8 images: the centre ``size x size`` window (``mode="center"``), else
+    DrQ's random shift by ``pad`` when ``pad`` is given, else RAD's random ``size`` crop; random offsets are drawn
+    from ``rng``, top then left. NCHW, or NHWC when ``nhwc`` (channels_last memory)."""
     batch, _, height, width = images.shape
     if mode == "center":
-        top, left = (height - size) // 2, (width - size) // 2
-        crops = images[:, :, top:top + size, left:left + size]
-    else:
-        top = rng.integers(0, height - size + 1, size=batch)
-        left = rng.integers(0, width - size + 1, size=batch)
-        windows = np.lib.stride_tricks.sliding_window_view(images, (size, size), axis=(2, 3))
-        crops = windows[np.arange(batch), :, top, left]  # (B, C, size, size): copies the windows only
-    return np.ascontiguousarray(crops.transpose(0, 2, 3, 1) if nhwc else crops)
+        top, left = np.full(batch, (height - size) // 2), np.full(batch, (width - size) // 2)
+        return crop_at_numpy(images, top, left, size, nhwc)
+    if pad:
+        top, left = rng.integers(0, 2 * pad + 1, size=batch), rng.integers(0, 2 * pad + 1, size=batch)
+        return shift_at_numpy(images, top, left, pad, nhwc)
+    top, left = rng.integers(0, height - size + 1, size=batch), rng.integers(0, width - size + 1, size=batch)
+    return crop_at_numpy(images, top, left, size, nhwc)
 
 
 def _adam(groups: list[dict[str, Any]], lr: float, device: th.device) -> th.optim.Adam:
@@ -891,9 +889,10 @@ def _check_log_dir(log_dir: Path) -> None:
         return
     foreign = sorted(p.name for p in log_dir.iterdir() if not _is_log_file(p.name) and not p.name.startswith("."))
     if foreign:
-        raise FileExistsError(f"{log_dir} holds {', '.join(foreign[:5])}{', ...' if len(foreign) > 5 else ''}, "
-                              "which sb3-vpcpm pretrain did not write; choose another log_dir (--log-dir), a new or "
-                              "empty folder.")
+        raise errors.AlreadyExistsError(
+            f"{log_dir} holds {', '.join(foreign[:5])}{', ...' if len(foreign) > 5 else ''}, "
+            "which sb3-vpcpm pretrain did not write; choose another log_dir (--log-dir), a new or "
+            "empty folder.")
 
 
 def pretrain_encoder(
@@ -922,17 +921,19 @@ def pretrain_encoder(
     """
     out = Path(out)
     if out.exists() and not overwrite:
-        raise FileExistsError(f"{out} already exists; pass overwrite=True (--overwrite) to replace it or choose "
-                              "another out (--out).")
+        raise errors.AlreadyExistsError(
+            f"{out} already exists; pass overwrite=True (--overwrite) to replace it or choose "
+            "another out (--out).")
     if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not (out / "config.json").is_file())):
-        raise FileExistsError(f"{out} exists and is not an encoder artifact, so it is never replaced; choose "
+        raise errors.AlreadyExistsError(f"{out} exists and is not an encoder artifact, so it is never replaced; choose "
                               "another out (--out).")
     log_path = Path(log_dir) if log_dir is not None else out.with_name(out.name + ".train")
     resolved_out, resolved_log = out.resolve(), log_path.resolve()
     if resolved_log == resolved_out or resolved_out in resolved_log.parents or resolved_log in resolved_out.parents:
-        raise ValueError(f"log_dir {log_path} and out {out} overlap: the log folder (checkpoints, metrics) and the "
-                         "artifact must be separate folders; leave --log-dir out (OUT.train next to OUT) or choose "
-                         "another.")
+        raise errors.InvalidArgumentError(
+            f"log_dir {log_path} and out {out} overlap: the log folder (checkpoints, metrics) and the "
+            "artifact must be separate folders; leave --log-dir out (OUT.train next to OUT) or choose "
+            "another.")
     with exclusive(log_path, "pretrain"):  # from the trainer's start to the artifact: one process at a time
         _check_log_dir(log_path)  # before the data loads, and before --overwrite resets anything
         trainer = VPCPMPretrainer(data, objective, log_dir=log_path, **trainer_kwargs)

@@ -13,6 +13,7 @@ from __future__ import annotations
 import inspect
 from typing import Any
 
+from sb3_vpcpm.errors import InvalidArgumentError
 from sb3_vpcpm.pretraining.objectives.base import (
     Batch,
     BilinearSimilarity,
@@ -39,7 +40,7 @@ def get_objective_class(name: str) -> type[Objective]:
     try:
         return OBJECTIVES[name]
     except KeyError:
-        raise ValueError(f"Unknown objective {name!r}; choose one of {sorted(OBJECTIVES)}.") from None
+        raise InvalidArgumentError(f"Unknown objective {name!r}; choose one of {sorted(OBJECTIVES)}.") from None
 
 
 def objective_options(cls: type[Objective]) -> tuple[str, ...]:
@@ -63,8 +64,9 @@ def check_objective_kwargs(cls: type[Objective], kwargs: dict[str, Any]) -> None
     options = objective_options(cls)
     unknown = [key for key in kwargs if key not in options]
     if unknown:
-        raise ValueError(f"Objective {cls.name!r} has no option {', '.join(map(repr, unknown))} (-O KEY=VALUE); "
-                         f"its options: {', '.join(options) or 'none'}.")
+        raise InvalidArgumentError(
+            f"Objective {cls.name!r} has no option {', '.join(map(repr, unknown))} (-O KEY=VALUE); "
+            f"its options: {', '.join(options) or 'none'}.")
 
 
 __all__ = [

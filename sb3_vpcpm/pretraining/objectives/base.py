@@ -26,6 +26,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from sb3_vpcpm.encoder import PixelEncoder
+from sb3_vpcpm.errors import InvalidArgumentError
 from sb3_vpcpm.precision import fp32_context
 
 #: Learning rates of the paper's pretraining stage (Section 5.1), by domain; every other domain uses 1e-3.
@@ -51,9 +52,9 @@ class View:
 
     def __post_init__(self) -> None:
         if self.source not in ("obs", "next_obs"):
-            raise ValueError(f"View source must be 'obs' or 'next_obs', got {self.source!r}")
+            raise InvalidArgumentError(f"View source must be 'obs' or 'next_obs', got {self.source!r}")
         if self.crop not in ("random", "center"):
-            raise ValueError(f"View crop must be 'random' or 'center', got {self.crop!r}")
+            raise InvalidArgumentError(f"View crop must be 'random' or 'center', got {self.crop!r}")
 
 
 Batch = dict[str, th.Tensor]
@@ -131,7 +132,7 @@ class Objective(nn.Module):
 
     def _set_target_update_interval(self, interval: int) -> None:
         if not isinstance(interval, int) or isinstance(interval, bool) or interval < 1:
-            raise ValueError(f"target_update_interval must be an integer >= 1, got {interval!r}")
+            raise InvalidArgumentError(f"target_update_interval must be an integer >= 1, got {interval!r}")
         self.target_update_interval = interval
 
     def _make_target_encoder(self) -> PixelEncoder:

@@ -13,6 +13,7 @@ import torch as th
 import torch.nn.functional as F
 
 from sb3_vpcpm.encoder import PixelEncoder
+from sb3_vpcpm.errors import InvalidArgumentError
 from sb3_vpcpm.pretraining.objectives.base import Batch, Objective, View, feature_stats, mlp
 
 
@@ -32,7 +33,7 @@ class Classification(Objective):
                  hidden_dims: tuple[int, ...] | list[int] = ()) -> None:
         super().__init__(encoder, action_dim, n_classes)
         if n_classes < 2:
-            raise ValueError(f"Classification needs at least 2 datasets (classes), got {n_classes}; "
+            raise InvalidArgumentError(f"Classification needs at least 2 datasets (classes), got {n_classes}; "
                              "pass several --data paths.")
         self.views = {"obs": View("obs")}
         self.steps = ("classification",)

@@ -12,6 +12,7 @@ import torch as th
 from torch import nn
 
 from sb3_vpcpm.encoder import PixelEncoder
+from sb3_vpcpm.errors import InvalidArgumentError
 from sb3_vpcpm.pretraining.objectives.base import (
     Batch,
     BilinearSimilarity,
@@ -39,7 +40,7 @@ class CURL(Objective):
                  encoder_tau: float = 0.05, target_update_interval: int = 2) -> None:
         super().__init__(encoder, action_dim, n_classes)
         if not 0.0 < encoder_tau <= 1.0:
-            raise ValueError(f"encoder_tau must be in (0, 1], got {encoder_tau}")
+            raise InvalidArgumentError(f"encoder_tau must be in (0, 1], got {encoder_tau}")
         self.encoder_tau = encoder_tau
         self._set_target_update_interval(target_update_interval)
         self.views = {"query": View("obs"), "key": View("obs")}

@@ -28,6 +28,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from sb3_vpcpm.encoder import PixelEncoder
+from sb3_vpcpm.errors import InvalidArgumentError
 from sb3_vpcpm.precision import fp32_context
 from sb3_vpcpm.pretraining.objectives.base import (
     Batch,
@@ -86,15 +87,15 @@ class DynamicsObjective(Objective):
     ) -> None:
         super().__init__(encoder, action_dim, n_classes)
         if forward_loss is None and inverse_loss is None:
-            raise ValueError("A dynamics objective needs a forward model, an inverse model or both.")
+            raise InvalidArgumentError("A dynamics objective needs a forward model, an inverse model or both.")
         if forward_loss not in (*FORWARD_LOSSES, None):
-            raise ValueError(f"forward_loss must be one of {FORWARD_LOSSES} or None, got {forward_loss!r}")
+            raise InvalidArgumentError(f"forward_loss must be one of {FORWARD_LOSSES} or None, got {forward_loss!r}")
         if inverse_loss not in (*INVERSE_LOSSES, None):
-            raise ValueError(f"inverse_loss must be one of {INVERSE_LOSSES} or None, got {inverse_loss!r}")
+            raise InvalidArgumentError(f"inverse_loss must be one of {INVERSE_LOSSES} or None, got {inverse_loss!r}")
         if target not in TARGETS:
-            raise ValueError(f"target must be one of {TARGETS}, got {target!r}")
+            raise InvalidArgumentError(f"target must be one of {TARGETS}, got {target!r}")
         if not 0.0 < encoder_tau <= 1.0:
-            raise ValueError(f"encoder_tau must be in (0, 1], got {encoder_tau}")
+            raise InvalidArgumentError(f"encoder_tau must be in (0, 1], got {encoder_tau}")
         self._set_target_update_interval(target_update_interval)
         z_dim = encoder.features_dim
         self.forward_loss, self.inverse_loss = forward_loss, inverse_loss
@@ -163,7 +164,7 @@ class DynamicsObjective(Objective):
             return self._forward_losses(batch)
         if step == "inverse":
             return self._inverse_losses(batch)
-        raise ValueError(f"{self.name} has no step {step!r}; its steps are {self.steps}")
+        raise InvalidArgumentError(f"{self.name} has no step {step!r}; its steps are {self.steps}")
 
     def _forward_losses(self, batch: Batch) -> tuple[th.Tensor, dict[str, th.Tensor]]:
         z_t = self.encoder(batch["obs"])

@@ -14,6 +14,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from sb3_vpcpm.encoder import PixelEncoder
+from sb3_vpcpm.errors import InvalidArgumentError
 from sb3_vpcpm.pretraining.objectives.base import Batch, Objective, View, feature_stats
 
 
@@ -50,7 +51,7 @@ class PixelDecoder(nn.Module):
         before_last = map_size + 2 * (encoder.n_layers - 1)
         output_padding = height - (2 * (before_last - 1) + 3)
         if output_padding not in (0, 1):
-            raise ValueError(f"Cannot mirror an encoder of {height}x{height} images with a stride-2 decoder.")
+            raise InvalidArgumentError(f"Cannot mirror an encoder of {height}x{height} images with a stride-2 decoder.")
         deconvs.append(nn.ConvTranspose2d(n_filters, channels, 3, stride=2, output_padding=output_padding))
         self.deconvs = nn.Sequential(*deconvs)
         self.apply(_decoder_init)
@@ -78,7 +79,7 @@ class _ReconstructionObjective(Objective):
                  target_bits: int | None, decoder_weight_lambda: float) -> None:
         super().__init__(encoder, action_dim, n_classes)
         if target_bits is not None and not 1 <= target_bits <= 8:
-            raise ValueError(f"target_bits must be in 1..8 or None, got {target_bits}")
+            raise InvalidArgumentError(f"target_bits must be in 1..8 or None, got {target_bits}")
         self.views = {"obs": View("obs", crop)}
         self.target_bits = target_bits
         self.decoder_weight_lambda = decoder_weight_lambda
