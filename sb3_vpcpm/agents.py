@@ -32,7 +32,7 @@ import os
 import reprlib
 import shutil
 import warnings
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -80,6 +80,7 @@ from sb3_vpcpm.policies import RADSACPolicy
 from sb3_vpcpm.precision import resolve_device
 from sb3_vpcpm.serialization import (
     SAFETENSORS_CODES,
+    RecordView,
     box_from_json,
     box_to_json,
     load_optimizer_state,
@@ -428,7 +429,7 @@ class Counters:
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class AgentConfig(Mapping):
+class AgentConfig(RecordView):
     """An agent folder's ``config.json``, checked once where it is read (:func:`read_agent_config`): typed where
     loading reads it, and a read-only mapping of the file's JSON (``config["evaluation"]``) for what it only shows
     (cards, evaluation records). :func:`save_agent` writes the file; :func:`agent_config` is a model's record.
@@ -474,14 +475,8 @@ class AgentConfig(Mapping):
         optimizers = self.record.get("optimizers")
         return optimizers if isinstance(optimizers, dict) else None
 
-    def __getitem__(self, key: str) -> Any:
-        return self.record[key]
-
-    def __iter__(self) -> Iterator[str]:
-        return iter(self.record)
-
-    def __len__(self) -> int:
-        return len(self.record)
+    def json_record(self) -> Mapping[str, Any]:
+        return self.record
 
 
 def read_agent_config(path: str | os.PathLike[str]) -> AgentConfig:

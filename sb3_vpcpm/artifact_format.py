@@ -12,11 +12,11 @@ from __future__ import annotations
 
 import dataclasses
 import re
-from collections.abc import Iterator, Mapping
+from collections.abc import Mapping
 from typing import Any
 
 from sb3_vpcpm.errors import IncompatibleError, InvalidRecordError
-from sb3_vpcpm.serialization import weights_torch_dtype
+from sb3_vpcpm.serialization import RecordView, weights_torch_dtype
 from sb3_vpcpm.version import __version__
 
 ARTIFACT_FORMAT = "sb3_vpcpm-encoder"
@@ -54,7 +54,7 @@ class Architecture:
 
 
 @dataclasses.dataclass(frozen=True, eq=True)
-class EncoderConfig(Mapping):
+class EncoderConfig(RecordView):
     """An artifact's ``config.json``, typed where the RL side reads it; a read-only mapping of the file's JSON.
 
     :param architecture: the encoder's architecture
@@ -115,17 +115,7 @@ class EncoderConfig(Mapping):
         """A copy with ``keys`` of the file set (``config.replace(probe=record)``), checked as a read one is."""
         return parse_encoder_config({**self.to_dict(), **keys})
 
-    def __getitem__(self, key: str) -> Any:
-        return self._json[key]
-
-    def __iter__(self) -> Iterator[str]:
-        return iter(self._json)
-
-    def __len__(self) -> int:
-        return len(self._json)
-
-    @property
-    def _json(self) -> dict[str, Any]:
+    def json_record(self) -> dict[str, Any]:
         cached = self.__dict__.get("_json_cache")
         if cached is None:
             cached = self.to_dict()

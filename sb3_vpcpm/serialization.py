@@ -11,6 +11,7 @@ import hashlib
 import json
 import math
 import os
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -233,3 +234,20 @@ def refuse_non_finite(tensors: dict[str, th.Tensor], path: str | os.PathLike[str
     bad = sorted(key for key, tensor in tensors.items() if tensor.is_floating_point() and not th.isfinite(tensor).all())
     if bad:
         raise IntegrityError(f"{path} holds NaN or infinite weights ({', '.join(bad[:5])}): refused.")
+
+
+class RecordView(Mapping):
+    """A read-only mapping of a typed record's JSON (``config["evaluation"]``): for code that only shows what the
+    file holds (model cards, evaluation records); a subclass gives :meth:`json_record`."""
+
+    def json_record(self) -> Mapping[str, Any]:
+        raise NotImplementedError
+
+    def __getitem__(self, key: str) -> Any:
+        return self.json_record()[key]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self.json_record())
+
+    def __len__(self) -> int:
+        return len(self.json_record())
