@@ -645,46 +645,85 @@ def fp32_records(model: PixelSAC, pixel_spec: dict[str, Any], episodes: int, see
             "action_check": {"env_seed": seed, "encoder_precision": "fp32", "actions": actions}}
 
 
+#: The height of an episode video (a model card's ``episode.gif``, ``sb3-vpcpm evaluate --video``): the episode
+#: rendered again at a size a person can watch, the agent's own view (its 84-100 px frames) beside it.
+VIDEO_SIZE = 256
+#: At most this many frames a video: a longer episode keeps every n-th frame, played at its real-time rate.
+MAX_VIDEO_FRAMES = 250
+
+
 def evaluate_agent(model: PixelSAC, pixel_spec: dict[str, Any], episodes: int = 10, seed: int = 12345,
-                   *, record: bool = False) -> tuple[list[float], np.ndarray | None]:
+                   *, record: bool = False, video_size: int | None = VIDEO_SIZE
+                   ) -> tuple[list[float], np.ndarray | None]:
     """Run ``episodes`` deterministic episodes, one after another, on one env built from ``pixel_spec`` and
     seeded with ``seed``.
 
-    :param record: also return the first episode's frames (the newest frame of each observation)
+    :param record: also return the first episode's video frames (see :func:`episode_video`)
+    :param video_size: the height of the watchable view in the video; None for the agent's view alone (the newest
+        frame of each observation)
     :return: the episode returns, and the frames (T, H, W, 3) uint8 or None
     """
     env = _evaluation_env(pixel_spec, seed)
-    returns, frames = [], []
+    returns, frames, actions = [], [], []
     try:
         for episode in range(episodes):
             obs, done, total = env.reset(), False, 0.0
             while not done:
+                action, _ = model.predict(obs, deterministic=True)
                 if record and episode == 0:
                     frames.append(obs[0, -3:].transpose(1, 2, 0))
-                action, _ = model.predict(obs, deterministic=True)
+                    actions.append(np.asarray(action[0], dtype=np.float32).tolist())
                 obs, reward, dones, _ = env.step(action)
                 total += float(reward[0])
                 done = bool(dones[0])
             returns.append(total)
     finally:
         env.close()
-    return returns, (np.stack(frames) if record else None)
+    if not record:
+        return returns, None
+    return returns, episode_video(pixel_spec, actions, np.stack(frames), seed, video_size)
+
+
+def episode_video(pixel_spec: dict[str, Any], actions: list[list[float]], agent_frames: np.ndarray, seed: int,
+                  size: int | None = VIDEO_SIZE) -> np.ndarray:
+    """The frames of an episode's video: the episode replayed from its ``actions`` on an env of ``pixel_spec``
+    rendered at ``size`` (reset with the same ``seed``, the physics take the same path), with the agent's own
+    frames ``agent_frames`` (T, h, w, 3) beside it, top right. ``size=None``: the agent's frames alone."""
+    frames = agent_frames
+    if size is not None:
+        spec = {**pixel_spec, "image_size": int(size), "frame_stack": 1}
+        view = np.stack([obs[0].transpose(1, 2, 0) for obs in action_check_observations(spec, actions, seed)])
+        height, width = agent_frames.shape[1:3]
+        frames = np.zeros((len(view), max(size, height), size + width, 3), dtype=np.uint8)
+        frames[:, :size, :size] = view
+        frames[:, :height, size:] = agent_frames
+    return frames
+
+
+def playable(frames: np.ndarray, pixel_spec: dict[str, Any]) -> tuple[np.ndarray, int]:
+    """What a video of an episode's ``frames`` (one per agent step) holds and plays at: at most
+    :data:`MAX_VIDEO_FRAMES` (every n-th frame of a longer episode), at the rate that plays them in real time."""
+    stride = -(-len(frames) // MAX_VIDEO_FRAMES)
+    return frames[::stride], max(1, video_fps(pixel_spec) // stride)
 
 
 def evaluate_run(path: str | os.PathLike[str], episodes: int = 10, seed: int = 12345, video: str | None = None,
-                 device: str = "auto", *, trust_pickle: bool = False) -> list[float]:
+                 device: str = "auto", *, trust_pickle: bool = False, video_size: int | None = VIDEO_SIZE
+                 ) -> list[float]:
     """Run ``episodes`` deterministic episodes of a trained agent; optionally write a video of the first one.
 
     :param path: a run folder, an agent folder or ``"hub:ORG/NAME@REVISION"`` (see :func:`load_trained`); with
         ``trust_pickle``, a run's ``model.zip``
+    :param video_size: the height of the watchable view of the video (the agent's own view beside it); None for
+        the agent's view alone
     :return: the episode returns
     """
     if video:
         check_video_path(video)  # before the episodes, not after them
     model, spec = load_trained(path, device=device, trust_pickle=trust_pickle)
-    returns, frames = evaluate_agent(model, spec, episodes, seed, record=bool(video))
+    returns, frames = evaluate_agent(model, spec, episodes, seed, record=bool(video), video_size=video_size)
     if video:
-        write_video(video, frames, fps=video_fps(spec))
+        write_video(video, *playable(frames, spec))
     return returns
 
 
@@ -773,7 +812,7 @@ def export_run(run: str | os.PathLike[str], out: str | os.PathLike[str], *, epis
         files[CURVES_NAME] = (run / "curves.png").read_bytes()
     if gif:
         with tempfile.TemporaryDirectory() as scratch:
-            files[EPISODE_NAME] = write_video(Path(scratch) / EPISODE_NAME, frames, fps=video_fps(spec)).read_bytes()
+            files[EPISODE_NAME] = write_video(Path(scratch) / EPISODE_NAME, *playable(frames, spec)).read_bytes()
     encoder = meta.encoder
     portable = encoder if encoder is None or encoder.startswith(HUB_PREFIX) else meta.encoder_label
     if encoder_source is not None:

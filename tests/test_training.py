@@ -2,6 +2,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 from click.testing import CliRunner
 
@@ -93,6 +94,32 @@ def test_evaluate_cli_and_video(tmp_path):
     result = CliRunner().invoke(main, ["evaluate", str(out), "--episodes", "1", "--video", str(tmp_path / "v.gif")])
     assert result.exit_code == 0, result.output
     assert "1 episodes" in result.output and (tmp_path / "v.gif").stat().st_size > 0
+    import imageio.v2 as imageio
+    from PIL import Image
+
+    from sb3_vpcpm.training import evaluate_agent, load_trained
+
+    assert imageio.mimread(tmp_path / "v.gif")[0].shape[:2] == (256, 256 + 100)  # 100-px frames, RAD's renders
+    model, spec = load_trained(out)
+    returns, watchable = evaluate_agent(model, spec, 1, record=True)
+    again, own = evaluate_agent(model, spec, 1, record=True, video_size=None)
+    size = spec["image_size"]
+    assert returns == again and own.shape == (len(watchable), size, size, 3) and len(own) > 5
+    assert (watchable[:, :size, 256:] == own).all()  # the agent's frames, top right
+    # beside them, the episode rendered again at 256 px: the same physics, step for step
+    for step in (0, len(own) // 2, len(own) - 1):
+        view = np.asarray(Image.fromarray(watchable[step, :, :256]).resize((size, size), Image.BILINEAR), float)
+        assert np.corrcoef(view.ravel(), own[step].astype(float).ravel())[0, 1] > 0.9
+
+
+def test_a_long_episode_plays_in_real_time_in_at_most_max_video_frames():
+    from sb3_vpcpm.training import MAX_VIDEO_FRAMES, playable
+
+    frames = np.zeros((500, 4, 4, 3), dtype=np.uint8)
+    kept, fps = playable(frames, {"action_repeat": 2})  # walker: 500 agent steps at 25 per second
+    assert len(kept) == MAX_VIDEO_FRAMES and fps == 12
+    kept, fps = playable(frames[:125], {"action_repeat": 8})
+    assert len(kept) == 125 and fps == 6
 
 
 def test_zoo_config_runs(tmp_path):

@@ -79,18 +79,22 @@ def train_command(task, algo, encoder, mode, env_steps, seed, out, resume, exten
 @click.option("--episodes", type=click.IntRange(min=1), default=10, show_default=True)
 @click.option("--seed", type=int, default=12345, show_default=True)
 @click.option("--video", type=click.Path(dir_okay=False), default=None, help="Write the first episode (.mp4/.gif).")
+@click.option("--video-size", type=click.IntRange(min=0, max=1024), default=256, show_default=True,
+              help="Height of the video's view of the episode, rendered again beside the agent's own frames; 0 for "
+                   "the agent's frames alone.")
 @click.option("--device", default="auto", show_default=True)
 @click.option("--trust-pickle", is_flag=True,
               help="Allow RUN to be an SB3 model.zip: loading one unpickles it, which runs any code it holds.")
 @user_errors
-def evaluate_command(run, episodes, seed, video, device, trust_pickle) -> None:
+def evaluate_command(run, episodes, seed, video, video_size, device, trust_pickle) -> None:
     """Evaluate a trained agent with deterministic actions: RUN is a run folder (its pickle-free agent/ is
     loaded), a shared agent folder or hub:ORG/NAME@REV (sb3_vpcpm.training.evaluate_run)."""
     import numpy as np
 
     from sb3_vpcpm.training import evaluate_run
 
-    returns = evaluate_run(run, episodes=episodes, seed=seed, video=video, device=device, trust_pickle=trust_pickle)
+    returns = evaluate_run(run, episodes=episodes, seed=seed, video=video, device=device, trust_pickle=trust_pickle,
+                           video_size=video_size or None)
     click.echo(f"{episodes} episodes: {np.mean(returns):.1f} ± {np.std(returns):.1f} "
                f"(returns {[round(r, 1) for r in returns]})")
     if video:
