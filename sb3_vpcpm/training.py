@@ -322,23 +322,25 @@ def _run_record(domain: str, task: str, algo: str, mode: str, encoder: str | Non
                      pixel_spec=spec.to_dict(), settings=settings.to_dict(), package_version=__version__, **fields)
 
 
-def _learn(model: PixelSAC, envs: _Envs, out: Path, env_steps: int, resuming: bool, eval_freq: int,
-           eval_episodes: int, checkpoint_every: int, progress_bar: bool, task: str, wall_before: float) -> float:
-    """Train up to ``env_steps``; return the run's wall time (``wall_before``, that of the checkpoint resumed
-    from, plus this session's), which each checkpoint records."""
+def _learn(model: PixelSAC, envs: _Envs, out: Path, run: RunRecord, *, resuming: bool, checkpoint_every: int,
+           progress_bar: bool, wall_before: float) -> float:
+    """Train up to the run's ``env_steps``, evaluating and checkpointing as its record says; return the run's wall
+    time (``wall_before``, that of the checkpoint resumed from, plus this session's), which each checkpoint
+    records."""
     action_repeat = envs.train.get_attr("pixel_spec")[0].action_repeat
+    env_steps = run.env_steps
 
     def save(model: PixelSAC, folder: Path, pending: int) -> None:
         save_checkpoint(model, folder, wall_time_s=wall_before + time.perf_counter() - start,
                         pending_gradient_steps=pending)
 
     callbacks = [
-        PaperEvalCallback(envs.eval, out / "eval.csv", eval_freq=eval_freq, n_eval_episodes=eval_episodes,
+        PaperEvalCallback(envs.eval, out / "eval.csv", eval_freq=run.eval_freq, n_eval_episodes=run.eval_episodes,
                           action_repeat=action_repeat, verbose=1),
         CheckpointCallback(out / CHECKPOINT_DIR, checkpoint_every, action_repeat, save=save, last=env_steps),
     ]
     if progress_bar:
-        callbacks.append(ProgressCallback(env_steps, desc=f"train {task}", action_repeat=action_repeat))
+        callbacks.append(ProgressCallback(env_steps, desc=f"train {run.task}", action_repeat=action_repeat))
     total = -(-env_steps // action_repeat)
     if model.learning_starts >= total and model.num_timesteps < total:
         warnings.warn(f"learning_starts={model.learning_starts} agent steps is not below the run's {total} agent steps "
@@ -357,8 +359,7 @@ def folder_bytes(path: Path, exclude: tuple[str, ...] = ()) -> int:
                and p.relative_to(path).parts[0] not in exclude)
 
 
-def _finalize(model: PixelSAC, out: Path, wall: float, eval_freq: int, env_steps: int, keep_buffer: bool,
-              sb3_zip: bool) -> None:
+def _finalize(model: PixelSAC, out: Path, wall: float, keep_buffer: bool, sb3_zip: bool) -> None:
     """The final agent (a pickle-free folder of its weights; an SB3 zip too with ``sb3_zip``), the checkpoint
     kept only with ``keep_buffer``, the report, and ``run.json`` with the run's wall time ``wall`` and the
     folder's size."""
@@ -377,7 +378,8 @@ def _finalize(model: PixelSAC, out: Path, wall: float, eval_freq: int, env_steps
     if (out / "eval.csv").exists():
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            build_report([out], out, at_steps=sorted({eval_freq * (env_steps // eval_freq), env_steps}))
+            build_report([out], out, at_steps=sorted({meta.eval_freq * (meta.env_steps // meta.eval_freq),
+                                                      meta.env_steps}))
     meta = dataclasses.replace(meta, folder_bytes=folder_bytes(out, exclude=(RUN_FILE,)))  # run.json aside
     write_run_record(out, meta)
     logger.info("%s holds %.1f MB", out, meta.folder_bytes / 1e6)
@@ -490,8 +492,9 @@ def train_agent(
                 # version: run.json's, the sum of the sessions that finished).
                 wall_before = float(read_agent_config(out / CHECKPOINT_DIR).get("wall_time_s",
                                                                                  saved.wall_time_s or 0.0))
-                write_run_record(out, dataclasses.replace(  # the agent steps at each resume
-                    saved, env_steps=env_steps, resumes=(*saved.resumes, int(model.num_timesteps))))
+                record = dataclasses.replace(  # the agent steps at each resume
+                    saved, env_steps=env_steps, resumes=(*saved.resumes, int(model.num_timesteps)))
+                write_run_record(out, record)
             else:
                 try:
                     model = _new_model(algo, envs, settings, encoder, mode, seed, out, device, cache_features,
@@ -505,9 +508,9 @@ def train_agent(
                                                                 "heads": "bf16" if model._heads_bf16 else "fp32"})
                 write_run_record(out, record)
             model.debug = debug
-            wall = _learn(model, envs, out, env_steps, saved is not None, eval_freq, eval_episodes, checkpoint_every,
-                          progress_bar, f"{domain}-{task_name}", wall_before)
-            _finalize(model, out, wall, eval_freq, env_steps, keep_buffer, sb3_zip)
+            wall = _learn(model, envs, out, record, resuming=saved is not None, checkpoint_every=checkpoint_every,
+                          progress_bar=progress_bar, wall_before=wall_before)
+            _finalize(model, out, wall, keep_buffer, sb3_zip)
         finally:
             envs.close()
         return model
