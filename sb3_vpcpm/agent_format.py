@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from sb3_vpcpm.artifacts import HUB_PREFIX
-from sb3_vpcpm.errors import InvalidArgumentError, InvalidRecordError, NotFoundError
+from sb3_vpcpm.errors import InvalidRecordError, NotFoundError
 from sb3_vpcpm.fileio import declared_format, resolved
 from sb3_vpcpm.serialization import parse_versioned_json, sha256_file, weights_torch_dtype
 
@@ -68,7 +68,7 @@ def parse_agent_config(raw: bytes, source: str | os.PathLike[str]) -> dict[str, 
                 f"sha256 hex digests, got {name!r}: {digest!r}.")
     weights_torch_dtype(agent_weights_dtype(config), str(source))
     if agent_encoder_weights(config) not in ENCODER_WEIGHTS or not isinstance(agent_has_critics(config), bool):
-        raise InvalidArgumentError(
+        raise InvalidRecordError(
             f"{source}: encoder_weights must be one of {list(ENCODER_WEIGHTS)} and critics true or "
             f"false, got {config.get('encoder_weights')!r} and {config.get('critics')!r}.")
     if config["format_version"] != format_version(agent_has_critics(config), agent_encoder_weights(config)):

@@ -386,7 +386,7 @@ def save_agent(model: PixelSAC, path: str | os.PathLike[str], *, optimizers: boo
         if encoder_source is not None:
             config["policy_kwargs"] = with_encoder_source(config["policy_kwargs"], encoder_source)
         source = str(agent_encoder_reference(config).get("source"))
-        referenced_artifact(path, source, reference.sha256, shared=False,
+        referenced_artifact(path, source, reference.sha256, shared=False, given=True,
                             fix=None if encoder_source else "pass encoder_source=, the encoder artifact's folder "
                             "relative to the agent folder (e.g. '../../cartpole-swingup') or a pinned hub spec.")
     reserved = {CONFIG_NAME, MODEL_CARD_NAME, POLICY_NAME, OPTIMIZERS_NAME, BUFFER_NAME} & set(files or {})
@@ -509,11 +509,6 @@ def read_agent_config(path: str | os.PathLike[str]) -> AgentConfig:
     if not _is_count(pending):
         raise errors.InvalidRecordError(
             f"{config_path}: pending_gradient_steps must be a count, got {_short(pending)}.")
-    if config.get("optimizers") is not None and OPTIMIZERS_NAME in config["files"] and \
-            not isinstance(config["optimizers"], dict):
-        raise errors.InvalidRecordError(
-            f"{config_path}: optimizers must map actor, critic and ent_coef to their records, got "
-            f"{_short(config.get('optimizers'))}: save the agent again.")
     pixel_spec = config.get("pixel_spec")
     return AgentConfig(
         algo=config["algo"], settings=AgentSettings.from_dict(config["settings"], f"{config_path}: settings"),
@@ -984,7 +979,10 @@ def to_stock_sac(model: PixelSAC, env: Any = None, *, device: str = "auto") -> S
         agent's ``num_timesteps``: continue with ``learn(..., reset_num_timesteps=False)``, which keeps the
         counters (SB3's default ``reset_num_timesteps=True`` counts from 0, so it would act at random for the
         agent's whole ``num_timesteps`` first)
-    :return: the ``SAC``; an :class:`ActingOnlySAC` for an agent loaded without critics
+    :return: the ``SAC``; an :class:`ActingOnlySAC` for an agent loaded without critics. Its logger writes to
+        stdout and nowhere else (SB3's default would leave an empty ``SB3-<date>`` folder in the temp dir at every
+        ``learn``), and stays: for TensorBoard, give it one with
+        ``sac.set_logger(stable_baselines3.common.logger.configure(folder, ["stdout", "tensorboard"]))``
     """
     acting_only = getattr(model, "acting_only", False)
     if acting_only and env is not None:
@@ -1020,7 +1018,7 @@ def to_stock_sac(model: PixelSAC, env: Any = None, *, device: str = "auto") -> S
         target_update_interval=settings.target_update_interval, target_entropy=model.target_entropy,
         policy_kwargs=policy_kwargs, device=device, seed=model.seed)
     sb3_compat.setup_model(sac)
-    sac.set_logger(sb3_compat.folderless_logger())  # no empty SB3-<date> folder in the temp dir at learn()
+    sac.set_logger(sb3_compat.folderless_logger())  # no empty SB3-<date> folder at learn()
     if sac.ent_coef_optimizer is not None:  # the agent's temperature optimizer settings (SB3: lr, (0.9, 0.999))
         sac.ent_coef_optimizer = th.optim.Adam([sac.log_ent_coef], lr=settings.ent_coef_lr,
                                                betas=tuple(settings.ent_coef_betas))

@@ -10,6 +10,7 @@ as :class:`~sb3_vpcpm.errors.IncompatibleError`, naming the upgrade.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import re
 from collections.abc import Mapping
@@ -53,7 +54,7 @@ class Architecture:
                 "observation_shape": list(self.observation_shape)}
 
 
-@dataclasses.dataclass(frozen=True, eq=True)
+@dataclasses.dataclass(frozen=True, eq=False)  # equal as mappings: when their JSON is
 class EncoderConfig(RecordView):
     """An artifact's ``config.json``, typed where the RL side reads it; a read-only mapping of the file's JSON.
 
@@ -107,9 +108,11 @@ class EncoderConfig(RecordView):
         """The ``config.json`` object (keys sorted as save_encoder writes them)."""
         record = {**self.provenance, "format": ARTIFACT_FORMAT, "format_version": self.format_version,
                   "architecture": self.architecture.to_dict(), "image_size": self.image_size,
-                  "frame_stack": self.frame_stack, "weights_sha256": self.weights_sha256,
-                  "weights_dtype": self.weights_dtype, "package_version": self.package_version}
-        return dict(sorted(record.items()))
+                  "weights_sha256": self.weights_sha256, "weights_dtype": self.weights_dtype}
+        for key in ("frame_stack", "package_version"):  # written where known, as save_encoder writes them
+            if getattr(self, key) is not None:
+                record[key] = getattr(self, key)
+        return copy.deepcopy(dict(sorted(record.items())))
 
     def replace(self, **keys: Any) -> EncoderConfig:
         """A copy with ``keys`` of the file set (``config.replace(probe=record)``), checked as a read one is."""

@@ -36,8 +36,14 @@ def action_repeat_of(env: Any) -> int:
 def read_eval_csv(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
     """Rows of an evaluation CSV as dicts (``returns`` holds the per-episode returns)."""
     rows = []
-    with open(path, newline="") as handle:
-        for line, row in enumerate(csv.DictReader(handle), start=2):
+    try:
+        with open(path, newline="") as handle:
+            text = handle.read()
+    except UnicodeDecodeError:
+        raise InvalidRecordError(f"{path} is not UTF-8 text, so not an evaluation CSV of sb3-vpcpm train; restore "
+                                 "it from the run.") from None
+    try:
+        for line, row in enumerate(csv.DictReader(io.StringIO(text, newline="")), start=2):
             try:
                 returns = [float(v) for k, v in row.items() if k and k.startswith("return_") and v not in ("", None)]
                 rows.append({
@@ -49,8 +55,11 @@ def read_eval_csv(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
                 })
             except (KeyError, TypeError, ValueError) as exc:
                 what = f"no {exc} column" if isinstance(exc, KeyError) else str(exc)
-                raise InvalidRecordError(f"{path}, line {line}, is not an evaluation CSV of sb3-vpcpm train ({what}); "
-                                 "restore it from the run.") from None
+                raise InvalidRecordError(f"{path}, line {line}, is not an evaluation CSV of sb3-vpcpm train "
+                                         f"({what}); restore it from the run.") from None
+    except csv.Error as exc:
+        raise InvalidRecordError(f"{path} is not an evaluation CSV of sb3-vpcpm train ({exc}); restore it from the "
+                                 "run.") from None
     return rows
 
 

@@ -409,12 +409,17 @@ def objective_name(config: Mapping[str, Any]) -> str:
     return str(objective.get("name", "unknown") if isinstance(objective, Mapping) else objective)
 
 
-def pretraining_augmentation(config: Mapping[str, Any]) -> Augmentation:
+def pretraining_augmentation(config: Mapping[str, Any]) -> Augmentation | str:
     """How the pretraining views were cut (``training.augmentation.name``: ``random_crop``, RAD's and the default,
-    ``random_shift``, DrQ's, or ``none``)."""
+    ``random_shift``, DrQ's, or ``none``); a name this version does not know (a newer one's) as it is written, for
+    the card shows what the file says."""
     training = config.get("training") if isinstance(config.get("training"), Mapping) else {}
     augmentation = training.get("augmentation") if isinstance(training.get("augmentation"), Mapping) else {}
-    return parse_augmentation(augmentation.get("name", Augmentation.CROP))
+    name = augmentation.get("name", Augmentation.CROP)
+    try:
+        return parse_augmentation(name)
+    except ValueError:
+        return str(name)
 
 
 def shipped_name(config: Mapping[str, Any]) -> str:

@@ -52,6 +52,7 @@ from sb3_vpcpm.errors import (
     AlreadyExistsError,
     HubAccessError,
     HubConnectionError,
+    IncompatibleError,
     IntegrityError,
     InvalidArgumentError,
     InvalidRecordError,
@@ -154,7 +155,8 @@ RECEIVED_FIX = ("ask its author to push it again with the encoder referenced as 
                 "the folder).")
 
 
-def check_encoder_source(source: str, where: str, *, shared: bool, fix: str | None = None) -> None:
+def check_encoder_source(source: str, where: str, *, shared: bool, fix: str | None = None, given: bool = False
+                         ) -> None:
     """The rule for what an agent folder that leaves its frozen encoder out (``"encoder_weights": "referenced"``)
     may name as that encoder: a hub spec pinned to a commit (``hub:ORG/NAME@COMMIT``, always the encoder the agent
     was trained with) or, for a folder on this machine, a folder relative to the agent folder (the two move
@@ -165,22 +167,25 @@ def check_encoder_source(source: str, where: str, *, shared: bool, fix: str | No
     :param shared: whether the folder is, or is about to be, someone else's
     :param fix: what to do, instead of the default advice (for a folder received from the hub:
         :data:`RECEIVED_FIX`)
-    :raises ValueError: naming what to do
+    :param given: ``source`` is the caller's argument (``encoder_source=``), not what a folder records
+    :raises ~sb3_vpcpm.errors.InvalidArgumentError: a given source that breaks the rule (``InvalidRecordError`` for
+        a recorded one), naming what to do
     """
+    refused = InvalidArgumentError if given else InvalidRecordError
     if source.startswith(HUB_PREFIX):
         if not is_pinned(parse_hub_spec(source)[1]):
-            raise InvalidRecordError(
+            raise refused(
                 f"{where}: the encoder source {source!r} names no commit, so the agent could load another "
                 "encoder than the one it was trained with: "
                 + (fix or "pin it (hub:ORG/NAME@COMMIT)."))
     elif shared:
-        raise InvalidRecordError(
+        raise refused(
             f"{where} leaves its frozen encoder to the local path {source!r}, which nobody else has: a "
             "shared agent references its encoder by a pinned hub spec; "
             + (fix or "push the encoder first and export the agent with --encoder-source "
             "hub:ORG/NAME@COMMIT, or export it with the encoder stored."))
     elif not source or Path(source).is_absolute():
-        raise InvalidRecordError(
+        raise refused(
             f"{where}: the encoder source {source!r} is not a folder relative to the agent folder, which "
             "is what moves with it to another machine: "
             + (fix or "give the encoder artifact's folder relative to the agent folder (e.g. "
@@ -333,7 +338,8 @@ def download(spec: str | os.PathLike[str], out: str | os.PathLike[str], *, overw
     return _download_to(spec, out, overwrite=overwrite, kind=kind)[0]
 
 
-def referenced_artifact(folder: Path, source: str, sha256: str, *, shared: bool, fix: str | None = None) -> Path:
+def referenced_artifact(folder: Path, source: str, sha256: str, *, shared: bool, fix: str | None = None,
+                        given: bool = False) -> Path:
     """The encoder artifact that the agent folder ``folder`` (or the one about to be written there) references as
     ``source``, on this machine: a pinned hub spec downloaded into the cache, or a folder relative to ``folder``;
     checked against the rule of :func:`sb3_vpcpm.hub.check_encoder_source` and verified (its weights against its
@@ -342,9 +348,14 @@ def referenced_artifact(folder: Path, source: str, sha256: str, *, shared: bool,
 
     :param shared: whether the folder is someone else's (from the hub), which references hub specs only
     :param fix: what a refusal advises, instead of the rule's default advice
+    :param given: ``source`` is the caller's argument (``encoder_source=``, the model's own reference): an artifact
+        that is not the agent's encoder is then :class:`~sb3_vpcpm.errors.IncompatibleError` (the wrong one was
+        named), where an agent folder's own reference is :class:`~sb3_vpcpm.errors.IntegrityError` (damaged)
     :return: the artifact's folder (absolute)
     """
-    check_encoder_source(source, str(folder), shared=shared, fix=fix or (RECEIVED_FIX if shared else None))
+    check_encoder_source(source, str(folder), shared=shared, fix=fix or (RECEIVED_FIX if shared else None),
+                         given=given)
+    mismatch = IncompatibleError if given else IntegrityError
     if source.startswith(HUB_PREFIX):
         artifact = resolve_encoder_path(source)
     else:
@@ -356,12 +367,12 @@ def referenced_artifact(folder: Path, source: str, sha256: str, *, shared: bool,
     try:
         found = load_encoder(artifact)[1]["weights_sha256"]  # the weights checked against their config
     except (OSError, ValueError) as exc:
-        raise IntegrityError(
+        raise mismatch(
             f"The encoder artifact {artifact} that {folder} references fails its checks ({exc}): restore "
             "that artifact (download or copy it again), or use an agent folder that stores its "
             "encoder.") from exc
     if found != sha256:
-        raise IntegrityError(
+        raise mismatch(
             f"The encoder artifact {artifact} that {folder} references has weights sha256 {found}, not "
             f"the {sha256} the agent was trained with: reference (or restore) the artifact it was trained "
             "with, or use an agent folder that stores its encoder.")
@@ -465,7 +476,7 @@ def push_agent(
             raise InvalidArgumentError(
                 f"{folder} stores its encoder: encoder_source (--encoder-source) names the artifact of "
                 "an agent that references its encoder; push this one without it.")
-        referenced_artifact(folder, encoder_source, str(reference.get("sha256")), shared=True,
+        referenced_artifact(folder, encoder_source, str(reference.get("sha256")), shared=True, given=True,
                             fix="give the encoder's pinned hub spec (push it first: `sb3-vpcpm push ENCODER --repo "
                                 "ORG/NAME` prints it).")
         config = {**config, "policy_kwargs": agent_format.with_encoder_source(config["policy_kwargs"], encoder_source)}

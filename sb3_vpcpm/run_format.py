@@ -139,8 +139,8 @@ def _text(record: Mapping[str, Any], name: str, source: str, *, optional: bool =
     if value is None and optional:
         return None
     if not isinstance(value, str) or len(value) > limit:
-        raise InvalidRecordError(f"{source}: {name} must be a string of at most {limit} characters, got "
-                                 f"{type(value).__name__}.")
+        got = f"{len(value)} characters" if isinstance(value, str) else type(value).__name__
+        raise InvalidRecordError(f"{source}: {name} must be a string of at most {limit} characters, got {got}.")
     return value
 
 
@@ -234,9 +234,15 @@ def read_run_record(path: str | os.PathLike[str]) -> RunRecord:
 
 
 def write_run_record(path: str | os.PathLike[str], record: RunRecord) -> Path:
-    """Write ``record`` as ``run.json`` (into ``path``'s folder if ``path`` is one), atomically."""
+    """Write ``record`` as ``run.json`` (into ``path``'s folder if ``path`` is one), atomically, after checking it
+    as :func:`read_run_record` will (a run that could not read its own record back is refused before it trains).
+
+    :raises InvalidRecordError: a field :func:`parse_run_record` refuses, naming it
+    """
     path = Path(path)
     if path.is_dir():
         path = path / RUN_FILE
-    atomic_write_text(path, json.dumps(record.to_dict(), indent=2))
+    written = record.to_dict()
+    parse_run_record(written, f"the record of {path}")
+    atomic_write_text(path, json.dumps(written, indent=2))
     return path

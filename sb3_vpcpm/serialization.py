@@ -7,6 +7,7 @@ wrote never runs their code.
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
 import math
@@ -168,7 +169,11 @@ def box_from_json(record: Any, what: str) -> spaces.Box:
     if math.prod(shape) > MAX_SPACE_ELEMENTS:
         raise InvalidRecordError(f"{what}: shape {shape} has more than {MAX_SPACE_ELEMENTS:,} elements: refused.")
     dtype = np.dtype(record["dtype"])
-    low, high = (np.broadcast_to(np.asarray(record[k], dtype=dtype), tuple(shape)) for k in ("low", "high"))
+    try:
+        low, high = (np.broadcast_to(np.asarray(record[k], dtype=dtype), tuple(shape)) for k in ("low", "high"))
+    except (KeyError, TypeError, ValueError, OverflowError) as exc:  # "abc", -1 for a uint8, a missing bound
+        raise InvalidRecordError(f"{what}: low and high must be numbers of {dtype} (or lists of the shape "
+                                 f"{shape}), got {type(exc).__name__}: {str(exc)[:100]}") from None
     return spaces.Box(low, high, tuple(shape), dtype)
 
 
@@ -238,13 +243,15 @@ def refuse_non_finite(tensors: dict[str, th.Tensor], path: str | os.PathLike[str
 
 class RecordView(Mapping):
     """A read-only mapping of a typed record's JSON (``config["evaluation"]``): for code that only shows what the
-    file holds (model cards, evaluation records); a subclass gives :meth:`json_record`."""
+    file holds (model cards, evaluation records); a subclass gives :meth:`json_record`. A value is a copy (changing
+    a nested dict changes nothing of the record), and two views are equal when their JSON is (``view ==
+    dict(view)``)."""
 
     def json_record(self) -> Mapping[str, Any]:
         raise NotImplementedError
 
     def __getitem__(self, key: str) -> Any:
-        return self.json_record()[key]
+        return copy.deepcopy(self.json_record()[key])
 
     def __iter__(self) -> Iterator[str]:
         return iter(self.json_record())

@@ -218,7 +218,7 @@ class AgentSettings:
                              f"{sorted(required - found)}, unknown {sorted(map(str, found - set(names)))[:5]}.")
         try:
             return cls(**record)
-        except TypeError as exc:  # e.g. a number where a tuple goes
+        except (TypeError, InvalidArgumentError) as exc:  # a number where a tuple goes, a value out of its bounds
             raise InvalidRecordError(f"{source}: {exc}") from None
 
 

@@ -54,7 +54,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from sb3_vpcpm.errors import InvalidArgumentError, InvalidRecordError
+from sb3_vpcpm.errors import InvalidArgumentError, InvalidRecordError, MissingDependencyError
 from sb3_vpcpm.fileio import read_bounded, read_record
 
 STAGES = ("collect", "pretrain", "probe", "train")
@@ -109,10 +109,20 @@ class _AliasError(InvalidRecordError):
     """A YAML anchor or alias in a sweep spec."""
 
 
+def _import(name: str) -> Any:
+    """``import name`` of the ``sweep`` extra (ray, pyyaml), or the one line that says how to install it."""
+    import importlib
+
+    try:
+        return importlib.import_module(name)
+    except ImportError as exc:
+        raise MissingDependencyError(f"sb3-vpcpm sweep needs {name} ({exc}): pip install 'sb3-vpcpm[sweep]'") from exc
+
+
 def _spec_loader() -> type:
     """``yaml.SafeLoader`` without anchors and aliases: nested aliases (a "billion laughs") expand a few hundred
     bytes into gigabytes, and a spec has no need of them."""
-    import yaml
+    yaml = _import("yaml")
 
     class SpecLoader(yaml.SafeLoader):
         def compose_node(self, parent: Any, index: Any) -> Any:
@@ -134,7 +144,7 @@ def load_spec(path: str | os.PathLike[str]) -> dict[str, Any]:
     except UnicodeDecodeError:
         raise InvalidRecordError(f"{path} is not UTF-8 text: a sweep spec is YAML or TOML.") from None
     if path.suffix in (".yaml", ".yml"):
-        import yaml
+        yaml = _import("yaml")
 
         try:
             spec = yaml.load(text, Loader=_spec_loader())  # a SafeLoader
@@ -628,8 +638,9 @@ def run_sweep(spec: dict[str, Any], root: str | os.PathLike[str] | None = None, 
     :param max_jobs: refuse a spec of more jobs than this (default :data:`MAX_JOBS`; None for no limit)
     :raises ValueError: before Ray starts and before anything is written, for a spec :func:`check_spec`,
         :func:`check_size` or :func:`check_jobs` refuses, or a plan with a job outside ROOT
+    :raises ~sb3_vpcpm.errors.MissingDependencyError: without the ``sweep`` extra
     """
-    import ray
+    ray = _import("ray")
 
     check_spec(spec)
     check_size(spec, max_jobs)  # counted from the grid, before it is planned (a million seeds are refused at once)

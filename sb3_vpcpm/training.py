@@ -55,7 +55,7 @@ from sb3_vpcpm.algorithms import PixelSAC
 from sb3_vpcpm.artifact_format import ARTIFACT_FORMAT
 from sb3_vpcpm.artifacts import HUB_PREFIX, read_encoder_config
 from sb3_vpcpm.callbacks import CheckpointCallback, PaperEvalCallback, ProgressCallback, read_eval_csv
-from sb3_vpcpm.envs import PixelSpec, default_camera_id, make_dmc_vec_env, parse_task
+from sb3_vpcpm.envs import MAX_IMAGE_SIZE, PixelSpec, default_camera_id, make_dmc_vec_env, parse_task
 from sb3_vpcpm.errors import (
     AlreadyExistsError,
     IncompatibleError,
@@ -83,6 +83,7 @@ from sb3_vpcpm.run_format import (
     RUN_FILE,
     RUN_FORMAT,
     RunRecord,
+    parse_run_record,
     read_run_record,
     write_run_record,
 )
@@ -475,6 +476,7 @@ def train_agent(
                          label=label or default_label(algo, mode, encoder), seed=seed, env_steps=env_steps,
                          algo_extras=extra_algo, cache_features=bool(cache_features and mode == "frozen"),
                          eval_freq=eval_freq, eval_episodes=eval_episodes)
+    parse_run_record(record.to_dict(), "the run's record")  # what it could not read back is refused before any file
     with exclusive(out, "train"):  # from the checks of the folder to the final agent: one process at a time
         created = not out.exists()
         saved = _prepare_out(out, resume, overwrite, record, extend)
@@ -687,11 +689,19 @@ def evaluate_agent(model: PixelSAC, pixel_spec: dict[str, Any], episodes: int = 
     return returns, episode_video(pixel_spec, actions, np.stack(frames), seed, video_size)
 
 
+def check_video_size(size: int | None) -> None:
+    """Refuse a video size the replay env cannot render (16 to :data:`~sb3_vpcpm.envs.MAX_IMAGE_SIZE` px, or None)."""
+    if size is not None and (not isinstance(size, int) or isinstance(size, bool) or not 16 <= size <= MAX_IMAGE_SIZE):
+        raise InvalidArgumentError(f"video_size (--video-size) must be an integer in [16, {MAX_IMAGE_SIZE}] or None "
+                                   f"(0 on the command line) for the agent's frames alone, got {size!r}.")
+
+
 def episode_video(pixel_spec: dict[str, Any], actions: list[list[float]], agent_frames: np.ndarray, seed: int,
                   size: int | None = VIDEO_SIZE) -> np.ndarray:
     """The frames of an episode's video: the episode replayed from its ``actions`` on an env of ``pixel_spec``
     rendered at ``size`` (reset with the same ``seed``, the physics take the same path), with the agent's own
     frames ``agent_frames`` (T, h, w, 3) beside it, top right. ``size=None``: the agent's frames alone."""
+    check_video_size(size)
     frames = agent_frames
     if size is not None:
         spec = {**pixel_spec, "image_size": int(size), "frame_stack": 1}
@@ -722,7 +732,8 @@ def evaluate_run(path: str | os.PathLike[str], episodes: int = 10, seed: int = 1
     :return: the episode returns
     """
     if video:
-        check_video_path(video)  # before the episodes, not after them
+        check_video_path(video)  # these before the episodes, not after them
+        check_video_size(video_size)
     model, spec = load_trained(path, device=device, trust_pickle=trust_pickle)
     returns, frames = evaluate_agent(model, spec, episodes, seed, record=bool(video), video_size=video_size)
     if video:
@@ -798,7 +809,7 @@ def export_run(run: str | os.PathLike[str], out: str | os.PathLike[str], *, epis
     model, meta = load_run(run, device=device)
     if encoder_source is not None:
         # checked before the evaluations, not after them (save_agent checks it again when it writes)
-        referenced_artifact(out, encoder_source, referenced_encoder(model).sha256, shared=False)
+        referenced_artifact(out, encoder_source, referenced_encoder(model).sha256, shared=False, given=True)
     spec = dict(meta.pixel_spec)
     curve = []
     if (run / "eval.csv").is_file():  # a damaged one fails before the evaluations

@@ -81,6 +81,8 @@ def zoo_train(args: Sequence[str]) -> None:
     parser = argparse.ArgumentParser(add_help=False)
     parser.add_argument("--algo")
     parser.add_argument("-conf", "--conf-file")
+    parser.add_argument("--env")
+    parser.add_argument("--gym-packages", nargs="+", default=[])
     known, _ = parser.parse_known_args(args)
     algo = known.algo
     if algo in ZOO_ALGOS and known.conf_file is None:
@@ -90,6 +92,7 @@ def zoo_train(args: Sequence[str]) -> None:
             f"zoo_configs/{algo}_scratch.py (encoder learnt from scratch) or -conf "
             f"zoo_configs/{algo}_pretrained.py (the shipped encoders, frozen).")
     register_zoo_algos()
+    _check_env_id(known.env, known.gym_packages)
     from rl_zoo3.train import train
 
     argv = sys.argv
@@ -98,3 +101,21 @@ def zoo_train(args: Sequence[str]) -> None:
         train()
     finally:
         sys.argv = argv
+
+
+def _check_env_id(name: str | None, gym_packages: Sequence[str]) -> None:
+    """Refuse an ``--env`` that no imported package registers, in one line, before rl-zoo3 starts (it raises a
+    ValueError deep in its own code)."""
+    if name is None:
+        return
+    import importlib
+
+    import gymnasium as gym
+
+    for package in gym_packages:
+        importlib.import_module(package)
+    if name not in gym.registry:
+        ours = sorted(name for name in gym.registry if name.startswith("VPCPM/"))
+        raise InvalidArgumentError(
+            f"--env {name} is not a registered env (with --gym-packages {' '.join(gym_packages) or 'none'}); "
+            f"sb3_vpcpm registers {ours[0]} ... {ours[-1]} (VPCPM/DOMAIN-TASK-v0, {len(ours)} of them).")

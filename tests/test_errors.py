@@ -155,3 +155,64 @@ def test_debug_shows_the_traceback_of_a_real_command(tmp_path, monkeypatch):
     assert isinstance(debug.exception, errors.NotFoundError)
     monkeypatch.setenv("SB3_VPCPM_DEBUG", "1")
     assert isinstance(CliRunner().invoke(main, args).exception, errors.NotFoundError)
+
+
+# --- what users cause, from the command line: each one line, none a traceback -----------------------------------
+
+def _one_line(result) -> str:
+    assert result.exit_code == 1 and isinstance(result.exception, SystemExit), result.output
+    assert result.output.startswith("Error: ") and "Traceback" not in result.output
+    return result.output
+
+
+def test_a_sweep_without_its_extra_says_what_to_install(tmp_path, monkeypatch):
+    import sys
+
+    spec = tmp_path / "spec.yaml"
+    spec.write_text("name: x\ntasks: [cartpole-swingup]\n")
+    monkeypatch.setitem(sys.modules, "yaml", None)  # as if pyyaml were not installed
+    output = _one_line(CliRunner().invoke(main, ["sweep", str(spec)]))
+    assert "pip install 'sb3-vpcpm[sweep]'" in output
+    from sb3_vpcpm.sweep import load_spec
+
+    with pytest.raises(errors.MissingDependencyError):
+        load_spec(spec)
+
+
+def test_a_report_of_an_eval_csv_that_is_not_text_is_one_line(tmp_path):
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "eval.csv").write_bytes(b"env_steps,agent_steps\n\xff\xfe\x00garbage\n")
+    output = _one_line(CliRunner().invoke(main, ["report", str(tmp_path / "run"), "--out", str(tmp_path / "r")]))
+    assert "not UTF-8 text" in output
+
+
+@pytest.mark.parametrize("low", ["abc", -1, [1, 2]])
+def test_a_space_with_bounds_of_the_wrong_kind_is_an_invalid_record(low):
+    from sb3_vpcpm.serialization import box_from_json
+
+    with pytest.raises(errors.InvalidRecordError, match="low and high must be numbers of uint8"):
+        box_from_json({"type": "Box", "dtype": "uint8", "shape": [3, 16, 16], "low": low, "high": 255},
+                      "observation_space")
+
+
+def test_settings_out_of_bounds_in_a_file_name_the_file():
+    from sb3_vpcpm.settings import AgentSettings, paper_settings
+
+    record = {**paper_settings("cartpole", "rad").to_dict(), "batch_size": -5}
+    with pytest.raises(errors.InvalidRecordError, match=r"^agent/config.json: settings: batch_size must be"):
+        AgentSettings.from_dict(record, "agent/config.json: settings")
+
+
+def test_zoo_with_an_env_nobody_registers_is_one_line():
+    pytest.importorskip("rl_zoo3")
+    output = _one_line(CliRunner().invoke(main, ["zoo", "--algo", "rad", "--env", "VPCPM/nosuch-task-v0",
+                                                 "--gym-packages", "sb3_vpcpm", "-conf", "zoo_configs/rad_scratch.py"]))
+    assert "--env VPCPM/nosuch-task-v0 is not a registered env" in output
+
+
+def test_a_run_record_that_could_not_be_read_back_is_refused_before_anything_is_written(tmp_path):
+    from sb3_vpcpm.training import train_agent
+
+    with pytest.raises(errors.InvalidRecordError, match="label must be a string of at most 1024 characters, got 2000"):
+        train_agent("cartpole-swingup", "rad", None, "frozen", env_steps=100, out=tmp_path / "run", label="x" * 2000)
+    assert not (tmp_path / "run").exists()

@@ -24,6 +24,7 @@ from sb3_vpcpm.artifacts import save_encoder, weights_header
 from sb3_vpcpm.cli import main
 from sb3_vpcpm.encoder import PixelEncoder
 from sb3_vpcpm.envs import make_dmc_env
+from sb3_vpcpm.errors import IncompatibleError, IntegrityError, InvalidArgumentError
 from sb3_vpcpm.hub import push_agent, push_encoder
 from sb3_vpcpm.training import export_run, train_agent
 
@@ -276,23 +277,24 @@ def test_the_referenced_artifact_is_checked(models, slim, tmp_path):
     agent = moved / "agents" / slim.name
     assert load_agent(agent).acting_only, "the reference is relative: the tree moves as one"
     _encoder(moved / "cartpole-swingup", seed=1)  # other weights in the referenced folder
-    with pytest.raises(ValueError, match=r"not the .* the agent was trained with"):
+    with pytest.raises(IntegrityError, match=r"not the .* the agent was trained with"):  # the folder's own reference
         load_agent(agent)
     # the config unchanged, the weights file replaced: the artifact's own check refuses it
     shutil.rmtree(moved / "cartpole-swingup")
     shutil.copytree(root / "cartpole-swingup", moved / "cartpole-swingup")
     shutil.copy(_encoder(tmp_path / "swapped", seed=3) / "encoder.safetensors", moved / "cartpole-swingup")
-    with pytest.raises(ValueError, match=r"fails its checks \(.*sha256"):
+    with pytest.raises(IntegrityError, match=r"fails its checks \(.*sha256"):
         load_agent(agent)
     shutil.rmtree(moved / "cartpole-swingup")
     with pytest.raises(FileNotFoundError, match="put that encoder artifact there"):
         load_agent(agent)
     # the export checks the source before writing anything
     _encoder(tmp_path / "other", seed=2)
-    for source, error, message in (("../other", ValueError, r"reference \(or restore\) the artifact it was trained"),
-                                   (str(root / "cartpole-swingup"), ValueError, "not a folder relative to"),
+    # (an argument naming the wrong encoder is incompatible, not damaged)
+    for source, error, message in (("../other", IncompatibleError, r"reference \(or restore\) the artifact it was "),
+                                   (str(root / "cartpole-swingup"), InvalidArgumentError, "not a folder relative to"),
                                    ("../missing", FileNotFoundError, "put that encoder artifact there"),
-                                   ("hub:org/enc@main", ValueError, "names no commit")):
+                                   ("hub:org/enc@main", InvalidArgumentError, "names no commit")):
         with pytest.raises(error, match=message):
             export_run(run, tmp_path / "x", episodes=1, gif=False, encoder_source=source)
         assert not (tmp_path / "x").exists()

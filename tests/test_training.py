@@ -9,6 +9,7 @@ from click.testing import CliRunner
 from sb3_vpcpm import RAD, make_dmc_vec_env, vpcpm_policy_kwargs
 from sb3_vpcpm.callbacks import PaperEvalCallback, action_repeat_of, read_eval_csv
 from sb3_vpcpm.cli import main
+from sb3_vpcpm.errors import InvalidArgumentError
 from sb3_vpcpm.training import train_agent
 
 SMALL = dict(batch_size=8, buffer_size=500, learning_starts=20)
@@ -106,10 +107,29 @@ def test_evaluate_cli_and_video(tmp_path):
     size = spec["image_size"]
     assert returns == again and own.shape == (len(watchable), size, size, 3) and len(own) > 5
     assert (watchable[:, :size, 256:] == own).all()  # the agent's frames, top right
-    # beside them, the episode rendered again at 256 px: the same physics, step for step
-    for step in (0, len(own) // 2, len(own) - 1):
+    # beside them, the episode rendered again from its actions on a fresh env of the same seed: the same physics,
+    # step for step, so that rendered at the agent's own size it is the agent's frames exactly
+    from sb3_vpcpm.training import _evaluation_env, episode_video
+
+    env, frames, actions = _evaluation_env(spec, 12345), [], []
+    obs, done = env.reset(), False
+    while not done and len(frames) < 30:
+        action, _ = model.predict(obs, deterministic=True)
+        frames.append(obs[0, -3:].transpose(1, 2, 0))
+        actions.append(action[0].tolist())
+        obs, _, dones, _ = env.step(action)
+        done = bool(dones[0])
+    env.close()
+    frames = np.stack(frames)
+    replay = episode_video(spec, actions, frames, 12345, size)
+    assert (replay[:, :, :size] == frames).all() and (replay[:, :, size:] == frames).all()
+    late = episode_video(spec, [actions[0], *actions[:-1]], frames, 12345, size)  # one step late
+    assert not (late[:, :, :size] == frames).all()
+    for step in (0, len(own) // 2, len(own) - 1):  # and at 256 px the same picture
         view = np.asarray(Image.fromarray(watchable[step, :, :256]).resize((size, size), Image.BILINEAR), float)
         assert np.corrcoef(view.ravel(), own[step].astype(float).ravel())[0, 1] > 0.9
+    with pytest.raises(InvalidArgumentError, match="video_size"):
+        evaluate_agent(model, spec, 1, record=True, video_size=8)
 
 
 def test_a_long_episode_plays_in_real_time_in_at_most_max_video_frames():

@@ -80,8 +80,8 @@ def train_command(task, algo, encoder, mode, env_steps, seed, out, resume, exten
 @click.option("--seed", type=int, default=12345, show_default=True)
 @click.option("--video", type=click.Path(dir_okay=False), default=None, help="Write the first episode (.mp4/.gif).")
 @click.option("--video-size", type=click.IntRange(min=0, max=1024), default=256, show_default=True,
-              help="Height of the video's view of the episode, rendered again beside the agent's own frames; 0 for "
-                   "the agent's frames alone.")
+              help="Height of the video's view of the episode (16 to 1024 px), rendered again beside the agent's own "
+                   "frames; 0 for the agent's frames alone.")
 @click.option("--device", default="auto", show_default=True)
 @click.option("--trust-pickle", is_flag=True,
               help="Allow RUN to be an SB3 model.zip: loading one unpickles it, which runs any code it holds.")

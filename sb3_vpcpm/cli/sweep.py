@@ -25,10 +25,7 @@ from sb3_vpcpm.cli._common import user_errors
 def sweep_command(spec: str, root: str | None, address: str | None, max_retries: int, no_report: bool,
                   tasks: tuple[str, ...], seeds: str | None, max_jobs: int | None) -> None:
     """Run the sweep SPEC (YAML or TOML) on Ray; finished runs are skipped (sb3_vpcpm.sweep.run_sweep)."""
-    try:
-        from sb3_vpcpm.sweep import MAX_JOBS, load_spec, narrow, run_sweep
-    except ImportError as exc:
-        raise click.ClickException(f"sb3-vpcpm sweep needs Ray: pip install 'sb3-vpcpm[sweep]' ({exc})") from exc
+    from sb3_vpcpm.sweep import MAX_JOBS, load_spec, narrow, run_sweep  # ray and pyyaml load when they are needed
     try:
         seed_list = [int(seed) for seed in seeds.split(",")] if seeds else None
     except ValueError:
