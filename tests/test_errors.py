@@ -173,10 +173,13 @@ def test_a_sweep_without_its_extra_says_what_to_install(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "yaml", None)  # as if pyyaml were not installed
     output = _one_line(CliRunner().invoke(main, ["sweep", str(spec)]))
     assert "pip install 'sb3-vpcpm[sweep]'" in output
-    from sb3_vpcpm.sweep import load_spec
+    from sb3_vpcpm.sweep import load_spec, run_sweep
 
     with pytest.raises(errors.MissingDependencyError):
         load_spec(spec)
+    monkeypatch.setitem(sys.modules, "ray", None)
+    with pytest.raises(errors.MissingDependencyError, match="sb3-vpcpm sweep needs ray"):
+        run_sweep({"name": "x", "tasks": ["cartpole-swingup"]})
 
 
 def test_a_report_of_an_eval_csv_that_is_not_text_is_one_line(tmp_path):

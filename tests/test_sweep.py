@@ -332,6 +332,7 @@ def test_the_sweep_command_narrows_the_spec_and_exits_1_naming_failed_jobs(tmp_p
     result = CliRunner().invoke(main, ["sweep", str(path), "--task", "walker-walk"])
     assert result.exit_code == 1 and "--task ['walker-walk'] is not in the spec's tasks" in result.output
     assert len(calls) == 1, "a refused command runs nothing"
-    monkeypatch.setitem(sys.modules, "sb3_vpcpm.sweep", None)  # as without Ray installed
+    monkeypatch.setitem(sys.modules, "yaml", None)  # as without the sweep extra (pyyaml, ray) installed
     result = CliRunner().invoke(main, ["sweep", str(path)])
-    assert result.exit_code == 1 and "sb3-vpcpm sweep needs Ray: pip install 'sb3-vpcpm[sweep]'" in result.output
+    assert result.exit_code == 1 and "sb3-vpcpm sweep needs yaml" in result.output
+    assert "pip install 'sb3-vpcpm[sweep]'" in result.output
