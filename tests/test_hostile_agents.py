@@ -20,6 +20,7 @@ from sb3_vpcpm import hub as sb3_hub
 from sb3_vpcpm.agent_format import CONFIG_NAME, OPTIMIZERS_NAME, POLICY_NAME
 from sb3_vpcpm.agents import load_agent
 from sb3_vpcpm.cli import main
+from sb3_vpcpm.errors import IntegrityError, InvalidRecordError
 from sb3_vpcpm.serialization import sha256_file
 from sb3_vpcpm.training import CHECKPOINT_DIR, export_run
 
@@ -217,7 +218,7 @@ def with_optimizers(run):
 def test_a_malformed_optimizers_record_is_refused_as_a_value_error(with_optimizers, tmp_path, record):
     folder = Path(shutil.copytree(with_optimizers, tmp_path / "agent"))
     _edit_config(folder, _set(("optimizers",), record))
-    with pytest.raises(ValueError, match="optimizers"):
+    with pytest.raises(InvalidRecordError, match="optimizers"):
         load_agent(folder, optimizers=True)
 
 
@@ -236,7 +237,7 @@ def _edit_group(edit):
 def test_malformed_optimizer_hyperparameters_are_refused(with_optimizers, tmp_path, edit, word):
     folder = Path(shutil.copytree(with_optimizers, tmp_path / "agent"))
     _edit_config(folder, edit)
-    with pytest.raises(ValueError, match=word):
+    with pytest.raises(InvalidRecordError, match=word):
         load_agent(folder, optimizers=True)
 
 
@@ -265,7 +266,7 @@ def _first_moment(tensors: dict, suffix: str = "exp_avg") -> str:
 def test_optimizer_moments_that_do_not_fit_are_refused(with_optimizers, tmp_path, damage, word):
     folder = Path(shutil.copytree(with_optimizers, tmp_path / "agent"))
     _optimizer_tensors(folder, damage)
-    with pytest.raises(ValueError, match=re.escape(word)):
+    with pytest.raises(InvalidRecordError, match=re.escape(word)):
         load_agent(folder, optimizers=True)
 
 
@@ -277,7 +278,7 @@ def test_non_finite_optimizer_state_is_refused(with_optimizers, tmp_path):
     tensors[key].view(-1)[0] = float("nan")
     save_file(tensors, folder / OPTIMIZERS_NAME, metadata={"format": "sb3_vpcpm.agent.optimizers"})
     _rehash(folder, OPTIMIZERS_NAME)
-    with pytest.raises(ValueError, match="NaN or infinite"):
+    with pytest.raises(IntegrityError, match="NaN or infinite"):
         load_agent(folder, optimizers=True)
 
 
@@ -302,6 +303,6 @@ def test_a_folder_from_the_hub_never_reads_a_local_path(exported, tmp_path, monk
     for source in ("/home/someone/encoder", "../../../../encoder", "~/encoder", "models/encoder"):
         _edit_config(snapshot, _set((*EXTRACTOR, "encoder"), {"encoder_reference": {"source": source,
                                                                                     "sha256": "a" * 64}}))
-        with pytest.raises(ValueError, match="which a folder from the hub never reads"):
+        with pytest.raises(InvalidRecordError, match="which a folder from the hub never reads"):
             load_agent(snapshot)
     assert not read
