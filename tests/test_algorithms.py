@@ -4,6 +4,7 @@ import pytest
 import torch as th
 
 from sb3_vpcpm import RAD, DrQ, FeatureCacheReplayBuffer, PixelReplayBuffer, make_dmc_env, vpcpm_policy_kwargs
+from sb3_vpcpm.errors import VPCPMError
 
 TINY_ENCODER = {"n_filters": 4, "n_layers": 2}
 
@@ -148,7 +149,7 @@ def test_a_cached_update_equals_the_uncached_one(env):
 
 
 def test_cache_needs_a_frozen_encoder(env):
-    with pytest.raises(ValueError, match="frozen"):
+    with pytest.raises(VPCPMError, match="frozen"):
         _model(RAD, env, freeze=False, cache_features=True, crop_size=16, extractor={"image_size": 16})
 
 
@@ -212,7 +213,7 @@ def test_bf16_heads_are_close_to_fp32_and_keep_fp32_outputs(env):
 
 
 def test_head_precision_is_checked(env):
-    with pytest.raises(ValueError, match="precision must be one of"):
+    with pytest.raises(VPCPMError, match="precision must be one of"):
         _model(RAD, env, crop_size=16, extractor={"image_size": 16}, head_precision="fp16")
 
 
@@ -248,14 +249,14 @@ def test_rad_through_the_python_api_crops_and_refuses_crops_that_do_not_augment(
     assert model.critic.features_extractor.image_size == 16
     model.learn(14)
     assert model._n_updates > 0
-    with pytest.raises(ValueError, match="crop_size=24 is not below the 24-px observations"):
+    with pytest.raises(VPCPMError, match="crop_size=24 is not below the 24-px observations"):
         RAD("RADSACPolicy", env, crop_size=24, buffer_size=100)
 
 
 def test_an_explicit_extractor_precision_is_kept_or_conflicts(env):
     model = _model(DrQ, env, extractor={"precision": "fp32"})
     assert model.encoder_precision == "fp32" and model.critic.features_extractor.precision == "fp32"
-    with pytest.raises(ValueError, match="encoder_precision='bf16' but features_extractor_kwargs has precision"):
+    with pytest.raises(VPCPMError, match="encoder_precision='bf16' but features_extractor_kwargs has precision"):
         _model(DrQ, env, extractor={"precision": "fp32"}, encoder_precision="bf16")
 
 

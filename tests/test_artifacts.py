@@ -23,6 +23,7 @@ from sb3_vpcpm.artifacts import (
 )
 from sb3_vpcpm.encoder import PixelEncoder
 from sb3_vpcpm.envs import PixelSpec
+from sb3_vpcpm.errors import VPCPMError
 from sb3_vpcpm.version import __version__
 
 PIXEL_SPEC = PixelSpec("cartpole", "swingup", 48, 3, 8, 0, "fast")
@@ -119,11 +120,11 @@ def test_config_keys(artifact):
 
 
 def test_inconsistent_caller_config(tmp_path):
-    with pytest.raises(ValueError, match="frame_stack"):
+    with pytest.raises(VPCPMError, match="frame_stack"):
         save_encoder(_encoder(), tmp_path / "x", {"frame_stack": 2})
-    with pytest.raises(ValueError, match="image_size"):
+    with pytest.raises(VPCPMError, match="image_size"):
         save_encoder(_encoder(), tmp_path / "x", {"image_size": 100})
-    with pytest.raises(ValueError, match="JSON"):
+    with pytest.raises(VPCPMError, match="JSON"):
         save_encoder(_encoder(), tmp_path / "x", {"bad": object()})
     assert not (tmp_path / "x").exists()
 
@@ -180,10 +181,10 @@ def test_crash_leaves_old_artifact_intact(artifact, monkeypatch, fail_at):
 # --------------------------------------------------------------------------- bad files
 def test_pickle_under_the_safetensors_name(artifact):
     th.save(_encoder().state_dict(), artifact / WEIGHTS_NAME)
-    with pytest.raises(ValueError, match=r"encoder\.safetensors.*pickle"):
+    with pytest.raises(VPCPMError, match=r"encoder\.safetensors.*pickle"):
         load_encoder(artifact)
     _set_sha(artifact)  # even with a matching sha256, never unpickled
-    with pytest.raises(ValueError, match=r"not a valid safetensors file.*pickle"):
+    with pytest.raises(VPCPMError, match=r"not a valid safetensors file.*pickle"):
         load_encoder(artifact)
 
 
@@ -200,7 +201,7 @@ def test_unreadable_weights(artifact, damage):
     }[damage]
     path.write_bytes(damaged)
     _set_sha(artifact)
-    with pytest.raises(ValueError, match=r"encoder\.safetensors is not a valid safetensors file"):
+    with pytest.raises(VPCPMError, match=r"encoder\.safetensors is not a valid safetensors file"):
         load_encoder(artifact)
 
 
@@ -209,13 +210,13 @@ def test_corrupted_bytes_fail_the_sha256(artifact):
     data = bytearray(path.read_bytes())
     data[-10] ^= 0xFF  # inside the tensor data: the header still parses
     path.write_bytes(bytes(data))
-    with pytest.raises(ValueError, match=r"encoder\.safetensors has sha256 .* config\.json records"):
+    with pytest.raises(VPCPMError, match=r"encoder\.safetensors has sha256 .* config\.json records"):
         load_encoder(artifact)
 
 
 def test_replaced_weights_fail_the_sha256(artifact):
     _rewrite_weights(artifact, _encoder(5).state_dict(), update_sha=False)
-    with pytest.raises(ValueError, match="sha256"):
+    with pytest.raises(VPCPMError, match="sha256"):
         load_encoder(artifact)
 
 
@@ -224,7 +225,7 @@ def test_missing_and_unexpected_keys(artifact):
     del tensors["head.1.bias"]
     tensors["head.9.weight"] = th.zeros(3)
     _rewrite_weights(artifact, tensors)
-    with pytest.raises(ValueError) as info:
+    with pytest.raises(VPCPMError) as info:
         load_encoder(artifact)
     message = str(info.value)
     assert "encoder.safetensors" in message
@@ -236,7 +237,7 @@ def test_wrong_dtype_and_shape(artifact):
     tensors["head.0.bias"] = tensors["head.0.bias"].double()
     tensors["convs.0.weight"] = th.zeros(8, 9, 5, 5)
     _rewrite_weights(artifact, tensors)
-    with pytest.raises(ValueError) as info:
+    with pytest.raises(VPCPMError) as info:
         load_encoder(artifact)
     message = str(info.value)
     assert "'head.0.bias' has dtype torch.float64" in message
@@ -245,7 +246,7 @@ def test_wrong_dtype_and_shape(artifact):
 
 def test_foreign_safetensors_metadata(artifact):
     _rewrite_weights(artifact, dict(_encoder().state_dict()), metadata={"format": "pt"})
-    with pytest.raises(ValueError, match="not written by sb3_vpcpm"):
+    with pytest.raises(VPCPMError, match="not written by sb3_vpcpm"):
         load_encoder(artifact)
 
 
@@ -258,7 +259,7 @@ def test_never_partly_loaded(artifact, monkeypatch):
     monkeypatch.setattr(
         PixelEncoder, "load_state_dict", lambda self, *a, **k: calls.append(1) or real(self, *a, **k)
     )
-    with pytest.raises(ValueError):
+    with pytest.raises(VPCPMError):
         load_encoder(artifact)
     assert calls == []  # rejected before any tensor is copied into a module
 
@@ -277,13 +278,13 @@ def test_bad_config(artifact, edit, match):
     config = json.loads((artifact / CONFIG_NAME).read_text())
     edit(config)
     (artifact / CONFIG_NAME).write_text(json.dumps(config))
-    with pytest.raises(ValueError, match=match):
+    with pytest.raises(VPCPMError, match=match):
         load_encoder(artifact)
 
 
 def test_config_not_json(artifact):
     (artifact / CONFIG_NAME).write_text("{not json")
-    with pytest.raises(ValueError, match=r"config\.json is not valid JSON"):
+    with pytest.raises(VPCPMError, match=r"config\.json is not valid JSON"):
         load_encoder(artifact)
 
 
@@ -303,12 +304,12 @@ def test_resolve_local_paths(artifact):
     assert artifact_folder(str(artifact)) == artifact.resolve()
     assert artifact_folder(artifact / WEIGHTS_NAME) == artifact.resolve()
     assert read_encoder_config(artifact / CONFIG_NAME)["image_size"] == 40
-    with pytest.raises(ValueError, match="is a file"):
+    with pytest.raises(VPCPMError, match="is a file"):
         artifact_folder(artifact / "README.md")
 
 
 def test_hub_specs_are_for_the_hub_module(artifact, monkeypatch):
-    with pytest.raises(ValueError, match=r"hub spec.*sb3_vpcpm\.load_encoder"):
+    with pytest.raises(VPCPMError, match=r"hub spec.*sb3_vpcpm\.load_encoder"):
         artifacts.load_encoder("hub:org/name@main")
     seen = []
     monkeypatch.setattr(hub, "resolve", lambda spec: seen.append(spec) or artifact)
@@ -324,11 +325,11 @@ def _config(artifact):
 
 def test_compatibility_shapes(artifact):
     config = _config(artifact)
-    with pytest.raises(ValueError, match=r"\(9, 40, 40\).*\(6, 48, 48\)"):
+    with pytest.raises(VPCPMError, match=r"\(9, 40, 40\).*\(6, 48, 48\)"):
         check_encoder_compatibility(config, spaces.Box(0, 255, (6, 48, 48), np.uint8))
-    with pytest.raises(ValueError, match=r"\(9, 40, 40\).*\(9, 32, 32\)"):
+    with pytest.raises(VPCPMError, match=r"\(9, 40, 40\).*\(9, 32, 32\)"):
         check_encoder_compatibility(config, spaces.Box(0, 255, (9, 32, 32), np.uint8))
-    with pytest.raises(ValueError, match="image observations"):
+    with pytest.raises(VPCPMError, match="image observations"):
         check_encoder_compatibility(config, spaces.Box(-1, 1, (5,), np.float32))
     with warnings.catch_warnings():
         warnings.simplefilter("error")

@@ -17,7 +17,7 @@ from sb3_vpcpm.augmentations import (
     shift_at,
     shift_at_numpy,
 )
-from sb3_vpcpm.errors import InvalidArgumentError
+from sb3_vpcpm.errors import InvalidArgumentError, VPCPMError
 from sb3_vpcpm.settings import Augmentation, paper_settings, parse_augmentation
 
 DEVICES = ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(not th.cuda.is_available(), reason="no CUDA"))]
@@ -104,15 +104,15 @@ def test_generator_makes_draws_reproducible():
 
 def test_bad_sizes_raise():
     x = images(size=40)
-    with pytest.raises(ValueError, match="image_size=100"):
+    with pytest.raises(VPCPMError, match="image_size=100"):
         random_crop(x, 84)
-    with pytest.raises(ValueError, match="Cannot center-crop"):
+    with pytest.raises(VPCPMError, match="Cannot center-crop"):
         center_crop(x, 41)
-    with pytest.raises(ValueError, match=r"\(B, C, H, W\)"):
+    with pytest.raises(VPCPMError, match=r"\(B, C, H, W\)"):
         random_crop(x[0], 20)
-    with pytest.raises(ValueError, match=r"\(B, C, H, W\)"):
+    with pytest.raises(VPCPMError, match=r"\(B, C, H, W\)"):
         random_shift(x[0], 4)
-    with pytest.raises(ValueError, match="square"):
+    with pytest.raises(VPCPMError, match="square"):
         random_shift(x[:, :, :, :30], 4)
 
 

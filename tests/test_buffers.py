@@ -21,6 +21,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 from sb3_vpcpm.augmentations import center_crop
 from sb3_vpcpm.buffers import PixelReplayBuffer
 from sb3_vpcpm.envs import make_dmc_env, make_dmc_vec_env
+from sb3_vpcpm.errors import VPCPMError
 
 TINY_SAC = dict(policy_kwargs=dict(net_arch=[16], features_extractor_kwargs=dict(features_dim=16)))
 
@@ -181,7 +182,7 @@ def test_samples_are_what_the_envs_produced(lengths, frame_stack, extra_capacity
         assert check_samples(all_sampleable(buffer), envs) == kept
         assert check_samples(buffer.sample(64), envs) <= kept
     else:
-        with pytest.raises(ValueError, match="no complete transition"):
+        with pytest.raises(VPCPMError, match="no complete transition"):
             buffer.sample(4)
 
 
@@ -282,7 +283,7 @@ def test_next_obs_must_be_the_terminal_observation():
     first, *_ = env.step(np.zeros(2))
     reset_obs, _ = env.reset()
     buffer.add(obs[None], first[None], np.zeros((1, 2)), np.zeros(1), np.array([False]), [{}])
-    with pytest.raises(ValueError, match="terminal observation"):
+    with pytest.raises(VPCPMError, match="terminal observation"):
         buffer.add(first[None], reset_obs[None], np.zeros((1, 2)), np.zeros(1), np.array([True]), [{}])
 
 
@@ -438,25 +439,25 @@ def test_pickle_and_sb3_save_load_replay_buffer(tmp_path, one_torch_thread):
 def test_bad_arguments_raise_clear_errors():
     obs_space = spaces.Box(0, 255, (9, 40, 40), dtype=np.uint8)
     action_space = spaces.Box(-1, 1, (1,), dtype=np.float32)
-    with pytest.raises(ValueError, match="optimize_memory_usage=False"):
+    with pytest.raises(VPCPMError, match="optimize_memory_usage=False"):
         PixelReplayBuffer(100, obs_space, action_space, optimize_memory_usage=True)
-    with pytest.raises(ValueError, match="ReplayBuffer"):
+    with pytest.raises(VPCPMError, match="ReplayBuffer"):
         PixelReplayBuffer(100, spaces.Box(-1, 1, (5,), dtype=np.float32), action_space)
-    with pytest.raises(ValueError, match="VecTransposeImage"):
+    with pytest.raises(VPCPMError, match="VecTransposeImage"):
         PixelReplayBuffer(100, spaces.Box(0, 255, (40, 40, 9), dtype=np.uint8), action_space)
-    with pytest.raises(ValueError, match=r"Unknown augmentation .cutout.; valid: crop"):
+    with pytest.raises(VPCPMError, match=r"Unknown augmentation .cutout.; valid: crop"):
         PixelReplayBuffer(100, obs_space, action_space, augmentation="cutout")
-    with pytest.raises(ValueError, match="image_size=100"):
+    with pytest.raises(VPCPMError, match="image_size=100"):
         PixelReplayBuffer(100, obs_space, action_space, augmentation="crop")  # 84 > 40
-    with pytest.raises(ValueError, match="keeps the rendered size"):
+    with pytest.raises(VPCPMError, match="keeps the rendered size"):
         PixelReplayBuffer(100, obs_space, action_space, augmentation="shift", image_size=32)
-    with pytest.raises(ValueError, match="pad"):
+    with pytest.raises(VPCPMError, match="pad"):
         PixelReplayBuffer(100, obs_space, action_space, augmentation="shift", pad=-1)
-    with pytest.raises(ValueError, match="frame_stack"):
+    with pytest.raises(VPCPMError, match="frame_stack"):
         PixelReplayBuffer(100, spaces.Box(0, 255, (4, 40, 40), dtype=np.uint8), action_space)
-    with pytest.raises(ValueError, match="frame_stack"):
+    with pytest.raises(VPCPMError, match="frame_stack"):
         PixelReplayBuffer(100, obs_space, action_space, frame_stack=2)
-    with pytest.raises(ValueError, match="buffer_size >= 8"):
+    with pytest.raises(VPCPMError, match="buffer_size >= 8"):
         PixelReplayBuffer(6, obs_space, action_space, n_envs=2)
 
 
@@ -465,7 +466,7 @@ def test_observations_that_are_not_frame_stacks_are_refused():
     vec_env = DummyVecEnv([lambda: env])
     # 9 channels read as 9 grayscale frames: next_obs is not obs shifted by one channel
     buffer = PixelReplayBuffer(50, vec_env.observation_space, vec_env.action_space, device="cpu", frame_stack=9)
-    with pytest.raises(ValueError, match="frame_stack=1 for unstacked"):
+    with pytest.raises(VPCPMError, match="frame_stack=1 for unstacked"):
         run_vec_env(vec_env, buffer, 1)
     # the same env read as one 9-channel frame is valid (3x the memory, still exact)
     buffer = PixelReplayBuffer(50, vec_env.observation_space, vec_env.action_space, device="cpu", frame_stack=1)
@@ -478,7 +479,7 @@ def test_reset_empties_the_buffer():
     assert buffer.size() > 0
     buffer.reset()
     assert buffer.size() == 0
-    with pytest.raises(ValueError, match="no complete transition"):
+    with pytest.raises(VPCPMError, match="no complete transition"):
         buffer.sample(4)
     with pytest.raises(IndexError, match="sample"):
         buffer._get_samples(np.array([0]), env_indices=np.array([0]))

@@ -9,6 +9,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
 import sb3_vpcpm
 from sb3_vpcpm.envs import SUITE_TASKS, default_action_repeat, env_id, make_dmc_env, make_dmc_vec_env, parse_task
+from sb3_vpcpm.errors import VPCPMError
 
 SMALL = dict(image_size=40, render_profile="fast")
 
@@ -176,7 +177,7 @@ def test_registered_tasks_match_dm_control_suite():
 def test_parse_task():
     assert parse_task("ball_in_cup-catch") == ("ball_in_cup", "catch")
     assert parse_task("cartpole-swingup_sparse") == ("cartpole", "swingup_sparse")
-    with pytest.raises(ValueError, match="cartpole-swingup"):
+    with pytest.raises(VPCPMError, match="cartpole-swingup"):
         parse_task("cartpole-fly")
 
 
@@ -193,7 +194,7 @@ def test_parse_task():
 )
 def test_bad_arguments(kwargs, match):
     domain, task = kwargs.pop("domain"), kwargs.pop("task")
-    with pytest.raises(ValueError, match=match):
+    with pytest.raises(VPCPMError, match=match):
         make_dmc_env(domain, task, **kwargs)
 
 

@@ -32,6 +32,7 @@ from sb3_vpcpm.artifacts import CONFIG_NAME, WEIGHTS_NAME, load_encoder, save_en
 from sb3_vpcpm.cli import main
 from sb3_vpcpm.encoder import PixelEncoder
 from sb3_vpcpm.envs import make_dmc_env
+from sb3_vpcpm.errors import VPCPMError
 from sb3_vpcpm.pretraining.trainer import pretrain_encoder
 from sb3_vpcpm.training import clear_run_folder, folder_bytes, train_agent
 
@@ -158,7 +159,7 @@ def test_an_agent_config_cannot_name_other_classes(tmp_path):
     config = json.loads((out / "agent" / "config.json").read_text())
     config["policy_kwargs"]["features_extractor_class"] = {"class": "system"}
     (out / "agent" / "config.json").write_text(json.dumps(config))
-    with pytest.raises(ValueError, match="names the class 'system'"):
+    with pytest.raises(VPCPMError, match="names the class 'system'"):
         load_agent(out / "agent")
 
 
@@ -177,7 +178,7 @@ def test_resume_refuses_another_run(tmp_path, change, setting):
     out = tmp_path / "run"
     run(out, keep_buffer=True)
     before = {name: (out / name).read_bytes() for name in ("run.json", "eval.csv")}
-    with pytest.raises(ValueError, match=setting):
+    with pytest.raises(VPCPMError, match=setting):
         run(out, resume=True, **change)
     assert {name: (out / name).read_bytes() for name in before} == before
 
@@ -315,7 +316,7 @@ def _edit(folder, edit):
 def test_hostile_configs_are_refused_before_any_allocation(tmp_path, edit, message):
     folder = _artifact(tmp_path / "enc")
     _edit(folder, edit)
-    with pytest.raises(ValueError, match=message):
+    with pytest.raises(VPCPMError, match=message):
         load_encoder(folder)
 
 
@@ -323,23 +324,23 @@ def test_non_finite_weights_links_fifos_and_devices_are_refused(tmp_path):
     encoder = PixelEncoder((9, 40, 40), features_dim=8, n_filters=4, n_layers=2)
     with th.no_grad():
         encoder.head[0].weight[0, 0] = float("nan")
-    with pytest.raises(ValueError, match="NaN or infinite weights"):
+    with pytest.raises(VPCPMError, match="NaN or infinite weights"):
         load_encoder(save_encoder(encoder, tmp_path / "nan"))
     padded = _artifact(tmp_path / "padded")  # a valid header, then gigabytes (here 2 MiB) of trailing bytes
     with open(padded / WEIGHTS_NAME, "ab") as file:
         file.write(bytes(2 << 20))
-    with pytest.raises(ValueError, match=r"more than the .* an artifact's encoder\.safetensors may have"):
+    with pytest.raises(VPCPMError, match=r"more than the .* an artifact's encoder\.safetensors may have"):
         load_encoder(padded)
     outside = _artifact(tmp_path / "outside")
     linked = _artifact(tmp_path / "linked")
     (linked / WEIGHTS_NAME).unlink()
     (linked / WEIGHTS_NAME).symlink_to(outside / WEIGHTS_NAME)
-    with pytest.raises(ValueError, match=r"symlink to .* outside the artifact folder"):
+    with pytest.raises(VPCPMError, match=r"symlink to .* outside the artifact folder"):
         load_encoder(linked)
     fifo = _artifact(tmp_path / "fifo")
     (fifo / WEIGHTS_NAME).unlink()
     os.mkfifo(fifo / WEIGHTS_NAME)
-    with pytest.raises(ValueError, match="is a FIFO"):
+    with pytest.raises(VPCPMError, match="is a FIFO"):
         load_encoder(fifo)
     device = _artifact(tmp_path / "device")
     (device / CONFIG_NAME).unlink()
@@ -347,7 +348,7 @@ def test_non_finite_weights_links_fifos_and_devices_are_refused(tmp_path):
         os.mknod(device / CONFIG_NAME, stat.S_IFCHR | 0o600, os.makedev(1, 3))  # /dev/null's numbers
     except (PermissionError, OSError):
         pytest.skip("creating a device node needs privileges")
-    with pytest.raises(ValueError, match="is a device"):
+    with pytest.raises(VPCPMError, match="is a device"):
         load_encoder(device)
 
 
@@ -439,12 +440,12 @@ def test_absurd_image_sizes_and_buffers_are_refused(tmp_path):
     result = CliRunner().invoke(main, ["collect", "--task", "cartpole-swingup", "--image-size", "4096",
                                        "--out", str(tmp_path / "d")])
     assert result.exit_code == 1 and "image_size must be an integer in [16, 1024]" in result.output
-    with pytest.raises(ValueError, match="image_size must be an integer in"):
+    with pytest.raises(VPCPMError, match="image_size must be an integer in"):
         make_dmc_env("cartpole", "swingup", image_size=100_000)
     from sb3_vpcpm.buffers import PixelReplayBuffer
 
     env = make_dmc_env("cartpole", "swingup", image_size=84, render_profile="fast")
-    with pytest.raises(ValueError, match=r"buffer_size=1000000000 needs .* GB for its frames alone"):
+    with pytest.raises(VPCPMError, match=r"buffer_size=1000000000 needs .* GB for its frames alone"):
         PixelReplayBuffer(10**9, env.observation_space, env.action_space, device="cpu")
 
 
@@ -547,7 +548,7 @@ def test_a_damaged_replay_buffer_is_refused_on_resume(tmp_path):
     data[-1] ^= 0xFF
     buffer.write_bytes(bytes(data))
     load_agent(out / "checkpoint")  # the weights alone still load
-    with pytest.raises(ValueError, match=r"replay_buffer\.safetensors does not match the sha256"):
+    with pytest.raises(VPCPMError, match=r"replay_buffer\.safetensors does not match the sha256"):
         load_agent(out / "checkpoint", replay_buffer=True)
 
 
@@ -581,7 +582,7 @@ def test_the_replay_buffer_loaded_is_the_one_hashed(tmp_path, monkeypatch):
     assert loaded.keys() == intact.keys()
     assert all(np.array_equal(loaded[k], intact[k]) for k in intact), "a buffer loaded that was not the one hashed"
     monkeypatch.undo()
-    with pytest.raises(ValueError, match="does not match the sha256"):  # and the damage itself is caught next time
+    with pytest.raises(VPCPMError, match="does not match the sha256"):  # and the damage itself is caught next time
         load_agent(out / "checkpoint", replay_buffer=True)
 
 
@@ -667,9 +668,9 @@ def test_a_folder_another_process_is_writing_is_refused_until_it_ends(tmp_path, 
 # ---------------------------------------------------------------------------------------------- 9. wrong folders
 def test_pretrain_refuses_a_log_dir_that_is_its_out_or_another_s_folder_before_training(tmp_path):
     data = _dataset(tmp_path / "data")
-    with pytest.raises(ValueError, match="overlap"):  # it used to train, then fail to write the artifact
+    with pytest.raises(VPCPMError, match="overlap"):  # it used to train, then fail to write the artifact
         pretrain_encoder(data, tmp_path / "enc", log_dir=tmp_path / "enc", **PRETRAIN)
-    with pytest.raises(ValueError, match="overlap"):
+    with pytest.raises(VPCPMError, match="overlap"):
         pretrain_encoder(data, tmp_path / "enc", log_dir=tmp_path / "enc" / "logs", **PRETRAIN)
     assert not (tmp_path / "enc").exists()
     artifact = _artifact(tmp_path / "artifact")
@@ -691,9 +692,9 @@ def test_pretrain_refuses_a_log_dir_that_is_its_out_or_another_s_folder_before_t
 
 def test_unknown_objective_options_are_refused_by_name_with_the_options(tmp_path):
     data = _dataset(tmp_path / "data")
-    with pytest.raises(ValueError, match=r"'vpcpm' has no option 'bogus_key'.*its options: inverse_loss, target"):
+    with pytest.raises(VPCPMError, match=r"'vpcpm' has no option 'bogus_key'.*its options: inverse_loss, target"):
         pretrain_encoder(data, tmp_path / "enc", objective_kwargs={"bogus_key": 1}, **PRETRAIN)
-    with pytest.raises(ValueError, match="has no option 'forward_loss'"):  # vpcpm sets it itself
+    with pytest.raises(VPCPMError, match="has no option 'forward_loss'"):  # vpcpm sets it itself
         pretrain_encoder(data, tmp_path / "enc", objective_kwargs={"forward_loss": "mse"}, **PRETRAIN)
     result = CliRunner().invoke(main, ["pretrain", "--data", str(data), "--out", str(tmp_path / "enc"),
                                        "--objective", "curl", "-O", "tau=0.1", "--no-progress"])
@@ -706,7 +707,7 @@ def test_a_run_that_cannot_start_leaves_no_folder_and_bad_flags_are_refused(tmp_
     broken = _artifact(tmp_path / "broken")
     weights = broken / WEIGHTS_NAME
     weights.write_bytes(weights.read_bytes()[:100])  # truncated
-    with pytest.raises(ValueError):
+    with pytest.raises(VPCPMError):
         run(tmp_path / "run", encoder=str(broken), mode="frozen")
     assert not (tmp_path / "run").exists()  # it used to leave an empty run folder
     import sb3_vpcpm.training as training
@@ -722,7 +723,7 @@ def test_a_run_that_cannot_start_leaves_no_folder_and_bad_flags_are_refused(tmp_
     # a resume mismatch names each differing entry, one missing on a side too (never an empty list)
     assert training._differences("settings", {"a": 1}, {"a": 1, "b": None}) == (
         "settings.b: the run has no such entry, now None")
-    with pytest.raises(ValueError, match="--extend trains a run further: pass it with --resume"):
+    with pytest.raises(VPCPMError, match="--extend trains a run further: pass it with --resume"):
         run(tmp_path / "run", extend=True)
     artifact = _artifact(tmp_path / "artifact")
     result = CliRunner().invoke(main, ["train", *TINY_CLI, "--out", str(artifact)])

@@ -8,6 +8,7 @@ import torch as th
 
 from sb3_vpcpm import RAD, DrQ, make_dmc_env, vpcpm_policy_kwargs
 from sb3_vpcpm.agents import load_agent, save_agent, to_stock_sac, upgrade_policy_kwargs
+from sb3_vpcpm.errors import VPCPMError
 from sb3_vpcpm.policies import ActorProjection, DetachedFeatures
 
 TINY = {"n_filters": 4, "n_layers": 2, "precision": "fp32"}
@@ -128,6 +129,6 @@ def test_agent_folders_keep_the_actor_projection_and_older_ones_load_as_they_wer
 
 
 def test_freeze_values_are_checked():
-    with pytest.raises(ValueError, match="freeze must be one of"):
+    with pytest.raises(VPCPMError, match="freeze must be one of"):
         vpcpm_policy_kwargs(None, freeze="heads")
     assert vpcpm_policy_kwargs(None, freeze=True)["features_extractor_kwargs"]["freeze"] == "convs"

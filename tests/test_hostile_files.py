@@ -15,6 +15,7 @@ from click.testing import CliRunner
 
 from sb3_vpcpm.agent_format import is_agent_folder
 from sb3_vpcpm.cli import main
+from sb3_vpcpm.errors import VPCPMError
 from sb3_vpcpm.fileio import MAX_RECORD_BYTES, declared_format, exclusive, lock_path, read_record, staging_dir
 from sb3_vpcpm.training import is_run_folder, load_trained
 
@@ -53,7 +54,7 @@ def test_an_oversized_record_is_refused_without_reading_it(tmp_path, name):
         peak = _peak_bytes(check)
         assert peak < 4 * MAX_RECORD_BYTES, f"{peak:,} bytes allocated to look at a {256 << 20:,}-byte file"
     assert declared_format(folder / name) is None and not is_run_folder(folder) and not is_agent_folder(folder)
-    with pytest.raises(ValueError, match="more than the 1,048,576 a record may have"):
+    with pytest.raises(VPCPMError, match="more than the 1,048,576 a record may have"):
         read_record(folder / name)
     # evaluate's loader: a run folder is recognised by its run.json, an agent folder's config.json is checked
     with pytest.raises(FileNotFoundError if name == "run.json" else ValueError,

@@ -21,6 +21,7 @@ from sb3_vpcpm.artifacts import CONFIG_NAME, MODEL_CARD_NAME, WEIGHTS_NAME, save
 from sb3_vpcpm.cards import BASE_TAGS, card_text
 from sb3_vpcpm.cli.hub import download_command, push_command
 from sb3_vpcpm.encoder import PixelEncoder
+from sb3_vpcpm.errors import VPCPMError
 from sb3_vpcpm.hub import (
     ARTIFACT_FILES,
     download_encoder,
@@ -122,7 +123,7 @@ def test_parse_hub_spec(spec, expected):
      "hub:org/enc@ma in", "hub:org/--enc", "hub:org/enc..x@main"],
 )
 def test_parse_hub_spec_rejects(spec):
-    with pytest.raises(ValueError, match=r"hub:ORG/NAME@REVISION|hub spec"):
+    with pytest.raises(VPCPMError, match=r"hub:ORG/NAME@REVISION|hub spec"):
         parse_hub_spec(spec)
 
 
@@ -189,7 +190,7 @@ def test_sha_mismatch_is_refused(hub, tmp_path):
     files = {**files_of(folder), CONFIG_NAME: config.replace(real_sha, "0" * 64).encode()}
     commit = hub.add_commit(REPO, files)
     for spec in (f"hub:{REPO}@main", f"hub:{REPO}@{commit}"):
-        with pytest.raises(ValueError, match=f"sha256 {real_sha}.*records {'0' * 64}.*not used"):
+        with pytest.raises(VPCPMError, match=f"sha256 {real_sha}.*records {'0' * 64}.*not used"):
             load_encoder(spec)
         assert not (snapshot_dir(commit) / WEIGHTS_NAME).exists()
     blobs = snapshot_dir(commit).parent.parent / "blobs"
@@ -218,7 +219,7 @@ def test_oversized_or_unsized_files_are_refused_before_downloading(hub, tmp_path
     hub.add_commit(REPO, files_of(folder))
     for size, message in ((10**12, "is 1000000000000 bytes, more than the"), (None, "gives no size for")):
         hub.reported_size[WEIGHTS_NAME] = size
-        with pytest.raises(ValueError, match=message):
+        with pytest.raises(VPCPMError, match=message):
             load_encoder(f"hub:{REPO}@main")
         assert not [r for r in hub.requests if "/resolve/" in r.path]
 
@@ -226,7 +227,7 @@ def test_oversized_or_unsized_files_are_refused_before_downloading(hub, tmp_path
 def test_pickle_only_repo_is_refused_without_fetching(hub, tmp_path):
     hub.add_commit("org/pickled", {"pytorch_model.bin": b"\x80\x04fake pickle", "config.json": b"{}",
                                    "README.md": b"# pickled\n"})
-    with pytest.raises(ValueError, match=r"refused.*pickled weights \(pytorch_model.bin\).*never downloads"):
+    with pytest.raises(VPCPMError, match=r"refused.*pickled weights \(pytorch_model.bin\).*never downloads"):
         load_encoder("hub:org/pickled@main")
     assert not [r for r in hub.requests if "pytorch_model" in r.path or r.filename == "pytorch_model.bin"]
     assert not [r for r in hub.requests if "/resolve/" in r.path]
@@ -240,11 +241,11 @@ def test_pickle_only_repo_is_refused_without_fetching(hub, tmp_path):
 
 def test_unknown_repo_revision_and_non_artifacts(hub):
     hub.add_commit("org/text", {"README.md": b"# text only\n"})
-    with pytest.raises(ValueError, match=f"no model repo org/missing at {hub.url}.*hf auth login"):
+    with pytest.raises(VPCPMError, match=f"no model repo org/missing at {hub.url}.*hf auth login"):
         resolve("hub:org/missing@main")
-    with pytest.raises(ValueError, match="has no revision 'nope'"):
+    with pytest.raises(VPCPMError, match="has no revision 'nope'"):
         resolve("hub:org/text@nope")
-    with pytest.raises(ValueError, match=r"not an sb3_vpcpm encoder artifact.*lacks encoder\.safetensors, config"):
+    with pytest.raises(VPCPMError, match=r"not an sb3_vpcpm encoder artifact.*lacks encoder\.safetensors, config"):
         resolve("hub:org/text@main")
 
 
@@ -433,16 +434,16 @@ def test_push_refuses_a_broken_artifact(tmp_path):
     data[-1] ^= 0xFF
     (folder / WEIGHTS_NAME).write_bytes(bytes(data))
     api = RecordingHfApi()
-    with pytest.raises(ValueError, match="sha256"):
+    with pytest.raises(VPCPMError, match="sha256"):
         push_encoder(folder, REPO, api=api)
-    with pytest.raises(ValueError, match="branch name"):
+    with pytest.raises(VPCPMError, match="branch name"):
         push_encoder(folder, REPO, revision="a" * 40, api=api)
     good = make_artifact(tmp_path / "good")
     for repo in ("foo", "a/b/c", "hub:a/b", "a/b@main", "/b"):
-        with pytest.raises(ValueError, match=r"repo_id \(--repo\) must be ORG/NAME, without 'hub:' or @REVISION"):
+        with pytest.raises(VPCPMError, match=r"repo_id \(--repo\) must be ORG/NAME, without 'hub:' or @REVISION"):
             push_encoder(good, repo, api=api)
     for repo in ("org/bad name", "org/na..me", "org/" + "x" * 97):
-        with pytest.raises(ValueError, match="is not a valid hub repo id"):
+        with pytest.raises(VPCPMError, match="is not a valid hub repo id"):
             push_encoder(good, repo, api=api)
     assert api.calls == []
     text = tmp_path / "notes.txt"

@@ -11,6 +11,7 @@ from sb3_vpcpm import artifacts, buffers
 from sb3_vpcpm.artifacts import save_encoder
 from sb3_vpcpm.encoder import PixelEncoder
 from sb3_vpcpm.envs import make_dmc_env
+from sb3_vpcpm.errors import VPCPMError
 from sb3_vpcpm.policies import ActorProjection, RADSACPolicy
 from sb3_vpcpm.torch_layers import VPCPMExtractor, vpcpm_policy_kwargs
 
@@ -120,7 +121,7 @@ def test_features_api_and_log_std_bounds():
     assert th.allclose(log_std, th.full_like(log_std, -10.0))
     actions, log_prob = policy.actor.action_log_prob_from_features(features.detach())
     assert actions.shape == (8, 2) and log_prob.shape == (8,) and actions.abs().max() <= 1
-    with pytest.raises(ValueError, match="min < max"):
+    with pytest.raises(VPCPMError, match="min < max"):
         _policy(log_std_bounds=(2, -10))
 
 
@@ -142,9 +143,9 @@ def test_soft_update_targets():
 
 
 def test_bad_arguments():
-    with pytest.raises(ValueError, match="share_features_extractor"):
+    with pytest.raises(VPCPMError, match="share_features_extractor"):
         _policy(share_features_extractor=True)
-    with pytest.raises(ValueError, match="encoder_tau"):
+    with pytest.raises(VPCPMError, match="encoder_tau"):
         _policy(encoder_tau=1.5)
 
 

@@ -15,6 +15,7 @@ from click.testing import CliRunner
 from sb3_vpcpm.artifacts import encoder_weights, load_encoder
 from sb3_vpcpm.augmentations import crop_at, shift_at
 from sb3_vpcpm.cli.pretraining import pretrain_command
+from sb3_vpcpm.errors import VPCPMError
 from sb3_vpcpm.pretraining.collect import collect_dataset
 from sb3_vpcpm.pretraining.dataset import DatasetError, load_dataset, write_dataset
 from sb3_vpcpm.pretraining.objectives import OBJECTIVES, default_pretraining_lr
@@ -199,7 +200,7 @@ def test_shift_views_match_drq_random_shift():
 
 def test_shift_pretraining_on_84px_style_data(tmp_path):
     data = synthetic(tmp_path / "d", image_size=40, episodes=((6, 1), (5, 1)))
-    with pytest.raises(ValueError, match=r"single offset.*augmentation='shift'"):
+    with pytest.raises(VPCPMError, match=r"single offset.*augmentation='shift'"):
         VPCPMPretrainer(data, "vpcpm", iterations=1, **TINY)  # a 40-px crop of 40-px frames
     trainer = VPCPMPretrainer(data, "vpcpm", iterations=2, augmentation="shift",
                               **{k: v for k, v in TINY.items() if k != "image_size"})
@@ -295,7 +296,7 @@ def test_an_artifact_written_from_a_checkpoint_keeps_the_final_metrics(cartpole,
 def test_resume_refuses_other_settings_and_fresh_runs_refuse_to_clobber(cartpole, tmp_path):
     VPCPMPretrainer(cartpole, "vpcpm", iterations=2, log_dir=tmp_path, **TINY).train()
     saved = (tmp_path / CHECKPOINT_NAME).read_bytes()
-    with pytest.raises(ValueError, match="lr"):
+    with pytest.raises(VPCPMError, match="lr"):
         VPCPMPretrainer(cartpole, "vpcpm", iterations=4, log_dir=tmp_path, lr=5e-4, **TINY).resume()
     with pytest.raises(FileExistsError, match="resume"):
         VPCPMPretrainer(cartpole, "vpcpm", iterations=4, log_dir=tmp_path, **TINY).train()
@@ -349,7 +350,7 @@ def test_empty_dataset(tmp_path):
 
 
 def test_frames_smaller_than_the_crop(cartpole):
-    with pytest.raises(ValueError, match=r"48x48, smaller than the crop image_size=64"):
+    with pytest.raises(VPCPMError, match=r"48x48, smaller than the crop image_size=64"):
         VPCPMPretrainer(cartpole, "vpcpm", **dict(TINY, image_size=64))
 
 
@@ -372,11 +373,11 @@ def test_classification_batches_are_balanced_and_labelled_by_dataset(cartpole, r
 
 
 def test_wrong_number_of_datasets_and_unknown_objective(cartpole, reacher):
-    with pytest.raises(ValueError, match="only the classification objective"):
+    with pytest.raises(VPCPMError, match="only the classification objective"):
         VPCPMPretrainer([cartpole, reacher], "vpcpm", **TINY)
-    with pytest.raises(ValueError, match="at least 2 datasets"):
+    with pytest.raises(VPCPMError, match="at least 2 datasets"):
         VPCPMPretrainer(cartpole, "classification", **TINY)
-    with pytest.raises(ValueError, match="choose one of"):
+    with pytest.raises(VPCPMError, match="choose one of"):
         VPCPMPretrainer(cartpole, "pc3", **TINY)
 
 

@@ -16,6 +16,7 @@ from sb3_vpcpm.augmentations import center_crop
 from sb3_vpcpm.cards import card_text
 from sb3_vpcpm.cli.pretraining import probe_command
 from sb3_vpcpm.encoder import PixelEncoder
+from sb3_vpcpm.errors import VPCPMError
 from sb3_vpcpm.pretraining.collect import collect_dataset
 from sb3_vpcpm.pretraining.dataset import DatasetError, load_dataset, write_dataset
 from sb3_vpcpm.pretraining.probe import (
@@ -177,7 +178,7 @@ def test_split_episodes(n, fraction):
 def test_split_refuses_bad_input():
     with pytest.raises(DatasetError, match="at least 2 episodes"):
         split_episodes(1, 0.2)
-    with pytest.raises(ValueError, match="holdout_fraction"):
+    with pytest.raises(VPCPMError, match="holdout_fraction"):
         split_episodes(5, 1.0)
 
 
@@ -239,21 +240,21 @@ def test_to_dict_and_markdown(colour_result):
 # ---------------------------------------------------------------------------------------------- bad input
 def test_refuses_other_render_profile(tmp_path, colours):
     artifact = save_artifact(tmp_path / "enc", colour_encoder(), {**SPEC, "render_profile": "paper"})
-    with pytest.raises(ValueError, match=r"render_profile='paper'.*render_profile='fast'"):
+    with pytest.raises(VPCPMError, match=r"render_profile='paper'.*render_profile='fast'"):
         probe_encoder(artifact, colours)
 
 
 def test_refuses_small_images_and_other_frame_stack(tmp_path):
     small = colour_dataset(tmp_path / "small", n_episodes=2, length=3, image_size=CROP - 2)
-    with pytest.raises(ValueError, match=f"{CROP}x{CROP}.*{CROP - 2}x{CROP - 2}"):
+    with pytest.raises(VPCPMError, match=f"{CROP}x{CROP}.*{CROP - 2}x{CROP - 2}"):
         probe_encoder(colour_encoder(), small)
     stacked = colour_dataset(tmp_path / "stacked", n_episodes=2, length=3, frame_stack=3)
-    with pytest.raises(ValueError, match="frame_stack=3"):
+    with pytest.raises(VPCPMError, match="frame_stack=3"):
         probe_encoder(colour_encoder(), stacked)
     single = colour_dataset(tmp_path / "single", n_episodes=1, length=3)
     with pytest.raises(DatasetError, match="at least 2 episodes"):
         probe_encoder(colour_encoder(), single)
-    with pytest.raises(ValueError, match="ridge_alpha"):
+    with pytest.raises(VPCPMError, match="ridge_alpha"):
         probe_encoder(colour_encoder(), single, ridge_alpha=-1.0)
 
 
@@ -293,7 +294,7 @@ def test_write_probe_refuses_another_encoder(tmp_path, colours, colour_result):
     result = probe_encoder(artifact, colours, random_baseline=False, max_frames=20)
     other = save_artifact(tmp_path / "other", colour_encoder(), SPEC)
     config_before = (other / CONFIG_NAME).read_bytes()
-    with pytest.raises(ValueError, match="weights sha256"):
+    with pytest.raises(VPCPMError, match="weights sha256"):
         write_probe_to_artifact(other, result)
     assert (other / CONFIG_NAME).read_bytes() == config_before
     write_probe_to_artifact(artifact, result)  # no README yet: one is created
@@ -301,7 +302,7 @@ def test_write_probe_refuses_another_encoder(tmp_path, colours, colour_result):
 
 
 def test_hub_specs_are_not_written(tmp_path, colour_result):
-    with pytest.raises(ValueError, match="download"):
+    with pytest.raises(VPCPMError, match="download"):
         write_probe_to_artifact("hub:org/encoder@main", colour_result)
     refused = CliRunner().invoke(probe_command, ["--encoder", "hub:org/encoder", "--data", str(tmp_path),
                                                  "--write-card"])
@@ -363,7 +364,7 @@ def test_a_run_is_probed_part_way_from_its_checkpoint(tmp_path):
         assert on["log"][key] == on["json"][key] == on["artifact"][key]
 
     paper = colour_dataset(tmp_path / "paper", image_size=48, frame_stack=3, render_profile="paper")
-    with pytest.raises(ValueError, match="render_profile='paper'"):
+    with pytest.raises(VPCPMError, match="render_profile='paper'"):
         probe_encoder(log_dir, paper, random_baseline=False)
     refused = CliRunner().invoke(probe_command, ["--encoder", str(log_dir), *args, "--write-card"])
     assert refused.exit_code == 2 and "not a checkpoint" in refused.output
@@ -371,7 +372,7 @@ def test_a_run_is_probed_part_way_from_its_checkpoint(tmp_path):
     raw = bytearray(tensors.read_bytes())
     raw[-1] ^= 0xFF
     tensors.write_bytes(bytes(raw))
-    with pytest.raises(ValueError, match=r"does not match the sha256.*probe the copy"):
+    with pytest.raises(VPCPMError, match=r"does not match the sha256.*probe the copy"):
         load_checkpoint_encoder(log_dir)
     for name in (CHECKPOINT_NAME, tensors.name):
         (log_dir / name).unlink()  # a run before its first checkpoint: only its log files

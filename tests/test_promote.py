@@ -13,6 +13,7 @@ import pytest
 
 from sb3_vpcpm.artifacts import CONFIG_NAME, MODEL_CARD_NAME, load_encoder
 from sb3_vpcpm.cards import card_text
+from sb3_vpcpm.errors import VPCPMError
 from sb3_vpcpm.pretraining.collect import collect_dataset
 from sb3_vpcpm.pretraining.probe import probe_encoder, write_probe_to_artifact
 from sb3_vpcpm.pretraining.trainer import pretrain_encoder
@@ -164,7 +165,7 @@ def test_nothing_is_shipped_unless_every_candidate_checks_out(shipped, data, tmp
     damaged = encoder(tmp_path / "damaged", data, iterations=2, seed=5, r2_mean=0.9)
     weights = damaged / "encoder.safetensors"
     weights.write_bytes(weights.read_bytes()[:-1] + bytes([weights.read_bytes()[-1] ^ 0xFF]))
-    with pytest.raises(ValueError, match="sha256"):
+    with pytest.raises(VPCPMError, match="sha256"):
         promote_script.main([str(good), str(damaged), "--models", str(shipped)])
     (tmp_path / "running-sweep" / "encoders" / "cartpole-swingup-vpcpm.train").mkdir(parents=True)
     with pytest.raises(SystemExit, match="no finished encoder"):

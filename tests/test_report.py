@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from sb3_vpcpm.callbacks import EVAL_FIELDS, read_eval_csv
+from sb3_vpcpm.errors import VPCPMError
 from sb3_vpcpm.report import build_report, curves, find_runs, score_at, seed_table, summary_table
 
 
@@ -76,7 +77,7 @@ def test_no_runs_is_a_clear_error(tmp_path):
 def test_a_damaged_run_file_is_named(runs, file, text, message):
     path = runs / "vpcpm_s1" / file
     path.write_text(text if text is not None else path.read_text().replace(",310.0,", ",abc,"))
-    with pytest.raises(ValueError, match=message):
+    with pytest.raises(VPCPMError, match=message):
         find_runs([runs])
 
 

@@ -18,6 +18,7 @@ from sb3_vpcpm import hub as sb3_hub
 from sb3_vpcpm.agent_format import CURVES_NAME, EPISODE_NAME, POLICY_NAME
 from sb3_vpcpm.agents import load_agent, save_agent
 from sb3_vpcpm.cli import main
+from sb3_vpcpm.errors import VPCPMError
 from sb3_vpcpm.hub import load_encoder, push_agent, resolve
 from sb3_vpcpm.serialization import sha256_file
 from sb3_vpcpm.training import evaluate_run, export_run
@@ -129,12 +130,12 @@ def test_a_wrong_device_or_video_name_is_refused_before_any_episode(run, exporte
         raise AssertionError("an episode was run")
 
     monkeypatch.setattr(training, "evaluate_agent", no_episodes)
-    with pytest.raises(ValueError, match=r"out\.avi: its name must end in \.gif or \.mp4"):
+    with pytest.raises(VPCPMError, match=r"out\.avi: its name must end in \.gif or \.mp4"):
         evaluate_run(exported, episodes=1, video=str(tmp_path / "out.avi"))  # the returns used to be lost
     for target in (exported, run):
-        with pytest.raises(ValueError, match="device='bogus' is not a torch device"):
+        with pytest.raises(VPCPMError, match="device='bogus' is not a torch device"):
             evaluate_run(target, episodes=1, device="bogus")
-    with pytest.raises(ValueError, match="device='bogus' is not a torch device"):
+    with pytest.raises(VPCPMError, match="device='bogus' is not a torch device"):
         export_run(run, tmp_path / "out", episodes=1, device="bogus")
     for args in (["evaluate", str(exported), "--device", "bogus"], ["evaluate", str(exported), "--video", "x.avi"],
                  ["export", str(run), "--out", str(tmp_path / "out"), "--device", "bogus"]):
@@ -179,17 +180,17 @@ def test_push_then_load_evaluate_and_download_from_the_hub(hub, exported, tmp_pa
 def test_agents_and_encoders_are_not_confused(hub, exported, tmp_path, monkeypatch):
     assert _push(hub, exported, monkeypatch).exit_code == 0
     commit = hub.repos[REPO]["refs"]["main"]
-    with pytest.raises(ValueError, match="is an sb3_vpcpm agent, not an encoder: load it with load_agent"):
+    with pytest.raises(VPCPMError, match="is an sb3_vpcpm agent, not an encoder: load it with load_agent"):
         load_encoder(f"hub:{REPO}@main")
     resolve(f"hub:{REPO}@main", kind="agent")  # now in the cache
     before = len(hub.requests)
-    with pytest.raises(ValueError, match="is an sb3_vpcpm agent, not an encoder"):
+    with pytest.raises(VPCPMError, match="is an sb3_vpcpm agent, not an encoder"):
         load_encoder(f"hub:{REPO}@{commit}")
     assert len(hub.requests) == before, "a pinned spec is told apart in the cache, without a network call"
     assert sb3_hub.artifact_kind(f"hub:{REPO}@{commit}") == "agent" and sb3_hub.artifact_kind(exported) == "agent"
     encoder = make_artifact(tmp_path / "encoder")
     hub.add_commit("org/enc", {p.name: p.read_bytes() for p in encoder.iterdir()})
-    with pytest.raises(ValueError, match="is an sb3_vpcpm encoder, not an agent: load it with vpcpm_policy_kwargs"):
+    with pytest.raises(VPCPMError, match="is an sb3_vpcpm encoder, not an agent: load it with vpcpm_policy_kwargs"):
         load_agent("hub:org/enc@main")
     assert sb3_hub.artifact_kind("hub:org/enc@main") == "encoder"
     # --overwrite replaces an artifact with one of its kind only: an agent may reference the encoder it would delete
@@ -202,7 +203,7 @@ def test_agents_and_encoders_are_not_confused(hub, exported, tmp_path, monkeypat
         assert {p.name: p.read_bytes() for p in folder.iterdir()} == before
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")], "no staging folder left behind"
     monkeypatch.setattr(constants, "HF_HUB_OFFLINE", True)  # offline, from the cache: still told apart
-    with pytest.raises(ValueError, match="is an sb3_vpcpm encoder, not an agent"):
+    with pytest.raises(VPCPMError, match="is an sb3_vpcpm encoder, not an agent"):
         load_agent("hub:org/enc@main")
 
 
@@ -220,13 +221,13 @@ def test_a_damaged_cached_file_is_evicted_and_downloaded_again(hub, exported, mo
 def test_checkpoints_and_pickle_only_repos_are_refused(hub, exported, tmp_path, monkeypatch):
     model = load_agent(exported)
     checkpoint = save_agent(model, tmp_path / "checkpoint", optimizers=True)
-    with pytest.raises(ValueError, match="sb3-vpcpm export"):
+    with pytest.raises(VPCPMError, match="sb3-vpcpm export"):
         push_agent(checkpoint, REPO, api=RecordingHfApi(hub))
     result = _push(hub, checkpoint, monkeypatch)
     assert result.exit_code != 0 and "sb3-vpcpm export" in result.output
     hub.add_commit("org/pickled", {"model.zip": b"PK\x03\x04", "config.json": b"{}"})
     before = len(hub.requests)
-    with pytest.raises(ValueError, match="only pickled weights"):
+    with pytest.raises(VPCPMError, match="only pickled weights"):
         load_agent("hub:org/pickled@main")
     assert not [r for r in hub.requests[before:] if "/resolve/" in r.path], "nothing was downloaded"
 
@@ -235,7 +236,7 @@ def test_agents_with_oversized_files_are_refused_before_downloading(hub, exporte
     assert _push(hub, exported, monkeypatch).exit_code == 0
     hub.reported_size[POLICY_NAME] = 1 << 31
     before = len(hub.requests)
-    with pytest.raises(ValueError, match="more than the"):
+    with pytest.raises(VPCPMError, match="more than the"):
         load_agent(f"hub:{REPO}@main")
     assert not [r for r in hub.requests[before:] if "/resolve/" in r.path]
 
@@ -272,7 +273,7 @@ def test_a_stock_sac_from_a_shared_agent_acts_like_it_and_trains(exported):
     assert trained.learning_starts == rad.num_timesteps + rad.settings.learning_starts, "no update on an empty buffer"
     trained.learn(40, reset_num_timesteps=False)
     assert trained._n_updates > rad._n_updates
-    with pytest.raises(ValueError, match="stock_sac=True starts SB3's own replay buffer"):
+    with pytest.raises(VPCPMError, match="stock_sac=True starts SB3's own replay buffer"):
         load_agent(exported, env, stock_sac=True, replay_buffer=True)
     env.close()
 
@@ -329,7 +330,7 @@ def test_a_float16_export_halves_the_weights_and_acts_like_the_float32_agent(run
                                  ("older", None, "records weights_dtype float32")):  # no key: float32
         folder = Path(shutil.copytree(half, tmp_path / name))
         _write_config(folder, lambda c, d=dtype: c.update(weights_dtype=d) if d else c.pop("weights_dtype"))
-        with pytest.raises(ValueError, match=message):
+        with pytest.raises(VPCPMError, match=message):
             load_agent(folder)
 
 
@@ -338,17 +339,17 @@ def test_weights_dtypes_are_checked_before_any_work(run, exported, tmp_path, mon
     _write_config(older, lambda c: c.pop("weights_dtype"))
     assert load_agent(older).num_timesteps == 20
     monkeypatch.setattr("sb3_vpcpm.training.evaluate_agent", lambda *a, **k: pytest.fail("evaluated first"))
-    with pytest.raises(ValueError, match="weights_dtype must be one of"):
+    with pytest.raises(VPCPMError, match="weights_dtype must be one of"):
         export_run(run, tmp_path / "bad", weights_dtype="bfloat16")
     assert not (tmp_path / "bad").exists()
     model = load_agent(exported)
-    with pytest.raises(ValueError, match="a folder that resumes training keeps float32"):
+    with pytest.raises(VPCPMError, match="a folder that resumes training keeps float32"):
         save_agent(model, tmp_path / "checkpoint", weights_dtype="float16")
-    with pytest.raises(ValueError, match=r"metadata may not set \['weights_dtype'\]"):
+    with pytest.raises(VPCPMError, match=r"metadata may not set \['weights_dtype'\]"):
         save_agent(model, tmp_path / "relabelled", optimizers=False, metadata={"weights_dtype": "float32"})
     with th.no_grad():
         model.actor.mu.weight[0, 0] = 1e6  # beyond float16's range
-    with pytest.raises(ValueError, match=r"actor\.mu\.weight is not finite in float16"):
+    with pytest.raises(VPCPMError, match=r"actor\.mu\.weight is not finite in float16"):
         save_agent(model, tmp_path / "overflow", optimizers=False, weights_dtype="float16")
 
 
@@ -372,7 +373,7 @@ def _write_config(folder, edit):
 def test_hostile_agent_configs_are_refused_before_building(exported, tmp_path, edit, message):
     folder = Path(shutil.copytree(exported, tmp_path / "hostile"))
     _write_config(folder, edit)
-    with pytest.raises(ValueError, match=message):
+    with pytest.raises(VPCPMError, match=message):
         load_agent(folder)
 
 
@@ -380,7 +381,7 @@ def test_agent_files_that_leave_the_folder_are_refused(exported, tmp_path):
     folder = Path(shutil.copytree(exported, tmp_path / "linked"))
     (folder / POLICY_NAME).unlink()
     (folder / POLICY_NAME).symlink_to("/dev/zero")
-    with pytest.raises(ValueError, match="outside the agent folder"):
+    with pytest.raises(VPCPMError, match="outside the agent folder"):
         load_agent(folder)
     blobs = tmp_path / "blobs"  # a hub cache's links into ../../blobs are allowed only in a cache snapshot
     blobs.mkdir()
@@ -389,7 +390,7 @@ def test_agent_files_that_leave_the_folder_are_refused(exported, tmp_path):
     shutil.copytree(exported, nested)
     (nested / POLICY_NAME).unlink()
     (nested / POLICY_NAME).symlink_to(blobs / "policy")
-    with pytest.raises(ValueError, match="outside the agent folder"):
+    with pytest.raises(VPCPMError, match="outside the agent folder"):
         load_agent(tmp_path / "x" / "agent")
 
 
@@ -407,7 +408,7 @@ def test_shared_files_the_config_does_not_list_are_refused(hub, exported, tmp_pa
     config["files"] = {POLICY_NAME: config["files"][POLICY_NAME]}  # the curve is there, unlisted
     files["config.json"] = json.dumps(config).encode()
     hub.add_commit(REPO, files)
-    with pytest.raises(ValueError, match=r"does not list curves\.png, which the repo holds"):
+    with pytest.raises(VPCPMError, match=r"does not list curves\.png, which the repo holds"):
         load_agent(f"hub:{REPO}@main")
     result = CliRunner().invoke(main, ["download", f"hub:{REPO}@main", "--out", str(tmp_path / "copy")])
     assert result.exit_code != 0 and not (tmp_path / "copy").exists()
@@ -422,15 +423,15 @@ def test_push_accepts_a_file_of_the_folder_and_refuses_specs_and_incomplete_agen
     assert result.exit_code != 0 and len(hub.requests) == requests, "a spec is refused without any request"
     folder = Path(shutil.copytree(exported, tmp_path / "no-spec"))
     _write_config(folder, lambda c: c.pop("pixel_spec"))
-    with pytest.raises(ValueError, match="records no pixel_spec"):
+    with pytest.raises(VPCPMError, match="records no pixel_spec"):
         push_agent(folder, REPO, api=RecordingHfApi(hub))
     # a run's own agent/ folder is not an export (no evaluation); a config naming a local encoder path is refused
-    with pytest.raises(ValueError, match="records no evaluation"):
+    with pytest.raises(VPCPMError, match="records no evaluation"):
         push_agent(run / "agent", REPO, api=RecordingHfApi(hub))
     folder = Path(shutil.copytree(exported, tmp_path / "local-path"))
     _write_config(folder, lambda c: c["policy_kwargs"].setdefault("features_extractor_kwargs", {}).update(
         encoder={"encoder_reference": {"source": str(tmp_path / "enc"), "sha256": "a" * 64}}))
-    with pytest.raises(ValueError, match="local path"):
+    with pytest.raises(VPCPMError, match="local path"):
         push_agent(folder, REPO, api=RecordingHfApi(hub))
     assert len(hub.requests) == requests
 
@@ -484,7 +485,7 @@ def test_an_evaluation_records_the_code_s_version_not_a_stale_install_s(exported
 
 def test_an_encoder_given_for_an_agent_is_named_as_one(tmp_path):
     encoder = Path(__file__).resolve().parents[1] / "models" / "cartpole-swingup"
-    with pytest.raises(ValueError, match="is an encoder artifact, not an agent: train an agent on it"):
+    with pytest.raises(VPCPMError, match="is an encoder artifact, not an agent: train an agent on it"):
         evaluate_run(encoder, episodes=1)
     result = CliRunner().invoke(main, ["evaluate", str(encoder), "--episodes", "1"])
     assert result.exit_code == 1 and "sb3-vpcpm train --encoder" in result.output, result.output

@@ -24,7 +24,7 @@ from sb3_vpcpm.artifacts import save_encoder, weights_header
 from sb3_vpcpm.cli import main
 from sb3_vpcpm.encoder import PixelEncoder
 from sb3_vpcpm.envs import make_dmc_env
-from sb3_vpcpm.errors import IncompatibleError, IntegrityError, InvalidArgumentError
+from sb3_vpcpm.errors import IncompatibleError, IntegrityError, InvalidArgumentError, VPCPMError
 from sb3_vpcpm.hub import push_agent, push_encoder
 from sb3_vpcpm.training import export_run, train_agent
 
@@ -129,20 +129,20 @@ def test_a_slim_agent_holds_the_actor_alone_and_acts_like_the_full_one(full, sli
 
 def test_a_slim_agent_refuses_to_train(models, full, slim):
     env = make_dmc_env("cartpole", "swingup", image_size=48, render_profile="fast")
-    with pytest.raises(ValueError, match="holds the actor only"):
+    with pytest.raises(VPCPMError, match="holds the actor only"):
         load_agent(slim, env=env)
     agent = load_agent(slim)
     agent.set_env(env)
-    with pytest.raises(ValueError, match="cannot learn"):
+    with pytest.raises(VPCPMError, match="cannot learn"):
         agent.learn(16)
     env.close()
-    with pytest.raises(ValueError, match="cannot resume training"):
+    with pytest.raises(VPCPMError, match="cannot resume training"):
         save_agent(load_agent(models[0] / "agents" / "full"), models[0] / "x", critics=False)
     # its untrained critics never pass for trained ones: not saved with critics, no stock SAC that trains
-    with pytest.raises(ValueError, match="saved for acting only"):
+    with pytest.raises(VPCPMError, match="saved for acting only"):
         save_agent(agent, models[0] / "x", optimizers=False)
     env = make_dmc_env("cartpole", "swingup", image_size=48, render_profile="fast")
-    with pytest.raises(ValueError, match="does not train"):
+    with pytest.raises(VPCPMError, match="does not train"):
         to_stock_sac(agent, env)
     env.close()
     assert not (models[0] / "x").exists()
@@ -157,10 +157,10 @@ def test_a_slim_agent_refuses_to_train(models, full, slim):
     # its critics are random: SB3's learn and zip would pass them for trained ones
     env = make_dmc_env("cartpole", "swingup", image_size=48, render_profile="fast")
     sac.set_env(env)
-    with pytest.raises(ValueError, match="cannot learn"):
+    with pytest.raises(VPCPMError, match="cannot learn"):
         sac.learn(16)
     env.close()
-    with pytest.raises(ValueError, match="share the agent folder itself"):
+    with pytest.raises(VPCPMError, match="share the agent folder itself"):
         sac.save(models[0] / "x.zip")
     assert not (models[0] / "x.zip").exists()
     assert type(to_stock_sac(load_agent(models[0] / "agents" / "full"))) is SAC, "a full agent gives SB3's own"
@@ -230,7 +230,7 @@ def test_a_stock_sac_trains_on_a_buffer_of_the_runs_size_with_its_env_given_at_l
 def test_a_stock_sac_refuses_an_env_that_steps_otherwise(full):
     agent = load_agent(full)
     env = make_dmc_env("cartpole", "swingup", image_size=48, render_profile="fast", action_repeat=4)
-    with pytest.raises(ValueError, match=r"action_repeat=4 \(this agent has 8\)"):
+    with pytest.raises(VPCPMError, match=r"action_repeat=4 \(this agent has 8\)"):
         to_stock_sac(agent, env)
     env.close()
 
@@ -254,13 +254,13 @@ def test_a_stock_sac_of_an_agent_before_its_warm_up_waits_for_learning_starts_fr
 def test_an_env_that_steps_or_renders_otherwise_is_refused(full, change, match):
     options = dict(image_size=48, render_profile="fast", action_repeat=8) | change
     env = make_dmc_env("cartpole", "swingup", **options)
-    with pytest.raises(ValueError, match=match) as error:
+    with pytest.raises(VPCPMError, match=match) as error:
         load_agent(full, env=env)
     assert "make_dmc_env('cartpole', 'swingup', image_size=48, frame_stack=3, action_repeat=8" in str(error.value)
     env.close()
     acting = load_agent(full)  # set_env checks the agent's settings: image size, frame stack, action repeat
     env = make_dmc_env("cartpole", "swingup", image_size=48, render_profile="fast", action_repeat=4)
-    with pytest.raises(ValueError, match=r"action_repeat=4 \(this agent has 8\): it renders or steps otherwise. "
+    with pytest.raises(VPCPMError, match=r"action_repeat=4 \(this agent has 8\): it renders or steps otherwise. "
                                          r"Make the env with sb3_vpcpm.make_dmc_env\('cartpole', 'swingup', "
                                          r"image_size=48, frame_stack=3, action_repeat=8\)"):
         acting.set_env(env)
@@ -305,7 +305,7 @@ def test_only_frozen_artifact_encoders_are_referenced(tmp_path):
     _encoder(tmp_path / "enc", seed=0)
     train_agent("cartpole-swingup", "rad", str(tmp_path / "enc"), "finetune", env_steps=96, seed=0, out=run,
                 eval_freq=48, eval_episodes=1, render_profile="fast", progress_bar=False, **TINY)
-    with pytest.raises(ValueError, match="trained or not built from an artifact"):
+    with pytest.raises(VPCPMError, match="trained or not built from an artifact"):
         export_run(run, tmp_path / "agent", episodes=1, gif=False, encoder_source="../enc")
 
 
@@ -314,17 +314,17 @@ def test_a_policy_file_that_does_not_match_its_config_is_refused(full, tmp_path)
     config = json.loads((folder / "config.json").read_text())
     config["critics"], config["format_version"] = False, 2  # says actor only, holds everything
     (folder / "config.json").write_text(json.dumps(config))
-    with pytest.raises(ValueError, match=r"does not hold what its config\.json describes"):
+    with pytest.raises(VPCPMError, match=r"does not hold what its config\.json describes"):
         load_agent(folder)
     config["critics"] = "no"
     (folder / "config.json").write_text(json.dumps(config))
-    with pytest.raises(ValueError, match="critics true or false"):
+    with pytest.raises(VPCPMError, match="critics true or false"):
         load_agent(folder)
 
 
 def test_the_hub_takes_a_slim_agent_with_a_hub_encoder_only(hub, models, full, slim, tmp_path, monkeypatch):
     root, run = models
-    with pytest.raises(ValueError, match="local path"):
+    with pytest.raises(VPCPMError, match="local path"):
         push_agent(slim, "org/agent", api=RecordingHfApi(hub))
     push_agent(full, "org/full", api=RecordingHfApi(hub))  # trained on a local artifact, stored: it records the label
     commit = push_encoder(root / "cartpole-swingup", "org/encoder", api=RecordingHfApi(hub))
@@ -386,7 +386,7 @@ def test_a_models_folder_agent_is_pushed_with_its_encoder_pushed_before(hub, mod
     assert config["encoder"]["spec"] == f"hub:org/models-encoder@{commit}"
     for a, b in zip(_actions(remote), _actions(load_agent(slim))):
         assert a == pytest.approx(b, abs=1e-6)
-    with pytest.raises(ValueError, match="stores its encoder"):
+    with pytest.raises(VPCPMError, match="stores its encoder"):
         push_agent(full, "org/full", encoder_source=f"hub:org/models-encoder@{commit}", api=RecordingHfApi(hub))
 
 
@@ -409,7 +409,7 @@ def test_actor_only_with_the_encoder_stored(models, full, tmp_path):
         assert a == pytest.approx(b, abs=1e-6)
     config["format_version"] = 1  # says full, holds the actor only
     (out / "config.json").write_text(json.dumps(config))
-    with pytest.raises(ValueError, match="format_version 1 does not match what the folder holds"):
+    with pytest.raises(VPCPMError, match="format_version 1 does not match what the folder holds"):
         load_agent(out)
 
 
@@ -434,14 +434,14 @@ def test_a_shared_agent_references_hub_encoders_only(hub, models, slim, tmp_path
     oid = hub.add_commit("org/crafted", files, branch="main")
     for attempt in (lambda: load_agent(f"hub:org/crafted@{oid}"),
                     lambda: sb3_hub.download(f"hub:org/crafted@{oid}", tmp_path / "copy")):
-        with pytest.raises(ValueError, match=re.escape("local path '../../cartpole-swingup', which nobody else has")) \
+        with pytest.raises(VPCPMError, match=re.escape("local path '../../cartpole-swingup', which nobody else has")) \
                 as refused:
             attempt()
         assert "ask its author to push it again" in str(refused.value)  # not the reader's to mend
     assert not (tmp_path / "copy").exists()
     snapshot = tmp_path / "elsewhere" / "models--org--crafted" / "snapshots" / ("c" * 40)
     shutil.copytree(slim, snapshot)
-    with pytest.raises(ValueError, match="which nobody else has"):
+    with pytest.raises(VPCPMError, match="which nobody else has"):
         load_agent(snapshot)
     config = json.loads((slim / "config.json").read_text())
     reference = config["policy_kwargs"]["features_extractor_kwargs"]["encoder"]["encoder_reference"]
@@ -450,7 +450,7 @@ def test_a_shared_agent_references_hub_encoders_only(hub, models, slim, tmp_path
         reference["source"] = source
         folder = Path(shutil.copytree(slim, tmp_path / f"edited-{len(source)}"))
         (folder / "config.json").write_text(json.dumps(config))
-        with pytest.raises(ValueError, match=message):
+        with pytest.raises(VPCPMError, match=message):
             load_agent(folder)
 
 
@@ -458,7 +458,7 @@ def test_save_agent_names_the_encoder_source_and_replaces_agents_only(models, sl
     root, _ = models
     agent = load_agent(slim)
     out = root / "agents" / "saved"
-    with pytest.raises(ValueError, match=r"not a folder relative to.*pass encoder_source="):  # the model's is absolute
+    with pytest.raises(VPCPMError, match=r"not a folder relative to.*pass encoder_source="):  # the model's is absolute
         save_agent(agent, out, optimizers=False, critics=False, encoder_weights="referenced")
     save_agent(agent, out, optimizers=False, critics=False, encoder_weights="referenced",
                encoder_source="../../cartpole-swingup")
@@ -466,9 +466,9 @@ def test_save_agent_names_the_encoder_source_and_replaces_agents_only(models, sl
         "../../cartpole-swingup"
     for a, b in zip(_actions(load_agent(out)), _actions(agent)):
         assert a == pytest.approx(b, abs=1e-6)
-    with pytest.raises(ValueError, match="pass encoder_weights='referenced' with it"):
+    with pytest.raises(VPCPMError, match="pass encoder_weights='referenced' with it"):
         save_agent(agent, tmp_path / "x", optimizers=False, critics=False, encoder_source="../enc")
-    with pytest.raises(ValueError, match="plain file names"):
+    with pytest.raises(VPCPMError, match="plain file names"):
         save_agent(agent, tmp_path / "x", optimizers=False, critics=False, files={"a\\b.png": b""})
     # an encoder artifact has a config.json too, and agents rely on it: never replaced by an agent
     before = (root / "cartpole-swingup" / "encoder.safetensors").read_bytes()
@@ -483,9 +483,9 @@ def test_a_newer_format_asks_for_an_upgrade(slim, tmp_path):
     config = json.loads((folder / "config.json").read_text())
     config["format_version"] = max(agent_format.FORMAT_VERSIONS) + 1
     (folder / "config.json").write_text(json.dumps(config))
-    with pytest.raises(ValueError, match="reads version 1 or 2; upgrade sb3_vpcpm to load it"):
+    with pytest.raises(VPCPMError, match="reads version 1 or 2; upgrade sb3_vpcpm to load it"):
         load_agent(folder)
     config["format_version"] = 0
     (folder / "config.json").write_text(json.dumps(config))
-    with pytest.raises(ValueError, match="save the agent again with save_agent"):
+    with pytest.raises(VPCPMError, match="save the agent again with save_agent"):
         load_agent(folder)

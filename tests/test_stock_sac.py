@@ -17,7 +17,7 @@ from sb3_vpcpm import DrQ, FeatureCacheReplayBuffer, PixelReplayBuffer, make_dmc
 from sb3_vpcpm.agents import to_stock_sac
 from sb3_vpcpm.artifacts import save_encoder
 from sb3_vpcpm.encoder import PixelEncoder
-from sb3_vpcpm.errors import InvalidArgumentError
+from sb3_vpcpm.errors import InvalidArgumentError, VPCPMError
 from sb3_vpcpm.torch_layers import EncodedBatches, StockSACBatch
 
 
@@ -115,7 +115,7 @@ def test_a_cached_buffer_refuses_a_policy_with_other_weights(tmp_path):
                                           (c, {"encoder": c, "precision": "bf16"})):
         model = _sac(policy_encoder, FeatureCacheReplayBuffer, **buffer_kwargs)
         model.learn(30)
-        with pytest.raises(ValueError, match="encodes with this policy's conv weights"):
+        with pytest.raises(VPCPMError, match="encodes with this policy's conv weights"):
             model.train(gradient_steps=1, batch_size=8)
 
 

@@ -15,6 +15,7 @@ import pytest
 ray = pytest.importorskip("ray")
 
 from sb3_vpcpm.callbacks import read_eval_csv  # noqa: E402
+from sb3_vpcpm.errors import VPCPMError  # noqa: E402
 from sb3_vpcpm.sweep import (  # noqa: E402
     check_jobs,
     check_spec,
@@ -149,11 +150,11 @@ def test_a_task_that_is_also_a_transfer_target_plans_each_run_once():
 
 
 def test_bad_specs_are_refused_naming_the_key():
-    with pytest.raises(ValueError, match="unknown keys"):
+    with pytest.raises(VPCPMError, match="unknown keys"):
         check_spec({"tasks": ["cartpole-swingup"], "trian": {}})
-    with pytest.raises(ValueError, match="num_cpus and num_gpus"):
+    with pytest.raises(VPCPMError, match="num_cpus and num_gpus"):
         check_spec({"tasks": ["cartpole-swingup"], "train": {"resources": {"cpus": 1}}})
-    with pytest.raises(ValueError, match="'scratch' or 'pretrained'"):
+    with pytest.raises(VPCPMError, match="'scratch' or 'pretrained'"):
         check_spec({"tasks": ["cartpole-swingup"], "train": {"grid": {"encoder": ["random"]}}})
 
 
@@ -161,7 +162,7 @@ def test_a_spec_that_does_not_parse_is_one_line_naming_the_file(tmp_path):
     for name, text, message in (("broken.yaml", "tasks: [cartpole-swingup\ntrain: {", "is not valid YAML: .*line 2"),
                                 ("broken.toml", "tasks = [", "is not valid TOML: .*end of document")):
         (tmp_path / name).write_text(text)
-        with pytest.raises(ValueError, match=rf"{name.replace('.', '[.]')} {message}"):
+        with pytest.raises(VPCPMError, match=rf"{name.replace('.', '[.]')} {message}"):
             load_spec(tmp_path / name)
 
 
@@ -180,7 +181,7 @@ def test_a_spec_s_typos_are_refused_before_ray_starts(edit, message, tmp_path, m
     import ray
 
     spec = check_spec({"tasks": ["cartpole-swingup"], **edit})
-    with pytest.raises(ValueError, match=message):
+    with pytest.raises(VPCPMError, match=message):
         check_jobs(spec)
 
     def no_ray(*args, **kwargs):
@@ -188,7 +189,7 @@ def test_a_spec_s_typos_are_refused_before_ray_starts(edit, message, tmp_path, m
 
     monkeypatch.setattr(ray, "is_initialized", lambda: False)
     monkeypatch.setattr(ray, "init", no_ray)
-    with pytest.raises(ValueError, match=message):  # before Ray, and before any job of the spec
+    with pytest.raises(VPCPMError, match=message):  # before Ray, and before any job of the spec
         run_sweep(spec, tmp_path / "root", on_update=lambda s: None)
     assert not (tmp_path / "root").exists()
 
@@ -241,14 +242,14 @@ def test_ready_encoders_need_no_pretraining(tmp_path):
     hub_spec = check_spec({**spec, "encoders": "hub:org/vpcpm-{task}@main"})
     assert plan(hub_spec)[0].args["encoder"] == "hub:org/vpcpm-finger-spin@main"
     for bad in ("models/cartpole-swingup", 3):
-        with pytest.raises(ValueError, match="'encoders' is a folder or hub spec template"):
+        with pytest.raises(VPCPMError, match="'encoders' is a folder or hub spec template"):
             check_spec({**spec, "encoders": bad})
-    with pytest.raises(ValueError, match="no collect, pretrain or probe"):
+    with pytest.raises(VPCPMError, match="no collect, pretrain or probe"):
         check_spec({**spec, "collect": {"args": {"image_size": 84}}})
-    with pytest.raises(ValueError, match="no other braces"):
+    with pytest.raises(VPCPMError, match="no other braces"):
         check_spec({**spec, "encoders": "models/{task}-{seed}"})
     no_profile = {**spec, "train": {**spec["train"], "args": {"env_steps": 100}}}
-    with pytest.raises(ValueError, match=r"set train\.args\.render_profile"):
+    with pytest.raises(VPCPMError, match=r"set train\.args\.render_profile"):
         check_spec(no_profile)
 
 

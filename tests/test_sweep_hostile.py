@@ -17,6 +17,7 @@ import pytest
 yaml = pytest.importorskip("yaml")
 
 import sb3_vpcpm.sweep as sweep  # noqa: E402
+from sb3_vpcpm.errors import VPCPMError  # noqa: E402
 from sb3_vpcpm.sweep import Job, check_jobs, check_spec, load_spec, narrow, plan  # noqa: E402
 
 SPECS = Path(__file__).resolve().parents[1] / "sweeps"
@@ -49,7 +50,7 @@ def no_ray(monkeypatch):
 
 
 def refused_before_ray(spec, root, match, **kwargs):
-    with pytest.raises(ValueError, match=match) as info:
+    with pytest.raises(VPCPMError, match=match) as info:
         sweep.run_sweep(spec, root, on_update=lambda s: None, **kwargs)
     assert not root.exists(), "nothing is written for a refused spec"
     assert "\n" not in str(info.value)
@@ -75,7 +76,7 @@ def refused_before_ray(spec, root, match, **kwargs):
 def test_a_name_that_would_be_a_path_is_refused(spec, match, tmp_path, no_ray):
     # objectives: ["x/../../../victim"] (with encoders) once planned a train run outside the root and replaced the
     # files of an unrelated run there
-    with pytest.raises(ValueError, match=match):
+    with pytest.raises(VPCPMError, match=match):
         check_spec(spec)
     refused_before_ray(spec, tmp_path / "sweep" / "root", match)
     assert list(tmp_path.iterdir()) == []
@@ -140,7 +141,7 @@ def test_a_yaml_alias_bomb_is_refused_at_once(tmp_path):
 def test_any_yaml_anchor_or_alias_is_refused(text, where, tmp_path):
     path = tmp_path / "spec.yaml"
     path.write_text(text)
-    with pytest.raises(ValueError, match=rf"^{re.escape(f'{path}: {ALIASES} ({where}).')}$"):
+    with pytest.raises(VPCPMError, match=rf"^{re.escape(f'{path}: {ALIASES} ({where}).')}$"):
         load_spec(path)
 
 
@@ -163,7 +164,7 @@ def test_any_yaml_anchor_or_alias_is_refused(text, where, tmp_path):
 def test_no_message_echoes_a_whole_section(spec, where):
     # the shared lists of an alias bomb (or a very long value) once went into the message whole
     start = time.perf_counter()
-    with pytest.raises(ValueError, match=where) as info:
+    with pytest.raises(VPCPMError, match=where) as info:
         check_spec(spec)
     assert len(str(info.value)) < 1200 and "\n" not in str(info.value), str(info.value)[:2000]
     assert time.perf_counter() - start < 1
@@ -171,10 +172,10 @@ def test_no_message_echoes_a_whole_section(spec, where):
 
 def test_check_jobs_and_narrow_bound_what_they_echo():
     for args in (bomb(), {"x" * 10**6: 1}):
-        with pytest.raises(ValueError, match=r"train\.args") as info:
+        with pytest.raises(VPCPMError, match=r"train\.args") as info:
             check_jobs(check_spec({"tasks": [TASK], "train": {"args": args}}))
         assert len(str(info.value)) < 1200
-    with pytest.raises(ValueError, match="--task") as info:
+    with pytest.raises(VPCPMError, match="--task") as info:
         narrow(check_spec({"tasks": [TASK]}), ["y" * 10**6])
     assert len(str(info.value)) < 1200
 
@@ -187,7 +188,7 @@ def test_check_jobs_and_narrow_bound_what_they_echo():
 ])
 def test_a_typo_in_the_spec_fails_before_ray(edit, match, tmp_path, no_ray):
     spec = {**scratch_spec(encoder=["pretrained"]), **edit}
-    with pytest.raises(ValueError, match=match):
+    with pytest.raises(VPCPMError, match=match):
         check_jobs(check_spec(spec))
     refused_before_ray(spec, tmp_path / "root", match)
 
@@ -196,7 +197,7 @@ def test_a_typo_in_the_spec_fails_before_ray(edit, match, tmp_path, no_ray):
                                   datetime.datetime(1979, 5, 27, 7, 32, tzinfo=datetime.timezone.utc)])
 def test_a_seed_is_a_non_negative_integer(seed, tmp_path, no_ray):
     spec = scratch_spec(seed=[0, seed])
-    with pytest.raises(ValueError, match=r"train\.grid\.seed .*integers from 0 to 2\*\*32 - 1.*got "):
+    with pytest.raises(VPCPMError, match=r"train\.grid\.seed .*integers from 0 to 2\*\*32 - 1.*got "):
         check_spec(spec)
     refused_before_ray(spec, tmp_path / "root", r"train\.grid\.seed")
 
@@ -211,7 +212,7 @@ def test_a_seed_is_a_non_negative_integer(seed, tmp_path, no_ray):
 ])
 def test_a_seed_typo_in_a_file_fails_on_loading(name, text, shown, tmp_path):
     (tmp_path / name).write_text(text)
-    with pytest.raises(ValueError, match=rf"{name.replace('.', '[.]')}: train\.grid\.seed .*got {shown}"):
+    with pytest.raises(VPCPMError, match=rf"{name.replace('.', '[.]')}: train\.grid\.seed .*got {shown}"):
         load_spec(tmp_path / name)
 
 
@@ -245,7 +246,7 @@ def test_a_million_seeds_are_refused_fast(tmp_path, no_ray):
     spec = scratch_spec(seed=list(range(10**6)))
     start = time.perf_counter()
     assert sweep.count_jobs(check_spec(spec)) == 10**6
-    with pytest.raises(ValueError, match=rf"plans up to 1000000 jobs, more than the limit of {sweep.MAX_JOBS}"):
+    with pytest.raises(VPCPMError, match=rf"plans up to 1000000 jobs, more than the limit of {sweep.MAX_JOBS}"):
         plan(spec)
     refused_before_ray(spec, tmp_path / "root", "--max-jobs")
     assert time.perf_counter() - start < 5

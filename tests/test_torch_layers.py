@@ -14,6 +14,7 @@ from sb3_vpcpm.artifacts import save_encoder
 from sb3_vpcpm.augmentations import center_crop
 from sb3_vpcpm.encoder import PixelEncoder
 from sb3_vpcpm.envs import make_dmc_env
+from sb3_vpcpm.errors import VPCPMError
 from sb3_vpcpm.torch_layers import VPCPMExtractor, vpcpm_policy_kwargs
 
 
@@ -99,7 +100,7 @@ def test_encoder_init_is_delta_orthogonal():
     ("shape", "match"), [((9, 40, 48), "square"), ((40, 40), r"\(C, H, W\)"), ((3, 8, 8), "too small")]
 )
 def test_encoder_bad_shapes(shape, match):
-    with pytest.raises(ValueError, match=match):
+    with pytest.raises(VPCPMError, match=match):
         PixelEncoder(shape)
 
 
@@ -117,15 +118,15 @@ def test_extractor_output_and_center_crop():
 
 def test_extractor_rejects_incompatible_shapes(artifact):
     _, path = artifact
-    with pytest.raises(ValueError, match=r"\(9, 40, 40\).*\(9, 32, 32\)"):
+    with pytest.raises(VPCPMError, match=r"\(9, 40, 40\).*\(9, 32, 32\)"):
         VPCPMExtractor(_box(9, 32), encoder=path)
-    with pytest.raises(ValueError, match=r"\(9, 40, 40\).*\(6, 48, 48\)"):
+    with pytest.raises(VPCPMError, match=r"\(9, 40, 40\).*\(6, 48, 48\)"):
         VPCPMExtractor(_box(6, 48), encoder=path)
-    with pytest.raises(ValueError, match=r"\(9, 64, 64\).*\(9, 48, 48\)"):
+    with pytest.raises(VPCPMError, match=r"\(9, 64, 64\).*\(9, 48, 48\)"):
         VPCPMExtractor(_box(9, 48), image_size=64)
-    with pytest.raises(ValueError, match="features_dim=50"):
+    with pytest.raises(VPCPMError, match="features_dim=50"):
         VPCPMExtractor(_box(9, 48), encoder=path, features_dim=32)
-    with pytest.raises(ValueError, match="image_size=44"):
+    with pytest.raises(VPCPMError, match="image_size=44"):
         VPCPMExtractor(_box(9, 48), encoder=path, image_size=44)
 
 
@@ -189,7 +190,7 @@ def test_extractor_refuses_a_changed_artifact(tmp_path):
     _, path = _make_artifact(tmp_path / "enc")
     kwargs = vpcpm_policy_kwargs(path)["features_extractor_kwargs"]
     _make_artifact(tmp_path / "enc", seed=1)
-    with pytest.raises(ValueError, match="changed since these policy kwargs were made"):
+    with pytest.raises(VPCPMError, match="changed since these policy kwargs were made"):
         VPCPMExtractor(_box(), **kwargs)
 
 
@@ -225,7 +226,7 @@ def test_policy_kwargs(tmp_path):
                                 "n_filters": 32, "n_layers": 4}
     assert len(repr(kwargs)) < 400, "a reference and the architecture, not the artifact's config"
     assert vpcpm_policy_kwargs(path, features_dim=16, net_arch=[8])["net_arch"] == [8]
-    with pytest.raises(ValueError, match="features_dim=50 but the encoder"):
+    with pytest.raises(VPCPMError, match="features_dim=50 but the encoder"):
         vpcpm_policy_kwargs(path, features_dim=50)
     scratch = vpcpm_policy_kwargs()["features_extractor_kwargs"]
     assert scratch == {"encoder": None, "freeze": False, "features_dim": 50}

@@ -9,7 +9,7 @@ from click.testing import CliRunner
 from sb3_vpcpm import RAD, make_dmc_vec_env, vpcpm_policy_kwargs
 from sb3_vpcpm.callbacks import PaperEvalCallback, action_repeat_of, read_eval_csv
 from sb3_vpcpm.cli import main
-from sb3_vpcpm.errors import InvalidArgumentError
+from sb3_vpcpm.errors import InvalidArgumentError, VPCPMError
 from sb3_vpcpm.training import train_agent
 
 SMALL = dict(batch_size=8, buffer_size=500, learning_starts=20)
@@ -56,7 +56,7 @@ def test_train_resume_and_report(tmp_path):
     assert row.rstrip(" |").endswith("min"), row
     with pytest.raises(FileExistsError, match="--resume"):
         train_agent(env_steps=800, **common)
-    with pytest.raises(ValueError, match="--extend"):
+    with pytest.raises(VPCPMError, match="--extend"):
         train_agent(env_steps=800, resume=True, **common)
     resumed = train_agent(env_steps=800, resume=True, extend=True, **common)
     assert resumed.num_timesteps == 100
