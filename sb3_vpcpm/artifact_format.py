@@ -100,7 +100,7 @@ class EncoderConfig(RecordView):
     def objective(self) -> str | None:
         """The pretraining objective's name (``"vpcpm"``, ...), if recorded."""
         objective = self.provenance.get("objective")
-        name = objective.get("name") if isinstance(objective, dict) else objective
+        name = objective.get("name") if isinstance(objective, dict) else None
         return name if isinstance(name, str) else None
 
     # --- the file -----------------------------------------------------------------------------------------------

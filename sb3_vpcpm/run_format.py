@@ -98,10 +98,6 @@ class RunRecord:
     folder_bytes: int | None = None
     algo_kwargs: Mapping[str, Any] | None = None
 
-    @property
-    def domain(self) -> str:
-        return self.task.partition("-")[0]
-
     def resumed(self) -> dict[str, Any]:
         """The fields a resumed run must repeat (:data:`RESUMED_FIELDS`), as JSON values."""
         return _jsonable({name: getattr(self, name) for name in RESUMED_FIELDS})

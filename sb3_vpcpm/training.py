@@ -471,7 +471,7 @@ def train_agent(
                                                    dict(policy_overrides or {}))
     config = hub.read_encoder_config(encoder) if encoder is not None else None
     if render_profile is None:
-        render_profile = (config or {}).get("pixel_spec", {}).get("render_profile", "paper")
+        render_profile = (config.render_profile if config is not None else None) or "paper"
     record = _run_record(domain, task_name, algo, mode, encoder, config, settings, render_profile,
                          label=label or default_label(algo, mode, encoder), seed=seed, env_steps=env_steps,
                          algo_extras=extra_algo, cache_features=bool(cache_features and mode == "frozen"),
@@ -767,8 +767,7 @@ def _encoder_objective(spec: str | None) -> str | None:
     folder = None if spec is None else hub.local_encoder_path(spec)
     if folder is None:
         return None
-    objective = read_encoder_config(folder).get("objective")
-    return objective.get("name") if isinstance(objective, dict) else None
+    return read_encoder_config(folder).objective
 
 
 def _returns_record(returns: list[float]) -> dict[str, Any]:
