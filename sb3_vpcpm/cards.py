@@ -186,6 +186,14 @@ def _encoder_name(encoder: Mapping[str, Any]) -> str:
     return f"{objective} ({label})" if isinstance(objective, str) and objective != label else str(label)
 
 
+def _training_precision(training: Mapping[str, Any]) -> str:
+    """", encoder in fp32, heads in bf16": what the run's ``auto`` precisions resolved to, where its record says."""
+    precision = training.get("precision")
+    if not isinstance(precision, Mapping) or not all(isinstance(precision.get(k), str) for k in ("encoder", "heads")):
+        return ""
+    return f", encoder in {precision['encoder']}, heads in {precision['heads']}"
+
+
 def _agent_summary(config: Mapping[str, Any], source: str) -> str:
     settings = config.get("settings") if isinstance(config.get("settings"), Mapping) else {}
     training = config.get("training") if isinstance(config.get("training"), Mapping) else {}
@@ -208,7 +216,8 @@ def _agent_summary(config: Mapping[str, Any], source: str) -> str:
                  + (f", {duration(training['wall_time_s'])} wall time" if isinstance(
                      training.get("wall_time_s"), (int, float)) else "")
                  # what the recorded time leaves out, where it is known to (a session before checkpoints kept it)
-                 + (f" ({training['wall_time_note']})" if isinstance(training.get("wall_time_note"), str) else "")))
+                 + (f" ({training['wall_time_note']})" if isinstance(training.get("wall_time_note"), str) else "")
+                 + _training_precision(training)))
     rows.append(("License", "MIT"))
     return (
         f"# {agent_title(config)}\n\n"

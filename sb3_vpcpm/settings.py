@@ -84,6 +84,10 @@ def parse_augmentation(name: str | Augmentation | None) -> Augmentation:
     valid = ", ".join(m.value if m.record_name == m.value else f"{m.value} (or {m.record_name})" for m in Augmentation)
     raise InvalidArgumentError(f"Unknown augmentation {name!r}; valid: {valid}.")
 
+#: The height of an episode video (a model card's ``episode.gif``, ``sb3-vpcpm evaluate --video``): the episode
+#: rendered again at a size a person can watch, the agent's own view (its 84-100 px frames) beside it.
+VIDEO_SIZE = 256
+
 _ENV, _ALGO, _POLICY = "env", "algo", "policy"
 #: Bounds that no run can mean to cross: one-line errors instead of allocator errors.
 MAX_WIDTH = 16_384

@@ -88,7 +88,7 @@ from sb3_vpcpm.run_format import (
     write_run_record,
 )
 from sb3_vpcpm.serialization import weights_torch_dtype
-from sb3_vpcpm.settings import ALGOS, AgentSettings, paper_settings
+from sb3_vpcpm.settings import ALGOS, VIDEO_SIZE, AgentSettings, paper_settings
 from sb3_vpcpm.torch_layers import VPCPMExtractor, vpcpm_policy_kwargs
 from sb3_vpcpm.version import __version__
 
@@ -650,9 +650,6 @@ def fp32_records(model: PixelSAC, pixel_spec: dict[str, Any], episodes: int, see
             "action_check": {"env_seed": seed, "encoder_precision": "fp32", "actions": actions}}
 
 
-#: The height of an episode video (a model card's ``episode.gif``, ``sb3-vpcpm evaluate --video``): the episode
-#: rendered again at a size a person can watch, the agent's own view (its 84-100 px frames) beside it.
-VIDEO_SIZE = 256
 #: At most this many frames a video: a longer episode keeps every n-th frame, played at its real-time rate.
 MAX_VIDEO_FRAMES = 250
 
@@ -776,7 +773,8 @@ def _returns_record(returns: list[float]) -> dict[str, Any]:
 
 def export_run(run: str | os.PathLike[str], out: str | os.PathLike[str], *, episodes: int = 10,
                seed: int = 12345, gif: bool = True, overwrite: bool = False, device: str = "auto",
-               weights_dtype: str = "float32", critics: bool = True, encoder_source: str | None = None) -> Path:
+               weights_dtype: str = "float32", critics: bool = True, encoder_source: str | None = None,
+               video_size: int | None = VIDEO_SIZE) -> Path:
     """Write a finished run's agent as a shared agent folder: the policy's weights (actor and critics, no
     optimizer states or replay buffer), ``config.json`` with the pixel spec, the encoder (label, spec, sha256),
     the training record, a fresh evaluation and the learning curve, ``curves.png``, ``episode.gif`` (one
@@ -787,6 +785,8 @@ def export_run(run: str | os.PathLike[str], out: str | os.PathLike[str], *, epis
     :param episodes: deterministic evaluation episodes, one after another on one env seeded with ``seed``
     :param gif: also write ``episode.gif`` (the first evaluation episode)
     :param overwrite: replace an agent folder at ``out``
+    :param video_size: the height of the GIF's watchable view (the agent's own frames beside it); None for the
+        agent's frames alone, the smallest file
     :param weights_dtype: ``"float32"``, or ``"float16"`` for half the size: the agent is then evaluated twice on
         the same env seed, as trained and with the float16 weights it ships (``config.json``'s ``evaluation``,
         what a user loads, and ``evaluation_float32``)
@@ -804,6 +804,8 @@ def export_run(run: str | os.PathLike[str], out: str | os.PathLike[str], *, epis
         raise AlreadyExistsError(f"{out} exists and is not empty; pass overwrite=True (--overwrite) to replace it.")
     check_replaceable(out)  # these are refused before the evaluations, not after
     weights_torch_dtype(weights_dtype)
+    if gif:
+        check_video_size(video_size)
     contents = {"critics": critics, "encoder_weights": "stored" if encoder_source is None else "referenced"}
     model, meta = load_run(run, device=device)
     if encoder_source is not None:
@@ -818,7 +820,7 @@ def export_run(run: str | os.PathLike[str], out: str | os.PathLike[str], *, epis
     if weights_dtype != "float32":
         reference = _returns_record(evaluate_agent(model, spec, episodes, seed)[0])
         round_weights(model, weights_dtype, **contents)
-    returns, frames = evaluate_agent(model, spec, episodes, seed, record=gif)
+    returns, frames = evaluate_agent(model, spec, episodes, seed, record=gif, video_size=video_size)
     reproducible = fp32_records(model, spec, episodes, seed, returns)
     files = {}
     if (run / "curves.png").is_file():
@@ -843,7 +845,9 @@ def export_run(run: str | os.PathLike[str], out: str | os.PathLike[str], *, epis
                                              keep_hub_specs=True),
         "training": {"seed": meta.seed, "env_steps": int(model.num_timesteps) * int(spec["action_repeat"]),
                      "wall_time_s": meta.wall_time_s, "eval_episodes": meta.eval_episodes,
-                     "eval_env_seed": meta.seed + EVAL_SEED_OFFSET, "package_version": meta.package_version},
+                     "eval_env_seed": meta.seed + EVAL_SEED_OFFSET, "package_version": meta.package_version,
+                     # what "auto" resolved to where it trained (None: a run from before the record kept it)
+                     **({"precision": dict(meta.precision)} if meta.precision else {})},
         "evaluation": {"episodes": episodes, "deterministic": True, "env_seed": seed, **_returns_record(returns),
                        "device": str(model.device), "encoder_precision": "bf16" if model._bf16 else "fp32",
                        "mujoco_gl": os.environ.get("MUJOCO_GL"), "versions": _versions()},

@@ -20,7 +20,9 @@ from sb3_vpcpm.agents import load_agent, save_agent
 from sb3_vpcpm.cli import main
 from sb3_vpcpm.errors import VPCPMError
 from sb3_vpcpm.hub import load_encoder, push_agent, resolve
+from sb3_vpcpm.run_format import read_run_record
 from sb3_vpcpm.serialization import sha256_file
+from sb3_vpcpm.settings import VIDEO_SIZE
 from sb3_vpcpm.training import evaluate_run, export_run
 
 try:  # hub: the loopback fake hub fixture
@@ -62,6 +64,8 @@ def test_an_exported_agent_lists_every_file_and_records_its_protocol(run, export
     assert config["pixel_spec"]["image_size"] == 48 and config["pixel_spec"]["render_profile"] == "fast"
     assert config["training"]["seed"] == 3 and config["training"]["env_steps"] == 160
     assert config["training"]["wall_time_s"] > 0
+    # what the run's "auto" precisions resolved to, from its record
+    assert config["training"]["precision"] == read_run_record(run).precision
     evaluation = config["evaluation"]
     assert evaluation["episodes"] == 2 and evaluation["deterministic"] and evaluation["env_seed"] == 7
     assert [row["env_steps"] for row in config["curve"]] == [0, 80, 160]
@@ -81,6 +85,7 @@ def test_the_card_states_seed_steps_wall_time_and_protocol(exported):
     assert f"{wall:.0f} s wall time" in text if wall < 60 else "min wall time" in text
     for fact in ("seed 3", "160 environment steps", "deterministic", "seeded with 7", "seeded with 10003",
                  f"encoder in {config['evaluation']['encoder_precision']}", "torch ",
+                 "encoder in {encoder}, heads in {heads} |".format(**config["training"]["precision"]),
                  f"![learning curve]({CURVES_NAME})", f"![one evaluation episode]({EPISODE_NAME})",
                  f'load_agent("{exported}")', config["files"][POLICY_NAME]):
         assert fact in text, fact
@@ -137,12 +142,27 @@ def test_a_wrong_device_or_video_name_is_refused_before_any_episode(run, exporte
             evaluate_run(target, episodes=1, device="bogus")
     with pytest.raises(VPCPMError, match="device='bogus' is not a torch device"):
         export_run(run, tmp_path / "out", episodes=1, device="bogus")
+    with pytest.raises(VPCPMError, match=r"video_size \(--video-size\)"):
+        export_run(run, tmp_path / "out", episodes=1, video_size=8)
     for args in (["evaluate", str(exported), "--device", "bogus"], ["evaluate", str(exported), "--video", "x.avi"],
                  ["export", str(run), "--out", str(tmp_path / "out"), "--device", "bogus"]):
         result = CliRunner().invoke(main, args)
         assert result.exit_code == 1 and result.output.startswith("Error: ") and result.output.count("\n") == 1, (
             args, result.output)
     assert not (tmp_path / "out").exists()
+
+
+def test_export_video_size_sets_the_gif_and_0_gives_the_agents_frames_alone(run, exported, tmp_path):
+    from PIL import Image
+
+    with Image.open(exported / EPISODE_NAME) as default:
+        assert default.height == VIDEO_SIZE and default.width > VIDEO_SIZE, "the replayed view beside the agent's"
+    result = CliRunner().invoke(main, ["export", str(run), "--out", str(tmp_path / "small"), "--episodes", "1",
+                                       "--video-size", "0"])
+    assert result.exit_code == 0, result.output
+    side = json.loads((run / "run.json").read_text())["pixel_spec"]["image_size"]
+    with Image.open(tmp_path / "small" / EPISODE_NAME) as small:
+        assert small.size == (side, side)
 
 
 def _push(hub, folder, monkeypatch, *args):

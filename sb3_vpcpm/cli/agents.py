@@ -7,6 +7,13 @@ from pathlib import Path
 import click
 
 from sb3_vpcpm.cli._common import LazyChoice, encoder_spec, parse_task_option, user_errors
+from sb3_vpcpm.settings import VIDEO_SIZE
+
+#: ``--video-size`` of ``evaluate`` and ``export`` (0 on the command line is None in the API).
+video_size_option = click.option(
+    "--video-size", type=click.IntRange(min=0, max=1024), default=VIDEO_SIZE, show_default=True,
+    help="Height of the video's view of the episode (16 to 1024 px), rendered again beside the agent's own frames; 0 "
+         "for the agent's frames alone (the smallest file).")
 
 
 @click.command("train")
@@ -79,9 +86,7 @@ def train_command(task, algo, encoder, mode, env_steps, seed, out, resume, exten
 @click.option("--episodes", type=click.IntRange(min=1), default=10, show_default=True)
 @click.option("--seed", type=int, default=12345, show_default=True)
 @click.option("--video", type=click.Path(dir_okay=False), default=None, help="Write the first episode (.mp4/.gif).")
-@click.option("--video-size", type=click.IntRange(min=0, max=1024), default=256, show_default=True,
-              help="Height of the video's view of the episode (16 to 1024 px), rendered again beside the agent's own "
-                   "frames; 0 for the agent's frames alone.")
+@video_size_option
 @click.option("--device", default="auto", show_default=True)
 @click.option("--trust-pickle", is_flag=True,
               help="Allow RUN to be an SB3 model.zip: loading one unpickles it, which runs any code it holds.")
@@ -114,6 +119,7 @@ def _weights_dtypes() -> tuple[str, ...]:
               help="Deterministic evaluation episodes recorded in its config and card.")
 @click.option("--seed", type=int, default=12345, show_default=True, help="Seed of the evaluation env.")
 @click.option("--gif/--no-gif", default=True, show_default=True, help="Write episode.gif (the first episode).")
+@video_size_option
 @click.option("--overwrite", is_flag=True, help="Replace an agent folder at --out.")
 @click.option("--device", default="auto", show_default=True)
 @click.option("--weights-dtype", type=LazyChoice(_weights_dtypes), default="float32", show_default=True,
@@ -127,7 +133,7 @@ def _weights_dtypes() -> tuple[str, ...]:
                    "folder relative to --out (../../cartpole-swingup in models/agents/; ../../<task>-drq for the "
                    "DrQ-matched encoders). Loading checks its sha256.")
 @user_errors
-def export_command(run, out, episodes, seed, gif, overwrite, device, weights_dtype, actor_only,
+def export_command(run, out, episodes, seed, gif, video_size, overwrite, device, weights_dtype, actor_only,
                    encoder_source) -> None:
     """Write a finished run's agent as a shared folder (weights, evaluation, learning curve, GIF, model card),
     ready for `sb3-vpcpm push` (sb3_vpcpm.training.export_run)."""
@@ -136,7 +142,8 @@ def export_command(run, out, episodes, seed, gif, overwrite, device, weights_dty
     from sb3_vpcpm.training import export_run
 
     folder = export_run(run, out, episodes=episodes, seed=seed, gif=gif, overwrite=overwrite, device=device,
-                        weights_dtype=weights_dtype, critics=not actor_only, encoder_source=encoder_source)
+                        weights_dtype=weights_dtype, critics=not actor_only, encoder_source=encoder_source,
+                        video_size=video_size or None)
     config = json.loads((folder / "config.json").read_text())
     evaluation, reference = config["evaluation"], config.get("evaluation_float32")
     click.echo(f"Wrote {folder}: {evaluation['mean']:.1f} ± {evaluation['std']:.1f} over {episodes} episodes"
