@@ -90,7 +90,7 @@ from sb3_vpcpm.serialization import (
     tensors_to_bytes,
     weights_torch_dtype,
 )
-from sb3_vpcpm.settings import AgentSettings
+from sb3_vpcpm.settings import DEFAULT_OUTPUT_ACTIVATION, OUTPUT_ACTIVATIONS, AgentSettings
 from sb3_vpcpm.torch_layers import EncoderReference, VPCPMExtractor, freeze_mode
 from sb3_vpcpm.version import __version__
 
@@ -207,15 +207,17 @@ def _policy_kwargs_record(model: PixelSAC) -> dict[str, Any]:
 
 
 def upgrade_policy_kwargs(policy_kwargs: dict[str, Any]) -> dict[str, Any]:
-    """The policy kwargs of an agent folder, read as they were meant. A folder written before sb3_vpcpm 0.3 records
-    no ``actor_projection``: its actor reads the critic's whole encoder output, and its ``freeze: true`` fixed the
-    whole encoder (now ``"all"``), so it loads and acts exactly as it was trained."""
-    if "actor_projection" in policy_kwargs:
-        return policy_kwargs
-    upgraded = {**policy_kwargs, "actor_projection": False}
-    extractor = policy_kwargs.get("features_extractor_kwargs")
-    if isinstance(extractor, dict) and extractor.get("freeze") is True:
-        upgraded["features_extractor_kwargs"] = {**extractor, "freeze": "all"}
+    """The policy kwargs of an agent folder, read as they were meant, so that it loads and acts exactly as it was
+    trained. A folder written before sb3_vpcpm 0.3 records no ``actor_projection``: its actor reads the critic's whole
+    encoder output, and its ``freeze: true`` fixed the whole encoder (now ``"all"``). One written before the
+    encoder's output activation was a setting records no ``output_activation``: its projections ended with tanh."""
+    upgraded = dict(policy_kwargs)
+    if "actor_projection" not in policy_kwargs:
+        upgraded["actor_projection"] = False
+        extractor = policy_kwargs.get("features_extractor_kwargs")
+        if isinstance(extractor, dict) and extractor.get("freeze") is True:
+            upgraded["features_extractor_kwargs"] = {**extractor, "freeze": "all"}
+    upgraded.setdefault("output_activation", DEFAULT_OUTPUT_ACTIVATION)
     return upgraded
 
 
@@ -630,6 +632,12 @@ def _check_record(config: dict[str, Any], source: Path, shared: bool) -> None:
         if name in policy and not _is_finite_number(policy[name]):
             raise errors.InvalidRecordError(
                 f"{source}: policy_kwargs.{name} must be a finite number, got {_short(policy[name])}.")
+    for where, value in (("policy_kwargs", policy.get("output_activation")), ("features_extractor_kwargs", (
+            policy.get("features_extractor_kwargs") or {}).get("output_activation") if isinstance(
+            policy.get("features_extractor_kwargs"), dict) else None)):
+        if value is not None and value not in OUTPUT_ACTIVATIONS:
+            raise errors.InvalidRecordError(f"{source}: {where}.output_activation must be one of "
+                                            f"{list(OUTPUT_ACTIVATIONS)} or null, got {_short(value)}.")
     optimizer = policy.get("optimizer_class", {"class": "Adam"})
     optimizer_class = _named_class(optimizer.get("class") if isinstance(optimizer, dict) else optimizer,
                                    (th.optim.Optimizer,))
@@ -996,9 +1004,10 @@ def to_stock_sac(model: PixelSAC, env: Any = None, *, device: str = "auto") -> S
     kwargs.setdefault("features_extractor_class", type(extractor))
     policy_kwargs = {key: kwargs[key] for key in ("features_extractor_class", "features_extractor_kwargs", "net_arch",
                                                    "optimizer_class", "optimizer_kwargs", "n_critics") if key in kwargs}
-    if isinstance(extractor, VPCPMExtractor):
+    if isinstance(extractor, VPCPMExtractor):  # its precision, and how its projection ends (the actor's too)
         policy_kwargs["features_extractor_kwargs"] = {**(policy_kwargs.get("features_extractor_kwargs") or {}),
-                                                      "precision": model.encoder_precision}
+                                                      "precision": model.encoder_precision,
+                                                      "output_activation": extractor.encoder.output_activation}
     if env is not None and kwargs.get("log_std_bounds") is not None:
         warnings.warn("The stock SAC clamps the log-std to [-20, 2] instead of the agent's tanh rescaling to "
                       f"{tuple(kwargs['log_std_bounds'])}: the same weights give another exploration noise.",

@@ -16,8 +16,9 @@ import re
 from collections.abc import Mapping
 from typing import Any
 
-from sb3_vpcpm.errors import IncompatibleError, InvalidRecordError
+from sb3_vpcpm.errors import IncompatibleError, InvalidArgumentError, InvalidRecordError
 from sb3_vpcpm.serialization import RecordView, weights_torch_dtype
+from sb3_vpcpm.settings import DEFAULT_OUTPUT_ACTIVATION, check_output_activation
 from sb3_vpcpm.version import __version__
 
 ARTIFACT_FORMAT = "sb3_vpcpm-encoder"
@@ -40,6 +41,7 @@ class Architecture:
     n_layers: int
     n_filters: int
     features_dim: int
+    output_activation: str = DEFAULT_OUTPUT_ACTIVATION
 
     @property
     def channels(self) -> int:
@@ -50,8 +52,12 @@ class Architecture:
         return self.observation_shape[1]
 
     def to_dict(self) -> dict[str, Any]:
+        # output_activation only when it is not the default: a tanh encoder's file stays readable by older releases
+        # (which refuse the key rather than misread it), as PixelEncoder.architecture() writes it
         return {"features_dim": self.features_dim, "n_filters": self.n_filters, "n_layers": self.n_layers,
-                "observation_shape": list(self.observation_shape)}
+                "observation_shape": list(self.observation_shape),
+                **({"output_activation": self.output_activation}
+                   if self.output_activation != DEFAULT_OUTPUT_ACTIVATION else {})}
 
 
 @dataclasses.dataclass(frozen=True, eq=False)  # equal as mappings: when their JSON is
@@ -154,10 +160,15 @@ def parse_encoder_config(config: Any, source: str = "encoder config") -> Encoder
     if missing:
         raise InvalidRecordError(f"{source} lacks the keys {missing}; re-create the artifact with save_encoder.")
     architecture = config["architecture"]
-    if not isinstance(architecture, dict) or set(architecture) != set(ARCHITECTURE_BOUNDS):
+    if not isinstance(architecture, dict) or not set(ARCHITECTURE_BOUNDS) <= set(architecture) <= {
+            *ARCHITECTURE_BOUNDS, "output_activation"}:
         keys = sorted(map(str, architecture)) if isinstance(architecture, dict) else architecture
-        raise InvalidRecordError(f"{source}: architecture must have exactly the keys {sorted(ARCHITECTURE_BOUNDS)}, "
-                                 f"got {str(keys)[:200]}.")
+        raise InvalidRecordError(f"{source}: architecture must have exactly the keys {sorted(ARCHITECTURE_BOUNDS)} "
+                                 f"(and optionally output_activation), got {str(keys)[:200]}.")
+    try:
+        output_activation = check_output_activation(architecture.get("output_activation", DEFAULT_OUTPUT_ACTIVATION))
+    except InvalidArgumentError as exc:
+        raise InvalidRecordError(f"{source}: architecture {exc}") from None
     shape = architecture["observation_shape"]
     if not isinstance(shape, list) or len(shape) != 3:
         raise InvalidRecordError(f"{source}: architecture.observation_shape must be [C, H, W], got {str(shape)[:100]}.")
@@ -184,7 +195,8 @@ def parse_encoder_config(config: Any, source: str = "encoder config") -> Encoder
         raise InvalidRecordError(f"{source}: package_version must be a short string, got {str(package_version)[:80]}.")
     return EncoderConfig(
         architecture=Architecture(observation_shape=(shape[0], shape[1], shape[2]), n_layers=architecture["n_layers"],
-                                  n_filters=architecture["n_filters"], features_dim=architecture["features_dim"]),
+                                  n_filters=architecture["n_filters"], features_dim=architecture["features_dim"],
+                                  output_activation=output_activation),
         image_size=shape[1], frame_stack=frame_stack, weights_sha256=sha, weights_dtype=config["weights_dtype"],
         format_version=version, package_version=package_version,
         provenance={key: value for key, value in config.items() if key not in TYPED_KEYS},

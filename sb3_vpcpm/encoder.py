@@ -1,6 +1,7 @@
 """The paper's pixel encoder (the conv encoder of SAC-AE, CURL and RAD), in plain PyTorch.
 
-This module depends on torch only: pretraining, the artifact format and the SB3 extractor all build on it.
+This module depends on torch and the artifact format's vocabulary only: pretraining, the artifacts and the SB3
+extractor all build on it.
 
 Pixel convention: :class:`PixelEncoder` takes float ``(B, C, H, W)`` tensors **already scaled to [0, 1]**.
 SB3's ``preprocess_obs`` divides ``uint8`` image observations by 255 before a features extractor sees them,
@@ -15,7 +16,9 @@ from typing import Any
 import torch as th
 from torch import nn
 
+from sb3_vpcpm.artifact_format import Architecture
 from sb3_vpcpm.errors import InvalidArgumentError
+from sb3_vpcpm.settings import DEFAULT_OUTPUT_ACTIVATION, check_output_activation
 
 
 def weight_init(module: nn.Module) -> None:
@@ -60,9 +63,20 @@ def conv_map_size(image_size: int, n_layers: int) -> int:
     return (int(image_size) - 3) // 2 + 1 - 2 * (int(n_layers) - 1)
 
 
+def projection(in_features: int, features_dim: int, output_activation: str = DEFAULT_OUTPUT_ACTIVATION
+               ) -> nn.Sequential:
+    """The encoder's projection: Linear, LayerNorm and, with ``output_activation="tanh"``, tanh (the same state dict
+    keys either way: ``0.`` the Linear, ``1.`` the LayerNorm)."""
+    layers: list[nn.Module] = [nn.Linear(in_features, features_dim), nn.LayerNorm(features_dim)]
+    if check_output_activation(output_activation) == "tanh":
+        layers.append(nn.Tanh())
+    return nn.Sequential(*layers)
+
+
 class PixelEncoder(nn.Module):
     """The paper's pixel encoder: ``n_layers`` 3x3 convolutions with ``n_filters`` filters (stride 2 for the
-    first, 1 after, ReLU after each), flatten, Linear to ``features_dim``, LayerNorm, tanh.
+    first, 1 after, ReLU after each), flatten, Linear to ``features_dim``, LayerNorm, then tanh unless
+    ``output_activation="none"``.
 
     Inputs are float ``(B, C, H, W)`` in [0, 1] (see the module docstring). ``forward(x)`` equals
     ``forward_head(forward_conv(x))``; the split lets callers cache conv features of a frozen encoder.
@@ -73,6 +87,8 @@ class PixelEncoder(nn.Module):
     :param n_layers: number of conv layers
     :param observation_shape: keyword alias of ``observation_space_or_shape`` so that
         ``PixelEncoder(**encoder.architecture())`` rebuilds an encoder
+    :param output_activation: the projection's last step, ``"tanh"`` or ``"none"`` (see
+        :data:`~sb3_vpcpm.settings.OUTPUT_ACTIVATIONS`)
     """
 
     def __init__(
@@ -83,8 +99,10 @@ class PixelEncoder(nn.Module):
         n_layers: int = 4,
         *,
         observation_shape: tuple[int, ...] | list[int] | None = None,
+        output_activation: str = DEFAULT_OUTPUT_ACTIVATION,
     ) -> None:
         super().__init__()
+        self.output_activation = check_output_activation(output_activation)
         if (observation_space_or_shape is None) == (observation_shape is None):
             raise InvalidArgumentError("Pass exactly one of observation_space_or_shape and observation_shape.")
         if n_layers < 1:
@@ -113,9 +131,7 @@ class PixelEncoder(nn.Module):
         self.conv_output_shape: tuple[int, int, int] = tuple(conv_map.shape[1:])  # type: ignore[assignment]
         self.n_flatten = int(conv_map[0].numel())
 
-        self.head = nn.Sequential(
-            nn.Linear(self.n_flatten, features_dim), nn.LayerNorm(features_dim), nn.Tanh()
-        )
+        self.head = projection(self.n_flatten, features_dim, self.output_activation)
         self.apply(weight_init)
 
     def conv_map_size(self, image_size: int) -> int:
@@ -128,17 +144,14 @@ class PixelEncoder(nn.Module):
         return self.convs(observations).flatten(start_dim=1)
 
     def forward_head(self, conv_features: th.Tensor) -> th.Tensor:
-        """Features in [-1, 1] from flattened conv features (the output of :meth:`forward_conv`)."""
+        """Features (in [-1, 1] with tanh) from flattened conv features (the output of :meth:`forward_conv`)."""
         return self.head(conv_features)
 
     def forward(self, observations: th.Tensor) -> th.Tensor:
         return self.forward_head(self.forward_conv(observations))
 
     def architecture(self) -> dict[str, Any]:
-        """JSON-serialisable kwargs that rebuild this encoder: ``PixelEncoder(**enc.architecture())``."""
-        return {
-            "observation_shape": list(self.observation_shape),
-            "features_dim": self.features_dim,
-            "n_filters": self.n_filters,
-            "n_layers": self.n_layers,
-        }
+        """JSON-serialisable kwargs that rebuild this encoder: ``PixelEncoder(**enc.architecture())`` (an artifact's
+        ``architecture``, as :class:`~sb3_vpcpm.artifact_format.Architecture` writes it)."""
+        return Architecture(observation_shape=self.observation_shape, n_layers=self.n_layers, n_filters=self.n_filters,
+                            features_dim=self.features_dim, output_activation=self.output_activation).to_dict()

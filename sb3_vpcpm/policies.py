@@ -1,5 +1,5 @@
 """RAD/CURL-style SAC policy: conv layers shared by actor and critic, trained by the critic loss only; each network
-projects their output with its own Linear, LayerNorm and tanh.
+projects their output with its own Linear and LayerNorm (and tanh where the encoder ends with one).
 
 Importing this module registers the policy by name: ``SAC("RADSACPolicy", env, ...)``.
 """
@@ -22,7 +22,7 @@ from torch import nn
 from sb3_vpcpm import sb3_compat
 from sb3_vpcpm.encoder import weight_init
 from sb3_vpcpm.errors import InvalidArgumentError
-from sb3_vpcpm.settings import ENCODER_TAU, LOG_STD_BOUNDS, NET_ARCH
+from sb3_vpcpm.settings import ENCODER_TAU, LOG_STD_BOUNDS, NET_ARCH, check_output_activation
 from sb3_vpcpm.torch_layers import VPCPMExtractor, default_optimizer_kwargs
 
 
@@ -50,7 +50,7 @@ class DetachedFeatures(nn.Module):
 
 class ActorProjection(nn.Module):
     """The actor's features in RAD/CURL: the critic's conv layers, detached (the actor loss never reaches them), then
-    a projection of the actor's own (Linear, LayerNorm, tanh), trained by the actor loss.
+    a projection of the actor's own (Linear, LayerNorm and the critic's output activation), trained by the actor loss.
 
     RAD/CURL and the authors' code give the actor an encoder whose conv weights are tied to the critic's
     (``copy_conv_weights_from``) and call it with ``detach=True``, which detaches after the convs. Here the conv
@@ -162,10 +162,10 @@ class RADSACPolicy(SACPolicy):
 
     The conv layers, owned by the critic's encoder, are shared with the actor. The critic loss trains them (they
     are in the critic optimizer) unless they are frozen; the actor reads them detached and projects their output
-    with its own Linear, LayerNorm and tanh (:class:`ActorProjection`), which the actor loss trains. The critic's
-    projection trains under the critic loss, frozen convs or not (RAD/CURL's ``detach_encoder``); the actor loss's
-    Q evaluation detaches the critic's encoder (:class:`RADCritic`). ``critic_target`` has its own copy. This is
-    the reverse of SB3's ``share_features_extractor=True``, where the actor loss trains the shared extractor.
+    with its own Linear and LayerNorm (then tanh for DrQ: :class:`ActorProjection`), which the actor loss trains.
+    The critic's projection trains under the critic loss, frozen convs or not (RAD/CURL's ``detach_encoder``); the
+    actor loss's Q evaluation detaches the critic's encoder (:class:`RADCritic`). ``critic_target`` has its own copy.
+    This is the reverse of SB3's ``share_features_extractor=True``, where the actor loss trains the shared extractor.
 
     With ``actor_projection=False`` (agents of sb3_vpcpm < 0.3), or an encoder frozen whole (``freeze="all"``), or
     an extractor other than :class:`~sb3_vpcpm.torch_layers.VPCPMExtractor`, the actor reads the critic's whole
@@ -180,6 +180,9 @@ class RADSACPolicy(SACPolicy):
     :param actor_projection: give the actor its own projection of the shared convs (RAD/CURL's; default)
     :param log_std_bounds: see :class:`RADActor`; default the paper's ``(-10, 2)``, None for SB3's clamp
     :param net_arch: hidden layers of actor and critic; default ``[1024, 1024]`` (the paper's)
+    :param output_activation: how a :class:`~sb3_vpcpm.torch_layers.VPCPMExtractor`'s projection ends (and the
+        actor's, its copy): ``"tanh"`` or ``"none"`` (its LayerNorm, RAD/CURL's); default the extractor's (the
+        artifact's, else tanh). Algorithms of this package pass their settings' (RAD ``"none"``, DrQ ``"tanh"``)
     :param features_extractor_class: default :class:`~sb3_vpcpm.torch_layers.VPCPMExtractor`
     :param share_features_extractor: must stay False (the sharing here is RAD's, not SB3's)
     :param optimizer_class: as in SB3 (default Adam)
@@ -204,6 +207,7 @@ class RADSACPolicy(SACPolicy):
         encoder_tau: float = ENCODER_TAU["rad"],
         log_std_bounds: tuple[float, float] | None = LOG_STD_BOUNDS,
         actor_projection: bool = True,
+        output_activation: str | None = None,
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
         **kwargs: Any,
@@ -219,6 +223,15 @@ class RADSACPolicy(SACPolicy):
         # make_actor and _build run inside SACPolicy.__init__ and need them.
         self.log_std_bounds = None if log_std_bounds is None else tuple(log_std_bounds)
         self.actor_projection = bool(actor_projection)
+        self.output_activation = None if output_activation is None else check_output_activation(output_activation)
+        if self.output_activation is not None and isinstance(features_extractor_class, type) and \
+                issubclass(features_extractor_class, VPCPMExtractor):
+            extractor_kwargs = dict(features_extractor_kwargs or {})
+            if extractor_kwargs.get("output_activation", self.output_activation) != self.output_activation:
+                raise InvalidArgumentError(
+                    f"output_activation={self.output_activation!r} but features_extractor_kwargs has "
+                    f"output_activation={extractor_kwargs['output_activation']!r}; give it once, as a policy kwarg.")
+            features_extractor_kwargs = {**extractor_kwargs, "output_activation": self.output_activation}
         super().__init__(
             observation_space,
             action_space,
@@ -300,7 +313,7 @@ class RADSACPolicy(SACPolicy):
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
         data.update(encoder_tau=self.encoder_tau, log_std_bounds=self.log_std_bounds,
-                    actor_projection=self.actor_projection)
+                    actor_projection=self.actor_projection, output_activation=self.output_activation)
         return data
 
 

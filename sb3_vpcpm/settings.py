@@ -43,6 +43,25 @@ NET_ARCH = (1024, 1024)
 #: Soft-update rate of the target encoder: RAD's code 0.05; DrQ's code updates the whole critic with the
 #: critic tau, 0.01.
 ENCODER_TAU = {"rad": 0.05, "drq": 0.01}
+#: How an encoder's projection ends (an artifact's ``architecture.output_activation``): ``"tanh"`` (Linear, LayerNorm,
+#: tanh: DrQ's and SAC-AE's encoder) or ``"none"`` (Linear, LayerNorm: RAD's and CURL's, whose agents build their
+#: encoders with ``output_logits=True``, as the VPCPM authors' RAD-based code does in pretraining and RL alike).
+#: Neither has weights: one state dict serves both.
+OUTPUT_ACTIVATIONS = ("tanh", "none")
+#: What a record without the choice means: every encoder and agent before it existed ended with tanh.
+DEFAULT_OUTPUT_ACTIVATION = "tanh"
+#: Each agent's (RAD/CURL: ``curl_sac.py``, and the VPCPM authors' ``sac_rad_lsf.py`` and ``sac_cpm.py``, build
+#: their encoders with ``output_logits=True``; DrQ's ``drq.py`` with ``output_logits = False``).
+OUTPUT_ACTIVATION = {"rad": "none", "drq": "tanh"}
+
+
+def check_output_activation(value: Any) -> str:
+    """``value`` if it is one of :data:`OUTPUT_ACTIVATIONS`, else a one-line error naming them."""
+    if not isinstance(value, str) or value not in OUTPUT_ACTIVATIONS:
+        raise InvalidArgumentError(
+            f"output_activation must be one of {list(OUTPUT_ACTIVATIONS)}, got {str(value)[:40]!r}: 'tanh' ends the "
+            "projection with tanh (DrQ), 'none' with its LayerNorm (RAD/CURL).")
+    return value
 
 
 class Augmentation(str, enum.Enum):
@@ -145,6 +164,9 @@ class AgentSettings:
     encoder_tau: float = _setting(_POLICY)
     net_arch: tuple[int, ...] = _setting(_POLICY, NET_ARCH)
     log_std_bounds: tuple[float, float] | None = _setting(_POLICY, LOG_STD_BOUNDS)
+    #: How the encoder's projection ends (:data:`~sb3_vpcpm.artifact_format.OUTPUT_ACTIVATIONS`): RAD's is its
+    #: LayerNorm (``"none"``), DrQ's tanh. The default, tanh, is what a record written before the setting means.
+    output_activation: str = _setting(_POLICY, DEFAULT_OUTPUT_ACTIVATION)
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
@@ -162,6 +184,7 @@ class AgentSettings:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or not low <= value <= high:
                 raise InvalidArgumentError(f"{name} must be an integer in [{low}, {high}], got {value!r}.")
+        check_output_activation(self.output_activation)
         if not all(isinstance(n, int) and 1 <= n <= MAX_WIDTH for n in self.net_arch):
             raise InvalidArgumentError(f"net_arch must be widths in [1, {MAX_WIDTH}], got {list(self.net_arch)}.")
         for name, (low, high) in _FLOAT_BOUNDS.items():
@@ -240,9 +263,10 @@ def paper_settings(domain: str | None, algo: str) -> AgentSettings:
             algo="rad", domain=domain, image_size=100, action_repeat=action_repeat,
             learning_rate=2e-4 if domain == "cheetah" else 1e-3, augmentation="crop",
             n_target_augmentations=1, n_q_augmentations=1, ent_coef_betas=(0.5, 0.999), encoder_tau=ENCODER_TAU["rad"],
+            output_activation=OUTPUT_ACTIVATION["rad"],
         )
     return AgentSettings(
         algo="drq", domain=domain, image_size=84, action_repeat=action_repeat, learning_rate=1e-3,
         augmentation="shift", n_target_augmentations=2, n_q_augmentations=2, ent_coef_betas=(0.9, 0.999),
-        encoder_tau=ENCODER_TAU["drq"],
+        encoder_tau=ENCODER_TAU["drq"], output_activation=OUTPUT_ACTIVATION["drq"],
     )

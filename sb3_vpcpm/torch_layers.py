@@ -27,7 +27,7 @@ from sb3_vpcpm.encoder import PixelEncoder
 from sb3_vpcpm.errors import IncompatibleError, IntegrityError, InvalidArgumentError
 from sb3_vpcpm.hub import local_encoder_path, pin_spec, resolve_encoder_path
 from sb3_vpcpm.precision import PRECISIONS, autocast_context, resolve_precision, run_encoder
-from sb3_vpcpm.settings import NET_ARCH
+from sb3_vpcpm.settings import NET_ARCH, check_output_activation
 
 #: Output size of the paper's encoder.
 DEFAULT_FEATURES_DIM = 50
@@ -178,6 +178,10 @@ class VPCPMExtractor(BaseFeaturesExtractor):
     :param n_layers: conv layers (default: the artifact's, else 4)
     :param precision: ``"auto"`` (bf16 autocast where the hardware runs it natively), ``"bf16"`` or ``"fp32"``;
         features are fp32 either way (see :meth:`encode`)
+    :param output_activation: the projection's last step: ``"tanh"`` (DrQ's encoder) or ``"none"`` (its LayerNorm:
+        RAD's and CURL's, ``output_logits=True``); default the artifact's, else tanh. It has no weights, so an agent
+        may end an artifact's projection otherwise than its pretraining did (RAD and DrQ each use their own:
+        :class:`~sb3_vpcpm.settings.AgentSettings`)
     """
 
     def __init__(
@@ -190,6 +194,7 @@ class VPCPMExtractor(BaseFeaturesExtractor):
         n_filters: int | None = None,
         n_layers: int | None = None,
         precision: str = "auto",
+        output_activation: str | None = None,
     ) -> None:
         obs_shape = tuple(observation_space.shape or ())
         if len(obs_shape) != 3:
@@ -229,6 +234,8 @@ class VPCPMExtractor(BaseFeaturesExtractor):
                                 n_filters=32 if n_filters is None else n_filters,
                                 n_layers=4 if n_layers is None else n_layers)
             check_encoder_compatibility({"architecture": architecture}, observation_space)
+        if output_activation is not None:
+            architecture["output_activation"] = check_output_activation(output_activation)
         super().__init__(observation_space, architecture["features_dim"])
         self.encoder_reference = encoder
         #: The artifact's config when its weights were read here (None for a random encoder, or a restored one
@@ -338,8 +345,9 @@ class VPCPMExtractor(BaseFeaturesExtractor):
         return features
 
     def project(self, conv_features: th.Tensor, head: nn.Module | None = None) -> th.Tensor:
-        """Features in [-1, 1], fp32: ``head`` (default this encoder's projection: Linear, LayerNorm, tanh) of
-        flattened conv features, under this extractor's precision (``th.no_grad()`` with ``freeze="all"``)."""
+        """Features, fp32 (in [-1, 1] with tanh): ``head`` (default this encoder's projection: Linear, LayerNorm and
+        its output activation) of flattened conv features, under this extractor's precision (``th.no_grad()`` with
+        ``freeze="all"``)."""
         head = self.encoder.head if head is None else head
         bf16 = self.uses_bf16(conv_features.device)
         if not bf16 and conv_features.dtype != th.float32:
@@ -492,6 +500,7 @@ def vpcpm_policy_kwargs(
     encoder: str | os.PathLike[str] | None = None,
     freeze: bool | str = False,
     features_dim: int | None = None,
+    output_activation: str | None = None,
     **policy_kwargs: Any,
 ) -> dict[str, Any]:
     """``policy_kwargs`` for SB3's ``SAC`` (``"CnnPolicy"`` or ``"RADSACPolicy"``) on a VPCPM encoder.
@@ -505,6 +514,8 @@ def vpcpm_policy_kwargs(
         trained, as RAD/CURL's frozen mode does; ``"all"``: the whole encoder fixed (linear-probe style); False: it
         all trains (see :class:`VPCPMExtractor`)
     :param features_dim: output size of the encoder; default the artifact's, or 50 without one
+    :param output_activation: how the projection ends, ``"tanh"`` or ``"none"`` (its LayerNorm, RAD/CURL's); default
+        the artifact's, or tanh without one (see :class:`VPCPMExtractor`)
     :param policy_kwargs: other policy kwargs, passed through (``net_arch`` defaults to the paper's
         ``[1024, 1024]``; Adam is fused unless ``optimizer_kwargs`` say otherwise); ``features_extractor_kwargs``
         are merged into the extractor's
@@ -529,6 +540,8 @@ def vpcpm_policy_kwargs(
         extractor_kwargs.update(encoder=reference, image_size=config["image_size"],
                                 n_filters=architecture["n_filters"], n_layers=architecture["n_layers"])
     extractor_kwargs["features_dim"] = DEFAULT_FEATURES_DIM if features_dim is None else features_dim
+    if output_activation is not None:
+        extractor_kwargs["output_activation"] = check_output_activation(output_activation)
     extractor_kwargs.update(policy_kwargs.pop("features_extractor_kwargs", None) or {})
     optimizer_kwargs = default_optimizer_kwargs(policy_kwargs.get("optimizer_class", th.optim.Adam),
                                                 policy_kwargs.pop("optimizer_kwargs", None))

@@ -286,8 +286,10 @@ def _new_model(algo: str, envs: _Envs, settings: AgentSettings, encoder: str | N
                out: Path, device: str, cache_features: bool, extra_algo: dict[str, Any],
                extra_policy: dict[str, Any], verbose: int) -> PixelSAC:
     extractor_kwargs = dict(extra_policy.pop("features_extractor_kwargs", {}))
-    policy_kwargs = vpcpm_policy_kwargs(encoder, freeze=mode == "frozen", features_extractor_kwargs=extractor_kwargs,
-                                        **settings.policy_kwargs(), **extra_policy)
+    # the settings' policy kwargs are RADSACPolicy's (output_activation among them: vpcpm_policy_kwargs' own would
+    # set the extractor's, which the policy then refuses to see differ)
+    policy_kwargs = {**vpcpm_policy_kwargs(encoder, freeze=mode == "frozen", features_extractor_kwargs=extractor_kwargs,
+                                           **extra_policy), **settings.policy_kwargs()}
     return ALGO_CLASSES[algo](
         "RADSACPolicy", envs.train, policy_kwargs=policy_kwargs, seed=seed, device=device,
         tensorboard_log=str(out / "tb"), cache_features=cache_features and mode == "frozen", verbose=verbose,

@@ -55,10 +55,10 @@ def zoo_hyperparams(algo: str, models_dir: str | Path | None = None, freeze: boo
             "env_kwargs": env_kwargs,
             **settings.algo_kwargs(),
             "cache_features": frozen,
-            "policy_kwargs": vpcpm_policy_kwargs(
-                None if encoder is None else str(encoder), freeze=frozen,
-                features_extractor_kwargs=extractor, **settings.policy_kwargs(),
-            ),
+            # RADSACPolicy's own kwargs, output_activation among them (vpcpm_policy_kwargs' would set the extractor's)
+            "policy_kwargs": {**vpcpm_policy_kwargs(None if encoder is None else str(encoder), freeze=frozen,
+                                                    features_extractor_kwargs=extractor),
+                              **settings.policy_kwargs()},
         }
     return out
 

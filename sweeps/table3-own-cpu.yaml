@@ -9,7 +9,10 @@ root: runs/sweeps/table3-own-cpu
 tasks: [cartpole-balance]
 objectives: [vpcpm]
 collect: {resources: {num_cpus: 1}, args: {image_size: 100, render_profile: fast}}
-pretrain: {resources: {num_cpus: 1}, args: {iterations: 10000, batch_size: 128, checkpoint_every: 500}}
+# output_activation tanh: the recipe of the shipped source encoders (pretrained before the choice existed), so that
+# own and source encoders differ in their data only
+pretrain: {resources: {num_cpus: 1}, args: {iterations: 10000, batch_size: 128, checkpoint_every: 500,
+                                            output_activation: tanh}}
 probe: {resources: {num_cpus: 1}}
 train:
   resources: {num_cpus: 1}

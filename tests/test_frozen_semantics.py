@@ -2,6 +2,8 @@
 owns a projection of the shared convs that the actor loss trains, the convs are one set that the actor loss never
 reaches, frozen means the convs only, and the target critic follows the projection by ``encoder_tau``."""
 
+import json
+
 import numpy as np
 import pytest
 import torch as th
@@ -122,10 +124,16 @@ def test_agent_folders_keep_the_actor_projection_and_older_ones_load_as_they_wer
                             _state(model.actor.features_extractor.head))
     # a config of sb3_vpcpm < 0.3: no actor_projection, freeze true meant the whole encoder
     old = {"net_arch": [16], "features_extractor_kwargs": {"freeze": True, "n_filters": 4}}
-    assert upgrade_policy_kwargs(old) == {"net_arch": [16], "actor_projection": False,
+    assert upgrade_policy_kwargs(old) == {"net_arch": [16], "actor_projection": False, "output_activation": "tanh",
                                           "features_extractor_kwargs": {"freeze": "all", "n_filters": 4}}
+    # one of 0.3 before the output activation was a setting: its projections ended with tanh
     assert upgrade_policy_kwargs({"actor_projection": True, "features_extractor_kwargs": {"freeze": "convs"}}) == \
-        {"actor_projection": True, "features_extractor_kwargs": {"freeze": "convs"}}
+        {"actor_projection": True, "output_activation": "tanh", "features_extractor_kwargs": {"freeze": "convs"}}
+    recorded = {"actor_projection": True, "output_activation": "none", "features_extractor_kwargs": {}}
+    assert upgrade_policy_kwargs(recorded) == recorded
+    assert model.policy.output_activation == "none" and len(model.actor.features_extractor.head) == 2
+    assert json.loads((folder / "config.json").read_text())["policy_kwargs"]["output_activation"] == "none"
+    assert sac.policy.actor.features_extractor.encoder.output_activation == "none"
 
 
 def test_freeze_values_are_checked():

@@ -88,14 +88,17 @@ def test_the_layers():
                "sb3_vpcpm.training", "sb3_vpcpm.callbacks"}
     assert graph["sb3_vpcpm.errors"] == set()  # raised by every part
     assert graph["sb3_vpcpm.sb3_compat"] == set()  # SB3's private API: SB3 and torch only
-    assert graph["sb3_vpcpm.encoder"] <= {"sb3_vpcpm.errors"}
+    # the network, and the format's vocabulary of its architecture (torch-free)
+    assert reaches("sb3_vpcpm.encoder") <= {"sb3_vpcpm.errors", "sb3_vpcpm.artifact_format", "sb3_vpcpm.serialization",
+                                            "sb3_vpcpm.fileio", "sb3_vpcpm.version", "sb3_vpcpm.settings"}
     assert graph["sb3_vpcpm.fileio"] <= {"sb3_vpcpm.errors"}  # how files are read and written, by every part
     assert graph["sb3_vpcpm.serialization"] <= {"sb3_vpcpm.version", "sb3_vpcpm.fileio", "sb3_vpcpm.errors"}
     assert reaches("sb3_vpcpm.artifacts") <= {"sb3_vpcpm.encoder", "sb3_vpcpm.fileio", "sb3_vpcpm.serialization",
-                                              "sb3_vpcpm.version", "sb3_vpcpm.errors", "sb3_vpcpm.artifact_format"}
+                                              "sb3_vpcpm.version", "sb3_vpcpm.errors", "sb3_vpcpm.artifact_format",
+                                              "sb3_vpcpm.settings"}
     # the on-disk records: each read and written in one module that needs no torch model and no RL code
     assert reaches("sb3_vpcpm.artifact_format") <= {"sb3_vpcpm.errors", "sb3_vpcpm.serialization", "sb3_vpcpm.fileio",
-                                                    "sb3_vpcpm.version"}
+                                                    "sb3_vpcpm.version", "sb3_vpcpm.settings"}
     assert reaches("sb3_vpcpm.run_format") <= {"sb3_vpcpm.errors", "sb3_vpcpm.fileio"}
     assert "sb3_vpcpm.torch_layers" not in reaches("sb3_vpcpm.hub")
     for module in graph:

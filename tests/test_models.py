@@ -102,7 +102,8 @@ def check_name(folder: Path, config: dict[str, Any]) -> tuple[str, str]:
 
 def check_fits_env(folder: Path, config: dict[str, Any]) -> None:
     """The env the artifact names, at its render size, takes the encoder: no compatibility error or warning,
-    and a frozen ``VPCPMExtractor`` maps one observation to ``(1, features_dim)`` features in [-1, 1]."""
+    and a frozen ``VPCPMExtractor`` maps one observation to ``(1, features_dim)`` finite features (in [-1, 1] where
+    its projection ends with tanh)."""
     spec = config["pixel_spec"]
     env = make_dmc_env(spec["domain"], spec["task"], seed=0, image_size=spec["image_size"],
                        frame_stack=spec["frame_stack"], action_repeat=spec["action_repeat"],
@@ -119,7 +120,9 @@ def check_fits_env(folder: Path, config: dict[str, Any]) -> None:
     finally:
         env.close()
     assert features.shape == (1, features_dim)
-    assert th.isfinite(features).all() and features.abs().max() <= 1.0
+    assert th.isfinite(features).all()
+    if extractor.encoder.output_activation == "tanh":  # an encoder ending with its LayerNorm is unbounded
+        assert features.abs().max() <= 1.0
     pretrained, _ = load_encoder(folder)
     for key, value in pretrained.state_dict().items():  # the artifact's weights, not a random init
         assert th.equal(extractor.encoder.state_dict()[key], value), key

@@ -45,21 +45,33 @@ def q_values(critic, features, actions):
     return [q(th.cat([features, actions], dim=1)) for q in critic.q_networks]
 
 
-def encode(extractor, uint8):
-    return extractor(uint8.float() / 255)
+#: How each reference's encoder ends: RAD/CURL build actor and critic encoders with ``output_logits=True`` (the
+#: LayerNorm's output; the VPCPM authors' RAD code too), DrQ with ``output_logits = False`` (tanh of it).
+TANH = {"rad": False, "drq": True}
+
+
+def project(head, conv, algo):
+    """The references' ``fc -> ln [-> tanh]`` on flattened conv features, from the head's weights."""
+    linear, norm = head[0], head[1]
+    h = F.layer_norm(F.linear(conv, linear.weight, linear.bias), norm.normalized_shape, norm.weight, norm.bias)
+    return th.tanh(h) if TANH[algo] else h
+
+
+def encode(extractor, uint8, algo):
+    return project(extractor.encoder.head, extractor.encoder.convs(uint8.float() / 255).flatten(1), algo)
 
 
 def conv_features(critic_extractor, uint8):
     return critic_extractor.encoder.convs(uint8.float() / 255).flatten(1).detach()
 
 
-def actor_encode(actor, critic_extractor, uint8):
+def actor_encode(actor, critic_extractor, uint8, algo):
     """RAD/CURL's ``actor(obs, detach_encoder=True)``: the (tied) critic convs, detached, then the actor's own
-    Linear, LayerNorm and tanh."""
-    return actor.features_extractor.head(conv_features(critic_extractor, uint8))
+    Linear and LayerNorm (and tanh for DrQ)."""
+    return project(actor.features_extractor.head, conv_features(critic_extractor, uint8), algo)
 
 
-def reference_update(policy, log_alpha, optimizers, data, obs_views, next_views, noises, settings, update):
+def reference_update(policy, log_alpha, optimizers, data, obs_views, next_views, noises, settings, update, algo):
     """One update by the equations: the TD target averaged over K next views, the Q loss over M views, the
     actor and temperature every 2 updates (the actor's own projection of the first view's convs, detached; Q by the
     critic after its step, its encoder detached: ``critic(obs, pi, detach_encoder=True)``), then Polyak averaging."""
@@ -68,12 +80,12 @@ def reference_update(policy, log_alpha, optimizers, data, obs_views, next_views,
     with th.no_grad():
         targets = []
         for view, noise in zip(next_views, noises[: len(next_views)]):
-            next_action, next_log_pi = squashed_gaussian(actor, actor_encode(actor, critic.features_extractor, view),
-                                                         noise)
-            next_q = th.min(*q_values(target, encode(target.features_extractor, view), next_action))
+            next_action, next_log_pi = squashed_gaussian(
+                actor, actor_encode(actor, critic.features_extractor, view, algo), noise)
+            next_q = th.min(*q_values(target, encode(target.features_extractor, view, algo), next_action))
             targets.append(data.rewards + settings["gamma"] * (1 - data.dones) * (next_q - alpha * next_log_pi))
         y = th.stack(targets).mean(0)
-    features = [encode(critic.features_extractor, view) for view in obs_views]
+    features = [encode(critic.features_extractor, view, algo) for view in obs_views]
     # the package's one documented departure (docs/paper.md, "One encoder pass"): the actor update reuses the critic
     # pass's conv output, from before the critic step, where RAD/CURL run the convs again
     convs = conv_features(critic.features_extractor, obs_views[0])
@@ -85,11 +97,12 @@ def reference_update(policy, log_alpha, optimizers, data, obs_views, next_views,
     optimizers["critic"].step()
     losses = {"critic": critic_loss.item()}
     if update % 2 == 0:
-        action, log_pi = squashed_gaussian(actor, actor.features_extractor.head(convs), noises[len(next_views)])
+        action, log_pi = squashed_gaussian(actor, project(actor.features_extractor.head, convs, algo),
+                                           noises[len(next_views)])
         # the critic is not trained by the actor loss: evaluate Q with its current weights (its projection after its
         # step)
         with th.no_grad():
-            critic_features = critic.features_extractor.encoder.head(convs)
+            critic_features = project(critic.features_extractor.encoder.head, convs, algo)
         q = th.min(*q_values(critic, critic_features, action))
         actor_loss = (alpha * log_pi - q).mean()
         optimizers["actor"].zero_grad()
@@ -158,7 +171,7 @@ def test_one_update_matches_the_equations(env, algo, monkeypatch):
         model.train(gradient_steps=1, batch_size=8)
         monkeypatch.undo()
         expected = reference_update(reference, log_alpha, optimizers, data, obs_views, next_views, noises, settings,
-                                    update)
+                                    update, algo)
         logged = model.logger.name_to_value
         assert logged["train/critic_loss"] == pytest.approx(expected["critic"], rel=RTOL, abs=ATOL)
         if update == 2:
@@ -200,11 +213,18 @@ def reference_vpcpm_iteration(nets, optimizers, batch, iteration, tau):
     return forward_loss.item(), inverse_loss.item()
 
 
-def test_vpcpm_iterations_match_the_authors_update(tmp_path):
+@pytest.mark.parametrize("output_activation", [None, "tanh"])
+def test_vpcpm_iterations_match_the_authors_update(tmp_path, output_activation):
     data = random_dataset(tmp_path / "data", image_size=32, length=29)
     trainer = VPCPMPretrainer(data, "vpcpm", iterations=3, batch_size=16, image_size=28, n_filters=4, n_layers=2,
                               features_dim=8, precision="fp32", channels_last=False, prefetch=0, progress=False,
+                              output_activation=output_activation,
                               objective_kwargs={"inverse_hidden_dims": [32], "encoder_tau": 0.2})
+    # the authors pretrain inside their RAD agent, whose encoder ends with its LayerNorm (output_logits=True)
+    assert trainer.encoder.output_activation == (output_activation or "none")
+    # Adam's first step is lr * g / (|g| + eps): a gradient entry near eps moves by a rounding-sized share of lr, so
+    # weights are compared to a tenth of one step (a wrong update moves them by whole steps)
+    param_atol = max(ATOL, 0.1 * trainer.lr)
     objective = trainer.objective
     reference = copy.deepcopy(objective)
     nets = {"encoder": reference.encoder, "target": reference.target_encoder, "action": reference.action_encoder,
@@ -223,6 +243,6 @@ def test_vpcpm_iterations_match_the_authors_update(tmp_path):
         assert metrics["loss/inverse"] == pytest.approx(expected[1], rel=RTOL, abs=ATOL)
         ours, theirs = objective.state_dict(), reference.state_dict()
         for key in ours:
-            th.testing.assert_close(ours[key], theirs[key], atol=ATOL, rtol=RTOL, msg=key)
+            th.testing.assert_close(ours[key], theirs[key], atol=param_atol, rtol=RTOL, msg=key)
     # the EMA ran at iterations 0 and 2 only: the target moved, and is not the online encoder
     assert not th.equal(objective.target_encoder.head[0].weight, objective.encoder.head[0].weight)

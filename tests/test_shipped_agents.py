@@ -210,7 +210,9 @@ def test_the_card_gives_what_the_wall_time_leaves_out(agent):
     assert "wall time (" not in agent_card_text(config, "x")
     config["training"]["wall_time_note"] = "the first session uncounted"
     card = agent_card_text(config, "x")
-    assert re.search(r"seed 1, \S+ (min|s|h) wall time \(the first session uncounted\) \|", card)
+    # then what the run's precisions resolved to
+    assert re.search(r"seed 1, \S+ (min|s|h) wall time \(the first session uncounted\), encoder in (fp32|bf16), "
+                     r"heads in (fp32|bf16) \|", card)
 
 
 def test_the_no_unpickling_guard_fires(agent, tmp_path, request):

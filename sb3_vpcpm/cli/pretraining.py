@@ -12,7 +12,7 @@ from typing import Any
 import click
 
 from sb3_vpcpm.cli._common import LazyChoice, parse_task_option, user_errors
-from sb3_vpcpm.settings import Augmentation
+from sb3_vpcpm.settings import OUTPUT_ACTIVATIONS, Augmentation
 
 
 def _given(**options: Any) -> dict[str, Any]:
@@ -89,6 +89,9 @@ def collect_command(task: str, transitions: int | None, out: str, image_size: in
               help="crop: RAD's random crop (the paper's; 100-px data); shift: DrQ's pad-and-crop-back (84-px data, "
                    "for DrQ agents); none: center crops  [default: crop]")
 @click.option("--pad", type=click.IntRange(min=1), default=None, help="Padding of --augmentation shift  [default: 4]")
+@click.option("--output-activation", type=click.Choice(list(OUTPUT_ACTIVATIONS)), default=None,
+              help="How the encoder's projection ends: tanh, or none (its LayerNorm)  [default: RAD's, none, for crop "
+                   "and none; DrQ's, tanh, for shift]")
 @click.option("--device", default=None, help="auto, cpu, cuda, cuda:1, ...  [default: auto]")
 @click.option("--precision", type=click.Choice(["auto", "fp32", "bf16"]), default=None, help="[default: auto]")
 @click.option("--seed", type=int, default=None, help="[default: 0]")
@@ -105,7 +108,7 @@ def collect_command(task: str, transitions: int | None, out: str, image_size: in
 @user_errors
 def pretrain_command(data: tuple[str, ...], objective: str, out: str, iterations: int | None,
                      batch_size: int | None, lr: float | None, image_size: int | None, augmentation: str | None,
-                     pad: int | None, device: str | None,
+                     pad: int | None, output_activation: str | None, device: str | None,
                      precision: str | None, seed: int | None, checkpoint_every: int | None, log_dir: str | None,
                      log_interval: int | None, objective_options: tuple[str, ...], resume: bool, overwrite: bool,
                      no_progress: bool) -> None:
@@ -117,7 +120,7 @@ def pretrain_command(data: tuple[str, ...], objective: str, out: str, iterations
         list(data), out, objective, log_dir=log_dir, resume=resume, overwrite=overwrite, progress=not no_progress,
         objective_kwargs=_parse_objective_options(objective_options), **_given(
             iterations=iterations, batch_size=batch_size, lr=lr, image_size=image_size, augmentation=augmentation,
-            pad=pad, device=device,
+            pad=pad, output_activation=output_activation, device=device,
             precision=precision, seed=seed, checkpoint_every=checkpoint_every, log_interval=log_interval))
     click.echo(f"wrote {out}: {objective}, {trainer.iteration} iterations at batch {trainer.batch_size}, lr "
                f"{trainer.lr:g}, {trainer.device} {trainer.precision}, {trainer.stats['wall_time_s']:.0f} s, "

@@ -57,7 +57,7 @@ from sb3_vpcpm.pretraining.dataset import (
 from sb3_vpcpm.pretraining.objectives import Objective, check_objective_kwargs, get_objective_class
 from sb3_vpcpm.progress import progress_bar
 from sb3_vpcpm.serialization import load_optimizer_state, optimizer_state
-from sb3_vpcpm.settings import Augmentation, parse_augmentation
+from sb3_vpcpm.settings import OUTPUT_ACTIVATION, Augmentation, check_output_activation, parse_augmentation
 from sb3_vpcpm.version import __version__
 
 CHECKPOINT_NAME = "checkpoint.json"
@@ -121,6 +121,11 @@ class VPCPMPretrainer:
     :param features_dim: encoder output size (50)
     :param n_filters: conv filters (32)
     :param n_layers: conv layers (4)
+    :param output_activation: how the encoder's projection ends, ``"tanh"`` or ``"none"`` (its LayerNorm); None:
+        the one of the agent whose augmentation this is (:data:`~sb3_vpcpm.settings.OUTPUT_ACTIVATION`): ``"none"``
+        with ``"crop"`` and ``"none"`` (RAD's: the VPCPM authors pretrain inside their RAD agent, whose encoder has
+        ``output_logits=True``), ``"tanh"`` with ``"shift"`` (DrQ's). Encoders before the choice existed ended with
+        tanh whatever their augmentation.
     :param device: ``"auto"`` (CUDA when available), ``"cpu"``, ``"cuda"``, ...
     :param precision: ``"auto"`` (bf16 autocast on CUDA with bf16 and on CPUs with native bf16, fp32
         otherwise), ``"fp32"`` or ``"bf16"``; losses are always computed in fp32
@@ -152,6 +157,7 @@ class VPCPMPretrainer:
         features_dim: int = 50,
         n_filters: int = 32,
         n_layers: int = 4,
+        output_activation: str | None = None,
         device: str | th.device = "auto",
         precision: str = "auto",
         channels_last: bool | None = None,
@@ -231,8 +237,11 @@ class VPCPMPretrainer:
 
         th.manual_seed(self.seed)
         frame_stack = self.datasets[0].frame_stack
+        if output_activation is None:
+            output_activation = OUTPUT_ACTIVATION["drq" if self.augmentation is Augmentation.SHIFT else "rad"]
         encoder = PixelEncoder((3 * frame_stack, self.image_size, self.image_size), features_dim=features_dim,
-                               n_filters=n_filters, n_layers=n_layers)
+                               n_filters=n_filters, n_layers=n_layers,
+                               output_activation=check_output_activation(output_activation))
         self.objective: Objective = objective_class(
             encoder, self.datasets[0].action_dim, n_classes=len(self.datasets), **(objective_kwargs or {}))
         memory_format = th.channels_last if self.channels_last else th.preserve_format
