@@ -194,6 +194,13 @@ def _training_precision(training: Mapping[str, Any]) -> str:
     return f", encoder in {precision['encoder']}, heads in {precision['heads']}"
 
 
+def _projection_end(config: Mapping[str, Any]) -> str:
+    """"; projections end with tanh" (or "with their LayerNorm"), where the agent's policy kwargs record it."""
+    policy = config.get("policy_kwargs") if isinstance(config.get("policy_kwargs"), Mapping) else {}
+    ending = {"tanh": "tanh", "none": "their LayerNorm"}.get(policy.get("output_activation"))
+    return f"; projections end with {ending}" if ending else ""
+
+
 def _agent_summary(config: Mapping[str, Any], source: str) -> str:
     settings = config.get("settings") if isinstance(config.get("settings"), Mapping) else {}
     training = config.get("training") if isinstance(config.get("training"), Mapping) else {}
@@ -206,7 +213,7 @@ def _agent_summary(config: Mapping[str, Any], source: str) -> str:
             ("Encoder", f"{_encoder_name(encoder)}, "
                         f"{ {'finetune': 'fine-tuned'}.get(config.get('mode'), config.get('mode'))}"
                         + (f" (weights sha256 `{str(encoder['weights_sha256'])[:16]}...`)"
-                           if encoder.get("weights_sha256") else ""))]
+                           if encoder.get("weights_sha256") else "") + _projection_end(config))]
     if spec:
         rows.append(("Pixels", ", ".join(f"{key} {spec[key]}" for key in
                                          ("image_size", "frame_stack", "action_repeat", "camera_id", "render_profile")

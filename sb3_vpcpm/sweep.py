@@ -651,7 +651,9 @@ def run_sweep(spec: dict[str, Any], root: str | os.PathLike[str] | None = None, 
     root.mkdir(parents=True, exist_ok=True)
     if not ray.is_initialized():
         ray.init(address=address, include_dashboard=False, log_to_driver=False)
-    remote = ray.remote(run_job)
+    # max_calls=1: each job in a fresh worker process, which imports the package as it is when the job starts (a
+    # reused worker would run a later job with the code it imported for an earlier one, an edit since unseen)
+    remote = ray.remote(max_calls=1)(run_job)
     for job in jobs:  # what an earlier start left: a job is running once its worker writes its file again
         pid_file(root, job).unlink(missing_ok=True)
     status = {job.run_id: "pending" for job in jobs}

@@ -86,6 +86,7 @@ def test_the_card_states_seed_steps_wall_time_and_protocol(exported):
     for fact in ("seed 3", "160 environment steps", "deterministic", "seeded with 7", "seeded with 10003",
                  f"encoder in {config['evaluation']['encoder_precision']}", "torch ",
                  "encoder in {encoder}, heads in {heads} |".format(**config["training"]["precision"]),
+                 "projections end with their LayerNorm |",  # RAD's
                  f"![learning curve]({CURVES_NAME})", f"![one evaluation episode]({EPISODE_NAME})",
                  f'load_agent("{exported}")', config["files"][POLICY_NAME]):
         assert fact in text, fact

@@ -60,6 +60,10 @@ def test_a_sweep_completes_and_a_second_start_skips_everything(local_ray, tmp_pa
     for run_id in status:
         assert (tmp_path / run_id).exists(), run_id
     assert (tmp_path / "report" / "results.md").is_file() and (tmp_path / "report" / "probes.md").is_file()
+    # each job ran in a worker process of its own (the package as it was when the job started, not as a reused
+    # worker imported it for an earlier job)
+    pids = [int(f.read_text()) for f in (tmp_path / ".workers").glob("*.pid")]
+    assert len(pids) == len(status) and len(set(pids)) == len(pids), pids
     again = run_sweep(spec, tmp_path, on_update=lambda s: None)
     assert set(again.values()) == {"skipped"}
 
