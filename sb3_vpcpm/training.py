@@ -176,6 +176,15 @@ def _checkpoint_steps(folder: Path) -> int | None:
     return None
 
 
+def _normalised(resumed: dict[str, Any], out: Path) -> dict[str, Any]:
+    """``resumed`` with its settings as this release reads them: a setting added after the record was written takes
+    the value it had before (its default), so a run recorded without it is the run that had it."""
+    settings = resumed.get("settings")
+    if isinstance(settings, dict):
+        resumed = {**resumed, "settings": AgentSettings.from_dict(settings, f"{out / 'run.json'}: settings").to_dict()}
+    return resumed
+
+
 def _check_resumable(out: Path, record: RunRecord, extend: bool) -> RunRecord:
     """The recorded run, after checking that ``record`` asks for the same run (refusing a mismatch by name)."""
     if not is_run_folder(out):
@@ -185,7 +194,7 @@ def _check_resumable(out: Path, record: RunRecord, extend: bool) -> RunRecord:
     if recover_swapped(out / CHECKPOINT_DIR, _checkpoint_steps):
         logger.warning("%s: put back the checkpoint an interrupted save had set aside.", out / CHECKPOINT_DIR)
     saved = read_run_record(out)
-    before, asked = saved.resumed(), record.resumed()
+    before, asked = _normalised(saved.resumed(), out), _normalised(record.resumed(), out)
     differ = [key for key in RESUMED_FIELDS if before[key] != asked[key]]
     if differ:
         details = "; ".join(_differences(key, before[key], asked[key]) for key in differ)

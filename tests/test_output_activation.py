@@ -137,3 +137,25 @@ def test_an_agent_records_it_and_one_recorded_before_loads_with_tanh(env, tmp_pa
     (old / "config.json").write_text(json.dumps(config))
     with pytest.raises(InvalidRecordError, match=r"policy_kwargs\.output_activation must be one of"):
         load_agent(old)
+
+
+def test_a_run_started_with_tanh_does_not_resume_as_rad_without_it(tmp_path):
+    from sb3_vpcpm.training import train_agent
+
+    out = tmp_path / "run"
+    common = dict(task="cartpole-swingup", algo="rad", encoder=None, mode="frozen", seed=0, out=out, eval_freq=80,
+                  eval_episodes=1, checkpoint_every=80, render_profile="fast", progress_bar=False, keep_buffer=True,
+                  algo_overrides={"batch_size": 8, "buffer_size": 500, "learning_starts": 10, "image_size": 48,
+                                  "crop_size": 40})
+    tiny = {"net_arch": [16], "features_extractor_kwargs": TINY}
+    train_agent(env_steps=80, policy_overrides={**tiny, "output_activation": "tanh"}, **common)
+    record = json.loads((out / "run.json").read_text())
+    assert record["settings"]["output_activation"] == "tanh"
+    # what a run of a release before the setting recorded: read as tanh, so RAD's default now is another run
+    del record["settings"]["output_activation"]
+    (out / "run.json").write_text(json.dumps(record))
+    with pytest.raises(VPCPMError, match=r"another run .*output_activation"):
+        train_agent(env_steps=160, resume=True, extend=True, policy_overrides=tiny, **common)
+    resumed = train_agent(env_steps=160, resume=True, extend=True,
+                          policy_overrides={**tiny, "output_activation": "tanh"}, **common)
+    assert _ends_with_tanh(resumed.actor.features_extractor.head) and resumed.num_timesteps == 20
