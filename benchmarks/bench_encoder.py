@@ -3,7 +3,7 @@
     python benchmarks/bench_encoder.py [--batch-size 512] [--repeats 5] [--threads N] [--compile]
 
 Prints a Markdown table (seconds per forward+backward and per no-grad forward, speed-up over fp32 NCHW)
-and the numerical gap to fp32 NCHW: max abs difference of the features (which live in [-1, 1]) and of
+and the numerical gap to fp32 NCHW: max abs difference of the features (its encoder ends with tanh: in [-1, 1]) and of
 the parameter gradients, the worst per-tensor relative gradient error ``|g - g_fp32| / |g_fp32|`` (L2)
 and the lowest per-tensor cosine similarity of the gradients.
 bf16 rows are skipped where the CPU has no native bf16 (AVX512-BF16 / AMX): emulated bf16 is slower.

@@ -632,12 +632,18 @@ def _check_record(config: dict[str, Any], source: Path, shared: bool) -> None:
         if name in policy and not _is_finite_number(policy[name]):
             raise errors.InvalidRecordError(
                 f"{source}: policy_kwargs.{name} must be a finite number, got {_short(policy[name])}.")
-    for where, value in (("policy_kwargs", policy.get("output_activation")), ("features_extractor_kwargs", (
-            policy.get("features_extractor_kwargs") or {}).get("output_activation") if isinstance(
-            policy.get("features_extractor_kwargs"), dict) else None)):
-        if value is not None and value not in OUTPUT_ACTIVATIONS:
+    extractor_record = policy.get("features_extractor_kwargs")
+    for where, record in (("policy_kwargs", policy), ("features_extractor_kwargs", extractor_record)):
+        if isinstance(record, dict) and "output_activation" in record and \
+                record["output_activation"] not in OUTPUT_ACTIVATIONS:
             raise errors.InvalidRecordError(f"{source}: {where}.output_activation must be one of "
-                                            f"{list(OUTPUT_ACTIVATIONS)} or null, got {_short(value)}.")
+                                            f"{list(OUTPUT_ACTIVATIONS)}, got {_short(record['output_activation'])}.")
+    recorded = (config.get("settings") or {}).get("output_activation") if isinstance(config.get("settings"), dict) \
+        else None
+    if recorded is not None and policy.get("output_activation", recorded) != recorded:
+        raise errors.InvalidRecordError(
+            f"{source}: settings.output_activation {_short(recorded)} is not policy_kwargs.output_activation "
+            f"{_short(policy['output_activation'])}: the record contradicts itself; download or export it again.")
     optimizer = policy.get("optimizer_class", {"class": "Adam"})
     optimizer_class = _named_class(optimizer.get("class") if isinstance(optimizer, dict) else optimizer,
                                    (th.optim.Optimizer,))

@@ -4,7 +4,7 @@
 needs and stock SAC does not:
 
 - the conv layers are shared by actor and critic and trained by the critic loss only; each network projects
-  them with its own Linear, LayerNorm and tanh (:class:`~sb3_vpcpm.policies.RADSACPolicy`), and a frozen
+  them with its own Linear and LayerNorm (then tanh for DrQ) (:class:`~sb3_vpcpm.policies.RADSACPolicy`), and a frozen
   encoder freezes the convs only, as RAD/CURL's ``detach_encoder`` does; each sampled observation goes through
   the conv layers once for the critic (with gradient), and the actor reuses their output detached;
 - the actor and temperature are updated every ``actor_update_interval`` gradient steps, the target
@@ -296,7 +296,7 @@ class PixelSAC(SAC):
 
     @staticmethod
     def _project(extractor: th.nn.Module, conv_features: th.Tensor) -> th.Tensor:
-        """An extractor's projection (Linear, LayerNorm, tanh) of its conv features."""
+        """An extractor's projection (Linear, LayerNorm, [tanh]) of its conv features."""
         if isinstance(extractor, VPCPMExtractor):
             return extractor.project(conv_features)
         return conv_features

@@ -489,7 +489,7 @@ class FeatureCacheReplayBuffer(PixelReplayBuffer):
     100-px render: a 43x43 map; DrQ's frame replicate-padded by 4 to 92 px: 39x39), and every sample takes the
     window of a fresh random crop from it (35x35 for 84-px crops): exactly the conv features of that crop, for RAD's
     81 even offsets out of its 289 (DrQ: 25 of 81 shifts). What follows the convs (each network's projection:
-    Linear, LayerNorm, tanh) runs in the update, so it trains, as in RAD/CURL's ``detach_encoder``.
+    Linear, LayerNorm, [tanh]) runs in the update, so it trains, as in RAD/CURL's ``detach_encoder``.
 
     Memory per stored observation: ``n_filters x map x map`` in ``cache_dtype`` (32 x 43 x 43 bf16 = 118 KB for RAD,
     97 KB for DrQ), beside the 30 KB of its 100-px frame. It is allocated for the whole ``buffer_size`` but the

@@ -27,7 +27,7 @@ from sb3_vpcpm.encoder import PixelEncoder
 from sb3_vpcpm.errors import IncompatibleError, IntegrityError, InvalidArgumentError
 from sb3_vpcpm.hub import local_encoder_path, pin_spec, resolve_encoder_path
 from sb3_vpcpm.precision import PRECISIONS, autocast_context, resolve_precision, run_encoder
-from sb3_vpcpm.settings import NET_ARCH, check_output_activation
+from sb3_vpcpm.settings import DEFAULT_OUTPUT_ACTIVATION, NET_ARCH, check_output_activation
 
 #: Output size of the paper's encoder.
 DEFAULT_FEATURES_DIM = 50
@@ -45,12 +45,16 @@ class EncoderReference:
 
     :param source: artifact folder or pinned hub spec
     :param sha256: sha256 of the artifact's ``encoder.safetensors``
+    :param output_activation: how the artifact's projection ends (its ``architecture``): what a restored
+        extractor without the artifact builds, so that an SB3 zip acts as saved on any machine
     """
 
-    __slots__ = ("from_saved_model", "sha256", "source")
+    __slots__ = ("from_saved_model", "output_activation", "sha256", "source")
 
-    def __init__(self, source: str, sha256: str, *, from_saved_model: bool = False) -> None:
+    def __init__(self, source: str, sha256: str, *, from_saved_model: bool = False,
+                 output_activation: str = DEFAULT_OUTPUT_ACTIVATION) -> None:
         self.source, self.sha256, self.from_saved_model = str(source), str(sha256), bool(from_saved_model)
+        self.output_activation = check_output_activation(output_activation)
 
     def __repr__(self) -> str:
         return f"EncoderReference({self.source!r}, sha256={self.sha256[:12]!r}...)"
@@ -61,8 +65,8 @@ class EncoderReference:
     def __hash__(self) -> int:
         return hash((self.source, self.sha256))
 
-    def __reduce__(self) -> tuple[Any, tuple[str, str]]:
-        return _restored_reference, (self.source, self.sha256)
+    def __reduce__(self) -> tuple[Any, tuple[str, str, str]]:
+        return _restored_reference, (self.source, self.sha256, self.output_activation)
 
     # Copies are the same reference: only unpickling marks one as restored from a saved model.
     def __copy__(self) -> EncoderReference:
@@ -72,8 +76,10 @@ class EncoderReference:
         return self
 
 
-def _restored_reference(source: str, sha256: str) -> EncoderReference:
-    return EncoderReference(source, sha256, from_saved_model=True)
+def _restored_reference(source: str, sha256: str, output_activation: str = DEFAULT_OUTPUT_ACTIVATION
+                        ) -> EncoderReference:
+    # (a zip of sb3_vpcpm before the output activation existed pickled two arguments: its encoder ended with tanh)
+    return EncoderReference(source, sha256, from_saved_model=True, output_activation=output_activation)
 
 
 def encoder_reference(encoder: str | os.PathLike[str] | EncoderReference) -> tuple[EncoderReference, dict[str, Any]]:
@@ -89,7 +95,8 @@ def encoder_reference(encoder: str | os.PathLike[str] | EncoderReference) -> tup
     config = _read_artifact(folder)[1]
     # Hub specs stay specs (portable), pinned to the commit they resolved to; folders become absolute paths.
     source = pin_spec(spec, folder) if spec.startswith(HUB_PREFIX) else str(folder)
-    return EncoderReference(source, config["weights_sha256"]), config
+    return EncoderReference(source, config["weights_sha256"],
+                            output_activation=config.architecture.output_activation), config
 
 
 def _read_artifact(folder: Path) -> tuple[dict[str, th.Tensor], dict[str, Any]]:
@@ -127,7 +134,7 @@ def _parameters_to_buffers(module: nn.Module) -> None:
 
 
 #: Values of ``freeze``: False (everything trains), True or ``"convs"`` (the conv layers are fixed, the projection
-#: (Linear, LayerNorm, tanh) trains: RAD/CURL's ``detach_encoder``), ``"all"`` (the whole encoder is fixed: a
+#: (Linear, LayerNorm, [tanh]) trains: RAD/CURL's ``detach_encoder``), ``"all"`` (the whole encoder is fixed: a
 #: linear-probe-style experiment, and what ``freeze=True`` meant before sb3_vpcpm 0.3).
 FREEZE_MODES = (False, True, "convs", "all")
 
@@ -157,7 +164,7 @@ class VPCPMExtractor(BaseFeaturesExtractor):
     machine, unchanged; without it, the extractor refuses to run until a state dict is loaded (``SAC.load``
     loads the saved one right away).
 
-    ``forward(x)`` is ``project(conv_features(x))``: the conv layers, then the projection (Linear, LayerNorm, tanh).
+    ``forward(x)`` is ``project(conv_features(x))``: the conv layers, then the projection (Linear, LayerNorm, [tanh]).
     The split is RAD/CURL's: their ``encoder(obs, detach=True)`` detaches after the convs, and a frozen encoder
     (``detach_encoder``) keeps training its projection. SB3's ``SAC("CnnPolicy")`` gives actor and critic separate
     extractors (``share_features_extractor=False``), so with ``freeze=True`` each trains its own projection on the
@@ -234,6 +241,8 @@ class VPCPMExtractor(BaseFeaturesExtractor):
                                 n_filters=32 if n_filters is None else n_filters,
                                 n_layers=4 if n_layers is None else n_layers)
             check_encoder_compatibility({"architecture": architecture}, observation_space)
+        if output_activation is None and config is None and isinstance(encoder, EncoderReference):
+            output_activation = encoder.output_activation  # restored without its artifact: as it was saved
         if output_activation is not None:
             architecture["output_activation"] = check_output_activation(output_activation)
         super().__init__(observation_space, architecture["features_dim"])
@@ -510,7 +519,7 @@ def vpcpm_policy_kwargs(
     the kwargs hold an :class:`EncoderReference` and the encoder's architecture, a few lines in all.
 
     :param encoder: artifact folder or spec (``"hub:ORG/NAME@REV"``), or None for a random encoder
-    :param freeze: True (or ``"convs"``): fixed conv layers, each network's projection (Linear, LayerNorm, tanh)
+    :param freeze: True (or ``"convs"``): fixed conv layers, each network's projection (Linear, LayerNorm, [tanh])
         trained, as RAD/CURL's frozen mode does; ``"all"``: the whole encoder fixed (linear-probe style); False: it
         all trains (see :class:`VPCPMExtractor`)
     :param features_dim: output size of the encoder; default the artifact's, or 50 without one

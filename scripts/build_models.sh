@@ -41,8 +41,10 @@ if [ ! -f "$data/manifest.json" ] || ! grep -q '"status": "complete"' "$data/man
   sb3-vpcpm collect --task "$task" --out "$data" --image-size 100 --render-profile "$profile" --seed 0 "${resume[@]}"
 fi
 resume=(); [ -f "$work.train/checkpoint.json" ] && resume=(--resume)
+# --output-activation tanh: the shipped encoders' (pretrained before the choice existed; new encoders default to
+# RAD's, none, with crops): a rebuild is the same recipe
 sb3-vpcpm pretrain --data "$data" --objective vpcpm --out "$work" --device "$device" --log-dir "$work.train" \
-  --checkpoint-every 500 "${iters[@]}" "${resume[@]}" --overwrite
+  --checkpoint-every 500 --output-activation tanh "${iters[@]}" "${resume[@]}" --overwrite
 sb3-vpcpm probe --encoder "$work" --data "$data" --write-card --json "$work.probe.json"
 mkdir -p "$(dirname "$out")"
 rm -rf "$out.tmp" "$out.old"

@@ -11,5 +11,7 @@ root: runs/sweeps/encoders-cpu-4x
 tasks: [cartpole-swingup, ball_in_cup-catch]
 objectives: [vpcpm]
 collect: {resources: {num_cpus: 1}, args: {image_size: 100, render_profile: fast}}
-pretrain: {resources: {num_cpus: 1}, args: {iterations: 10000, batch_size: 128, checkpoint_every: 500}}
+# output_activation tanh: the shipped encoders' (and the copied checkpoints', pretrained before the choice existed)
+pretrain: {resources: {num_cpus: 1}, args: {iterations: 10000, batch_size: 128, checkpoint_every: 500,
+                                            output_activation: tanh}}
 probe: {resources: {num_cpus: 1}}

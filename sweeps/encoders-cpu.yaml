@@ -12,5 +12,7 @@ root: runs/sweeps/encoders-cpu
 tasks: [finger-spin, reacher-easy, cheetah-run, walker-walk]
 objectives: [vpcpm]
 collect: {resources: {num_cpus: 1}, args: {image_size: 100, render_profile: fast}}
-pretrain: {resources: {num_cpus: 1}, args: {iterations: 5000, batch_size: 128}}
+# output_activation tanh: the shipped encoders' (pretrained before the choice existed), so that rebuilds probe
+# against them on equal terms
+pretrain: {resources: {num_cpus: 1}, args: {iterations: 5000, batch_size: 128, output_activation: tanh}}
 probe: {resources: {num_cpus: 1}}

@@ -159,3 +159,35 @@ def test_a_run_started_with_tanh_does_not_resume_as_rad_without_it(tmp_path):
     resumed = train_agent(env_steps=160, resume=True, extend=True,
                           policy_overrides={**tiny, "output_activation": "tanh"}, **common)
     assert _ends_with_tanh(resumed.actor.features_extractor.head) and resumed.num_timesteps == 20
+
+
+def test_a_restored_reference_keeps_the_artifacts_ending_without_the_artifact(tmp_path):
+    import pickle
+
+    from sb3_vpcpm.torch_layers import VPCPMExtractor, encoder_reference
+
+    encoder = PixelEncoder((9, 24, 24), features_dim=8, output_activation="none", **TINY)
+    folder = save_encoder(encoder, tmp_path / "enc")
+    reference, _ = encoder_reference(folder)
+    assert reference.output_activation == "none"
+    restored = pickle.loads(pickle.dumps(reference))  # what SB3's load does with a zip's policy kwargs
+    shutil.rmtree(folder)  # another machine: the artifact is not there
+    from gymnasium import spaces
+
+    extractor = VPCPMExtractor(spaces.Box(0, 255, (9, 24, 24), np.uint8), encoder=restored, features_dim=8, **TINY)
+    assert not _ends_with_tanh(extractor.encoder.head)
+
+
+def test_a_record_without_a_value_or_contradicting_itself_is_refused(env, tmp_path):
+    model = RAD("RADSACPolicy", env, buffer_size=100, learning_starts=10, batch_size=8, seed=0, crop_size=20,
+                policy_kwargs=vpcpm_policy_kwargs(None, freeze=True, features_dim=8, net_arch=[16],
+                                                  features_extractor_kwargs=TINY))
+    folder = save_agent(model, tmp_path / "agent", optimizers=False, weights_dtype="float32")
+    config = json.loads((folder / "config.json").read_text())
+    for change, message in (({"output_activation": None}, "must be one of"),
+                            ({"output_activation": "tanh"}, "contradicts itself")):
+        bad = tmp_path / f"bad-{len(message)}"
+        shutil.copytree(folder, bad)
+        (bad / "config.json").write_text(json.dumps({**config, "policy_kwargs": {**config["policy_kwargs"], **change}}))
+        with pytest.raises(InvalidRecordError, match=message):
+            load_agent(bad)

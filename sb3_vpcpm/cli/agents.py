@@ -7,7 +7,7 @@ from pathlib import Path
 import click
 
 from sb3_vpcpm.cli._common import LazyChoice, encoder_spec, parse_task_option, user_errors
-from sb3_vpcpm.settings import VIDEO_SIZE
+from sb3_vpcpm.settings import OUTPUT_ACTIVATIONS, VIDEO_SIZE
 
 #: ``--video-size`` of ``evaluate`` and ``export`` (0 on the command line is None in the API).
 video_size_option = click.option(
@@ -48,6 +48,9 @@ video_size_option = click.option(
 @click.option("--lr", type=click.FloatRange(min=0, min_open=True, max=1), default=None,
               help="Learning rate of actor, critic and encoder  [default: the paper's, by task]")
 @click.option("--hidden", type=click.IntRange(min=1), default=None, help="Actor/critic width (default 1024).")
+@click.option("--output-activation", type=click.Choice(list(OUTPUT_ACTIVATIONS)), default=None,
+              help="How the encoder's projections end: none (their LayerNorm) or tanh  [default: the algorithm's, "
+                   "RAD none, DrQ tanh; a run of sb3_vpcpm before the choice existed resumes with tanh]")
 @click.option("--no-cache", is_flag=True, help="Frozen mode: run the encoder in every update (no feature cache).")
 @click.option("--head-precision", type=click.Choice(["fp32", "bf16", "auto"]), default="fp32", show_default=True,
               help="Hidden layers of the actor/Q heads in bf16 (outputs, losses, optimizers stay fp32).")
@@ -60,8 +63,8 @@ video_size_option = click.option(
 @user_errors
 def train_command(task, algo, encoder, mode, env_steps, seed, out, resume, extend, overwrite, eval_freq,
                   eval_episodes, checkpoint_every, keep_buffer, sb3_zip, render_profile, batch_size, buffer_size,
-                  learning_starts, lr, hidden, no_cache, head_precision, device, torch_threads, label, debug,
-                  quiet) -> None:
+                  learning_starts, lr, hidden, output_activation, no_cache, head_precision, device, torch_threads,
+                  label, debug, quiet) -> None:
     """Train a RAD/DrQ agent on a DMC task with the paper's settings (sb3_vpcpm.training.train_agent)."""
     from sb3_vpcpm.training import train_agent
 
@@ -69,7 +72,8 @@ def train_command(task, algo, encoder, mode, env_steps, seed, out, resume, exten
     overrides = {k: v for k, v in dict(batch_size=batch_size, buffer_size=buffer_size, learning_rate=lr,
                                        learning_starts=learning_starts).items() if v is not None}
     overrides["head_precision"] = head_precision
-    policy_overrides = {"net_arch": [hidden, hidden]} if hidden else None
+    policy_overrides = {**({"net_arch": [hidden, hidden]} if hidden else {}),
+                        **({"output_activation": output_activation} if output_activation else {})} or None
     train_agent(task, algo, encoder_spec(encoder), mode, env_steps, seed, out, resume=resume, extend=extend,
                 overwrite=overwrite, eval_freq=eval_freq, eval_episodes=eval_episodes,
                 checkpoint_every=checkpoint_every, keep_buffer=keep_buffer, sb3_zip=sb3_zip,
