@@ -546,13 +546,17 @@ def is_done(job: Job, root: Path) -> bool:
 
 
 def stale_reason(job: Job, root: Path) -> str | None:
-    """Why a finished training run is no longer its job's output (None when it is): the encoder artifact the job
-    names (a ready folder such as ``models/{task}``, or the sweep's own pretraining output) now holds other weights
-    than the run was trained with, as after a rebuilt encoder is shipped in its place. Such a run is neither
-    skipped as done nor trained over: the sweep reports the job as failed, saying what to do."""
+    """Why a finished training run is no longer its job's output (None when it is): it ran with other settings
+    than the job asks for (a default of the package changed since, as RAD's output activation did), or the encoder
+    artifact the job names (a ready folder such as ``models/{task}``, or the sweep's own pretraining output) now
+    holds other weights than the run was trained with, as after a rebuilt encoder is shipped in its place. Such a
+    run is neither skipped as done nor trained over: the sweep reports the job as failed, saying what to do."""
     from sb3_vpcpm.artifacts import read_encoder_config
     from sb3_vpcpm.run_format import read_run_record
 
+    changed = _settings_change(job, root)
+    if changed:
+        return changed
     encoder = job.args.get("encoder") if job.stage == "train" else None
     if encoder is None or str(encoder).startswith("hub:"):  # no encoder, or a hub spec (pinned by the run itself)
         return None
@@ -567,6 +571,30 @@ def stale_reason(job: Job, root: Path) -> str | None:
     return (f"{job.run_id} was trained with encoder weights {recorded[:12]}..., but {folder} now holds "
             f"{current[:12]}...: move the finished run away (or start the sweep in another --root) to train it on "
             "the new encoder")
+
+
+def _settings_change(job: Job, root: Path) -> str | None:
+    """What a finished training run's recorded settings have that its job's do not (None: the same run)."""
+    if job.stage != "train":
+        return None
+    from sb3_vpcpm.run_format import read_run_record
+    from sb3_vpcpm.training import recorded_settings, run_settings
+
+    try:
+        record = read_run_record(root / job.run_id)
+        if record.settings is None:  # a record of sb3_vpcpm 0.1 (algo_kwargs): its resume checks decide
+            return None
+        before = recorded_settings(dict(record.settings), "run.json settings")
+        asked = run_settings(job.args["task"], job.args.get("algo", "rad"), job.args.get("algo_overrides"),
+                             job.args.get("policy_overrides")).to_dict()
+    except (OSError, ValueError, KeyError, TypeError):
+        return None  # nothing to compare: the run's own checks decide when it resumes
+    differ = sorted(key for key in asked if before.get(key) != asked[key])
+    if not differ:
+        return None
+    shown = "; ".join(f"{key} {before.get(key)!r}, now {asked[key]!r}" for key in differ[:3])
+    return (f"{job.run_id} ran with other settings than this sweep asks for ({shown}): move the finished run away "
+            "(or start the sweep in another --root) to train it with these")
 
 
 def run_job(job: Job, root: str, threads: int, device: str, *upstream: Any) -> dict[str, Any]:

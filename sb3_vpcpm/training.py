@@ -176,12 +176,25 @@ def _checkpoint_steps(folder: Path) -> int | None:
     return None
 
 
+def run_settings(task: str, algo: str, algo_overrides: dict[str, Any] | None = None,
+                 policy_overrides: dict[str, Any] | None = None) -> AgentSettings:
+    """The settings :func:`train_agent` runs ``algo`` on ``task`` with, given these overrides (what its ``run.json``
+    records as ``settings``)."""
+    return _settings(parse_task(task)[0], algo, dict(algo_overrides or {}), dict(policy_overrides or {}))[0]
+
+
+def recorded_settings(settings: dict[str, Any], source: str) -> dict[str, Any]:
+    """A run record's settings as this release reads them: a setting added after the record was written takes the
+    value it had before (its default), so a run recorded without it is the run that had it."""
+    return AgentSettings.from_dict(settings, source).to_dict()
+
+
 def _normalised(resumed: dict[str, Any], out: Path) -> dict[str, Any]:
     """``resumed`` with its settings as this release reads them: a setting added after the record was written takes
     the value it had before (its default), so a run recorded without it is the run that had it."""
     settings = resumed.get("settings")
     if isinstance(settings, dict):
-        resumed = {**resumed, "settings": AgentSettings.from_dict(settings, f"{out / 'run.json'}: settings").to_dict()}
+        resumed = {**resumed, "settings": recorded_settings(settings, f"{out / 'run.json'}: settings")}
     return resumed
 
 

@@ -303,6 +303,13 @@ def test_a_run_on_an_encoder_since_replaced_is_reported_not_skipped(local_ray, t
     assert status.startswith("failed: runs/cartpole-swingup-rad-vpcpm-frozen-s0 was trained with encoder weights")
     assert "move the finished run away" in status
     assert (run / "run.json").read_bytes() == before, "the finished run is kept as it was"
+    encoder(0)  # the encoder it was trained with again: a run of other settings (a default changed since) is not done
+    record = json.loads(before)
+    record["settings"]["output_activation"] = "tanh"
+    (run / "run.json").write_text(json.dumps(record))
+    (status,) = run_sweep(spec, root, report=False, on_update=lambda s: None).values()
+    assert status.startswith("failed: runs/cartpole-swingup-rad-vpcpm-frozen-s0 ran with other settings"), status
+    assert "output_activation 'tanh', now 'none'" in status
 
 
 def test_the_sweep_command_narrows_the_spec_and_exits_1_naming_failed_jobs(tmp_path, monkeypatch):
